@@ -53,9 +53,11 @@ class Preset:
       value = getattr(self, field)
       if not isinstance(value, int) or value < 1:
         raise ValueError(f"Preset {self.name!r}: {field} must be a positive integer, got {value!r}.")
-    if self.radial_shells < 9:
-      # Four unpadded 3x3x3 radial convolutions shrink J by 8 and must leave exactly 1 shell.
-      pass
+    if self.radial_shells != 9:
+      # The network's four unpadded 3x3x3 convolutions shrink the radial axis by 8 and the
+      # published architecture drops it when exactly one shell is left.
+      raise ValueError(f"Preset {self.name!r}: radial_shells must be 9 (the network reduces 9 "
+                       f"shells to 1), got {self.radial_shells}.")
     if not self.support_radius > 0 or not self.voxel_radius > 0:
       raise ValueError(f"Preset {self.name!r}: support_radius and voxel_radius must be > 0, got "
                        f"{self.support_radius!r} and {self.voxel_radius!r}.")
