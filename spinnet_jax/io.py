@@ -1,0 +1,235 @@
+"""Reading point clouds from the files people actually have.
+
+One entry point, `read_point_cloud(path)`, turns every format the SpinNet ecosystem ships into an
+(N, 3) float64 array in the file's own units: `.ply`/`.pcd` (and the other formats open3d reads),
+`.npz` with a `points` array, `.npy`, Predator's `.pth` (a legacy torch pickle of one numpy array,
+read here without torch through a restricted unpickler) and KITTI Velodyne `.bin` (N x 4 float32).
+Failures say what was wrong with which file: missing, empty, or not a point cloud at all.
+Rigid transforms (4x4 text matrices, as `spinnet-register --out` writes them) live here too.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import pathlib
+import pickle
+from typing import Union
+
+import numpy as np
+
+PathLike = Union[str, os.PathLike]
+
+_OPEN3D_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts")
+SUPPORTED_SUFFIXES = _OPEN3D_SUFFIXES + (".npz", ".npy", ".pth", ".bin")
+
+
+class PointCloudError(ValueError):
+  """A file exists but holds no usable point cloud (empty, or in a format we cannot parse)."""
+
+
+def read_point_cloud(path: PathLike) -> np.ndarray:
+  """Reads a point cloud file into an (N, 3) float64 array.
+
+  Non-finite points (NaN rows that organised depth-camera clouds carry) are dropped with a
+  warning, so every returned point is finite.
+
+  Args:
+    path: a `.ply`, `.pcd` (or `.xyz`/`.pts`), `.npz` (array `points`, or its only array),
+      `.npy`, Predator `.pth` or KITTI Velodyne `.bin` file.
+
+  Returns:
+    (N, 3) float64 coordinates, N >= 1, in the file's own units.
+
+  Raises:
+    FileNotFoundError: the file does not exist.
+    PointCloudError: the file is empty, holds no points or is not a readable point cloud.
+  """
+  path = pathlib.Path(path)
+  if not path.exists():
+    raise FileNotFoundError(f"Point cloud file not found: {path}")
+  if path.is_dir():
+    raise PointCloudError(f"{path} is a directory, not a point cloud file.")
+  suffix = path.suffix.lower()
+  if path.stat().st_size == 0:
+    raise PointCloudError(f"{path} is an empty file (0 bytes): it holds no points.")
+  if suffix in _OPEN3D_SUFFIXES:
+    points = _read_with_open3d(path)
+  elif suffix == ".npz":
+    points = _read_npz(path)
+  elif suffix == ".npy":
+    points = _read_npy(path)
+  elif suffix == ".pth":
+    points = _read_predator_pth(path)
+  elif suffix == ".bin":
+    points = _read_kitti_bin(path)
+  else:
+    raise PointCloudError(f"{path}: unsupported point cloud format {suffix or '(no suffix)'!r}; "
+                          f"supported: {', '.join(SUPPORTED_SUFFIXES)}.")
+  return _checked_points(points, path)
+
+
+def write_point_cloud(path: PathLike, points: np.ndarray) -> pathlib.Path:
+  """Writes (N, 3) points as `.ply`/`.pcd` (via open3d), `.npz` (`points`) or `.npy`."""
+  path = pathlib.Path(path)
+  points = np.asarray(points, dtype=np.float64)
+  if points.ndim != 2 or points.shape[1] != 3:
+    raise ValueError(f"points must have shape (N, 3), got {points.shape}.")
+  path.parent.mkdir(parents=True, exist_ok=True)
+  suffix = path.suffix.lower()
+  if suffix == ".npz":
+    np.savez(path, points=points.astype(np.float32))
+  elif suffix == ".npy":
+    np.save(path, points)
+  elif suffix in (".ply", ".pcd"):
+    import open3d as o3d  # pylint: disable=g-import-not-at-top
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    if not o3d.io.write_point_cloud(str(path), cloud):
+      raise OSError(f"open3d could not write {path}.")
+  else:
+    raise ValueError(f"Cannot write {suffix!r}; use .ply, .pcd, .npz or .npy.")
+  return path
+
+
+def read_transform(path: PathLike) -> np.ndarray:
+  """Reads a 4x4 rigid transform from a text file (4 rows of 4 numbers, or 16 numbers)."""
+  path = pathlib.Path(path)
+  if not path.exists():
+    raise FileNotFoundError(f"Transform file not found: {path}")
+  values = np.loadtxt(path, dtype=np.float64, comments="#").reshape(-1)
+  if values.size != 16:
+    raise ValueError(f"{path}: expected 16 numbers (a 4x4 matrix), found {values.size}.")
+  return values.reshape(4, 4)
+
+
+def write_transform(path: PathLike, transform: np.ndarray) -> pathlib.Path:
+  """Writes a 4x4 transform as 4 rows of text, readable back by `read_transform`."""
+  path = pathlib.Path(path)
+  transform = np.asarray(transform, dtype=np.float64)
+  if transform.shape != (4, 4):
+    raise ValueError(f"transform must be 4x4, got {transform.shape}.")
+  path.parent.mkdir(parents=True, exist_ok=True)
+  np.savetxt(path, transform, fmt="%.10e")
+  return path
+
+
+def _checked_points(points: np.ndarray, path: pathlib.Path) -> np.ndarray:
+  points = np.asarray(points)
+  if points.dtype.kind not in "fiu":
+    raise PointCloudError(f"{path}: expected numeric coordinates, found dtype {points.dtype}.")
+  if points.ndim != 2 or points.shape[1] < 3:
+    raise PointCloudError(f"{path}: expected an (N, 3) array of coordinates, found shape "
+                          f"{points.shape}.")
+  points = np.ascontiguousarray(points[:, :3], dtype=np.float64)
+  if points.shape[0] == 0:
+    raise PointCloudError(f"{path} holds an empty point cloud (0 points).")
+  finite = np.isfinite(points).all(axis=1)
+  if not finite.all():
+    logging.warning("%s: dropping %d of %d points with non-finite coordinates.", path,
+                    int((~finite).sum()), points.shape[0])
+    points = points[finite]
+    if points.shape[0] == 0:
+      raise PointCloudError(f"{path}: every point has non-finite coordinates.")
+  return points
+
+
+def _read_with_open3d(path: pathlib.Path) -> np.ndarray:
+  import open3d as o3d  # pylint: disable=g-import-not-at-top
+  cloud = o3d.io.read_point_cloud(str(path))
+  points = np.asarray(cloud.points)
+  if points.shape[0] == 0:
+    # open3d returns an empty cloud both for a valid file with no vertices and for garbage; the
+    # header tells the two apart so the message can say which.
+    declared = _declared_point_count(path)
+    if declared == 0:
+      raise PointCloudError(f"{path} holds an empty point cloud (its header declares 0 points).")
+    raise PointCloudError(f"{path} could not be read as a {path.suffix} point cloud (open3d found "
+                          "no points: the file is corrupt or not in this format).")
+  return points
+
+
+def _declared_point_count(path: pathlib.Path) -> int | None:
+  """The point count a .ply/.pcd header declares, or None when there is no such header."""
+  with open(path, "rb") as f:
+    head = f.read(4096)
+  for line in head.split(b"\n"):
+    words = line.strip().split()
+    if len(words) == 3 and words[:2] == [b"element", b"vertex"] and words[2].isdigit():
+      return int(words[2])
+    if len(words) == 2 and words[0] == b"POINTS" and words[1].isdigit():
+      return int(words[1])
+  return None
+
+
+def _read_npz(path: pathlib.Path) -> np.ndarray:
+  try:
+    with np.load(path, allow_pickle=False) as archive:
+      names = list(archive.files)
+      if "points" in names:
+        return archive["points"]
+      if len(names) == 1:
+        return archive[names[0]]
+  except (OSError, ValueError) as e:
+    raise PointCloudError(f"{path} is not a readable .npz archive ({e}).") from e
+  raise PointCloudError(f"{path}: a point cloud .npz needs an array named 'points'; found "
+                        f"{names}.")
+
+
+def _read_npy(path: pathlib.Path) -> np.ndarray:
+  try:
+    return np.load(path, allow_pickle=False)
+  except (OSError, ValueError) as e:
+    raise PointCloudError(f"{path} is not a readable .npy array ({e}).") from e
+
+
+class _NumpyOnlyUnpickler(pickle.Unpickler):
+  """Unpickles numpy arrays and nothing else: a .pth from the internet must not run code."""
+
+  _ALLOWED = {
+      ("numpy.core.multiarray", "_reconstruct"),
+      ("numpy._core.multiarray", "_reconstruct"),
+      ("numpy", "ndarray"),
+      ("numpy", "dtype"),
+      ("_codecs", "encode"),
+  }
+
+  def find_class(self, module, name):
+    if (module, name) not in self._ALLOWED:
+      raise pickle.UnpicklingError(f"global {module}.{name} is not allowed in a point cloud .pth")
+    if module == "_codecs":
+      import codecs  # pylint: disable=g-import-not-at-top
+      return codecs.encode
+    if name == "_reconstruct":
+      return np.zeros(0).__reduce__()[0]  # numpy's own _reconstruct, wherever it lives
+    return getattr(np, name)
+
+
+def _read_predator_pth(path: pathlib.Path) -> np.ndarray:
+  # Legacy (non-zip) torch.save layout: three header pickles (magic number, protocol version,
+  # system info), then the pickled object itself; a numpy array needs no storages after it.
+  try:
+    with open(path, "rb") as f:
+      if f.read(2) == b"PK":
+        raise PointCloudError(f"{path} is a zip-format torch file; only the legacy Predator "
+                              "format (one pickled numpy array) is supported. Save the array "
+                              "with numpy.save instead.")
+      f.seek(0)
+      for _ in range(3):
+        _NumpyOnlyUnpickler(f).load()
+      array = _NumpyOnlyUnpickler(f).load()
+  except PointCloudError:
+    raise
+  except Exception as e:  # pickle raises many kinds of errors on foreign bytes
+    raise PointCloudError(f"{path} is not a Predator-style .pth holding one numpy array ({e}).") \
+        from e
+  if not isinstance(array, np.ndarray):
+    raise PointCloudError(f"{path}: expected a numpy array, found {type(array).__name__}.")
+  return array
+
+
+def _read_kitti_bin(path: pathlib.Path) -> np.ndarray:
+  size = path.stat().st_size
+  if size % 16:
+    raise PointCloudError(f"{path}: a KITTI Velodyne .bin holds N x 4 float32 (x, y, z, "
+                          f"reflectance), i.e. a multiple of 16 bytes; this file has {size}.")
+  return np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3]
