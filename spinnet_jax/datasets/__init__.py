@@ -1,0 +1,187 @@
+"""Registration benchmarks as one interface: fragments, ground-truth pairs and keypoints.
+
+Every data set (3DMatch/3DLoMatch and its rotated variant, ETH, KITTI odometry, the embedded
+synthetic scenes) exposes the same `RegistrationDataset` surface to the protocol runner in
+`spinnet_jax.evaluation`: a list of `FragmentPair`s whose `transform` maps the source fragment into
+the target fragment's frame (x_tgt = T x_src), a loader for a fragment's points, and a keypoint
+source (the benchmark's own files, or a seeded random draw that says so).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import zlib
+from typing import Iterable, Optional
+
+import numpy as np
+
+FragmentKey = tuple[str, str]  # (scene, fragment name)
+
+
+@dataclasses.dataclass(frozen=True)
+class FragmentPair:
+  """One ground-truth pair of a benchmark.
+
+  Attributes:
+    scene: scene (or KITTI sequence) the two fragments belong to.
+    source: source fragment name (e.g. "cloud_bin_5").
+    target: target fragment name.
+    transform: (4, 4) ground truth with x_target = T[:3, :3] @ x_source + T[:3, 3].
+    information: (6, 6) gt.info information matrix for the registration-recall RMSE, or None.
+    information_frame: (4, 4) rigid map from the frame `information` was computed in to the
+      current source frame (identity unless the fragments were moved, as in 3dmatch_rotated).
+    overlap: overlap ratio when known.
+    registration_eligible: whether the pair counts towards registration recall (the 3DMatch
+      benchmark leaves out consecutive fragments, j = i + 1).
+  """
+
+  scene: str
+  source: str
+  target: str
+  transform: np.ndarray
+  information: Optional[np.ndarray] = None
+  information_frame: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(4))
+  overlap: Optional[float] = None
+  registration_eligible: bool = True
+
+  @property
+  def source_key(self) -> FragmentKey:
+    return (self.scene, self.source)
+
+  @property
+  def target_key(self) -> FragmentKey:
+    return (self.scene, self.target)
+
+  @property
+  def name(self) -> str:
+    return f"{self.scene}/{self.source}->{self.target}"
+
+
+class DatasetLayoutError(FileNotFoundError):
+  """A data folder does not match the layout a reader expects; the message lists that layout."""
+
+
+def fragment_seed(seed: int, key: FragmentKey) -> int:
+  """A per-fragment seed that does not depend on iteration order or Python's hash salt."""
+  return (int(seed) * 1_000_003 + zlib.crc32("/".join(key).encode())) % (2**32)
+
+
+def sample_keypoints(points: np.ndarray, num_keypoints: int, seed: int) -> np.ndarray:
+  """Draws `num_keypoints` distinct points (all of them when the cloud is smaller)."""
+  rng = np.random.default_rng(seed)
+  count = min(int(num_keypoints), points.shape[0])
+  return points[np.sort(rng.choice(points.shape[0], size=count, replace=False))]
+
+
+class RegistrationDataset:
+  """Base class: subclasses fill `pairs` and implement `load_points`.
+
+  Attributes:
+    name: data set name as `evaluate.py --dataset` spells it.
+    default_preset: the preset whose geometry fits the data's scale.
+    pairs: the ground-truth pairs, in benchmark order.
+    keypoint_source: a sentence saying where keypoints come from (printed with the protocol).
+    success_criterion: "rmse" (3DMatch information matrix) or "rte_rre" (KITTI thresholds).
+  """
+
+  name = "dataset"
+  default_preset = "3dmatch"
+  success_criterion = "rmse"
+
+  def __init__(self, pairs: Iterable[FragmentPair], *, seed: int = 0):
+    self.pairs = list(pairs)
+    self.seed = seed
+    self.keypoint_source = "random draw of --num_keypoints points per fragment (seeded)"
+
+  @property
+  def scenes(self) -> list[str]:
+    return sorted({p.scene for p in self.pairs})
+
+  @property
+  def fragments(self) -> list[FragmentKey]:
+    """Every fragment some pair uses, in first-use order."""
+    seen = {}
+    for pair in self.pairs:
+      seen.setdefault(pair.source_key, None)
+      seen.setdefault(pair.target_key, None)
+    return list(seen)
+
+  def load_points(self, key: FragmentKey) -> np.ndarray:
+    raise NotImplementedError
+
+  def keypoints(self, key: FragmentKey, points: np.ndarray, num_keypoints: int) -> np.ndarray:
+    """Keypoints of one fragment; the default is a seeded random draw from its points."""
+    return sample_keypoints(points, num_keypoints, fragment_seed(self.seed, key))
+
+  def describe_protocol(self) -> dict:
+    """What a results file must record about this data set."""
+    return {"dataset": self.name, "num_pairs": len(self.pairs), "scenes": self.scenes,
+            "keypoint_source": self.keypoint_source,
+            "success_criterion": self.success_criterion}
+
+
+def subsample_keypoints(keypoints: np.ndarray, num_keypoints: int, seed: int) -> np.ndarray:
+  """A seeded random subset of a benchmark's keypoint list (SpinNet's 250..2500 settings)."""
+  if num_keypoints >= keypoints.shape[0]:
+    if num_keypoints > keypoints.shape[0]:
+      logging.info("Asked for %d keypoints, the keypoint file has %d: using all of them.",
+                   num_keypoints, keypoints.shape[0])
+    return keypoints
+  rng = np.random.default_rng(seed)
+  return keypoints[np.sort(rng.choice(keypoints.shape[0], size=num_keypoints, replace=False))]
+
+
+def random_rotation(seed: int) -> np.ndarray:
+  """A uniformly random rotation (3, 3) from SO(3), from a normalised Gaussian quaternion."""
+  q = np.random.default_rng(seed).normal(size=4)
+  w, x, y, z = q / np.linalg.norm(q)
+  return np.array([
+      [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+  ])
+
+
+class RotatedDataset(RegistrationDataset):
+  """Wraps a data set and rotates every fragment about its origin by a seeded random rotation.
+
+  The ground truth becomes R_tgt T R_src^-1; the rotation about the origin keeps SpinNet's
+  sensor-at-origin orientation of the reference axis meaningful (SPEC.md, section 2).
+  """
+
+  def __init__(self, base: RegistrationDataset, *, seed: int = 0):
+    self.base = base
+    self.name = base.name + "_rotated"
+    self.default_preset = base.default_preset
+    self.success_criterion = base.success_criterion
+    self.rotations = {key: _homogeneous(random_rotation(fragment_seed(seed + 7919, key)))
+                      for key in base.fragments}
+    pairs = []
+    for p in base.pairs:
+      rs, rt = self.rotations[p.source_key], self.rotations[p.target_key]
+      pairs.append(dataclasses.replace(p, transform=rt @ p.transform @ rs.T,
+                                       information_frame=rs @ p.information_frame))
+    super().__init__(pairs, seed=base.seed)
+    self.keypoint_source = base.keypoint_source + "; rotated with the fragment"
+
+  def load_points(self, key):
+    return self.base.load_points(key) @ self.rotations[key][:3, :3].T
+
+  def keypoints(self, key, points, num_keypoints):
+    # The base's keypoints on the unrotated cloud, moved with it: same surface points as 3dmatch.
+    rotation = self.rotations[key][:3, :3]
+    base_keypoints = self.base.keypoints(key, points @ rotation, num_keypoints)
+    return base_keypoints @ rotation.T
+
+  def describe_protocol(self):
+    protocol = self.base.describe_protocol()
+    protocol.update(dataset=self.name, rotation="seeded uniform SO(3) per fragment, about its "
+                    "origin; ground truth adjusted")
+    return protocol
+
+
+def _homogeneous(rotation: np.ndarray) -> np.ndarray:
+  out = np.eye(4)
+  out[:3, :3] = rotation
+  return out
