@@ -144,6 +144,25 @@ def registration_rmse(estimated: np.ndarray, ground_truth: np.ndarray,
   return float(np.sqrt(max(x @ information @ x / information[0, 0], 0.0)))
 
 
+def information_matrix(points: np.ndarray) -> np.ndarray:
+  """The (6, 6) gt.info-style information matrix of a pair's overlapping source points.
+
+  sum_p J_p^T J_p with J_p = [I, -2 [p]_x]: the first-order displacement of p under a small
+  error transform (t, q) is J_p (t, q[1:4]); `registration_rmse` divides by the count (entry 0,0).
+  """
+  points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+  total = points.sum(axis=0)
+  skew = np.array([[0, -total[2], total[1]], [total[2], 0, -total[0]], [-total[1], total[0], 0]])
+  # sum_p [p]_x^T [p]_x = sum_p (|p|^2 I - p p^T)
+  second = np.sum(points ** 2) * np.eye(3) - points.T @ points
+  info = np.zeros((6, 6))
+  info[:3, :3] = len(points) * np.eye(3)
+  info[:3, 3:] = -2 * skew
+  info[3:, :3] = 2 * skew
+  info[3:, 3:] = 4 * second
+  return info
+
+
 def registration_recall(rmses: Sequence[float], threshold: float = RMSE_THRESHOLD) -> float:
   """Share of pairs whose registration RMSE is below `threshold` (0.2 m)."""
   rmses = np.asarray(rmses, dtype=np.float64)

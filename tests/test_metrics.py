@@ -109,6 +109,7 @@ def test_registration_rmse_matches_point_displacement_on_a_real_information_matr
     skew = np.array([[0, -p[2], p[1]], [p[2], 0, -p[0]], [-p[1], p[0], 0]])
     jac = np.concatenate([np.eye(3), -2 * skew], axis=1)
     info += jac.T @ jac
+  np.testing.assert_allclose(metrics.information_matrix(points), info, rtol=1e-10, atol=1e-9)
   error = _transform(_rot_z(0.5), (0.003, -0.002, 0.001))
   moved = metrics.transform_points(error, points)
   rms = np.sqrt(np.mean(np.sum((moved - points) ** 2, axis=1)))

@@ -1,0 +1,172 @@
+"""Rigid registration from descriptor matches: RANSAC, ICP refinement, and the FPFH baseline.
+
+This is the one module that touches open3d's registration pipelines. Every open3d call passes
+its arguments by keyword, because the positional signatures changed between open3d releases
+(RANSACConvergenceCriteria lost `max_validation` for `confidence`, for one). Transforms follow the
+project convention: the result maps the source into the target frame, x_tgt = T x_src.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Optional
+
+import numpy as np
+import open3d as o3d
+
+from spinnet_jax import metrics
+
+_reg = o3d.pipelines.registration
+
+
+@dataclasses.dataclass(frozen=True)
+class RegistrationResult:
+  """An estimated rigid transform and how well it explains the data.
+
+  Attributes:
+    transform: (4, 4), source into target frame.
+    fitness: share of the correspondences (RANSAC) or source points (ICP) within the threshold.
+    inlier_rmse: RMS distance of those inliers, in the clouds' units.
+    num_correspondences: correspondences RANSAC was given (0 for ICP).
+  """
+
+  transform: np.ndarray
+  fitness: float
+  inlier_rmse: float
+  num_correspondences: int = 0
+
+
+def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+  return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+
+
+def ransac_on_correspondences(source_keypoints: np.ndarray, target_keypoints: np.ndarray,
+                              matches: np.ndarray, *, distance_threshold: float,
+                              max_iterations: int = 50_000, confidence: float = 0.999,
+                              edge_length_similarity: float = 0.9,
+                              seed: Optional[int] = 0) -> RegistrationResult:
+  """Estimates the transform from putative matches with open3d's RANSAC.
+
+  Args:
+    source_keypoints: (Ks, 3).
+    target_keypoints: (Kt, 3).
+    matches: (M, 2) rows (source index, target index), e.g. mutual nearest neighbours.
+    distance_threshold: inlier distance for RANSAC, in the clouds' units (0.05 m for 3DMatch).
+    max_iterations: RANSAC iterations (SPEC.md: up to 50,000).
+    confidence: stop early at this confidence.
+    edge_length_similarity: prune samples whose edge lengths disagree by more than this ratio.
+    seed: open3d's global random seed for reproducible runs (None leaves it alone).
+
+  Returns:
+    A RegistrationResult; the identity with fitness 0 when there are fewer than 3 matches.
+  """
+  matches = np.asarray(matches, dtype=np.int32).reshape(-1, 2)
+  if len(matches) < 3:
+    logging.warning("RANSAC needs at least 3 matches, got %d: returning the identity.",
+                    len(matches))
+    return RegistrationResult(np.eye(4), 0.0, 0.0, len(matches))
+  if seed is not None:
+    o3d.utility.random.seed(int(seed))
+  result = _reg.registration_ransac_based_on_correspondence(
+      source=_cloud(source_keypoints), target=_cloud(target_keypoints),
+      corres=o3d.utility.Vector2iVector(matches),
+      max_correspondence_distance=float(distance_threshold),
+      estimation_method=_reg.TransformationEstimationPointToPoint(with_scaling=False),
+      ransac_n=3,
+      checkers=[
+          _reg.CorrespondenceCheckerBasedOnEdgeLength(
+              similarity_threshold=float(edge_length_similarity)),
+          _reg.CorrespondenceCheckerBasedOnDistance(
+              distance_threshold=float(distance_threshold)),
+      ],
+      criteria=_reg.RANSACConvergenceCriteria(max_iteration=int(max_iterations),
+                                              confidence=float(confidence)))
+  return RegistrationResult(np.asarray(result.transformation).copy(), float(result.fitness),
+                            float(result.inlier_rmse), len(matches))
+
+
+def refine_with_icp(source_points: np.ndarray, target_points: np.ndarray,
+                    initial_transform: np.ndarray, *, distance_threshold: float,
+                    max_iterations: int = 50, point_to_plane: bool = False) -> RegistrationResult:
+  """Refines a transform with ICP (point-to-point, or point-to-plane with estimated normals)."""
+  source, target = _cloud(source_points), _cloud(target_points)
+  if point_to_plane:
+    search = o3d.geometry.KDTreeSearchParamHybrid(radius=3 * distance_threshold, max_nn=30)
+    target.estimate_normals(search_param=search)
+    method = _reg.TransformationEstimationPointToPlane()
+  else:
+    method = _reg.TransformationEstimationPointToPoint(with_scaling=False)
+  result = _reg.registration_icp(
+      source=source, target=target, max_correspondence_distance=float(distance_threshold),
+      init=np.asarray(initial_transform, dtype=np.float64), estimation_method=method,
+      criteria=_reg.ICPConvergenceCriteria(max_iteration=int(max_iterations)))
+  return RegistrationResult(np.asarray(result.transformation).copy(), float(result.fitness),
+                            float(result.inlier_rmse))
+
+
+def evaluate_alignment(source_points: np.ndarray, target_points: np.ndarray, transform: np.ndarray,
+                       *, distance_threshold: float) -> RegistrationResult:
+  """Fitness and inlier RMSE of `transform` on whole clouds (open3d's nearest-neighbour check)."""
+  result = _reg.evaluate_registration(
+      source=_cloud(source_points), target=_cloud(target_points),
+      max_correspondence_distance=float(distance_threshold),
+      transformation=np.asarray(transform, dtype=np.float64))
+  return RegistrationResult(np.asarray(transform, dtype=np.float64), float(result.fitness),
+                            float(result.inlier_rmse))
+
+
+def fpfh_descriptors(points: np.ndarray, keypoints: np.ndarray, *, support_radius: float,
+                     normal_radius: Optional[float] = None, max_neighbours: int = 100,
+                     sensor_origin: Optional[np.ndarray] = np.zeros(3)) -> np.ndarray:
+  """FPFH (Rusu et al. 2009, open3d) descriptors of keypoints in a cloud: the classic baseline.
+
+  Normals come from the cloud and are oriented towards the sensor at the frame's origin, the
+  same cue SpinNet's reference axis uses, so the two descriptors see the same information.
+
+  Args:
+    points: (N, 3) cloud.
+    keypoints: (K, 3) keypoints; each is described at its nearest cloud point.
+    support_radius: FPFH's neighbourhood radius (the preset's SpinNet radius, 0.30 m indoors).
+    normal_radius: radius of the normal estimate (default support_radius / 3).
+    max_neighbours: neighbours kept in each search.
+    sensor_origin: where normals point towards; None orients them with a spanning tree instead.
+
+  Returns:
+    (K, 33) float32 histograms, L2-normalised (zero rows stay zero).
+  """
+  keypoints = np.asarray(keypoints, dtype=np.float64).reshape(-1, 3)
+  if len(keypoints) == 0:
+    return np.zeros((0, 33), np.float32)
+  cloud = _cloud(points)
+  normal_radius = support_radius / 3.0 if normal_radius is None else normal_radius
+  cloud.estimate_normals(
+      search_param=o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=30))
+  if sensor_origin is not None:
+    cloud.orient_normals_towards_camera_location(camera_location=np.asarray(sensor_origin, float))
+  else:
+    cloud.orient_normals_consistent_tangent_plane(k=15)
+  tree = o3d.geometry.KDTreeFlann(cloud)
+  indices = [tree.search_knn_vector_3d(query=k, knn=1)[1][0] for k in keypoints]
+  feature = _reg.compute_fpfh_feature(
+      input=cloud,
+      search_param=o3d.geometry.KDTreeSearchParamHybrid(radius=support_radius,
+                                                        max_nn=max_neighbours),
+      indices=indices)
+  histograms = np.asarray(feature.data).T.astype(np.float32)
+  if histograms.shape[0] != len(keypoints):  # open3d releases without `indices` describe all
+    histograms = histograms[indices]
+  norms = np.linalg.norm(histograms, axis=1, keepdims=True)
+  return histograms / np.maximum(norms, 1e-12)
+
+
+def register_descriptors(source_keypoints: np.ndarray, target_keypoints: np.ndarray,
+                         source_descriptors: np.ndarray, target_descriptors: np.ndarray, *,
+                         distance_threshold: float, max_iterations: int = 50_000,
+                         seed: Optional[int] = 0) -> tuple[RegistrationResult, np.ndarray]:
+  """Mutual nearest-neighbour matching followed by RANSAC; returns (result, matches)."""
+  matches = metrics.mutual_nearest_neighbours(source_descriptors, target_descriptors)
+  result = ransac_on_correspondences(source_keypoints, target_keypoints, matches,
+                                     distance_threshold=distance_threshold,
+                                     max_iterations=max_iterations, seed=seed)
+  return result, matches
