@@ -1,0 +1,247 @@
+"""SpinNet's neural feature extractor as a Flax NNX module.
+
+A cylindrical volume (J, K, L, k_v, 3) goes through a shared point layer (Dense 3 -> 16, BatchNorm,
+ReLU, max over the k_v points of each voxel), four cylindrical 3D convolutions that consume the
+radial axis (9 -> 1 shells), seven dilated cylindrical 2D convolutions over (elevation, azimuth),
+and a global max: a 32-d descriptor (SPEC.md section 3). "Cylindrical" means wrap-around padding
+along azimuth only; elevation is zero-padded (it is not periodic) and the radial axis is not padded.
+
+For speed on CPU each 3x3x3 convolution is evaluated as one 2D convolution over (elevation,
+azimuth) with the three radial slices stacked into channels: XLA:CPU runs that 3-6x faster than its
+native 3D convolution (PERF_NOTES.md). The arithmetic is the same cross-correlation.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+# (out channels, kernel, dilation, batch norm, relu) of the seven 2D layers.
+CONV2D_LAYERS = ((128, 3, 1, True, True), (128, 3, 2, True, True), (64, 3, 2, True, True),
+                 (64, 3, 4, True, True), (32, 2, 4, True, False), (32, 2, 8, True, False),
+                 (32, 2, 16, False, False))
+CONV3D_CHANNELS = (32, 32, 64, 64)
+POINT_FEATURES = 16
+DESCRIPTOR_DIM = 32
+BN_MOMENTUM = 0.9  # Flax convention; equals torch's momentum 0.1.
+BN_EPSILON = 1e-5
+
+
+def cylindrical_pad(x: jax.Array, pad: int, elevation_axis: int, azimuth_axis: int) -> jax.Array:
+  """Pads `pad` cells: zeros along elevation, wrap-around along azimuth, nothing elsewhere."""
+  if pad == 0:
+    return x
+  widths = [(0, 0)] * x.ndim
+  widths[azimuth_axis] = (pad, pad)
+  x = jnp.pad(x, widths, mode="wrap")
+  widths = [(0, 0)] * x.ndim
+  widths[elevation_axis] = (pad, pad)
+  return jnp.pad(x, widths)
+
+
+class CylindricalConv3d(nnx.Module):
+  """3x3x3 convolution over (radial, elevation, azimuth): valid radially, cylindrical otherwise.
+
+  Input (B, J, K, L, C_in) -> output (B, J - 2, K, L, C_out). The kernel is stored as
+  (3, 3, 3, C_in, C_out) = (radial, elevation, azimuth, in, out), the layout of torch's Conv3d
+  weight transposed by (2, 3, 4, 1, 0).
+  """
+
+  def __init__(self, in_features: int, out_features: int, *, rngs: nnx.Rngs):
+    fan_in = 27 * in_features
+    init = jax.nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+    self.kernel = nnx.Param(init(rngs.params(), (3, 3, 3, in_features, out_features)))
+    bound = 1.0 / np.sqrt(fan_in)
+    self.bias = nnx.Param(jax.random.uniform(rngs.params(), (out_features,), minval=-bound,
+                                             maxval=bound))
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    batch, shells, rings, sectors, channels = x.shape
+    x = cylindrical_pad(x, 1, elevation_axis=2, azimuth_axis=3)
+    out_shells = shells - 2
+    # Stack the radial neighbours into channels: (B * (J - 2), K + 2, L + 2, 3 * C_in), ordered
+    # (radial offset, channel) to match the kernel reshaped below.
+    stacked = jnp.concatenate([x[:, d:d + out_shells] for d in range(3)], axis=-1)
+    stacked = stacked.reshape(batch * out_shells, rings + 2, sectors + 2, 3 * channels)
+    kernel = self.kernel.value
+    kernel = jnp.transpose(kernel, (1, 2, 0, 3, 4)).reshape(3, 3, 3 * channels, kernel.shape[-1])
+    y = jax.lax.conv_general_dilated(stacked, kernel, (1, 1), "VALID",
+                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    y = y + self.bias.value
+    return y.reshape(batch, out_shells, rings, sectors, -1)
+
+
+class CylindricalConv2d(nnx.Module):
+  """Dilated k x k convolution over (elevation, azimuth) that keeps the K x L size.
+
+  Pads (k - 1) * dilation / 2 cells on each side (zeros along elevation, wrap-around along
+  azimuth) before a valid convolution, as the published model does before every layer.
+  """
+
+  def __init__(self, in_features: int, out_features: int, kernel_size: int, dilation: int, *,
+               rngs: nnx.Rngs):
+    if ((kernel_size - 1) * dilation) % 2:
+      raise ValueError(f"kernel {kernel_size} with dilation {dilation} needs asymmetric padding.")
+    self.kernel_size = kernel_size
+    self.dilation = dilation
+    fan_in = kernel_size * kernel_size * in_features
+    init = jax.nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+    self.kernel = nnx.Param(init(rngs.params(), (kernel_size, kernel_size, in_features,
+                                                 out_features)))
+    bound = 1.0 / np.sqrt(fan_in)
+    self.bias = nnx.Param(jax.random.uniform(rngs.params(), (out_features,), minval=-bound,
+                                             maxval=bound))
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    pad = (self.kernel_size - 1) * self.dilation // 2
+    x = cylindrical_pad(x, pad, elevation_axis=1, azimuth_axis=2)
+    y = jax.lax.conv_general_dilated(x, self.kernel.value, (1, 1), "VALID",
+                                     rhs_dilation=(self.dilation, self.dilation),
+                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return y + self.bias.value
+
+
+def _batch_norm(features: int, affine: bool, rngs: nnx.Rngs) -> nnx.BatchNorm:
+  return nnx.BatchNorm(features, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, use_scale=affine,
+                       use_bias=affine, rngs=rngs)
+
+
+class SpinNet(nnx.Module):
+  """The SpinNet descriptor network: cylindrical volumes (B, J, K, L, k_v, 3) -> (B, 32).
+
+  The output is the raw descriptor, not L2-normalised. `train()` makes every BatchNorm use batch
+  statistics (and update its running averages); `eval()` uses the running averages.
+  """
+
+  def __init__(self, *, rngs: nnx.Rngs):
+    # Point layer: a 1x1 convolution 3 -> 16 in the published model.
+    bound = 1.0 / np.sqrt(3.0)
+    self.point_kernel = nnx.Param(jax.random.uniform(rngs.params(), (3, POINT_FEATURES),
+                                                     minval=-bound, maxval=bound))
+    self.point_bias = nnx.Param(jax.random.uniform(rngs.params(), (POINT_FEATURES,),
+                                                   minval=-bound, maxval=bound))
+    self.point_norm = _batch_norm(POINT_FEATURES, True, rngs)
+    channels = (POINT_FEATURES,) + CONV3D_CHANNELS
+    self.conv3d = nnx.List([CylindricalConv3d(channels[i], channels[i + 1], rngs=rngs)
+                            for i in range(len(CONV3D_CHANNELS))])
+    self.norm3d = nnx.List([_batch_norm(c, False, rngs) for c in CONV3D_CHANNELS])
+    conv2d, norm2d = [], []
+    in_features = CONV3D_CHANNELS[-1]
+    for out_features, kernel_size, dilation, has_norm, _ in CONV2D_LAYERS:
+      conv2d.append(CylindricalConv2d(in_features, out_features, kernel_size, dilation,
+                                      rngs=rngs))
+      if has_norm:
+        norm2d.append(_batch_norm(out_features, False, rngs))
+      in_features = out_features
+    self.conv2d = nnx.List(conv2d)
+    self.norm2d = nnx.List(norm2d)
+
+  def point_features(self, volume: jax.Array) -> jax.Array:
+    """Point layer + max over each voxel's points: (B, J, K, L, k_v, 3) -> (B, J, K, L, 16)."""
+    w = self.point_kernel.value
+    # Three broadcast multiply-adds rather than a 3-wide dot: XLA fuses them with the BatchNorm,
+    # ReLU and max (PERF_NOTES.md), so the (.., k_v, 16) embedding is never stored.
+    h = (volume[..., 0:1] * w[0] + volume[..., 1:2] * w[1]) + volume[..., 2:3] * w[2]
+    h = h + self.point_bias.value
+    h = jax.nn.relu(self.point_norm(h))
+    return jnp.max(h, axis=-2)
+
+  def radial_features(self, features: jax.Array) -> jax.Array:
+    """The four 3D convolutions: (B, 9, K, L, 16) -> (B, K, L, 64)."""
+    if features.shape[1] != 9:
+      raise ValueError(f"SpinNet needs 9 radial shells, got a volume with {features.shape[1]}.")
+    x = features
+    for conv, norm in zip(self.conv3d, self.norm3d):
+      x = jax.nn.relu(norm(conv(x)))
+    return x[:, 0]
+
+  def feature_map(self, x: jax.Array) -> jax.Array:
+    """The seven 2D convolutions: (B, K, L, 64) -> (B, K, L, 32), before the global max."""
+    norms = iter(self.norm2d)
+    for conv, (_, _, _, has_norm, has_relu) in zip(self.conv2d, CONV2D_LAYERS):
+      x = conv(x)
+      if has_norm:
+        x = next(norms)(x)
+      if has_relu:
+        x = jax.nn.relu(x)
+    return x
+
+  def __call__(self, volume: jax.Array) -> jax.Array:
+    if volume.ndim != 6 or volume.shape[-1] != 3:
+      raise ValueError(f"SpinNet expects volumes of shape (B, J, K, L, k_v, 3), got {volume.shape}.")
+    x = self.feature_map(self.radial_features(self.point_features(volume)))
+    return jnp.max(x, axis=(1, 2))
+
+
+def torch_state_dict_to_variables(state_dict: dict[str, np.ndarray]) -> dict:
+  """Maps the released PyTorch state dict onto SpinNet's variables as a nested pure dict.
+
+  Args:
+    state_dict: the official checkpoint's tensors as numpy arrays, `module.` prefix removed.
+
+  Returns:
+    A nested dict with the structure of `nnx.to_pure_dict(nnx.state(SpinNet(...)))`, ready for
+    `nnx.replace_by_pure_dict` (parameters and BatchNorm running statistics).
+
+  Raises:
+    ValueError: naming every missing key or mismatched shape.
+  """
+  problems = []
+
+  def take(key, shape, transpose=None):
+    if key not in state_dict:
+      problems.append(f"missing {key}")
+      return np.zeros(shape, np.float32)
+    value = np.asarray(state_dict[key], np.float32)
+    if transpose is not None:
+      value = value.transpose(transpose)
+    if value.shape != tuple(shape):
+      problems.append(f"{key}: expected shape {tuple(shape)} after conversion, got {value.shape}")
+      return np.zeros(shape, np.float32)
+    return value
+
+  def norm(prefix, features, affine):
+    out = {"mean": take(f"{prefix}.running_mean", (features,)),
+           "var": take(f"{prefix}.running_var", (features,))}
+    if affine:
+      out["scale"] = take(f"{prefix}.weight", (features,))
+      out["bias"] = take(f"{prefix}.bias", (features,))
+    return out
+
+  variables = {
+      "point_kernel": take("xyz_raising.weight", (1, 1, 3, POINT_FEATURES),
+                           (2, 3, 1, 0)).reshape(3, POINT_FEATURES),
+      "point_bias": take("xyz_raising.bias", (POINT_FEATURES,)),
+      "point_norm": norm("bn_xyz_raising", POINT_FEATURES, True),
+      "conv3d": {}, "norm3d": {}, "conv2d": {}, "norm2d": {},
+  }
+  # conv_net.ops is a flat list of (conv, batch norm, relu) modules; relus hold no tensors.
+  op = 0
+  channels = (POINT_FEATURES,) + CONV3D_CHANNELS
+  for i, out_features in enumerate(CONV3D_CHANNELS):
+    variables["conv3d"][i] = {
+        "kernel": take(f"conv_net.ops.{op}.weight", (3, 3, 3, channels[i], out_features),
+                       (2, 3, 4, 1, 0)),
+        "bias": take(f"conv_net.ops.{op}.bias", (out_features,))}
+    variables["norm3d"][i] = norm(f"conv_net.ops.{op + 1}", out_features, False)
+    op += 3
+  in_features, norm_index = CONV3D_CHANNELS[-1], 0
+  for i, (out_features, kernel_size, _, has_norm, has_relu) in enumerate(CONV2D_LAYERS):
+    variables["conv2d"][i] = {
+        "kernel": take(f"conv_net.ops.{op}.weight",
+                       (kernel_size, kernel_size, in_features, out_features), (2, 3, 1, 0)),
+        "bias": take(f"conv_net.ops.{op}.bias", (out_features,))}
+    op += 1
+    if has_norm:
+      variables["norm2d"][norm_index] = norm(f"conv_net.ops.{op}", out_features, False)
+      norm_index += 1
+      op += 1
+    if has_relu:
+      op += 1
+    in_features = out_features
+  if problems:
+    raise ValueError("The state dict does not match SpinNet's architecture: " +
+                     "; ".join(problems))
+  return variables

@@ -1,0 +1,275 @@
+"""The spatial point transformer: a patch of points becomes a rotation-robust cylindrical volume.
+
+SpinNet (section 3.1 of the paper, SPEC.md section 2) centres a patch on its keypoint, aligns it
+to a reference axis (the normal-like eigenvector of the patch's scatter matrix, oriented towards
+the sensor), queries a spherical grid of J x K x L voxel balls for their first k_v points, and
+spins every voxel's points to a canonical azimuth. The result is equivariant to rotations of the
+aligned patch about +Z by multiples of 2 pi / L: such a rotation rolls the volume along the
+azimuth axis and changes nothing else.
+
+Everything here is a pure function of static-shaped arrays, so it can be `jit`ted and `vmap`ped.
+The per-patch functions take one patch; the public `cylindrical_volume*` functions take a batch.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from spinnet_jax.presets import Preset
+
+_WORD_BITS = 32
+
+
+def reference_axis(offsets: jax.Array, keypoint: jax.Array) -> jax.Array:
+  """The local reference axis of one patch, oriented towards the sensor at the origin.
+
+  Args:
+    offsets: (n, 3) float32, patch points minus the keypoint (all rows, duplicates included).
+    keypoint: (3,) the keypoint in the sensor frame; only its direction from the origin is used.
+
+  Returns:
+    (3,) unit eigenvector of sum_i d_i d_i^T for its smallest eigenvalue, with
+    dot(axis, keypoint) <= 0 (pointing from the surface towards the sensor).
+  """
+  # Not mean-centred and not divided by n: the published model's scatter matrix. The published
+  # float32 matrix product is nearly exact; a naive float32 sum over 2048 rows is not (relative
+  # error ~3e-6, enough to move the axis by 1e-6 and points across voxel boundaries), so the
+  # products are summed pairwise (error ~1 ulp).
+  scatter = _pairwise_sum(offsets[:, :, None] * offsets[:, None, :])
+  _, eigenvectors = jnp.linalg.eigh(scatter, symmetrize_input=False)
+  axis = eigenvectors[:, 0]
+  axis = jnp.where(jnp.dot(axis, keypoint) > 0, -axis, axis)
+  return axis / jnp.linalg.norm(axis)
+
+
+def _pairwise_sum(x: jax.Array) -> jax.Array:
+  """Sums `x` over its first axis as a balanced binary tree (static shapes, any length)."""
+  while x.shape[0] > 1:
+    if x.shape[0] % 2:
+      x = jnp.concatenate([x, jnp.zeros_like(x[:1])])
+    x = x[0::2] + x[1::2]
+  return x[0]
+
+
+def alignment_rotation(axis: jax.Array) -> jax.Array:
+  """The minimal rotation R taking the unit `axis` onto +Z (Rodrigues' formula), R @ axis = e_z.
+
+  Follows the published float32 arithmetic (axis z x e_z normalised with a 1e-12 floor, angle
+  arccos(z_z)) so the released weights see the same aligned points. Two degenerate cases of the
+  published code are fixed rather than kept: the cosine is clipped to [-1, 1] (the published code
+  returns NaN when rounding pushes it past 1), and an axis equal to -e_z gets a half turn about X
+  (the published code returns the identity there, which leaves the patch upside down).
+  """
+  e_z = jnp.array([0.0, 0.0, 1.0], axis.dtype)
+  cross = jnp.cross(axis, e_z)
+  cross_norm = jnp.linalg.norm(cross)
+  c = cross / jnp.maximum(cross_norm, 1e-12)
+  cos_theta = jnp.clip(axis[2] / jnp.maximum(jnp.linalg.norm(axis), 1e-8), -1.0, 1.0)
+  theta = jnp.arccos(cos_theta)
+  k = jnp.array([[0.0, -c[2], c[1]], [c[2], 0.0, -c[0]], [-c[1], c[0], 0.0]], axis.dtype)
+  rotation = jnp.eye(3, dtype=axis.dtype) + jnp.sin(theta) * k + (1.0 - jnp.cos(theta)) * (k @ k)
+  half_turn_x = jnp.diag(jnp.array([1.0, -1.0, -1.0], axis.dtype))
+  degenerate = cross_norm < 1e-12
+  return jnp.where(degenerate, jnp.where(axis[2] < 0, half_turn_x, jnp.eye(3, dtype=axis.dtype)),
+                   rotation)
+
+
+def aligned_patch(offsets: jax.Array, keypoint: jax.Array, use_reference_axis: bool) -> jax.Array:
+  """Rotates one centred patch (n, 3) so its reference axis is +Z (or returns it unchanged)."""
+  if not use_reference_axis:
+    return offsets
+  rotation = alignment_rotation(reference_axis(offsets, keypoint))
+  # a_k = R d_k, computed as D @ R^T like the published model.
+  return offsets @ rotation.T
+
+
+@functools.lru_cache(maxsize=None)
+def voxel_centres(preset: Preset) -> np.ndarray:
+  """Centres of the J x K x L spherical voxel grid, (J*K*L, 3) float32, order (j, k, l), l fastest.
+
+  Shell j has radius R (j + 1/2) / J, ring k polar angle pi (k + 1/2) / K from +Z, sector l
+  azimuth 2 pi (l + 1/2) / L from +X towards +Y. Computed in float64 and rounded once, as the
+  published code does, which reproduces its centres bit for bit.
+  """
+  j, k, l = preset.radial_shells, preset.elevation_rings, preset.azimuth_sectors
+  rho = (np.arange(j, dtype=np.float64) + 0.5) / j * preset.support_radius
+  beta = (np.arange(k, dtype=np.float64) + 0.5) * np.pi / k
+  alpha = (np.arange(l, dtype=np.float64) + 0.5) * 2.0 * np.pi / l
+  rho, beta, alpha = np.meshgrid(rho, beta, alpha, indexing="ij")
+  centres = np.stack([rho * (np.sin(beta) * np.cos(alpha)), rho * (np.sin(beta) * np.sin(alpha)),
+                      rho * np.cos(beta)], axis=-1)
+  centres = centres.reshape(-1, 3).astype(np.float32)
+  centres.flags.writeable = False
+  return centres
+
+
+@functools.lru_cache(maxsize=None)
+def _sector_spins(preset: Preset) -> np.ndarray:
+  """(L, 2, 2) float32 rotations Rz(-2 pi l / L) restricted to (x, y), built in float64."""
+  angle = -2.0 * np.pi * np.arange(preset.azimuth_sectors, dtype=np.float64) / preset.azimuth_sectors
+  c, s = np.cos(angle), np.sin(angle)
+  spins = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2).astype(np.float32)
+  spins.flags.writeable = False
+  return spins
+
+
+def pack_hits(queries: jax.Array, points: jax.Array, radius: float) -> jax.Array:
+  """Bit-packed membership: bit b of word w of row q is set iff point 32w+b is inside ball q.
+
+  A point is inside iff ((dx^2 + dy^2) + dz^2) < radius^2 (strictly), each operation rounded to
+  float32 as in the published CPU/CUDA kernels, so ball membership is reproduced exactly. Packing
+  32 tests into one word keeps memory at n/8 bytes per query instead of n booleans.
+
+  Args:
+    queries: (q, 3) float32 ball centres.
+    points: (n, 3) float32 points, scanned in row order; n must be a multiple of 32.
+    radius: ball radius.
+
+  Returns:
+    (q, n // 32) uint32 words.
+  """
+  n = points.shape[0]
+  if n % _WORD_BITS:
+    raise ValueError(f"pack_hits needs a multiple of {_WORD_BITS} points, got {n}.")
+  r2 = np.float32(radius) * np.float32(radius)
+  p = points.reshape(1, n // _WORD_BITS, _WORD_BITS, 3)
+  q = queries[:, None, None, :]
+  d = q - p
+  # max(., 0) is a no-op on a square, but it stands between each multiply and the following add,
+  # so the compiler cannot contract them into a fused multiply-add (which rounds once instead of
+  # twice and moves points across ball boundaries).
+  sq = jnp.maximum(d * d, 0.0)
+  d2 = (sq[..., 0] + sq[..., 1]) + sq[..., 2]
+  bits = jnp.left_shift(jnp.uint32(1), jnp.arange(_WORD_BITS, dtype=jnp.uint32))
+  return jnp.sum(jnp.where(d2 < r2, bits, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)
+
+
+def first_hits(words: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
+  """The indices of the first `k` set bits of each row, in index order.
+
+  This is an ordered selection, not a nearest-neighbour search: the published ball query keeps
+  the first k hits in row order, and the released weights were trained with exactly that choice.
+
+  Args:
+    words: (q, w) uint32 bit-packed membership from `pack_hits`.
+    k: slots per row.
+
+  Returns:
+    indices: (q, k) int32, index of the s-th hit (0 where there is none).
+    counts: (q,) int32, number of hits of the row (not capped at k).
+  """
+  num_words = words.shape[1]
+  counts_per_word = jax.lax.population_count(words).astype(jnp.int32)
+  cumulative = jnp.cumsum(counts_per_word, axis=1)  # inclusive prefix counts
+  counts = cumulative[:, -1]
+  slot = jnp.arange(k, dtype=jnp.int32)[None, :]
+  # Binary search for the word holding hit `slot`: the number of words whose inclusive count is
+  # <= slot. Unrolled over the static word count; each step is one gather per (row, slot).
+  word = jnp.zeros((words.shape[0], k), jnp.int32)
+  step = 1 << max(num_words - 1, 0).bit_length()
+  while step:
+    probe = jnp.minimum(word + step - 1, num_words - 1)
+    below = (jnp.take_along_axis(cumulative, probe, axis=1) <= slot) & (word + step <= num_words)
+    word = jnp.where(below, word + step, word)
+    step //= 2
+  word = jnp.minimum(word, num_words - 1)
+  before = jnp.take_along_axis(cumulative - counts_per_word, word, axis=1)
+  rank = slot - before  # which set bit inside the word
+  bits = jnp.take_along_axis(words, word, axis=1)
+  # Select the rank-th set bit of a 32-bit word by halving: 5 popcount steps.
+  position = jnp.zeros_like(rank)
+  width = _WORD_BITS // 2
+  while width:
+    low_mask = jnp.uint32((1 << width) - 1)
+    low = jax.lax.population_count(jnp.right_shift(bits, position.astype(jnp.uint32)) &
+                                   low_mask).astype(jnp.int32)
+    go_high = rank >= low
+    rank = jnp.where(go_high, rank - low, rank)
+    position = jnp.where(go_high, position + width, position)
+    width //= 2
+  indices = word * _WORD_BITS + position
+  return jnp.where(slot < counts[:, None], indices, 0), counts
+
+
+def voxel_query(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Array]:
+  """Ball query of every voxel centre over one aligned patch.
+
+  Returns:
+    indices: (V, k_v) int32 first hits in row order (0 in unused slots).
+    counts: (V,) int32 number of points strictly inside each voxel ball (not capped).
+  """
+  n = aligned.shape[0]
+  pad = (-n) % _WORD_BITS
+  # Padding rows are placed far outside every ball so they never count as hits.
+  points = jnp.pad(aligned, ((0, pad), (0, 0)), constant_values=np.float32(1e30)) if pad else aligned
+  words = pack_hits(jnp.asarray(voxel_centres(preset)), points, preset.voxel_radius)
+  return first_hits(words, preset.points_per_voxel)
+
+
+def _spun_voxels(aligned: jax.Array, preset: Preset) -> jax.Array:
+  """Local, azimuth-canonical coordinates of every voxel's points: (V, k_v, 3)."""
+  indices, counts = voxel_query(aligned, preset)
+  centres = jnp.asarray(voxel_centres(preset))
+  slot = jnp.arange(preset.points_per_voxel)[None, :]
+  local = aligned[indices] - centres[:, None, :]
+  filled = slot < counts[:, None]
+  if preset.empty_voxel == "published":
+    # Quirk kept for weight parity: the published kernel leaves index 0 in every slot of an empty
+    # voxel and masks all but slot 0, so an empty voxel carries the offset of patch row 0.
+    filled = filled | ((counts[:, None] == 0) & (slot == 0))
+  local = jnp.where(filled[..., None], local, 0.0)
+  spins = jnp.asarray(_sector_spins(preset))
+  spins = jnp.tile(spins, (preset.radial_shells * preset.elevation_rings, 1, 1))  # (V, 2, 2)
+  xy = jnp.einsum("vij,vsj->vsi", spins, local[..., :2],
+                  precision=jax.lax.Precision.HIGHEST)
+  return jnp.concatenate([xy, local[..., 2:]], axis=-1)
+
+
+def patch_volume(offsets: jax.Array, keypoint: jax.Array, preset: Preset) -> jax.Array:
+  """Cylindrical volume of one centred patch: (J, K, L, k_v, 3) float32.
+
+  Args:
+    offsets: (n, 3) patch points minus the keypoint (the keypoint's own row is 0).
+    keypoint: (3,) the keypoint in the sensor frame (orients the reference axis).
+    preset: the grid geometry.
+  """
+  aligned = aligned_patch(offsets, keypoint, preset.use_reference_axis)
+  return _spun_voxels(aligned, preset).reshape(preset.volume_shape)
+
+
+def cylindrical_volume_from_offsets(offsets: jax.Array, keypoints: jax.Array,
+                                    preset: Preset) -> jax.Array:
+  """Cylindrical volumes of a batch of centred patches.
+
+  Args:
+    offsets: (B, n, 3) float32, points minus their keypoint.
+    keypoints: (B, 3) keypoints in the sensor frame.
+    preset: the grid geometry (static).
+
+  Returns:
+    (B, J, K, L, k_v, 3) float32.
+  """
+  offsets = jnp.asarray(offsets, jnp.float32)
+  keypoints = jnp.asarray(keypoints, jnp.float32)
+  # A loop rather than vmap over the batch keeps one patch's bit masks alive at a time and stops
+  # XLA from duplicating the ordered selection into its consumers (see PERF_NOTES.md).
+  return jax.lax.map(lambda args: patch_volume(*args, preset), (offsets, keypoints))
+
+
+def cylindrical_volume(patches: jax.Array, preset: Preset) -> jax.Array:
+  """Cylindrical volumes of a batch of patches whose LAST row is the keypoint.
+
+  Args:
+    patches: (B, n, 3) float32 points in the sensor frame; row n-1 is the keypoint.
+    preset: the grid geometry (static).
+
+  Returns:
+    (B, J, K, L, k_v, 3) float32.
+  """
+  patches = jnp.asarray(patches, jnp.float32)
+  keypoints = patches[:, -1, :]
+  return cylindrical_volume_from_offsets(patches - keypoints[:, None, :], keypoints, preset)
