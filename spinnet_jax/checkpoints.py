@@ -37,6 +37,20 @@ _FORMAT = "spinnet_jax.model/1"
 PathLike = str | os.PathLike
 
 
+class _OrbaxBelow(logging.Filter):
+  """Drops orbax's absl log records below `level` (it logs every file operation at INFO)."""
+
+  def __init__(self, level: int):
+    super().__init__()
+    self.level = level
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    return record.levelno >= self.level or f"{os.sep}orbax{os.sep}" not in record.pathname
+
+
+logging.getLogger("absl").addFilter(_OrbaxBelow(logging.WARNING))
+
+
 def network_variables(network: nnx.Module) -> dict[str, Any]:
   """The network's state as plain nested dicts: {'params': ..., 'batch_stats': ...}."""
   return {"params": nnx.to_pure_dict(nnx.state(network, nnx.Param)),
@@ -118,6 +132,9 @@ def best_step(workdir: PathLike) -> int:
     raise FileNotFoundError(
         f"No checkpoint steps in {checkpoint_dir} (expected step folders such as "
         f"{checkpoint_dir}/1000/{MODEL_ITEM}); has the training run saved its first checkpoint?")
+  # A read-only manager warns that it is read-only: expected here.
+  quiet = _OrbaxBelow(logging.ERROR)
+  logging.getLogger("absl").addFilter(quiet)
   manager = ocp.CheckpointManager(checkpoint_dir, options=ocp.CheckpointManagerOptions(
       read_only=True, create=False))
   try:
@@ -128,6 +145,7 @@ def best_step(workdir: PathLike) -> int:
         losses[step] = float(metrics[VALIDATION_METRIC])
   finally:
     manager.close()
+    logging.getLogger("absl").removeFilter(quiet)
   if not losses:
     logging.warning("No checkpoint in %s has a %s; using the latest step %d.", checkpoint_dir,
                     VALIDATION_METRIC, steps[-1])

@@ -1,0 +1,27 @@
+r"""SpinNet on 3DMatch with the published settings (SPEC.md section 4).
+
+Command (the 3DMatch training fragments, one folder per scene, as in the official split):
+
+  python train.py --config configs/3dmatch.py --config.data.root=/data/3DMatch/train
+
+Expected: 20 epochs of hardest-in-batch contrastive training at batch 76; the validation loss
+falls to about the published model's and the best checkpoint (lowest validation loss) reaches
+FMR ~97% on the 3DMatch benchmark (`python evaluate.py --model runs/3dmatch`). The schedule printed
+at start-up is "reference schedule over 20 epochs: epoch 0: 1.000e-03; epochs 1-5: 5.000e-04;
+epochs 6-10: 2.500e-04; epochs 11-15: 1.250e-04; epochs 16-19: 6.250e-05".
+Fine-tune the released weights instead with --config.init_from=3dmatch.
+"""
+
+from spinnet_jax.training import configs as base
+from spinnet_jax.training import splits
+
+
+def get_config():
+  config = base.default_config("3dmatch")
+  config.data.dataset = "3dmatch"
+  config.data.train_scenes = splits.THREEDMATCH_TRAIN_SCENES
+  config.data.val_scenes = splits.THREEDMATCH_VAL_SCENES
+  config.data.rotation = "so3"
+  config.batch_size = 76
+  config.optim.decay_every_epochs = 5
+  return config

@@ -1,0 +1,30 @@
+r"""SpinNet on KITTI odometry with the published settings (SPEC.md section 4, KITTI trainer).
+
+Command (the KITTI odometry layout: sequences/<seq>/velodyne/*.bin, poses/<seq>.txt, and
+ideally icp/<seq>_<t0>_<t1>.npy with ICP-refined ground truth):
+
+  python train.py --config configs/kitti.py --config.data.root=/data/kitti
+
+Expected: 20 epochs at batch 60 over sequences 0-5 (validation 6-7), the learning rate halved
+after epochs 0, 7 and 14 ("reference schedule over 20 epochs: epoch 0: 1.000e-03; epochs 1-7:
+5.000e-04; epochs 8-14: 2.500e-04; epochs 15-19: 1.250e-04"); the best checkpoint registers the
+KITTI test pairs with success ~99% (`python evaluate.py --dataset kitti --model runs/kitti`).
+"""
+
+from spinnet_jax.training import configs as base
+from spinnet_jax.training import splits
+
+
+def get_config():
+  config = base.default_config("kitti")
+  config.data.dataset = "kitti"
+  config.data.train_sequences = splits.KITTI_TRAIN_SEQUENCES
+  config.data.val_sequences = splits.KITTI_VAL_SEQUENCES
+  # Positives are rotated about the vertical axis only: LiDAR scans stay upright.
+  config.data.rotation = "z"
+  # The ground-truth correspondence radius scales with the data (scans are sparse, R = 2 m).
+  config.data.positive_radius = 0.3
+  config.data.pairs_per_batch = 6
+  config.batch_size = 60
+  config.optim.decay_every_epochs = 7
+  return config

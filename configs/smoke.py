@@ -1,0 +1,54 @@
+r"""A tiny SpinNet that trains in a few minutes on 2 CPU cores: what the tests and CI run.
+
+Command:
+
+  python train.py --config configs/smoke.py
+
+Data: the 2.5 cm 3DMatch fragments in ../shared/data (or $SPINNET_JAX_SHARED/data), five scenes
+for training and sun3d-hotel_umd-maryland_hotel1 held out for validation; without them, the
+embedded synthetic rooms. Grid 9 x 16 x 16 with 8 points per voxel and 256 points per patch.
+Elevation needs more than 8 rings: the last convolution (kernel 2, dilation 16) reaches 8 rings
+up and down, so with K <= 8 it sees only zero padding and every descriptor is the same.
+These fragments are 3DMatch *test* scenes: this trains a smoke test, not a model to benchmark.
+Expected (2-core CPU, about 3-4 minutes): the training loss falls from ~1.4 to well below 1 and
+the hardest-pair accuracy on the held-out pairs rises above that of the random initialisation.
+"""
+
+import os
+import pathlib
+
+from spinnet_jax import presets
+from spinnet_jax.training import configs as base
+
+_REPO = pathlib.Path(__file__).resolve().parent.parent
+_FRAGMENTS = "data/3dmatch/fragments_2p5cm"
+_VAL_SCENE = "sun3d-hotel_umd-maryland_hotel1"
+
+
+def _shared_fragments() -> pathlib.Path:
+  shared = pathlib.Path(os.environ.get("SPINNET_JAX_SHARED", _REPO.parent / "shared"))
+  return shared / _FRAGMENTS
+
+
+def get_config():
+  config = base.default_config("3dmatch")
+  config.name = "smoke"
+  config.preset = base.preset_config(presets.get_preset("3dmatch").replace(
+      name="smoke", elevation_rings=16, azimuth_sectors=16, points_per_voxel=8,
+      points_per_patch=256, voxel_radius=0.06))
+  root = _shared_fragments()
+  if root.is_dir():
+    scenes = sorted(p.name for p in root.iterdir() if p.is_dir())
+    config.data.dataset = "3dmatch"
+    config.data.root = str(root)
+    config.data.train_scenes = tuple(s for s in scenes if s != _VAL_SCENE)
+    config.data.val_scenes = (_VAL_SCENE,)
+  else:
+    config.data.dataset = "synthetic"
+  config.batch_size = 16
+  config.num_train_steps = 200
+  config.optim.schedule = "staircase"
+  config.optim.decay_every_epochs = 10
+  config.log_every_steps = 20
+  config.checkpoint_every_steps = 50
+  return config

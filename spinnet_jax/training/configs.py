@@ -1,0 +1,61 @@
+"""The default training configuration every `configs/*.py` file starts from.
+
+All durations are in epochs (or an explicit step count) and are turned into optimiser steps in
+one place, `loop.training_duration`. An epoch visits every training pair once: it has
+ceil(num_train_pairs / data.pairs_per_batch) steps, each drawing batch_size / pairs_per_batch
+anchors from each of its pairs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import ml_collections
+
+from spinnet_jax import presets
+
+
+def preset_config(preset: presets.Preset) -> ml_collections.ConfigDict:
+  """A preset as a config block, so `--config.preset.points_per_patch=512` works."""
+  return ml_collections.ConfigDict(dataclasses.asdict(preset))
+
+
+def default_config(preset_name: str) -> ml_collections.ConfigDict:
+  """The published training settings (SPEC.md section 4) around the geometry of `preset_name`."""
+  config = ml_collections.ConfigDict()
+  config.name = preset_name
+  config.seed = 0
+  config.preset = preset_config(presets.get_preset(preset_name))
+  # '' trains from a random initialisation; '3dmatch', 'kitti' or a path fine-tunes those weights.
+  config.init_from = ""
+
+  config.batch_size = 76
+  config.num_epochs = 20
+  config.num_train_steps = -1   # > 0 overrides num_epochs
+  config.steps_per_epoch = -1   # > 0 overrides one pass over the training pairs
+
+  config.data = ml_collections.ConfigDict(dict(
+      dataset="3dmatch",        # '3dmatch' | 'kitti' | 'synthetic'
+      root="",
+      train_scenes=(), val_scenes=(),            # 3dmatch
+      train_sequences=(), val_sequences=(),      # kitti
+      synthetic_train_scenes=4, synthetic_val_scenes=1, synthetic_fragments_per_scene=4,
+      min_overlap=0.3,          # pairs with more overlap than this are trained on
+      overlap_radius=0.03,      # metres; the published cal_overlap.py voxel and match radius
+      positive_radius=0.03,     # metres; anchor-to-ground-truth-point distance accepted
+      pairs_per_batch=4,
+      rotation="so3",           # random rotation of the positive fragment: 'so3' | 'z' | 'none'
+      cache_dir="",             # overlap cache; '' means $SPINNET_JAX_HOME/overlap
+      max_train_pairs=-1, max_val_pairs=-1,      # > 0 keeps only the first pairs
+      prefetch=2,               # batches built ahead on a background thread
+  ))
+  config.loss = ml_collections.ConfigDict(dict(positive_margin=0.1, negative_margin=1.4))
+  config.optim = ml_collections.ConfigDict(dict(
+      learning_rate=1e-3, b1=0.9, b2=0.999, eps=1e-8, weight_decay=1e-6,
+      schedule="reference", decay_factor=0.5, decay_every_epochs=5))
+
+  config.log_every_steps = 50
+  config.checkpoint_every_steps = -1   # -1: every half epoch (the published snapshot interval)
+  config.keep_checkpoints = 3          # the latest few; the best by validation loss is kept too
+  config.eval = ml_collections.ConfigDict(dict(max_batches=-1, seed_offset=1))
+  return config

@@ -1,0 +1,390 @@
+"""Training batches from a raw data-set layout: pairs, overlap cache, anchors, patches, prefetch.
+
+A training set is a list of `FragmentPair`s with ground truth (x_target = T x_source). For
+3DMatch they come from the raw fragment layout, `<root>/<scene>/cloud_bin_<i>.{ply,npz,...}` with
+a pose per fragment (`cloud_bin_<i>.info.txt` or `cloud_bin_<i>.pose.npy`, also under
+`<scene>/seq-XX/`): every pair of a scene whose overlap exceeds 30% (computed once with a progress
+bar and cached). KITTI uses the odometry layout and its pairs 10 m apart. Each batch takes
+`pairs_per_batch` pairs and, per pair, anchors drawn from the overlap of the source fragment with
+their positives at the ground-truth corresponding point of the target fragment, which is rotated
+about its origin by a random rotation (SO(3); KITTI: about Z). Patches are built as SPEC.md
+section 1 says. A batch is a pure function of (seed, step), which makes resuming exact.
+"""
+
+from __future__ import annotations
+
+import collections
+import hashlib
+import json
+import logging
+import os
+import pathlib
+import queue
+import re
+import threading
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+import open3d as o3d
+import tqdm
+
+from spinnet_jax import io
+from spinnet_jax import patches as patches_lib
+from spinnet_jax import presets
+from spinnet_jax.datasets import DatasetLayoutError, FragmentPair, RegistrationDataset, random_rotation
+
+_FRAGMENT = re.compile(r"^(cloud_bin_\d+)\.(ply|pcd|npz|npy|pth)$")
+_SUFFIX_PRIORITY = {"npz": 0, "npy": 1, "ply": 2, "pcd": 3, "pth": 4}
+_OVERLAP_CACHE_VERSION = 1
+Batch = dict[str, np.ndarray]
+
+
+def _fragment_index(name: str) -> int:
+  return int(name.rsplit("_", 1)[-1])
+
+
+def read_fragment_pose(path_without_suffix: pathlib.Path) -> np.ndarray:
+  """The (4, 4) fragment-to-scene pose from `<name>.info.txt` (3DMatch) or `<name>.pose.npy`."""
+  info = path_without_suffix.with_name(path_without_suffix.name + ".info.txt")
+  npy = path_without_suffix.with_name(path_without_suffix.name + ".pose.npy")
+  if info.exists():
+    try:
+      # First line: "scene seq first_frame last_frame"; then the 4 x 4 pose.
+      pose = np.loadtxt(info, skiprows=1, dtype=np.float64)
+    except ValueError as e:
+      raise ValueError(f"{info}: could not read a 4x4 pose after the header line ({e}).") from e
+  elif npy.exists():
+    pose = np.load(npy)
+  else:
+    raise DatasetLayoutError(f"No pose for fragment {path_without_suffix}: expected {info.name} "
+                             f"(3DMatch) or {npy.name} beside it.")
+  pose = np.asarray(pose, np.float64)
+  if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+    raise ValueError(f"The pose of {path_without_suffix} is not a finite 4x4 matrix "
+                     f"(shape {pose.shape}).")
+  return pose
+
+
+def _scene_fragments(root: pathlib.Path, scene: str) -> dict[str, pathlib.Path]:
+  """Fragment name ("cloud_bin_3" or "seq-01/cloud_bin_3") -> its file, in index order."""
+  scene_dir = root / scene
+  found, rank = {}, {}
+  for folder in [scene_dir] + sorted(p for p in scene_dir.glob("seq-*") if p.is_dir()):
+    prefix = "" if folder == scene_dir else folder.name + "/"
+    for path in folder.iterdir():
+      match = _FRAGMENT.match(path.name)
+      if not match:
+        continue
+      name = prefix + match.group(1)
+      # One file per fragment; the staged data has .npz and .pth copies of the same points.
+      if name not in found or _SUFFIX_PRIORITY[match.group(2)] < rank[name]:
+        found[name], rank[name] = path, _SUFFIX_PRIORITY[match.group(2)]
+  return dict(sorted(found.items(), key=lambda kv: (kv[0].rpartition("/")[0],
+                                                    _fragment_index(kv[0]))))
+
+
+def _voxel_points(points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
+  cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+  return cloud.voxel_down_sample(voxel) if voxel > 0 else cloud
+
+
+class ThreeDMatchFragments(RegistrationDataset):
+  """3DMatch-style training pairs from raw fragments with per-fragment poses.
+
+  Pairs (i < j) of a scene whose overlap (the share of fragment i's points, voxel-downsampled at
+  `overlap_radius`, that have a point of fragment j within `overlap_radius` in the scene frame,
+  the published `cal_overlap.py` measure) exceeds `min_overlap`. Overlaps are cached in
+  `cache_dir`, keyed by the fragment files (names, sizes, modification times) and the settings.
+  """
+
+  name = "3dmatch_train"
+
+  def __init__(self, root, scenes: Sequence[str], *, min_overlap: float = 0.3,
+               overlap_radius: float = 0.03, cache_dir=None, seed: int = 0):
+    self.root = pathlib.Path(root)
+    if not self.root.is_dir():
+      raise DatasetLayoutError(f"3DMatch training data not found: {self.root} is not a folder. "
+                               "Expected <root>/<scene>/cloud_bin_<i>.ply (or .npz) with "
+                               "cloud_bin_<i>.info.txt or cloud_bin_<i>.pose.npy beside each.")
+    missing = [s for s in scenes if not (self.root / s).is_dir()]
+    if missing:
+      present = sorted(p.name for p in self.root.iterdir() if p.is_dir())[:12]
+      raise DatasetLayoutError(f"{self.root} lacks the scene folders {missing}; it has "
+                               f"{present}. Set --config.data.train_scenes/val_scenes to the "
+                               "scenes you have, or point --config.data.root at the 3DMatch "
+                               "training fragments (<root>/<scene>/cloud_bin_<i>.ply).")
+    self.min_overlap = float(min_overlap)
+    self.overlap_radius = float(overlap_radius)
+    self.cache_dir = pathlib.Path(cache_dir) if cache_dir else _default_cache_dir()
+    self.files: dict[tuple[str, str], pathlib.Path] = {}
+    self.poses: dict[tuple[str, str], np.ndarray] = {}
+    pairs = []
+    for scene in scenes:
+      fragments = _scene_fragments(self.root, scene)
+      if len(fragments) < 2:
+        raise DatasetLayoutError(f"Scene {self.root / scene} holds {len(fragments)} fragment "
+                                 "files (cloud_bin_<i>.ply/.npz/...); a training scene needs at "
+                                 "least two.")
+      for name, path in fragments.items():
+        self.files[(scene, name)] = path
+        self.poses[(scene, name)] = read_fragment_pose(path.with_suffix(""))
+      overlaps = self._scene_overlaps(scene, fragments)
+      kept = [(key, ratio) for key, ratio in overlaps.items() if ratio > self.min_overlap]
+      if not kept:
+        best = max(overlaps.items(), key=lambda kv: kv[1], default=(("-", "-"), 0.0))
+        raise ValueError(f"Scene {self.root / scene} has no fragment pair with overlap above "
+                         f"{self.min_overlap:.0%} (best: {best[0][0]} / {best[0][1]} at "
+                         f"{best[1]:.1%}); drop it from the scene list or check its poses.")
+      for (first, second), ratio in kept:
+        transform = np.linalg.inv(self.poses[(scene, second)]) @ self.poses[(scene, first)]
+        pairs.append(FragmentPair(scene=scene, source=first, target=second, transform=transform,
+                                  overlap=ratio))
+    super().__init__(pairs, seed=seed)
+
+  def load_points(self, key):
+    return io.read_point_cloud(self.files[key])
+
+  def _cache_path(self, scene: str, fragments: dict[str, pathlib.Path]) -> pathlib.Path:
+    digest = hashlib.sha256()
+    digest.update(json.dumps([_OVERLAP_CACHE_VERSION, str(self.root.resolve()), scene,
+                              self.overlap_radius]).encode())
+    for name, path in fragments.items():
+      stat = path.stat()
+      digest.update(f"{name}:{stat.st_size}:{stat.st_mtime_ns}".encode())
+    return self.cache_dir / f"{scene}-{digest.hexdigest()[:16]}.json"
+
+  def _scene_overlaps(self, scene, fragments) -> dict[tuple[str, str], float]:
+    cache = self._cache_path(scene, fragments)
+    if cache.exists():
+      stored = json.loads(cache.read_text())
+      return {tuple(k.split("|")): v for k, v in stored["overlaps"].items()}
+    clouds, boxes = {}, {}
+    for name, path in fragments.items():
+      pose = self.poses[(scene, name)]
+      world = io.read_point_cloud(path) @ pose[:3, :3].T + pose[:3, 3]
+      clouds[name] = _voxel_points(world, self.overlap_radius)
+      boxes[name] = (world.min(axis=0) - self.overlap_radius, world.max(axis=0) + self.overlap_radius)
+    names = list(fragments)
+    candidates = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]
+                  if np.all(boxes[a][0] <= boxes[b][1]) and np.all(boxes[b][0] <= boxes[a][1])]
+    overlaps = {}
+    for a, b in tqdm.tqdm(candidates, desc=f"overlap {scene}", disable=None, leave=False):
+      distances = np.asarray(clouds[a].compute_point_cloud_distance(clouds[b]))
+      overlaps[(a, b)] = float(np.mean(distances < self.overlap_radius))
+    logging.info("%s: %d fragments, %d of %d pairs above %.0f%% overlap (cached in %s).", scene,
+                 len(names), sum(v > self.min_overlap for v in overlaps.values()),
+                 len(names) * (len(names) - 1) // 2, 100 * self.min_overlap, cache)
+    _atomic_write_json(cache, {"version": _OVERLAP_CACHE_VERSION, "scene": scene,
+                               "overlap_radius": self.overlap_radius,
+                               "overlaps": {f"{a}|{b}": v for (a, b), v in overlaps.items()}})
+    return overlaps
+
+  def describe(self) -> dict[str, Any]:
+    return {"dataset": self.name, "root": str(self.root), "scenes": self.scenes,
+            "min_overlap": self.min_overlap, "overlap_radius": self.overlap_radius,
+            "num_pairs": len(self.pairs)}
+
+
+def _default_cache_dir() -> pathlib.Path:
+  home = os.environ.get("SPINNET_JAX_HOME") or "~/.cache/spinnet_jax"
+  return pathlib.Path(home).expanduser() / "overlap"
+
+
+def _atomic_write_json(path: pathlib.Path, payload: Any) -> None:
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+  tmp.write_text(json.dumps(payload, indent=1))
+  os.replace(tmp, path)
+
+
+def pairs_manifest(dataset: RegistrationDataset) -> dict[str, Any]:
+  """What a checkpoint records about its training or validation pairs."""
+  listing = [f"{p.name}:{p.overlap if p.overlap is None else round(p.overlap, 4)}"
+             for p in dataset.pairs]
+  info = dataset.describe() if hasattr(dataset, "describe") else {"dataset": dataset.name}
+  info.update(num_pairs=len(dataset.pairs),
+              pairs_sha256=hashlib.sha256("\n".join(listing).encode()).hexdigest())
+  return info
+
+
+class _Fragment:
+  """A loaded fragment: float64 points and a KD-tree for ground-truth correspondences."""
+
+  def __init__(self, points: np.ndarray):
+    self.points = points
+    self.tree = o3d.geometry.KDTreeFlann(o3d.geometry.PointCloud(
+        o3d.utility.Vector3dVector(points)))
+
+  def nearest(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index and distance of each query's nearest point."""
+    index = np.empty(len(queries), np.int64)
+    distance = np.empty(len(queries))
+    for i, q in enumerate(queries):
+      _, idx, sq = self.tree.search_knn_vector_3d(q, 1)
+      index[i], distance[i] = idx[0], np.sqrt(sq[0])
+    return index, distance
+
+
+class PatchBatches:
+  """Deterministic batches of (anchor, positive) patches: `batch(step)` is a function of the step.
+
+  Args:
+    dataset: pairs with ground truth and `load_points`.
+    preset: the patch geometry (radius R, points per patch, patch sampling rule).
+    batch_size: B anchor/positive pairs per batch.
+    pairs_per_batch: fragment pairs one batch draws from (B is split evenly over them).
+    seed: the data seed; batch `step` of epoch e uses a permutation of the pairs seeded by
+      (seed, e) and anchor draws seeded by (seed, step).
+    rotation: 'so3' (3DMatch), 'z' (KITTI, about the vertical axis) or 'none'.
+    positive_radius: the largest distance from the transformed anchor to its positive.
+    cache_fragments: loaded fragments kept in memory (least recently used are dropped).
+  """
+
+  def __init__(self, dataset: RegistrationDataset, preset: presets.Preset, *, batch_size: int,
+               pairs_per_batch: int, seed: int, rotation: str = "so3",
+               positive_radius: float = 0.03, cache_fragments: int = 64):
+    if not dataset.pairs:
+      raise ValueError(f"{dataset.name}: no fragment pairs to train on.")
+    if batch_size < 2 or not 1 <= pairs_per_batch <= batch_size:
+      raise ValueError(f"batch_size ({batch_size}) must be >= 2 and pairs_per_batch "
+                       f"({pairs_per_batch}) between 1 and batch_size.")
+    if rotation not in ("so3", "z", "none"):
+      raise ValueError(f"rotation must be 'so3', 'z' or 'none', got {rotation!r}.")
+    self.dataset, self.preset = dataset, preset
+    self.batch_size, self.pairs_per_batch = batch_size, pairs_per_batch
+    self.seed, self.rotation, self.positive_radius = seed, rotation, positive_radius
+    self.steps_per_epoch = -(-len(dataset.pairs) // pairs_per_batch)
+    self._cache: collections.OrderedDict = collections.OrderedDict()
+    self._cache_size = cache_fragments
+    self._lock = threading.Lock()
+
+  def fragment(self, key) -> _Fragment:
+    with self._lock:
+      if key in self._cache:
+        self._cache.move_to_end(key)
+        return self._cache[key]
+    try:
+      fragment = _Fragment(self.dataset.load_points(key))
+    except (OSError, ValueError) as e:
+      raise type(e)(f"Could not load training fragment {key[0]}/{key[1]}: {e}") from e
+    with self._lock:
+      self._cache[key] = fragment
+      while len(self._cache) > self._cache_size:
+        self._cache.popitem(last=False)
+    return fragment
+
+  def pairs_of_step(self, step: int) -> list[int]:
+    """Indices of the pairs batch `step` draws from (each pair once per epoch)."""
+    epoch, index = divmod(step, self.steps_per_epoch)
+    order = np.random.default_rng([self.seed, epoch]).permutation(len(self.dataset.pairs))
+    order = np.concatenate([order, order])  # the last batch of an epoch wraps around
+    start = index * self.pairs_per_batch
+    return [int(i) for i in order[start:start + self.pairs_per_batch]]
+
+  def _rotation(self, rng: np.random.Generator) -> np.ndarray:
+    if self.rotation == "none":
+      return np.eye(3)
+    if self.rotation == "z":
+      angle = rng.uniform(0, 2 * np.pi)
+      c, s = np.cos(angle), np.sin(angle)
+      return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return random_rotation(int(rng.integers(2**31)))
+
+  def _correspondences(self, pair: FragmentPair, count: int, rng) -> tuple[np.ndarray, np.ndarray]:
+    """`count` anchors of the source with their ground-truth points in the target."""
+    source, target = self.fragment(pair.source_key), self.fragment(pair.target_key)
+    anchors, positives = [], []
+    for _ in range(8):  # > 30% overlap: a few draws of 4x the need almost always suffice
+      draw = rng.choice(len(source.points), size=min(4 * count, len(source.points)),
+                        replace=False)
+      moved = source.points[draw] @ pair.transform[:3, :3].T + pair.transform[:3, 3]
+      index, distance = target.nearest(moved)
+      hit = distance < self.positive_radius
+      anchors.extend(source.points[draw[hit]])
+      positives.extend(target.points[index[hit]])
+      if len(anchors) >= count:
+        break
+    if not anchors:
+      raise ValueError(f"Pair {pair.name}: no source point has a target point within "
+                       f"{self.positive_radius} m under the ground truth; check its transform.")
+    take = rng.choice(len(anchors), size=count, replace=len(anchors) < count)
+    return np.asarray(anchors)[take], np.asarray(positives)[take]
+
+  def batch(self, step: int, rows: slice = slice(None)) -> Batch:
+    """Batch `step`: float32 'anchor_offsets'/'positive_offsets' (B, n, 3), '*_keypoints' (B, 3).
+
+    Args:
+      step: the global training step.
+      rows: the rows of the global batch to build (one host's share in multi-host training).
+    """
+    rng = np.random.default_rng([self.seed, 1 << 20, step])
+    counts = np.full(self.pairs_per_batch, self.batch_size // self.pairs_per_batch)
+    counts[:self.batch_size % self.pairs_per_batch] += 1
+    wanted = np.zeros(self.batch_size, bool)
+    wanted[rows] = True
+    parts = collections.defaultdict(list)
+    first = 0
+    for pair_index, count in zip(self.pairs_of_step(step), counts):
+      pair = self.dataset.pairs[pair_index]
+      pair_seed = int(rng.integers(2**31))
+      local = wanted[first:first + count]
+      first += count
+      if not local.any():
+        continue
+      pair_rng = np.random.default_rng(pair_seed)
+      anchors, positives = self._correspondences(pair, int(count), pair_rng)
+      rotation = self._rotation(pair_rng)
+      target = self.fragment(pair.target_key).points @ rotation.T
+      anchor_offsets, anchor_keys = patches_lib.extract_patches(
+          self.fragment(pair.source_key).points, anchors[local], self.preset, seed=pair_seed)
+      positive_offsets, positive_keys = patches_lib.extract_patches(
+          target, positives[local] @ rotation.T, self.preset, seed=pair_seed + 1)
+      parts["anchor_offsets"].append(np.asarray(anchor_offsets, np.float32))
+      parts["anchor_keypoints"].append(np.asarray(anchor_keys, np.float32))
+      parts["positive_offsets"].append(np.asarray(positive_offsets, np.float32))
+      parts["positive_keypoints"].append(np.asarray(positive_keys, np.float32))
+    return {name: np.concatenate(values) for name, values in parts.items()}
+
+
+class Prefetcher:
+  """Builds `make(step)` for steps [start, stop) on a background thread, `depth` batches ahead.
+
+  Iterating yields (step, batch) in order; an exception in the producer is raised in the consumer.
+  """
+
+  def __init__(self, make: Callable[[int], Batch], start: int, stop: int, depth: int = 2):
+    self._queue: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    self._stop = threading.Event()
+    self._thread = threading.Thread(target=self._run, args=(make, start, stop), daemon=True,
+                                    name="spinnet-prefetch")
+    self._thread.start()
+
+  def _run(self, make, start, stop):
+    try:
+      for step in range(start, stop):
+        item = (step, make(step))
+        while not self._stop.is_set():
+          try:
+            self._queue.put(item, timeout=0.1)
+            break
+          except queue.Full:
+            continue
+        if self._stop.is_set():
+          return
+    except BaseException as e:  # pylint: disable=broad-except
+      self._queue.put(("error", e))
+      return
+    self._queue.put(("done", None))
+
+  def __iter__(self) -> Iterator[tuple[int, Batch]]:
+    while True:
+      step, item = self._queue.get()
+      if step == "done":
+        return
+      if step == "error":
+        raise item
+      yield step, item
+
+  def close(self) -> None:
+    self._stop.set()
+    self._thread.join(timeout=5)

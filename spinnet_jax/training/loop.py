@@ -1,0 +1,349 @@
+"""The SpinNet train loop: pure jitted steps over (params, batch stats, optimiser state).
+
+The network is an NNX module, but the steps see only pytrees: `nnx.split` gives a train-mode and
+an eval-mode graph definition, and each step merges, runs and splits again. As in the published
+trainer, anchors and positives go through the network in two separate calls, so each gets its own
+BatchNorm batch statistics and the running averages are updated twice per step. Data parallelism:
+the batch is sharded over a one-axis `Mesh` of every device ('data'), the state replicated; XLA
+turns the BatchNorm and loss reductions into all-reduces. Multi-host: call
+`jax.distributed.initialize()` before `train_and_evaluate`; each process then builds and feeds
+its own rows of every global batch (`jax.make_array_from_process_local_data`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import pathlib
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from flax import nnx
+from jax.sharding import NamedSharding, PartitionSpec
+
+from spinnet_jax import checkpoints
+from spinnet_jax import network as network_lib
+from spinnet_jax import presets
+from spinnet_jax import spatial_transformer
+from spinnet_jax.training import data as data_lib
+from spinnet_jax.training import losses, optim
+
+State = dict[str, Any]
+METRICS_FILE = "metrics.jsonl"
+
+
+@dataclasses.dataclass(frozen=True)
+class Duration:
+  """Every duration of a run, in optimiser steps."""
+  steps_per_epoch: int
+  total_steps: int
+  checkpoint_every: int
+  log_every: int
+
+
+def training_duration(config: ml_collections.ConfigDict, pairs_steps_per_epoch: int) -> Duration:
+  """Turns the config's epochs / steps into optimiser steps (the one place that does)."""
+  steps_per_epoch = config.steps_per_epoch if config.steps_per_epoch > 0 else pairs_steps_per_epoch
+  total = (config.num_train_steps if config.num_train_steps > 0
+           else config.num_epochs * steps_per_epoch)
+  every = (config.checkpoint_every_steps if config.checkpoint_every_steps > 0
+           else max(1, steps_per_epoch // 2))
+  return Duration(steps_per_epoch, total, every, max(1, config.log_every_steps))
+
+
+def preset_from_config(config: ml_collections.ConfigDict) -> presets.Preset:
+  return presets.Preset(**config.preset.to_dict())
+
+
+def build_datasets(config: ml_collections.ConfigDict):
+  """(train, validation) `RegistrationDataset`s from `config.data` (errors before any write)."""
+  d = config.data
+  if d.dataset == "3dmatch":
+    if not d.root:
+      raise ValueError("Set --config.data.root to the 3DMatch training fragments "
+                       "(<root>/<scene>/cloud_bin_<i>.ply with cloud_bin_<i>.info.txt).")
+    make = lambda scenes: data_lib.ThreeDMatchFragments(
+        d.root, scenes, min_overlap=d.min_overlap, overlap_radius=d.overlap_radius,
+        cache_dir=d.cache_dir or None, seed=config.seed)
+    train, val = make(d.train_scenes), make(d.val_scenes)
+  elif d.dataset == "kitti":
+    from spinnet_jax.datasets import kitti  # pylint: disable=g-import-not-at-top
+    if not d.root:
+      raise ValueError("Set --config.data.root to the KITTI odometry folder (sequences/, poses/).")
+    train = kitti.KITTIOdometry(d.root, sequences=d.train_sequences, seed=config.seed)
+    val = kitti.KITTIOdometry(d.root, sequences=d.val_sequences, seed=config.seed)
+  elif d.dataset == "synthetic":
+    from spinnet_jax.datasets import synthetic  # pylint: disable=g-import-not-at-top
+    make = lambda scenes, seed: synthetic.SyntheticIndoor(synthetic.SyntheticConfig(
+        num_scenes=scenes, fragments_per_scene=d.synthetic_fragments_per_scene,
+        min_overlap=d.min_overlap), seed=seed)
+    train = make(d.synthetic_train_scenes, config.seed)
+    val = make(d.synthetic_val_scenes, config.seed + 1000)
+  else:
+    raise ValueError(f"Unknown data set {d.dataset!r}; choose '3dmatch', 'kitti' or 'synthetic'.")
+  for dataset, limit in ((train, d.max_train_pairs), (val, d.max_val_pairs)):
+    if limit > 0:
+      dataset.pairs = dataset.pairs[:limit]
+  return train, val
+
+
+def initial_network(config: ml_collections.ConfigDict) -> network_lib.SpinNet:
+  """A random SpinNet (seeded), or the weights named by `config.init_from`."""
+  network = network_lib.SpinNet(rngs=nnx.Rngs(config.seed))
+  if config.init_from:
+    import spinnet_jax  # pylint: disable=g-import-not-at-top
+    model = spinnet_jax.load_pretrained(config.init_from)
+    checkpoints.load_network_variables(network, checkpoints.network_variables(model.network))
+    logging.info("Fine-tuning from %s.", model.source)
+  return network
+
+
+def _volumes(batch, preset):
+  anchors = spatial_transformer.cylindrical_volume_from_offsets(
+      batch["anchor_offsets"], batch["anchor_keypoints"], preset)
+  positives = spatial_transformer.cylindrical_volume_from_offsets(
+      batch["positive_offsets"], batch["positive_keypoints"], preset)
+  return anchors, positives
+
+
+def make_train_step(graphdef, preset: presets.Preset, optimizer: optax.GradientTransformation,
+                    schedule: Callable, loss_config) -> Callable[[State, dict], tuple[State, dict]]:
+  """The pure train step `(state, batch) -> (state, metrics)`; `graphdef` in train mode."""
+  margins = dict(positive_margin=loss_config.positive_margin,
+                 negative_margin=loss_config.negative_margin)
+
+  def train_step(state: State, batch: dict) -> tuple[State, dict]:
+    anchor_volumes, positive_volumes = _volumes(batch, preset)
+
+    def loss_fn(params):
+      network = nnx.merge(graphdef, params, state["batch_stats"])
+      anchors = network(anchor_volumes)
+      positives = network(positive_volumes)
+      loss, metrics = losses.hardest_contrastive_loss(anchors, positives, **margins)
+      return loss, (metrics, nnx.to_pure_dict(nnx.state(network, nnx.BatchStat)))
+
+    (loss, (metrics, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        state["params"])
+    updates, opt_state = optimizer.update(grads, state["opt_state"], state["params"])
+    params = optax.apply_updates(state["params"], updates)
+    metrics = dict(metrics, loss=loss, grad_norm=optax.global_norm(grads),
+                   learning_rate=schedule(state["step"]))
+    return dict(params=params, batch_stats=batch_stats, opt_state=opt_state,
+                step=state["step"] + 1), metrics
+
+  return train_step
+
+
+def make_eval_step(graphdef, preset: presets.Preset, loss_config) -> Callable:
+  """`(params, batch_stats, batch) -> metrics` with BatchNorm on its running averages."""
+
+  def eval_step(params, batch_stats, batch):
+    anchor_volumes, positive_volumes = _volumes(batch, preset)
+    network = nnx.merge(graphdef, params, batch_stats)
+    loss, metrics = losses.hardest_contrastive_loss(
+        network(anchor_volumes), network(positive_volumes),
+        positive_margin=loss_config.positive_margin, negative_margin=loss_config.negative_margin)
+    return dict(metrics, loss=loss)
+
+  return eval_step
+
+
+class Trainer:
+  """Holds the compiled steps, the mesh and the state of one run; `train_and_evaluate` drives it."""
+
+  def __init__(self, config: ml_collections.ConfigDict, steps_per_epoch: int,
+               devices=None):
+    self.config = config
+    self.preset = preset_from_config(config)
+    devices = list(devices if devices is not None else jax.devices())
+    if config.batch_size % len(devices):
+      raise ValueError(f"batch_size {config.batch_size} must be divisible by the {len(devices)} "
+                       "devices the batch is sharded over.")
+    self.mesh = jax.sharding.Mesh(np.array(devices), ("data",))
+    self.replicated = NamedSharding(self.mesh, PartitionSpec())
+    self.sharded = NamedSharding(self.mesh, PartitionSpec("data"))
+    network = initial_network(config)
+    network.train()
+    train_graphdef, _, _ = nnx.split(network, nnx.Param, nnx.BatchStat)
+    network.eval()
+    eval_graphdef, _, _ = nnx.split(network, nnx.Param, nnx.BatchStat)
+    variables = checkpoints.network_variables(network)
+    self.schedule = optim.learning_rate_schedule(config.optim, steps_per_epoch)
+    optimizer = optim.make_optimizer(config.optim, steps_per_epoch)
+    state = dict(params=variables["params"], batch_stats=variables["batch_stats"],
+                 opt_state=optimizer.init(variables["params"]), step=jnp.zeros((), jnp.int32))
+    self.state = jax.device_put(state, self.replicated)
+    self.train_step = jax.jit(
+        make_train_step(train_graphdef, self.preset, optimizer, self.schedule, config.loss),
+        in_shardings=(self.replicated, self.sharded),
+        out_shardings=(self.replicated, self.replicated), donate_argnums=(0,))
+    self.eval_step = jax.jit(make_eval_step(eval_graphdef, self.preset, config.loss),
+                             in_shardings=(self.replicated, self.replicated, self.sharded),
+                             out_shardings=self.replicated)
+
+  def local_rows(self) -> slice:
+    """This process's rows of every global batch."""
+    per_process = self.config.batch_size // jax.process_count()
+    return slice(jax.process_index() * per_process, (jax.process_index() + 1) * per_process)
+
+  def device_batch(self, local_batch: dict) -> dict:
+    return {k: jax.make_array_from_process_local_data(self.sharded, v)
+            for k, v in local_batch.items()}
+
+  def network_vars(self, state: State | None = None) -> dict:
+    state = self.state if state is None else state
+    return {"params": state["params"], "batch_stats": state["batch_stats"]}
+
+  def evaluate(self, batches: list[dict]) -> dict[str, float]:
+    """Mean validation metrics over fixed batches (BatchNorm on running averages)."""
+    values = [jax.device_get(self.eval_step(self.state["params"], self.state["batch_stats"],
+                                            batch)) for batch in batches]
+    return {f"val_{k}": float(np.mean([v[k] for v in values])) for k in values[0]}
+
+
+def _config_json(config: ml_collections.ConfigDict) -> dict:
+  return json.loads(config.to_json_best_effort())
+
+
+def _trim_metrics(path: pathlib.Path, last_step: int) -> None:
+  """Drops lines past `last_step` (written by a run that died after its last checkpoint)."""
+  if not path.exists():
+    return
+  kept = [line for line in path.read_text().splitlines()
+          if line.strip() and json.loads(line).get("step", 0) <= last_step]
+  tmp = path.with_suffix(".tmp")
+  tmp.write_text("".join(line + "\n" for line in kept))
+  tmp.replace(path)
+
+
+def _check_finite(step: int, metrics: dict, checkpoint_dir: pathlib.Path, last_saved) -> None:
+  bad = {k: float(metrics[k]) for k in ("loss", "grad_norm") if not np.isfinite(metrics[k])}
+  if bad:
+    raise FloatingPointError(
+        f"Training diverged at step {step}: {bad} is not finite. The last good checkpoint is "
+        f"step {last_saved} in {checkpoint_dir}; lower --config.optim.learning_rate or check the "
+        "data, then rerun the same command to resume from it.")
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, Any]:
+  """Trains SpinNet as `config` says, checkpointing into `workdir` and resuming from it.
+
+  Args:
+    config: a training config (see `spinnet_jax.training.configs.default_config`).
+    workdir: the run's folder: `checkpoints/` (Orbax) and `metrics.jsonl`.
+
+  Returns:
+    A summary: first and last training loss, final validation metrics, steps, best step.
+  """
+  workdir = pathlib.Path(workdir)
+  preset = preset_from_config(config)
+  # Everything that can fail on bad input happens before the workdir is touched.
+  train_set, val_set = build_datasets(config)
+  d = config.data
+  make_batches = lambda dataset, seed: data_lib.PatchBatches(
+      dataset, preset, batch_size=config.batch_size, pairs_per_batch=d.pairs_per_batch,
+      seed=seed, rotation=d.rotation, positive_radius=d.positive_radius)
+  train_batches = make_batches(train_set, config.seed)
+  val_batches = make_batches(val_set, config.seed + config.eval.seed_offset)
+  duration = training_duration(config, train_batches.steps_per_epoch)
+  logging.info("Training pairs: %d (%d steps per epoch), validation pairs: %d; %d steps in all "
+               "on %d device(s), global batch %d.", len(train_set.pairs),
+               duration.steps_per_epoch, len(val_set.pairs), duration.total_steps,
+               jax.device_count(), config.batch_size)
+  logging.info("Learning rate: %s", optim.describe_schedule(
+      config.optim, -(-duration.total_steps // duration.steps_per_epoch)))
+  trainer = Trainer(config, duration.steps_per_epoch)
+  rows = trainer.local_rows()
+  num_val = val_batches.steps_per_epoch
+  if config.eval.max_batches > 0:
+    num_val = min(num_val, config.eval.max_batches)
+  val_data = [trainer.device_batch(val_batches.batch(i, rows)) for i in range(num_val)]
+  manifest = {"train": data_lib.pairs_manifest(train_set), "val": data_lib.pairs_manifest(val_set)}
+
+  workdir.mkdir(parents=True, exist_ok=True)
+  metrics_path = workdir / METRICS_FILE
+  manager = checkpoints.TrainCheckpoints(workdir, keep_last=config.keep_checkpoints)
+  start = manager.latest_step() or 0
+  if start:
+    restored = manager.restore(start, network_vars=trainer.network_vars(),
+                               train_state={"opt_state": trainer.state["opt_state"],
+                                            "step": trainer.state["step"]})
+    trainer.state = dict(restored["network_vars"], **restored["train_state"])
+    stored = restored["config"]
+    changed = sorted(k for k, v in _config_json(config).items() if stored.get(k) != v)
+    logging.warning("Resuming from step %d of %d in %s (data position %s).", start,
+                    duration.total_steps, manager.directory, restored["data_position"])
+    if changed:
+      logging.warning("The config differs from the checkpoint's in: %s.", ", ".join(changed))
+    _trim_metrics(metrics_path, start)
+  source = f"trained with {config.name} config in {workdir.absolute()}"
+
+  def save(step: int, val_metrics: dict) -> None:
+    manager.save(step, network_vars=trainer.network_vars(),
+                 train_state={"opt_state": trainer.state["opt_state"],
+                              "step": trainer.state["step"]},
+                 preset=preset, source=source,
+                 data_position={"step": step, "epoch": step // duration.steps_per_epoch,
+                                "seed": config.seed},
+                 config=_config_json(config), manifest=manifest,
+                 metrics={checkpoints.VALIDATION_METRIC: val_metrics["val_loss"]})
+
+  summary: dict[str, Any] = {"start_step": start, "train_losses": []}
+  prefetch = data_lib.Prefetcher(lambda s: train_batches.batch(s, rows), start,
+                                 duration.total_steps, depth=d.prefetch)
+  window, pending, last_saved = [], None, start or None
+  tick, tick_step = time.time(), start
+
+  def flush():
+    """Checks and records the metrics of the step dispatched last (one step behind the device)."""
+    nonlocal pending
+    if pending is not None:
+      step, metrics = pending[0], jax.device_get(pending[1])
+      _check_finite(step, metrics, manager.directory, last_saved)
+      window.append(metrics)
+      pending = None
+
+  try:
+    with metrics_path.open("a") as log_file:
+      for step, batch in prefetch:
+        if step == start:
+          logging.info("Compiling the train step (first step of this run)...")
+        trainer.state, metrics = trainer.train_step(trainer.state, trainer.device_batch(batch))
+        flush()
+        pending = (step, metrics)
+        done = step + 1
+        if done % duration.log_every == 0 or done == duration.total_steps or done == start + 1:
+          flush()
+          means = {k: float(np.mean([m[k] for m in window])) for k in window[0]}
+          rate = (done - tick_step) / max(time.time() - tick, 1e-9)
+          eta = (duration.total_steps - done) / max(rate, 1e-9)
+          logging.info("step %d/%d loss %.4f acc %.3f lr %.2e grad %.3f | %.2f steps/s, ETA %.0fs",
+                       done, duration.total_steps, means["loss"], means["accuracy"],
+                       means["learning_rate"], means["grad_norm"], rate, eta)
+          log_file.write(json.dumps(dict(step=done, **means, steps_per_second=rate)) + "\n")
+          log_file.flush()
+          summary["train_losses"].append((done, means["loss"]))
+          window, tick, tick_step = [], time.time(), done
+        if done % duration.checkpoint_every == 0 or done == duration.total_steps:
+          flush()
+          val_metrics = trainer.evaluate(val_data)
+          save(done, val_metrics)
+          last_saved = done
+          logging.info("step %d: validation loss %.4f, hardest-pair accuracy %.3f; saved.", done,
+                       val_metrics["val_loss"], val_metrics["val_accuracy"])
+          log_file.write(json.dumps(dict(step=done, **val_metrics)) + "\n")
+          log_file.flush()
+          summary.update(val_metrics)
+      flush()
+  finally:
+    prefetch.close()
+    manager.close()
+  summary.update(steps=duration.total_steps, best_step=checkpoints.best_step(workdir)
+                 if (workdir / checkpoints.CHECKPOINT_SUBDIR).is_dir() else None)
+  return summary
