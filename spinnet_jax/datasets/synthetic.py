@@ -42,7 +42,7 @@ class SyntheticConfig:
 
   num_scenes: int = 2
   fragments_per_scene: int = 3
-  yaw_step_deg: float = 25.0
+  yaw_step_deg: float = 20.0
   image_size: tuple[int, int] = (320, 240)
   horizontal_fov_deg: float = 70.0
   max_depth: float = 4.0
