@@ -1,0 +1,139 @@
+"""A loaded SpinNet: network weights plus the preset they are used with, and how to load one.
+
+`load_pretrained` accepts a preset name (official weights, fetched into the cache on first use),
+an official PyTorch checkpoint file, a model directory written by `checkpoints.save_model`, a
+training workdir (its best checkpoint), or an already loaded model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+import os
+import pathlib
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from spinnet_jax import network as network_lib
+from spinnet_jax import presets as presets_lib
+from spinnet_jax import spatial_transformer
+from spinnet_jax import weights as weights_lib
+
+logger = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(eq=False)
+class SpinNetModel:
+  """SpinNet weights and the geometry they are used with.
+
+  Attributes:
+    network: the Flax NNX module (in inference mode unless a trainer switched it).
+    preset: the patch and grid geometry.
+    source: where the weights came from (for logs and result files).
+  """
+
+  network: network_lib.SpinNet
+  preset: presets_lib.Preset
+  source: str
+
+  def with_preset(self, preset: str | presets_lib.Preset) -> "SpinNetModel":
+    """The same weights used with another geometry (the network is fully convolutional)."""
+    return SpinNetModel(self.network, presets_lib.get_preset(preset), self.source)
+
+  @functools.cached_property
+  def _apply(self):
+    graphdef, state = nnx.split(self.network)
+    preset = self.preset
+
+    @jax.jit
+    def apply(state, offsets, keypoints):
+      network = nnx.merge(graphdef, state)
+      volume = spatial_transformer.cylindrical_volume_from_offsets(offsets, keypoints, preset)
+      return network(volume)
+
+    return functools.partial(apply, state)
+
+  def describe_offsets(self, offsets: jax.Array, keypoints: jax.Array) -> jax.Array:
+    """Raw descriptors (B, 32) of centred patches (B, n, 3) and their keypoints (B, 3), jitted.
+
+    The weights are captured when first called; after changing the network (training), use a
+    fresh `SpinNetModel`.
+    """
+    return self._apply(offsets, keypoints)
+
+
+_PRESET_FOR_WEIGHTS = {"3dmatch": "3dmatch", "kitti": "kitti"}
+
+
+def _preset_for_checkpoint_file(path: pathlib.Path) -> presets_lib.Preset:
+  stem = path.stem.lower()
+  for key, preset in _PRESET_FOR_WEIGHTS.items():
+    if key in stem:
+      return presets_lib.get_preset(preset)
+  raise ValueError(f"Cannot tell which preset goes with {path}; pass preset=..., one of "
+                   f"{sorted(presets_lib.PRESETS)}.")
+
+
+def network_from_state_dict(state_dict: dict) -> network_lib.SpinNet:
+  """A SpinNet in inference mode holding the tensors of an official PyTorch state dict."""
+  network = network_lib.SpinNet(rngs=nnx.Rngs(0))
+  state = nnx.state(network)
+  nnx.replace_by_pure_dict(state, network_lib.torch_state_dict_to_variables(state_dict))
+  nnx.update(network, state)
+  network.eval()
+  return network
+
+
+@functools.lru_cache(maxsize=8)
+def _official(preset_name: str, download: bool) -> SpinNetModel:
+  preset = presets_lib.get_preset(preset_name)
+  path = weights_lib.fetch_official_weights(preset.weights, download=download)
+  network = network_from_state_dict(weights_lib.read_torch_state_dict(path))
+  return SpinNetModel(network, preset, f"official {path.name} ({preset.name} preset)")
+
+
+def load_pretrained(name_or_path: "str | os.PathLike | SpinNetModel", *,
+                    preset: str | presets_lib.Preset | None = None,
+                    download: bool = True) -> SpinNetModel:
+  """Loads SpinNet weights with their geometry.
+
+  Args:
+    name_or_path: a preset name ("3dmatch", "eth", "kitti", "kitti_to_3dmatch",
+      "3dmatch_to_kitti": the released weights it goes with, from `$SPINNET_JAX_HOME` or
+      downloaded once), an official checkpoint file (`3DMatch_best.pkl`), a directory written by
+      `spinnet_jax.checkpoints.save_model`, a training workdir (its best checkpoint), or a model.
+    preset: use the weights with this geometry instead of their own.
+    download: allow downloading official weights that are not in the cache.
+
+  Returns:
+    A `SpinNetModel` in inference mode.
+  """
+  if isinstance(name_or_path, SpinNetModel):
+    model = name_or_path
+  elif isinstance(name_or_path, str) and name_or_path in presets_lib.PRESETS:
+    model = _official(name_or_path, download)
+  else:
+    path = pathlib.Path(name_or_path).expanduser()
+    if not path.exists():
+      raise FileNotFoundError(
+          f"No model at {path}: expected a preset name (one of {sorted(presets_lib.PRESETS)}), an "
+          "official checkpoint file such as 3DMatch_best.pkl, or a checkpoint directory.")
+    if path.is_dir():
+      from spinnet_jax import checkpoints  # pylint: disable=g-import-not-at-top
+      model = checkpoints.restore_model(path)
+    else:
+      network = network_from_state_dict(weights_lib.read_torch_state_dict(path))
+      model = SpinNetModel(network, preset and presets_lib.get_preset(preset) or
+                           _preset_for_checkpoint_file(path), f"checkpoint file {path}")
+  if preset is not None and presets_lib.get_preset(preset) != model.preset:
+    model = model.with_preset(preset)
+  return model
+
+
+def normalize(descriptors: jax.Array) -> jax.Array:
+  """L2-normalises descriptors along the last axis (an all-zero row stays zero)."""
+  norm = jnp.linalg.norm(descriptors, axis=-1, keepdims=True)
+  return descriptors / jnp.maximum(norm, 1e-12)

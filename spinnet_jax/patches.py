@@ -1,0 +1,123 @@
+"""Patch building: the n points around each keypoint that the spatial point transformer consumes.
+
+SPEC.md section 1. Both published schemes reduce to one ordered selection over the cloud: keep
+the first n points inside the support ball, scanning the cloud in some order.
+  * "index_order" (KITTI scripts): scan in the cloud's own order; rows beyond the hits hold the
+    keypoint.
+  * "random" (3DMatch/ETH scripts): scan in a random order drawn from the seed, which takes a
+    uniformly random n-subset of the neighbours; with m < n neighbours, every neighbour is
+    repeated t = ceil((n - m) / m) times and the remaining n - m t rows are the first neighbours of
+    that random order (a draw without replacement). The published scripts draw with a KD-tree and
+    numpy's legacy RNG, so individual patches differ from theirs; the distribution is the same.
+In both, the last row is the keypoint. One random order is shared by all keypoints of a call,
+which keeps the selection a single bit-packed scan per keypoint; each keypoint's subset is still
+uniform.
+
+The functions here are pure JAX (jit/vmap-able); `spinnet_jax.api` adds the float64-precise
+centring for user-facing calls.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from spinnet_jax.presets import Preset
+from spinnet_jax.spatial_transformer import first_hits, pack_hits
+
+_WORD_BITS = 32
+KEYPOINT_ROW = -1  # index meaning "the keypoint itself" in neighbour index arrays
+
+
+def scan_order(num_points: int, preset: Preset, key: jax.Array | None) -> jax.Array:
+  """The order in which the cloud is scanned: a random permutation or the identity."""
+  if preset.patch_sampling == "random":
+    if key is None:
+      raise ValueError(f"Preset {preset.name!r} samples patches at random: pass a PRNG key.")
+    return jax.random.permutation(key, num_points).astype(jnp.int32)
+  return jnp.arange(num_points, dtype=jnp.int32)
+
+
+def neighbour_rows(scanned: jax.Array, keypoints: jax.Array, preset: Preset
+                   ) -> tuple[jax.Array, jax.Array]:
+  """Which scanned cloud rows make up each keypoint's patch.
+
+  Args:
+    scanned: (N', 3) float32 cloud rows in scan order, N' a multiple of 32 (pad far away).
+    keypoints: (K, 3) float32 keypoints in the same frame.
+    preset: patch size and sampling scheme.
+
+  Returns:
+    rows: (K, n) int32 positions into `scanned`, `KEYPOINT_ROW` where the row is the keypoint
+      (always the last row).
+    counts: (K,) int32 number of cloud points strictly inside the support ball.
+  """
+  n = preset.points_per_patch
+  words = pack_hits(keypoints, scanned, preset.support_radius)
+  hits, counts = first_hits(words, n)
+  row = jnp.arange(n, dtype=jnp.int32)[None, :]
+  m = counts[:, None]
+  if preset.patch_sampling == "random":
+    safe_m = jnp.maximum(m, 1)
+    repeats = (n - 1) // safe_m  # = ceil((n - m) / m) for 0 < m < n
+    tiled = repeats * safe_m
+    source = jnp.where(row < tiled, row % safe_m, row - tiled)
+    source = jnp.where(m >= n, row, source)
+    rows = jnp.take_along_axis(hits, source, axis=1)
+    rows = jnp.where(m > 0, rows, KEYPOINT_ROW)
+  else:
+    rows = jnp.where(row < m, hits, KEYPOINT_ROW)
+  rows = rows.at[:, -1].set(KEYPOINT_ROW)
+  return rows, counts
+
+
+def pad_cloud(points: jax.Array) -> jax.Array:
+  """Pads the cloud to a multiple of 32 rows with points far outside every ball."""
+  pad = (-points.shape[0]) % _WORD_BITS
+  if not pad:
+    return points
+  return jnp.concatenate([points, jnp.full((pad, 3), np.float32(1e30), points.dtype)])
+
+
+def neighbour_indices(points: jax.Array, keypoints: jax.Array, preset: Preset, *,
+                      key: jax.Array | None = None, seed: int = 0
+                      ) -> tuple[jax.Array, jax.Array]:
+  """Cloud row indices of every keypoint's patch, pure JAX.
+
+  Args:
+    points: (N, 3) cloud (float32 arithmetic is used for the radius test).
+    keypoints: (K, 3) keypoints in the same frame.
+    preset: patch size, radius and sampling scheme.
+    key: PRNG key for the random scan order (defaults to `jax.random.key(seed)`).
+    seed: used when `key` is None.
+
+  Returns:
+    indices: (K, n) int32 rows of `points`, `KEYPOINT_ROW` (-1) where the row is the keypoint.
+    counts: (K,) int32 neighbours strictly inside the support radius.
+  """
+  points = jnp.asarray(points, jnp.float32)
+  keypoints = jnp.asarray(keypoints, jnp.float32)
+  if key is None and preset.patch_sampling == "random":
+    key = jax.random.key(seed)
+  order = scan_order(points.shape[0], preset, key)
+  rows, counts = neighbour_rows(pad_cloud(points[order]), keypoints, preset)
+  return jnp.where(rows == KEYPOINT_ROW, KEYPOINT_ROW, order[jnp.maximum(rows, 0)]), counts
+
+
+def extract_patches(points: jax.Array, keypoints: jax.Array, preset: Preset, *,
+                    key: jax.Array | None = None, seed: int = 0
+                    ) -> tuple[jax.Array, jax.Array]:
+  """Centred float32 patches around keypoints, pure JAX (float32 arithmetic throughout).
+
+  Arguments as for `neighbour_indices`.
+
+  Returns:
+    offsets: (K, n, 3) float32 points minus their keypoint (keypoint rows are exactly 0).
+    counts: (K,) int32 neighbours inside the support radius.
+  """
+  points = jnp.asarray(points, jnp.float32)
+  keypoints = jnp.asarray(keypoints, jnp.float32)
+  indices, counts = neighbour_indices(points, keypoints, preset, key=key, seed=seed)
+  gathered = points[jnp.maximum(indices, 0)] - keypoints[:, None, :]
+  return jnp.where((indices == KEYPOINT_ROW)[..., None], 0.0, gathered), counts
