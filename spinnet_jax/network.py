@@ -65,11 +65,11 @@ class CylindricalConv3d(nnx.Module):
     # (radial offset, channel) to match the kernel reshaped below.
     stacked = jnp.concatenate([x[:, d:d + out_shells] for d in range(3)], axis=-1)
     stacked = stacked.reshape(batch * out_shells, rings + 2, sectors + 2, 3 * channels)
-    kernel = self.kernel.value
+    kernel = self.kernel[...]
     kernel = jnp.transpose(kernel, (1, 2, 0, 3, 4)).reshape(3, 3, 3 * channels, kernel.shape[-1])
     y = jax.lax.conv_general_dilated(stacked, kernel, (1, 1), "VALID",
                                      dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    y = y + self.bias.value
+    y = y + self.bias[...]
     return y.reshape(batch, out_shells, rings, sectors, -1)
 
 
@@ -97,10 +97,10 @@ class CylindricalConv2d(nnx.Module):
   def __call__(self, x: jax.Array) -> jax.Array:
     pad = (self.kernel_size - 1) * self.dilation // 2
     x = cylindrical_pad(x, pad, elevation_axis=1, azimuth_axis=2)
-    y = jax.lax.conv_general_dilated(x, self.kernel.value, (1, 1), "VALID",
+    y = jax.lax.conv_general_dilated(x, self.kernel[...], (1, 1), "VALID",
                                      rhs_dilation=(self.dilation, self.dilation),
                                      dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    return y + self.bias.value
+    return y + self.bias[...]
 
 
 def _batch_norm(features: int, affine: bool, rngs: nnx.Rngs) -> nnx.BatchNorm:
@@ -140,11 +140,11 @@ class SpinNet(nnx.Module):
 
   def point_features(self, volume: jax.Array) -> jax.Array:
     """Point layer + max over each voxel's points: (B, J, K, L, k_v, 3) -> (B, J, K, L, 16)."""
-    w = self.point_kernel.value
+    w = self.point_kernel[...]
     # Three broadcast multiply-adds rather than a 3-wide dot: XLA fuses them with the BatchNorm,
     # ReLU and max (PERF_NOTES.md), so the (.., k_v, 16) embedding is never stored.
     h = (volume[..., 0:1] * w[0] + volume[..., 1:2] * w[1]) + volume[..., 2:3] * w[2]
-    h = h + self.point_bias.value
+    h = h + self.point_bias[...]
     h = jax.nn.relu(self.point_norm(h))
     return jnp.max(h, axis=-2)
 

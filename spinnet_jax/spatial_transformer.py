@@ -210,7 +210,7 @@ def voxel_query(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Arra
   return first_hits(words, preset.points_per_voxel)
 
 
-def _spun_voxels(aligned: jax.Array, preset: Preset) -> jax.Array:
+def spun_voxels(aligned: jax.Array, preset: Preset) -> jax.Array:
   """Local, azimuth-canonical coordinates of every voxel's points: (V, k_v, 3)."""
   indices, counts = voxel_query(aligned, preset)
   centres = jnp.asarray(voxel_centres(preset))
@@ -238,7 +238,7 @@ def patch_volume(offsets: jax.Array, keypoint: jax.Array, preset: Preset) -> jax
     preset: the grid geometry.
   """
   aligned = aligned_patch(offsets, keypoint, preset.use_reference_axis)
-  return _spun_voxels(aligned, preset).reshape(preset.volume_shape)
+  return spun_voxels(aligned, preset).reshape(preset.volume_shape)
 
 
 def cylindrical_volume_from_offsets(offsets: jax.Array, keypoints: jax.Array,
