@@ -218,6 +218,44 @@ class ThreeDMatch(RegistrationDataset):
     return protocol
 
 
+def layout_from_predator(fragments_root, benchmarks_root, out_dir, *,
+                         suffix: str = ".npz") -> pathlib.Path:
+  """Lays Predator-style data out in SpinNet's layout, keeping the pairs whose fragments exist.
+
+  Args:
+    fragments_root: folder of `<scene>/cloud_bin_<i><suffix>` (Predator's `test/` or a subset).
+    benchmarks_root: folder of `3DMatch/<scene>/gt.log, gt.info` and `3DLoMatch/...`.
+    out_dir: where `fragments/<scene>/...` and `fragments/<scene>-evaluation[-3DLoMatch]/` go;
+      fragments are symbolic links, so nothing is copied.
+    suffix: which fragment files to link.
+
+  Returns:
+    `out_dir`.
+  """
+  fragments_root, benchmarks_root = pathlib.Path(fragments_root), pathlib.Path(benchmarks_root)
+  out_dir = pathlib.Path(out_dir)
+  for scene_dir in sorted(p for p in fragments_root.iterdir() if p.is_dir()):
+    present = {fragment_index(p.stem) for p in scene_dir.glob(f"cloud_bin_*{suffix}")}
+    if not present:
+      continue
+    target = out_dir / "fragments" / scene_dir.name
+    target.mkdir(parents=True, exist_ok=True)
+    for i in sorted(present):
+      link = target / f"cloud_bin_{i}{suffix}"
+      if not link.exists():
+        link.symlink_to((scene_dir / f"cloud_bin_{i}{suffix}").resolve())
+    for benchmark, folder in (("3DMatch", "-evaluation"), ("3DLoMatch", "-evaluation-3DLoMatch")):
+      gt_dir = benchmarks_root / benchmark / scene_dir.name
+      if not (gt_dir / "gt.log").exists():
+        continue
+      keep = [e for e in read_gt_log(gt_dir / "gt.log") if e[0] in present and e[1] in present]
+      infos = read_gt_info(gt_dir / "gt.info")
+      eval_dir = out_dir / "fragments" / f"{scene_dir.name}{folder}"
+      write_gt_log(eval_dir / "gt.log", keep)
+      write_gt_info(eval_dir / "gt.info", [(i, j, n, infos[(i, j)]) for i, j, n, _ in keep])
+  return out_dir
+
+
 def _layout_message(root: pathlib.Path, problem: str) -> str:
   return (f"{root} does not match the 3DMatch layout SpinNet distributes: {problem}. Expected "
           "fragments/<scene>/cloud_bin_<i>.ply (or .npz/.pth/.npy), "
