@@ -7,6 +7,8 @@ Command:
 Data: the 2.5 cm 3DMatch fragments in ../shared/data (or $SPINNET_JAX_SHARED/data), five scenes
 for training and sun3d-hotel_umd-maryland_hotel1 held out for validation; without them, the
 embedded synthetic rooms. Grid 9 x 16 x 16 with 8 points per voxel and 256 points per patch.
+Empty voxels are zeros (not the published model's quirk, which fills them with a random patch
+point: noise that a grid this sparse is mostly made of), and the learning rate is 3e-3.
 Elevation needs more than 8 rings: the last convolution (kernel 2, dilation 16) reaches 8 rings
 up and down, so with K <= 8 it sees only zero padding and every descriptor is the same.
 These fragments are 3DMatch *test* scenes: this trains a smoke test, not a model to benchmark.
@@ -35,7 +37,7 @@ def get_config():
   config.name = "smoke"
   config.preset = base.preset_config(presets.get_preset("3dmatch").replace(
       name="smoke", elevation_rings=16, azimuth_sectors=16, points_per_voxel=8,
-      points_per_patch=256, voxel_radius=0.06))
+      points_per_patch=256, voxel_radius=0.06, empty_voxel="zeros"))
   root = _shared_fragments()
   if root.is_dir():
     scenes = sorted(p.name for p in root.iterdir() if p.is_dir())
@@ -46,9 +48,14 @@ def get_config():
   else:
     config.data.dataset = "synthetic"
   config.batch_size = 16
+  # Two anchors from each of 8 pairs: anchors of one pair are often near-duplicates (one wall),
+  # which makes poor negatives for a batch this small.
+  config.data.pairs_per_batch = 8
   config.num_train_steps = 200
+  config.optim.learning_rate = 3e-3
   config.optim.schedule = "staircase"
-  config.optim.decay_every_epochs = 10
+  config.optim.decay_every_epochs = 20
+  config.eval.num_batches = 4
   config.log_every_steps = 20
   config.checkpoint_every_steps = 50
   return config

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pathlib
+
 import ml_collections
 import numpy as np
 import optax
@@ -81,3 +83,36 @@ def test_describe_schedule_prints_the_spec_epochs():
 def test_unknown_schedule_is_refused():
   with pytest.raises(ValueError, match="choose one of"):
     optim.learning_rate_schedule(_optim_config(schedule="cosine"), steps_per_epoch=1)
+
+
+def _config_file(name: str):
+  import importlib.util  # pylint: disable=g-import-not-at-top
+  path = pathlib.Path(__file__).resolve().parent.parent / "configs" / f"{name}.py"
+  spec = importlib.util.spec_from_file_location(f"config_{name}", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config()
+
+
+def test_published_configs_print_the_spec_schedule():
+  config = _config_file("3dmatch")
+  assert (config.batch_size, config.num_epochs, config.optim.weight_decay) == (76, 20, 1e-6)
+  assert (config.loss.positive_margin, config.loss.negative_margin) == (0.1, 1.4)
+  assert optim.describe_schedule(config.optim, config.num_epochs) == (
+      "reference schedule over 20 epochs: epoch 0: 1.000e-03; epochs 1-5: 5.000e-04; "
+      "epochs 6-10: 2.500e-04; epochs 11-15: 1.250e-04; epochs 16-19: 6.250e-05")
+  config = _config_file("kitti")
+  assert config.batch_size == 60
+  assert optim.describe_schedule(config.optim, config.num_epochs) == (
+      "reference schedule over 20 epochs: epoch 0: 1.000e-03; epochs 1-7: 5.000e-04; "
+      "epochs 8-14: 2.500e-04; epochs 15-19: 1.250e-04")
+
+
+def test_train_py_rejects_a_misspelt_override():
+  import subprocess, sys  # pylint: disable=g-import-not-at-top,multiple-imports
+  repo = pathlib.Path(__file__).resolve().parent.parent
+  result = subprocess.run([sys.executable, "train.py", "--config", "configs/smoke.py",
+                           "--config.batch_szie=3"], cwd=repo, capture_output=True, text=True,
+                          timeout=120, check=False)
+  assert result.returncode != 0
+  assert "batch_szie" in result.stderr

@@ -57,5 +57,6 @@ def default_config(preset_name: str) -> ml_collections.ConfigDict:
   config.log_every_steps = 50
   config.checkpoint_every_steps = -1   # -1: every half epoch (the published snapshot interval)
   config.keep_checkpoints = 3          # the latest few; the best by validation loss is kept too
-  config.eval = ml_collections.ConfigDict(dict(max_batches=-1, seed_offset=1))
+  # Validation batches: -1 is one pass over the validation pairs; the draws are fixed (seeded).
+  config.eval = ml_collections.ConfigDict(dict(num_batches=-1, seed_offset=1))
   return config

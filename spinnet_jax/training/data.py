@@ -14,6 +14,7 @@ section 1 says. A batch is a pure function of (seed, step), which makes resuming
 from __future__ import annotations
 
 import collections
+import functools
 import hashlib
 import json
 import logging
@@ -24,6 +25,7 @@ import re
 import threading
 from typing import Any, Callable, Iterator, Sequence
 
+import jax
 import numpy as np
 import open3d as o3d
 import tqdm
@@ -36,6 +38,9 @@ from spinnet_jax.datasets import DatasetLayoutError, FragmentPair, RegistrationD
 _FRAGMENT = re.compile(r"^(cloud_bin_\d+)\.(ply|pcd|npz|npy|pth)$")
 _SUFFIX_PRIORITY = {"npz": 0, "npy": 1, "ply": 2, "pcd": 3, "pth": 4}
 _OVERLAP_CACHE_VERSION = 1
+# Clouds are padded to a multiple of this many rows (far outside every ball) so that the jitted
+# patch builder compiles once per size class, not once per fragment.
+_CLOUD_BUCKET = 8192
 Batch = dict[str, np.ndarray]
 
 
@@ -207,6 +212,20 @@ def pairs_manifest(dataset: RegistrationDataset) -> dict[str, Any]:
   return info
 
 
+@functools.partial(jax.jit, static_argnames=("preset",))
+def _patch_offsets(padded_points, keypoints, key, preset):
+  return patches_lib.extract_patches(padded_points, keypoints, preset, key=key)[0]
+
+
+def build_patches(points: np.ndarray, keypoints: np.ndarray, preset: presets.Preset,
+                  seed: int) -> np.ndarray:
+  """(K, n, 3) float32 offsets of the patches around `keypoints` (SPEC.md section 1)."""
+  pad = (-len(points)) % _CLOUD_BUCKET
+  padded = np.concatenate([points, np.full((pad, 3), 1e30)]) if pad else points
+  return np.asarray(_patch_offsets(padded.astype(np.float32), keypoints.astype(np.float32),
+                                   jax.random.key(seed), preset))
+
+
 class _Fragment:
   """A loaded fragment: float64 points and a KD-tree for ground-truth correspondences."""
 
@@ -335,14 +354,13 @@ class PatchBatches:
       anchors, positives = self._correspondences(pair, int(count), pair_rng)
       rotation = self._rotation(pair_rng)
       target = self.fragment(pair.target_key).points @ rotation.T
-      anchor_offsets, anchor_keys = patches_lib.extract_patches(
-          self.fragment(pair.source_key).points, anchors[local], self.preset, seed=pair_seed)
-      positive_offsets, positive_keys = patches_lib.extract_patches(
-          target, positives[local] @ rotation.T, self.preset, seed=pair_seed + 1)
-      parts["anchor_offsets"].append(np.asarray(anchor_offsets, np.float32))
-      parts["anchor_keypoints"].append(np.asarray(anchor_keys, np.float32))
-      parts["positive_offsets"].append(np.asarray(positive_offsets, np.float32))
-      parts["positive_keypoints"].append(np.asarray(positive_keys, np.float32))
+      anchors, positives = anchors[local], positives[local] @ rotation.T
+      parts["anchor_offsets"].append(build_patches(
+          self.fragment(pair.source_key).points, anchors, self.preset, pair_seed))
+      parts["positive_offsets"].append(build_patches(target, positives, self.preset,
+                                                     pair_seed + 1))
+      parts["anchor_keypoints"].append(anchors.astype(np.float32))
+      parts["positive_keypoints"].append(positives.astype(np.float32))
     return {name: np.concatenate(values) for name, values in parts.items()}
 
 

@@ -260,9 +260,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
       config.optim, -(-duration.total_steps // duration.steps_per_epoch)))
   trainer = Trainer(config, duration.steps_per_epoch)
   rows = trainer.local_rows()
-  num_val = val_batches.steps_per_epoch
-  if config.eval.max_batches > 0:
-    num_val = min(num_val, config.eval.max_batches)
+  num_val = config.eval.num_batches if config.eval.num_batches > 0 else val_batches.steps_per_epoch
   val_data = [trainer.device_batch(val_batches.batch(i, rows)) for i in range(num_val)]
   manifest = {"train": data_lib.pairs_manifest(train_set), "val": data_lib.pairs_manifest(val_set)}
 
@@ -282,6 +280,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
     if changed:
       logging.warning("The config differs from the checkpoint's in: %s.", ", ".join(changed))
     _trim_metrics(metrics_path, start)
+  if start >= duration.total_steps:
+    logging.warning("The run in %s is already complete (%d steps).", workdir, start)
   source = f"trained with {config.name} config in {workdir.absolute()}"
 
   def save(step: int, val_metrics: dict) -> None:
@@ -289,6 +289,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
                  train_state={"opt_state": trainer.state["opt_state"],
                               "step": trainer.state["step"]},
                  preset=preset, source=source,
+                 # Every batch and its random draws are a function of (seed, step): this is
+                 # the whole data position and RNG state.
                  data_position={"step": step, "epoch": step // duration.steps_per_epoch,
                                 "seed": config.seed},
                  config=_config_json(config), manifest=manifest,
@@ -316,8 +318,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
           logging.info("Compiling the train step (first step of this run)...")
         trainer.state, metrics = trainer.train_step(trainer.state, trainer.device_batch(batch))
         flush()
-        pending = (step, metrics)
-        done = step + 1
+        done = step + 1  # optimiser steps taken: the number logs and checkpoints use
+        pending = (done, metrics)
         if done % duration.log_every == 0 or done == duration.total_steps or done == start + 1:
           flush()
           means = {k: float(np.mean([m[k] for m in window])) for k in window[0]}

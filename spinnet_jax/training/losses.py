@@ -11,20 +11,12 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from spinnet_jax.model import normalize
+
 POSITIVE_MARGIN = 0.1
 NEGATIVE_MARGIN = 1.4
 # The published cdist adds this inside the square root so its gradient exists at zero distance.
 _DISTANCE_EPS = 1e-12
-# torch.nn.functional.normalize's guard against division by a zero norm.
-_NORM_EPS = 1e-12
-
-
-def l2_normalize(descriptors: jax.Array) -> jax.Array:
-  """Rows divided by their L2 norm (at least 1e-12), as torch's F.normalize(p=2, dim=1)."""
-  norm = jnp.linalg.norm(descriptors, axis=-1, keepdims=True)
-  return descriptors / jnp.maximum(norm, _NORM_EPS)
-
-
 def pairwise_distances(anchors: jax.Array, positives: jax.Array) -> jax.Array:
   """(B, B) Euclidean distances sqrt(sum sq + 1e-12) between rows of `anchors` and `positives`."""
   diff = anchors[:, None, :] - positives[None, :, :]
@@ -66,7 +58,7 @@ def hardest_contrastive_loss(anchor_descriptors: jax.Array, positive_descriptors
                              negative_margin: float = NEGATIVE_MARGIN
                              ) -> tuple[jax.Array, dict[str, jax.Array]]:
   """The training loss of raw (B, 32) network outputs: L2-normalise, then the batch-hard loss."""
-  distances = pairwise_distances(l2_normalize(anchor_descriptors),
-                                 l2_normalize(positive_descriptors))
+  # model.normalize is torch's F.normalize(p=2, dim=1): x / max(||x||, 1e-12).
+  distances = pairwise_distances(normalize(anchor_descriptors), normalize(positive_descriptors))
   return hardest_contrastive_from_distances(distances, positive_margin=positive_margin,
                                             negative_margin=negative_margin)
