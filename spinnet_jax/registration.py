@@ -26,7 +26,8 @@ class RegistrationResult:
 
   Attributes:
     transform: (4, 4), source into target frame.
-    fitness: share of the correspondences (RANSAC) or source points (ICP) within the threshold.
+    fitness: share of source points (RANSAC: source keypoints) whose nearest target point
+      (keypoint) lies within the threshold after the transform (open3d's definition).
     inlier_rmse: RMS distance of those inliers, in the clouds' units.
     num_correspondences: correspondences RANSAC was given (0 for ICP).
   """

@@ -1,0 +1,197 @@
+"""The protocol runner: numbers pinned by hand, the descriptor cache, outputs, and evaluate.py."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from spinnet_jax import evaluation, metrics
+from spinnet_jax.datasets import FragmentPair, RegistrationDataset, RotatedDataset, synthetic
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+
+
+def _transform(rotation=np.eye(3), translation=(0.0, 0.0, 0.0)):
+  out = np.eye(4)
+  out[:3, :3], out[:3, 3] = rotation, translation
+  return out
+
+
+SHIFT = _transform(translation=(1.0, 0.0, 0.0))
+QUARTER_TURN = _transform(np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]))
+INFO = np.diag([10.0, 10.0, 10.0, 4.0, 4.0, 4.0])
+
+# Fragment -> (keypoints, 1-D descriptors). Every fragment's cloud is its keypoints.
+_SRC_A = np.array([[0, 0, 1], [1, 0, 2], [0, 1, 3], [1, 1, 1], [2, 0, 2], [0, 2, 1], [2, 2, 3],
+                   [1, 2, 2]], dtype=float)
+_TGT_B = metrics.transform_points(SHIFT, _SRC_A)
+_TGT_B[6, 2] += 0.3  # match 6 is off by 0.3 m: an outlier at tau_1 = 0.1
+_SRC_C = np.array([[0, 0, 1], [1, 0, 1], [0, 1, 1], [1, 1, 2]], dtype=float)
+_TGT_D = np.array([metrics.transform_points(SHIFT, _SRC_C[1:2])[0] + [0, 0, 0.05],
+                   [5, 5, 5], [6, 6, 6], [7, 7, 7]])
+_SRC_E = np.array([[0, 0, 1], [1, 0, 1]], dtype=float)
+_TGT_F = metrics.transform_points(QUARTER_TURN, _SRC_E) + [0, 0, 1.0]
+FRAGMENTS = {
+    ("s1", "a"): (_SRC_A, np.arange(8.0) * 10),
+    ("s1", "b"): (_TGT_B, np.arange(8.0) * 10 + 0.1),
+    # Every c descriptor's nearest d is d0 = 5.1, whose nearest c is c1 = 10: one mutual match.
+    ("s1", "c"): (_SRC_C, np.array([0.0, 10, 20, 30])),
+    ("s1", "d"): (_TGT_D, np.array([5.1, 100, 200, 300])),
+    ("s2", "e"): (_SRC_E, np.array([0.0, 10])),
+    ("s2", "f"): (_TGT_F, np.array([0.2, 10.3])),
+}
+
+
+class HandDataset(RegistrationDataset):
+  name = "hand"
+
+  def __init__(self):
+    super().__init__([
+        FragmentPair("s1", "a", "b", SHIFT, information=INFO),
+        FragmentPair("s1", "c", "d", SHIFT, information=INFO),
+        FragmentPair("s2", "e", "f", QUARTER_TURN, information=INFO),
+    ])
+
+  def load_points(self, key):
+    return FRAGMENTS[key][0]
+
+  def keypoints(self, key, points, num_keypoints):
+    return points
+
+
+def _hand_backend(calls):
+  lookup = {FRAGMENTS[k][0].tobytes(): FRAGMENTS[k][1] for k in FRAGMENTS}
+
+  def describe(points, keypoints, seed):
+    calls.append(seed)
+    return lookup[np.asarray(keypoints).tobytes()][:, None]
+
+  return evaluation.DescriptorBackend(identity="hand", describe=describe, name="hand")
+
+
+def test_fmr_ir_rr_match_the_hand_computation(tmp_path):
+  results = evaluation.evaluate(HandDataset(), _hand_backend([]),
+                                evaluation.Protocol(num_keypoints=10, ransac_distance=0.05))
+  pairs = {(r["source"], r["target"]): r for r in results["pairs"]}
+  # a->b: all 8 descriptors are mutual neighbours; 7 residuals are 0, one is 0.3 m: IR = 7/8.
+  # RANSAC on 7 exact matches recovers the shift: RMSE 0, registered.
+  assert pairs["a", "b"]["num_matches"] == 8 and pairs["a", "b"]["inlier_ratio"] == 7 / 8
+  assert pairs["a", "b"]["rmse"] < 1e-6 and pairs["a", "b"]["registered"]
+  # c->d: one mutual match (c1, d0) with residual 0.05 m: IR = 1. Under 3 matches RANSAC keeps
+  # the identity: the error is the 1 m shift, RMSE = sqrt(10 * 1^2 / 10) = 1.
+  assert pairs["c", "d"]["num_matches"] == 1 and pairs["c", "d"]["inlier_ratio"] == 1.0
+  assert pairs["c", "d"]["rmse"] == pytest.approx(1.0) and not pairs["c", "d"]["registered"]
+  # e->f: two matches, both 1 m off: IR = 0. Identity vs a quarter turn about z: the error's
+  # quaternion vector is (0, 0, -sin 45 deg), RMSE = sqrt(4 * 0.5 / 10).
+  assert pairs["e", "f"]["num_matches"] == 2 and pairs["e", "f"]["inlier_ratio"] == 0.0
+  assert pairs["e", "f"]["rmse"] == pytest.approx(np.sqrt(0.2))
+  s1, s2 = results["scenes"]["s1"], results["scenes"]["s2"]
+  assert (s1["FMR"], s1["IR"], s1["RR"]) == (1.0, (7 / 8 + 1.0) / 2, 0.5)
+  assert (s2["FMR"], s2["IR"], s2["RR"]) == (0.0, 0.0, 0.0)
+  assert results["mean"]["FMR"] == 0.5 and results["std"]["FMR"] == 0.5
+  assert results["mean"]["IR"] == pytest.approx(15 / 32)
+  assert results["mean"]["RR"] == 0.25
+  assert results["overall"]["FMR"] == pytest.approx(2 / 3)
+  # At tau_2 = 0.9 only c->d (IR 1) counts; at tau_1 = 0.04 pair c->d's 0.05 m residual fails.
+  strict = evaluation.evaluate(HandDataset(), _hand_backend([]), evaluation.Protocol(
+      num_keypoints=10, tau_1=0.04, tau_2=0.9, register=False))
+  assert strict["scenes"]["s1"]["FMR"] == 0.0 and "RR" not in strict["mean"]
+  curves = results["overall"]["curves"]
+  assert curves["fmr_over_tau_2"][curves["tau_2"].index(0.0)] == pytest.approx(2 / 3)
+  assert curves["fmr_over_tau_1"][curves["tau_1"].index(0.04)] == pytest.approx(1 / 3)
+
+
+def test_outputs_table_json_and_plots(tmp_path):
+  results = evaluation.evaluate(HandDataset(), _hand_backend([]), evaluation.Protocol(
+      num_keypoints=10))
+  table = evaluation.format_table(results)
+  assert "FMR %" in table and "RR %" in table
+  assert [line.split()[0] for line in table.splitlines()[2:4]] == ["s1", "s2"]
+  assert "mean" in table and "std" in table and "100.0" in table
+  path = evaluation.write_json(results, tmp_path / "results.json")
+  loaded = json.loads(path.read_text())
+  assert loaded["protocol"]["tau_1"] == 0.1 and loaded["protocol"]["tau_2"] == 0.05
+  assert loaded["protocol"]["matching"].startswith("mutual")
+  assert len(loaded["pairs"]) == 3 and len(loaded["pairs"][0]["estimated_transform"]) == 16
+  plots = evaluation.plot_curves([results, results], tmp_path / "plots", labels=["x", "y"])
+  assert [p.name for p in plots] == ["fmr_over_tau_1.png", "fmr_over_tau_2.png"]
+  assert all(p.stat().st_size > 5000 for p in plots)
+
+
+def test_descriptor_cache_makes_reruns_matching_only(tmp_path):
+  calls = []
+  first = evaluation.evaluate(HandDataset(), _hand_backend(calls), evaluation.Protocol(
+      num_keypoints=10), cache_dir=tmp_path)
+  assert len(calls) == 6
+  again = evaluation.evaluate(HandDataset(), _hand_backend(calls), evaluation.Protocol(
+      num_keypoints=10, tau_1=0.4), cache_dir=tmp_path)
+  assert len(calls) == 6 and again["timing"]["cached_fragments"] == 6
+  assert again["scenes"]["s1"]["IR"] == 1.0  # new threshold, same descriptors
+  assert first["scenes"]["s1"]["IR"] < 1.0
+  evaluation.evaluate(HandDataset(), _hand_backend(calls), evaluation.Protocol(
+      num_keypoints=10, seed=1), cache_dir=tmp_path)
+  assert len(calls) == 12  # another seed draws other patches: described again
+
+
+@pytest.fixture(scope="module")
+def small_synthetic():
+  return synthetic.SyntheticIndoor(synthetic.SyntheticConfig(num_scenes=1, image_size=(200, 150)),
+                                   seed=1)
+
+
+def test_rotation_leaves_fpfh_numbers_unchanged(small_synthetic):
+  # FPFH with normals towards the sensor is invariant to rotations about the sensor, and the
+  # rotated data set describes the same surface points: the protocol must give the same numbers.
+  protocol = evaluation.Protocol(num_keypoints=200, register=False)
+  backend = evaluation.fpfh_backend(0.3)
+  plain = evaluation.evaluate(small_synthetic, backend, protocol)
+  rotated = evaluation.evaluate(RotatedDataset(small_synthetic, seed=2), backend, protocol)
+  for a, b in zip(plain["pairs"], rotated["pairs"]):
+    assert abs(a["num_matches"] - b["num_matches"]) <= max(3, 0.05 * a["num_matches"])
+    assert b["inlier_ratio"] == pytest.approx(a["inlier_ratio"], abs=0.03)
+
+
+def test_make_dataset_errors():
+  with pytest.raises(ValueError, match="needs --data_dir"):
+    evaluation.make_dataset("3dmatch")
+  with pytest.raises(ValueError, match="Unknown dataset"):
+    evaluation.make_dataset("modelnet")
+
+
+def _evaluate_py(*args, home=None):
+  env = dict(os.environ)
+  if home is not None:
+    env["SPINNET_JAX_HOME"] = str(home)
+  return subprocess.run([sys.executable, str(REPO / "evaluate.py"), *map(str, args)], env=env,
+                        capture_output=True, text=True, timeout=1200, cwd=REPO)
+
+
+def test_evaluate_py_fpfh_on_synthetic(tmp_path):
+  result = _evaluate_py("--descriptor", "fpfh", "--num_keypoints", "100", "--output",
+                        tmp_path / "r.json", "--plots", tmp_path / "plots", "--nocache")
+  assert result.returncode == 0, result.stderr[-3000:]
+  assert "Protocol: synthetic" in result.stderr and "tau_1 = 0.100 m" in result.stderr
+  assert "FMR %" in result.stdout and "room_0_0" in result.stdout
+  assert json.loads((tmp_path / "r.json").read_text())["protocol"]["descriptor"].startswith("fpfh")
+  assert (tmp_path / "plots" / "fmr_over_tau_2.png").exists()
+
+
+@pytest.mark.slow
+def test_evaluate_py_spinnet_on_synthetic_end_to_end(tmp_path, weights_home):
+  result = _evaluate_py("--num_keypoints", "40", "--output", tmp_path / "r.json",
+                        "--cache_dir", tmp_path / "cache", home=weights_home)
+  assert result.returncode == 0, result.stderr[-3000:]
+  results = json.loads((tmp_path / "r.json").read_text())
+  assert results["protocol"]["descriptor"].startswith("spinnet:official 3DMatch_best.pkl")
+  assert len(results["pairs"]) >= 4 and "mean" in result.stdout
+  rerun = _evaluate_py("--num_keypoints", "40", "--tau_1", "0.2", "--output", tmp_path / "s.json",
+                       "--cache_dir", tmp_path / "cache", home=weights_home)
+  assert rerun.returncode == 0, rerun.stderr[-3000:]
+  timing = json.loads((tmp_path / "s.json").read_text())["timing"]
+  assert timing["cached_fragments"] == timing["fragments"]

@@ -1,0 +1,138 @@
+"""RANSAC, ICP and FPFH through open3d, and the spinnet-register command."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from spinnet_jax import io, metrics, register, registration
+from spinnet_jax.datasets import random_rotation
+
+REDKITCHEN = "data/3dmatch/fragments_2p5cm/7-scenes-redkitchen"
+
+
+def _transform(rotation, translation):
+  out = np.eye(4)
+  out[:3, :3], out[:3, 3] = rotation, translation
+  return out
+
+
+@pytest.fixture
+def cloud():
+  rng = np.random.default_rng(0)
+  return rng.uniform(-1, 1, size=(400, 3)) * [2.0, 1.5, 1.0] + [0, 0, 2.5]
+
+
+def test_ransac_recovers_a_transform_among_outliers(cloud):
+  truth = _transform(random_rotation(1), (0.3, -0.5, 0.2))
+  target = metrics.transform_points(truth, cloud)
+  rng = np.random.default_rng(1)
+  matches = np.stack([np.arange(400), np.arange(400)], axis=1)
+  wrong = rng.random(400) < 0.6  # 60 % outliers
+  matches[wrong, 1] = rng.integers(0, 400, size=wrong.sum())
+  result = registration.ransac_on_correspondences(cloud, target, matches, distance_threshold=0.02)
+  assert metrics.rotation_error_deg(result.transform, truth) < 1e-3
+  assert metrics.translation_error(result.transform, truth) < 1e-4
+  # open3d scores the estimate by nearest neighbours among the target keypoints, not by the
+  # putative matches: every moved source keypoint lands on its target twin here.
+  assert result.fitness == pytest.approx(1.0)
+  again = registration.ransac_on_correspondences(cloud, target, matches, distance_threshold=0.02)
+  np.testing.assert_array_equal(result.transform, again.transform)  # seeded
+
+
+def test_ransac_with_too_few_matches_returns_identity(cloud):
+  result = registration.ransac_on_correspondences(cloud, cloud, np.array([[0, 0], [1, 1]]),
+                                                  distance_threshold=0.05)
+  np.testing.assert_array_equal(result.transform, np.eye(4))
+  assert result.fitness == 0.0 and result.num_correspondences == 2
+
+
+def test_icp_refines_a_close_estimate(shared_dir):
+  points = io.read_point_cloud(shared_dir / REDKITCHEN / "cloud_bin_0.npz")[::4]
+  truth = _transform(np.eye(3), (0.03, -0.02, 0.01))
+  start = np.eye(4)
+  result = registration.refine_with_icp(points, metrics.transform_points(truth, points), start,
+                                        distance_threshold=0.1)
+  assert metrics.translation_error(result.transform, truth) < 0.005
+  assert result.fitness > 0.95
+
+
+def test_fpfh_is_invariant_to_moving_the_cloud_and_sensor(shared_dir):
+  points = io.read_point_cloud(shared_dir / REDKITCHEN / "cloud_bin_0.npz")
+  keypoints = points[::800]
+  motion = _transform(random_rotation(4), (0.5, 1.0, -0.3))
+  base = registration.fpfh_descriptors(points, keypoints, support_radius=0.3)
+  moved = registration.fpfh_descriptors(
+      metrics.transform_points(motion, points), metrics.transform_points(motion, keypoints),
+      support_radius=0.3, sensor_origin=motion[:3, 3])
+  assert base.shape == (len(keypoints), 33)
+  np.testing.assert_allclose(np.linalg.norm(base, axis=1), 1.0, rtol=1e-5)
+  # Float rounding moves a few neighbours across the search radius, so compare histograms.
+  cosine = np.sum(moved * base, axis=1)
+  assert cosine.min() > 0.98 and cosine.mean() > 0.995
+  assert registration.fpfh_descriptors(points, np.zeros((0, 3)), support_radius=0.3).shape == \
+      (0, 33)
+
+
+def test_registration_is_the_only_open3d_pipelines_user():
+  import pathlib  # pylint: disable=g-import-not-at-top
+  package = pathlib.Path(registration.__file__).parent
+  users = [p.name for p in package.rglob("*.py") if "pipelines" in p.read_text()
+           and "registration" in p.read_text() and p.name != "registration.py"
+           and "o3d.pipelines" in p.read_text()]
+  assert not users, f"open3d registration pipelines used outside registration.py: {users}"
+
+
+def test_scale_warning():
+  metres = np.random.default_rng(0).uniform(0, 3, size=(1000, 3))
+  assert register.scale_warning(metres, 0.3) is None
+  assert "millimetres" in register.scale_warning(metres * 1000, 0.3)
+  assert "under two support radii" in register.scale_warning(metres * 0.01, 0.3)
+
+
+def _run_register(*args):
+  return subprocess.run([sys.executable, "-m", "spinnet_jax.register", *map(str, args)],
+                        capture_output=True, text=True, timeout=600)
+
+
+def test_register_reports_bad_inputs_clearly(tmp_path, shared_dir):
+  good = shared_dir / REDKITCHEN / "cloud_bin_0.npz"
+  result = _run_register(tmp_path / "missing.ply", good)
+  assert result.returncode == 2 and "not found" in result.stderr and "missing.ply" in result.stderr
+  empty = tmp_path / "empty.npy"
+  np.save(empty, np.zeros((0, 3)))
+  result = _run_register(empty, good)
+  assert result.returncode == 2 and "empty point cloud" in result.stderr
+  garbage = tmp_path / "scan.ply"
+  garbage.write_bytes(b"\x00\x01 not a ply file" * 20)
+  result = _run_register(good, garbage)
+  assert result.returncode == 2 and "could not be read" in result.stderr
+  result = _run_register(good, tmp_path / "scan.xyzw")
+  assert result.returncode == 2
+
+
+def test_register_help():
+  result = _run_register("--help")
+  assert result.returncode == 0 and "--plot" in result.stdout and "--preset" in result.stdout
+
+
+@pytest.mark.slow
+def test_register_aligns_a_real_3dmatch_pair(tmp_path, shared_dir, weights_home):
+  # 3DMatch gt.log (0, 1): fragment 1 is the source, fragment 0 the target.
+  rows = [line.split() for line in (shared_dir / "data/3dmatch/fullres/gt_pairs.txt").open()
+          if line.startswith("7-scenes-redkitchen/cloud_bin_1 7-scenes-redkitchen/cloud_bin_0 ")]
+  truth = np.array(rows[0][2:18], float).reshape(4, 4)
+  io.write_transform(tmp_path / "gt.txt", truth)
+  result = _run_register(shared_dir / REDKITCHEN / "cloud_bin_1.pth",
+                         shared_dir / REDKITCHEN / "cloud_bin_0.npz", "--num_keypoints", 300,
+                         "--out", tmp_path / "T.txt", "--plot", tmp_path / "before_after.png",
+                         "--ground_truth", tmp_path / "gt.txt")
+  assert result.returncode == 0, result.stderr[-3000:]
+  estimate = io.read_transform(tmp_path / "T.txt")
+  assert metrics.rotation_error_deg(estimate, truth) < 5.0
+  assert metrics.translation_error(estimate, truth) < 0.10
+  assert "RRE" in result.stdout and "fitness" in result.stdout
+  assert (tmp_path / "before_after.png").stat().st_size > 10_000
