@@ -1,0 +1,157 @@
+"""The public API: describe / describe_patches / make_describe_fn, and bad input."""
+
+from __future__ import annotations
+
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import spinnet_jax
+from helpers import random_model, random_rotation, small_preset, surface_cloud
+
+PRESET = small_preset("3dmatch", points_per_patch=256)
+
+
+@pytest.fixture(scope="module")
+def model():
+  return random_model(PRESET, seed=1)
+
+
+@pytest.fixture(scope="module")
+def cloud():
+  return surface_cloud(np.random.default_rng(0), 3000, 0.5)
+
+
+def test_describe_shapes_types_and_normalisation(model, cloud):
+  out = spinnet_jax.describe(cloud, cloud[:5], model=model)
+  assert isinstance(out, np.ndarray) and out.shape == (5, 32) and out.dtype == np.float32
+  np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-5)
+  raw = spinnet_jax.describe(cloud, cloud[:5], model=model, normalize=False)
+  np.testing.assert_allclose(raw / np.linalg.norm(raw, axis=1, keepdims=True), out, atol=1e-5)
+  as_jax = spinnet_jax.describe(jnp.asarray(cloud, jnp.float32), cloud[:5], model=model)
+  assert isinstance(as_jax, jax.Array)
+
+
+def test_describe_is_reproducible_and_batch_independent(model, cloud):
+  a = spinnet_jax.describe(cloud, cloud[:6], model=model, seed=5, batch_size=4)
+  b = spinnet_jax.describe(cloud, cloud[:6], model=model, seed=5, batch_size=8)
+  np.testing.assert_allclose(a, b, atol=1e-5)
+  c = spinnet_jax.describe(cloud, cloud[:6], model=model, seed=6)
+  assert np.abs(a - c).max() > 1e-4, "another seed draws other patches"
+
+
+def test_make_describe_fn_matches_describe_under_jit_and_vmap(model, cloud):
+  fn = spinnet_jax.make_describe_fn(model, batch_size=4)
+  points = jnp.asarray(cloud, jnp.float32)
+  key = jax.random.key(0)
+  jitted = jax.jit(fn)(points, points[:6], key)
+  np.testing.assert_allclose(np.asarray(jitted), spinnet_jax.describe(cloud, cloud[:6], model=model),
+                             atol=2e-5)
+  batched = jax.jit(jax.vmap(fn, in_axes=(0, 0, None)))(
+      jnp.stack([points, points]), jnp.stack([points[:6], points[6:12]]), key)
+  np.testing.assert_allclose(np.asarray(batched[0]), np.asarray(jitted), atol=2e-5)
+  assert batched.shape == (2, 6, 32)
+
+
+def test_translation_with_the_sensor_leaves_descriptors_unchanged(cloud):
+  """UTM-like offsets in float64 lose no precision when the sensor moves with the cloud."""
+  for preset in (PRESET, small_preset("kitti", points_per_patch=256)):
+    model = random_model(preset, seed=2)
+    small = cloud[np.linalg.norm(cloud - cloud[0], axis=1) < 0.2]  # every point well inside R
+    shift = np.array([431_234.5, 5_123_456.25, 78.0])
+    plain = spinnet_jax.describe(small, small[:4], model=model)
+    moved = spinnet_jax.describe(small + shift, small[:4] + shift, model=model, sensor=shift)
+    np.testing.assert_allclose(moved, plain, atol=1e-5)
+
+
+def test_rotation_about_the_sensor_keeps_descriptors_close(model, cloud):
+  rotation = random_rotation(np.random.default_rng(3))
+  plain = spinnet_jax.describe(cloud, cloud[:8], model=model)
+  turned = spinnet_jax.describe(cloud @ rotation.T, cloud[:8] @ rotation.T, model=model)
+  assert np.mean(np.sum(plain * turned, axis=1)) > 0.99
+
+
+def test_describe_patches_matches_describe_on_the_same_patches(model, cloud):
+  from spinnet_jax import patches  # pylint: disable=g-import-not-at-top
+  offsets, _ = patches.extract_patches(cloud, cloud[:3], PRESET, seed=0)
+  absolute = np.asarray(offsets) + cloud[:3, None, :].astype(np.float32)
+  absolute[:, -1] = cloud[:3]
+  via_patches = spinnet_jax.describe_patches(absolute, model=model)
+  np.testing.assert_allclose(via_patches, spinnet_jax.describe(cloud, cloud[:3], model=model),
+                             atol=1e-4)
+
+
+@pytest.mark.parametrize("points,keypoints,message", [
+    (np.zeros((10, 2)), np.zeros((1, 3)), "shape \\(N, 3\\)"),
+    (np.zeros((0, 3)), np.zeros((1, 3)), "empty"),
+    (np.array([[0, 0, np.nan]] * 5), np.zeros((1, 3)), "NaN"),
+    (np.zeros((10, 3)), np.zeros((3,)), "keypoints must have shape"),
+    (np.zeros((10, 3)), np.array([[np.inf, 0, 0]]), "NaN or Inf"),
+])
+def test_bad_input_is_rejected_with_a_clear_message(model, points, keypoints, message):
+  with pytest.raises(ValueError, match=message):
+    spinnet_jax.describe(points, keypoints, model=model)
+
+
+def test_no_keypoints_gives_an_empty_result(model, cloud):
+  out = spinnet_jax.describe(cloud, np.zeros((0, 3)), model=model)
+  assert out.shape == (0, 32)
+
+
+def test_millimetre_cloud_is_diagnosed(model, cloud):
+  with pytest.raises(ValueError, match="millimetres"):
+    spinnet_jax.describe(cloud * 1000, cloud[:3] * 1000, model=model)
+
+
+def test_keypoints_far_from_the_cloud(model, cloud, caplog):
+  with pytest.raises(ValueError, match="No keypoint has a neighbour"):
+    spinnet_jax.describe(cloud, cloud[:2] + 100.0, model=model)
+  with caplog.at_level(logging.WARNING):
+    out = spinnet_jax.describe(cloud, np.concatenate([cloud[:2], cloud[:1] + 100.0]), model=model)
+  assert "have no neighbour" in caplog.text
+  assert np.isfinite(out).all()
+
+
+@pytest.mark.parametrize("kind", ["flat", "line", "single"])
+def test_degenerate_neighbourhoods_give_finite_descriptors(model, kind):
+  rng = np.random.default_rng(4)
+  if kind == "flat":
+    cloud = np.c_[rng.uniform(-0.3, 0.3, (800, 2)), np.full(800, 2.0)]
+  elif kind == "line":
+    cloud = np.c_[rng.uniform(-0.3, 0.3, 800), np.zeros(800), np.full(800, 2.0)]
+  else:
+    cloud = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 2.0]])
+  cloud = np.concatenate([cloud, cloud + [3.0, 0, 0]])  # a span that is clearly metres
+  out = spinnet_jax.describe(cloud, cloud[:2], model=model)
+  assert np.isfinite(out).all()
+  np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-5)
+
+
+def test_describe_patches_validation(model):
+  with pytest.raises(ValueError, match="\\(B, n, 3\\)"):
+    spinnet_jax.describe_patches(np.zeros((4, 3)), model=model)
+  with pytest.raises(ValueError, match="NaN"):
+    spinnet_jax.describe_patches(np.full((1, 8, 3), np.nan), model=model)
+  assert spinnet_jax.describe_patches(np.zeros((0, 8, 3)), model=model).shape == (0, 32)
+
+
+def test_cylindrical_volume_shape():
+  patches = np.random.default_rng(0).normal(size=(2, 64, 3)).astype(np.float32) * 0.1
+  volume = spinnet_jax.cylindrical_volume(patches, "kitti")
+  assert volume.shape == (2, 9, 30, 60, 30, 3)
+
+
+def test_real_fragment_describe_and_jit(weights_home, shared_dir):
+  """The released weights on a real 3DMatch fragment through the public API."""
+  from spinnet_jax import io  # pylint: disable=g-import-not-at-top
+  fragment = shared_dir / "data/3dmatch/fragments_2p5cm/7-scenes-redkitchen/cloud_bin_0.npz"
+  cloud = io.read_point_cloud(fragment)
+  keypoints = cloud[::997][:10]
+  out = spinnet_jax.describe(cloud, keypoints, model="3dmatch")
+  assert out.shape == (10, 32) and np.isfinite(out).all()
+  fn = jax.jit(spinnet_jax.make_describe_fn("3dmatch"))
+  jitted = fn(jnp.asarray(cloud, jnp.float32), jnp.asarray(keypoints, jnp.float32), jax.random.key(0))
+  np.testing.assert_allclose(np.asarray(jitted), out, atol=1e-4)
