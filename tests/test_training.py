@@ -1,0 +1,261 @@
+"""The training pipeline end to end on a tiny raw-layout data set written by the test.
+
+The data set is a bumpy floor with boxes, cut into overlapping fragments seen from cameras 1.5 m
+above it; each fragment is stored in its camera frame as `cloud_bin_<i>.npz` with its pose in
+`cloud_bin_<i>.info.txt`, the 3DMatch layout. The grid is tiny so every run compiles and trains in
+seconds on a CPU.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import chex
+import jax
+import ml_collections
+import numpy as np
+import pytest
+
+from spinnet_jax import checkpoints
+from spinnet_jax import presets
+from spinnet_jax.datasets import DatasetLayoutError
+from spinnet_jax.training import configs as base
+from spinnet_jax.training import data as data_lib
+from spinnet_jax.training import loop
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+# Elevation > 8 rings: the last (dilation 16) convolution must see more than zero padding.
+TINY_PRESET = presets.get_preset("3dmatch").replace(
+    name="tiny", elevation_rings=10, azimuth_sectors=8, points_per_voxel=4, points_per_patch=64,
+    voxel_radius=0.08)
+
+
+def _surface(rng: np.random.Generator, size: float = 3.0, spacing: float = 0.03) -> np.ndarray:
+  """A bumpy floor with a few boxes on it, in scene coordinates (z up)."""
+  xy = np.stack(np.meshgrid(np.arange(0, size, spacing), np.arange(0, size, spacing)), -1)
+  xy = xy.reshape(-1, 2) + rng.uniform(-0.004, 0.004, (xy.size // 2, 2))
+  z = 0.08 * np.sin(3.1 * xy[:, 0]) * np.cos(2.3 * xy[:, 1]) + 0.04 * np.sin(7 * xy[:, 1])
+  points = [np.column_stack([xy, z])]
+  for _ in range(6):
+    centre = rng.uniform(0.3, size - 0.3, 2)
+    w, h = rng.uniform(0.15, 0.35, 2)
+    top = np.stack(np.meshgrid(np.arange(-w, w, spacing), np.arange(-w, w, spacing)), -1)
+    top = top.reshape(-1, 2)
+    points.append(np.column_stack([top + centre, np.full(len(top), h)]))
+    side = np.stack(np.meshgrid(np.arange(-w, w, spacing), np.arange(0, h, spacing)), -1)
+    side = side.reshape(-1, 2)
+    points.append(np.column_stack([centre[0] + side[:, 0], np.full(len(side), centre[1] - w),
+                                   side[:, 1]]))
+  return np.concatenate(points)
+
+
+def _camera_pose(rng, centre_xy) -> np.ndarray:
+  """Fragment-to-scene pose of a camera 1.5 m above `centre_xy`, looking down (z forward)."""
+  yaw = rng.uniform(0, 2 * np.pi)
+  c, s = np.cos(yaw), np.sin(yaw)
+  down = np.array([[c, -s, 0.0], [-s, -c, 0.0], [0.0, 0.0, -1.0]])  # camera z -> scene -z
+  pose = np.eye(4)
+  pose[:3, :3] = down
+  pose[:3, 3] = [centre_xy[0], centre_xy[1], 1.5]
+  return pose
+
+
+def write_scene(root: pathlib.Path, scene: str, seed: int, centres) -> None:
+  """Writes fragments of one synthetic scene in the 3DMatch raw layout."""
+  rng = np.random.default_rng(seed)
+  world = _surface(rng)
+  folder = root / scene
+  folder.mkdir(parents=True)
+  for i, centre in enumerate(centres):
+    pose = _camera_pose(rng, centre)
+    visible = world[np.max(np.abs(world[:, :2] - centre), axis=1) < 0.7]
+    local = (visible - pose[:3, 3]) @ pose[:3, :3]
+    np.savez(folder / f"cloud_bin_{i}.npz", points=local.astype(np.float32))
+    with open(folder / f"cloud_bin_{i}.info.txt", "w") as f:
+      f.write(f"{scene}\tseq-01\t{i}\t{i + 1}\n")
+      np.savetxt(f, pose, delimiter="\t")
+
+
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory) -> pathlib.Path:
+  root = tmp_path_factory.mktemp("fragments")
+  centres = [(0.9, 0.9), (1.3, 0.9), (1.3, 1.3), (0.9, 1.4)]
+  write_scene(root, "scene_a", 1, centres)
+  write_scene(root, "scene_b", 2, centres)
+  write_scene(root, "scene_val", 3, centres[:3])
+  return root
+
+
+def tiny_config(root: pathlib.Path, cache: pathlib.Path, **overrides) -> ml_collections.ConfigDict:
+  config = base.default_config("3dmatch")
+  config.name = "tiny"
+  config.preset = base.preset_config(TINY_PRESET)
+  config.data.root = str(root)
+  config.data.train_scenes = ("scene_a", "scene_b")
+  config.data.val_scenes = ("scene_val",)
+  config.data.cache_dir = str(cache)
+  config.data.pairs_per_batch = 2
+  config.batch_size = 4
+  config.num_train_steps = 4
+  config.log_every_steps = 1
+  config.checkpoint_every_steps = 2
+  config.eval.num_batches = 1
+  config.update_from_flattened_dict(overrides)
+  return config
+
+
+def test_pairs_overlap_and_cache(dataset_root, tmp_path):
+  dataset = data_lib.ThreeDMatchFragments(dataset_root, ["scene_a"], cache_dir=tmp_path)
+  assert dataset.pairs and all(p.overlap > 0.3 for p in dataset.pairs)
+  assert len(list(tmp_path.glob("scene_a-*.json"))) == 1
+  pair = dataset.pairs[0]
+  source = dataset.load_points(pair.source_key)
+  target = dataset.load_points(pair.target_key)
+  moved = source @ pair.transform[:3, :3].T + pair.transform[:3, 3]
+  near = np.min(np.linalg.norm(moved[:200, None] - target[None], axis=-1), axis=1)
+  assert np.mean(near < 0.03) > 0.3  # the ground truth aligns the fragments
+  again = data_lib.ThreeDMatchFragments(dataset_root, ["scene_a"], cache_dir=tmp_path)
+  assert [p.name for p in again.pairs] == [p.name for p in dataset.pairs]
+
+
+def test_batches_are_deterministic_and_positives_correspond(dataset_root, tmp_path):
+  dataset = data_lib.ThreeDMatchFragments(dataset_root, ["scene_a"], cache_dir=tmp_path)
+  batches = data_lib.PatchBatches(dataset, TINY_PRESET, batch_size=4, pairs_per_batch=2, seed=5)
+  first, again = batches.batch(3), batches.batch(3)
+  chex.assert_trees_all_equal(first, again)
+  chex.assert_shape(first["anchor_offsets"], (4, 64, 3))
+  chex.assert_shape(first["positive_keypoints"], (4, 3))
+  np.testing.assert_array_equal(first["anchor_offsets"][:, -1], 0.0)
+  assert not np.array_equal(batches.batch(4)["anchor_keypoints"], first["anchor_keypoints"])
+  # Positives are rotated with their fragment, so patch shapes agree only up to a rotation:
+  # compare the sorted distances of the patch points to their keypoint.
+  for a, p in zip(first["anchor_offsets"], first["positive_offsets"]):
+    assert abs(np.median(np.linalg.norm(a, axis=1)) - np.median(np.linalg.norm(p, axis=1))) < 0.05
+  local = batches.batch(3, rows=slice(2, 4))
+  np.testing.assert_array_equal(local["anchor_keypoints"], first["anchor_keypoints"][2:])
+
+
+def test_resume_gives_the_parameters_of_an_uninterrupted_run(dataset_root, tmp_path):
+  cache = tmp_path / "cache"
+  whole = loop.train_and_evaluate(tiny_config(dataset_root, cache), tmp_path / "whole")
+  assert whole["steps"] == 4 and whole["start_step"] == 0
+  losses = [loss for _, loss in whole["train_losses"]]
+  assert all(np.isfinite(losses))
+  # Stop after the checkpoint at step 2, then rerun the full command: it resumes from step 2.
+  loop.train_and_evaluate(tiny_config(dataset_root, cache, num_train_steps=2), tmp_path / "split")
+  resumed = loop.train_and_evaluate(tiny_config(dataset_root, cache), tmp_path / "split")
+  assert resumed["start_step"] == 2 and resumed["steps"] == 4
+  restored = {}
+  for name in ("whole", "split"):
+    with checkpoints.TrainCheckpoints(tmp_path / name) as manager:
+      assert manager.latest_step() == 4
+    restored[name] = checkpoints.restore_model(tmp_path / name / "checkpoints" / "4")
+  chex.assert_trees_all_equal(checkpoints.network_variables(restored["whole"].network),
+                              checkpoints.network_variables(restored["split"].network))
+  steps = [json.loads(line)["step"] for line in
+           (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()]
+  assert steps == sorted(steps) and steps[-1] == 4
+  best = checkpoints.restore_model(tmp_path / "whole")  # the workdir: the best checkpoint
+  assert best.preset == TINY_PRESET
+
+
+def test_non_finite_loss_stops_with_the_step(dataset_root, tmp_path):
+  config = tiny_config(dataset_root, tmp_path / "cache", **{"optim.learning_rate": 1e30,
+                                                            "checkpoint_every_steps": 100})
+  with pytest.raises(FloatingPointError, match=r"diverged at step [2-4]\b"):
+    loop.train_and_evaluate(config, tmp_path / "run")
+
+
+def test_wrong_layout_names_what_is_missing(tmp_path):
+  (tmp_path / "data" / "scene_a").mkdir(parents=True)
+  config = tiny_config(tmp_path / "data", tmp_path / "cache")
+  with pytest.raises(DatasetLayoutError, match=r"lacks the scene folders \['scene_b'\]"):
+    loop.train_and_evaluate(config, tmp_path / "run")
+  assert not (tmp_path / "run").exists()
+  with pytest.raises(DatasetLayoutError, match="not a folder"):
+    loop.train_and_evaluate(tiny_config(tmp_path / "nowhere", tmp_path / "cache"),
+                            tmp_path / "run")
+  with pytest.raises(DatasetLayoutError, match="holds 0 fragment files"):
+    data_lib.ThreeDMatchFragments(tmp_path / "data", ["scene_a"], cache_dir=tmp_path)
+
+
+def test_missing_pose_and_unreadable_fragment_name_the_file(dataset_root, tmp_path):
+  root = tmp_path / "data"
+  write_scene(root, "scene_a", 1, [(0.9, 0.9), (1.3, 0.9)])
+  (root / "scene_a" / "cloud_bin_1.info.txt").unlink()
+  with pytest.raises(DatasetLayoutError, match=r"No pose for fragment .*cloud_bin_1"):
+    data_lib.ThreeDMatchFragments(root, ["scene_a"], cache_dir=tmp_path)
+  write_scene(root, "scene_b", 2, [(0.9, 0.9), (1.3, 0.9)])
+  (root / "scene_b" / "cloud_bin_0.npz").write_bytes(b"not a zip archive")
+  with pytest.raises(Exception, match=r"scene_b/cloud_bin_0\.npz"):
+    data_lib.ThreeDMatchFragments(root, ["scene_b"], cache_dir=tmp_path)
+
+
+def test_scene_without_overlapping_pairs_is_an_error(tmp_path):
+  root = tmp_path / "data"
+  write_scene(root, "far_apart", 4, [(0.7, 0.7), (2.3, 2.3)])
+  config = tiny_config(root, tmp_path / "cache", **{"data.train_scenes": ("far_apart",)})
+  with pytest.raises(ValueError, match=r"far_apart has no fragment pair with overlap above 30%"):
+    loop.train_and_evaluate(config, tmp_path / "run")
+  assert not (tmp_path / "run").exists()
+
+
+_TWO_DEVICES = textwrap.dedent("""
+    import sys
+    import jax, numpy as np
+    sys.path.insert(0, {tests!r})
+    from test_training import TINY_PRESET, tiny_config
+    from spinnet_jax.training import loop
+    assert jax.device_count() == 2, jax.devices()
+    config = tiny_config({root!r}, {cache!r})
+    rng = np.random.default_rng(0)
+    offsets = lambda: (rng.normal(size=(4, 64, 3)) * 0.12).astype(np.float32)
+    batch = dict(anchor_offsets=offsets(), positive_offsets=offsets(),
+                 anchor_keypoints=rng.normal(size=(4, 3)).astype(np.float32) + [0, 0, 2],
+                 positive_keypoints=rng.normal(size=(4, 3)).astype(np.float32) + [0, 0, 2])
+    for b in (batch["anchor_offsets"], batch["positive_offsets"]):
+      b[:, -1] = 0
+    results = []
+    for devices in (jax.devices()[:1], jax.devices()):
+      trainer = loop.Trainer(config, steps_per_epoch=10, devices=devices)
+      state, metrics = trainer.train_step(trainer.state, trainer.device_batch(batch))
+      results.append((jax.device_get(state["params"]), jax.device_get(state["batch_stats"]),
+                      float(metrics["loss"])))
+    import json
+    from jax.tree_util import keystr
+    diffs = dict()
+    for i, name in ((0, "params"), (1, "batch_stats")):
+      one, two = jax.tree_util.tree_flatten_with_path(results[0][i])[0], jax.tree.leaves(results[1][i])
+      for (path, a), b in zip(one, two):
+        diffs[name + keystr(path)] = float(np.max(np.abs(a - b)))
+    print("RESULT" + json.dumps(dict(diffs=diffs, loss=[results[0][2], results[1][2]])))
+""")
+
+
+def test_one_step_on_two_devices_matches_one_device(dataset_root, tmp_path):
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+             PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+  script = _TWO_DEVICES.format(tests=str(REPO / "tests"), root=str(dataset_root),
+                               cache=str(tmp_path / "cache"))
+  result = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                          text=True, timeout=600, check=False)
+  assert result.returncode == 0, result.stderr[-3000:]
+  line = [l for l in result.stdout.splitlines() if l.startswith("RESULT")][0]
+  report = json.loads(line[len("RESULT"):])
+  assert abs(report["loss"][0] - report["loss"][1]) < 1e-6, report["loss"]
+  # A convolution bias followed by BatchNorm has a true gradient of exactly zero (the
+  # normalisation removes it); its float noise differs with the reduction order across devices
+  # and Adam's first step scales any non-zero gradient to +-lr. Those biases may differ by up to
+  # 2 lr; every other parameter and running statistic agrees to 1e-5.
+  before_norm = lambda key: (key.startswith("params") and key.endswith("bias']")
+                             and "norm" not in key and "['conv2d'][6]" not in key)
+  noise = {k: v for k, v in report["diffs"].items() if before_norm(k)}
+  exact = {k: v for k, v in report["diffs"].items() if not before_norm(k)}
+  assert len(noise) == 1 + 4 + 6, sorted(noise)  # point layer, 3D convs, first six 2D convs
+  assert max(exact.values()) < 1e-5, exact
+  assert max(noise.values()) <= 2 * 1e-3 + 1e-6, noise
