@@ -9,6 +9,7 @@ The protocol (thresholds, keypoints, pairs, matching) is printed first and store
 All logic lives in `spinnet_jax.evaluation`.
 """
 
+import json
 import os
 import pathlib
 
@@ -34,6 +35,7 @@ flags.DEFINE_list("scenes", None, "Only these scenes (KITTI: sequences).")
 flags.DEFINE_integer("max_pairs", None, "Only the first N pairs (a partial run).")
 flags.DEFINE_string("output", None, "Write results JSON here.")
 flags.DEFINE_string("plots", None, "Write FMR curves (PNG) into this folder.")
+flags.DEFINE_list("compare", [], "Results JSON files of other runs to overlay in the plots.")
 flags.DEFINE_string("cache_dir", None, "Descriptor cache (default $SPINNET_JAX_HOME/"
                     "descriptor_cache, i.e. ~/.cache/spinnet_jax/descriptor_cache).")
 flags.DEFINE_bool("cache", True, "Cache descriptors per fragment.")
@@ -68,7 +70,8 @@ def main(argv):
   if FLAGS.output:
     logging.info("Wrote %s", evaluation.write_json(results, FLAGS.output))
   if FLAGS.plots:
-    for path in evaluation.plot_curves([results], FLAGS.plots):
+    others = [json.loads(pathlib.Path(p).read_text()) for p in FLAGS.compare]
+    for path in evaluation.plot_curves([results] + others, FLAGS.plots):
       logging.info("Wrote %s", path)
 
 
