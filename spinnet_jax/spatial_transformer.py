@@ -195,19 +195,62 @@ def first_hits(words: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
   return jnp.where(slot < counts[:, None], indices, 0), counts
 
 
+def _candidate_buckets(num_points: int) -> tuple[int, ...]:
+  """Candidate-list sizes the voxel query chooses from: n/8, n/4, n/2 and n, multiples of 32."""
+  n = num_points + (-num_points) % _WORD_BITS
+  sizes = {n}
+  for divisor in (2, 4, 8):
+    size = (n // divisor) // _WORD_BITS * _WORD_BITS
+    if size:
+      sizes.add(size)
+  return tuple(sorted(sizes))
+
+
 def voxel_query(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Array]:
   """Ball query of every voxel centre over one aligned patch.
+
+  Exact (the same hits as a brute-force scan of all points), but each radial shell only tests
+  the points whose distance from the keypoint can put them in that shell: a point is in a voxel
+  of shell j only if that distance is within R_v of r_j. On a surface patch that band holds
+  4-45 % of the points, so the shells together test ~3x fewer pairs than a full scan. The
+  candidates keep their row order, so the first-k_v selection is unchanged. Each shell picks the
+  smallest of four list sizes that fits (one compiled body per size, shared by the shells).
 
   Returns:
     indices: (V, k_v) int32 first hits in row order (0 in unused slots).
     counts: (V,) int32 number of points strictly inside each voxel ball (not capped).
   """
   n = aligned.shape[0]
-  pad = (-n) % _WORD_BITS
-  # Padding rows are placed far outside every ball so they never count as hits.
-  points = jnp.pad(aligned, ((0, pad), (0, 0)), constant_values=np.float32(1e30)) if pad else aligned
-  words = pack_hits(jnp.asarray(voxel_centres(preset)), points, preset.voxel_radius)
-  return first_hits(words, preset.points_per_voxel)
+  per_shell = preset.elevation_rings * preset.azimuth_sectors
+  centres = jnp.asarray(voxel_centres(preset)).reshape(preset.radial_shells, per_shell, 3)
+  shell_radii = jnp.asarray((np.arange(preset.radial_shells) + 0.5) / preset.radial_shells *
+                            preset.support_radius, jnp.float32)
+  distance = jnp.sqrt(jnp.sum(aligned * aligned, axis=1))
+  # The row past the end is a point far outside every ball: candidate lists are padded with it.
+  padded = jnp.concatenate([aligned, jnp.full((1, 3), np.float32(1e30), aligned.dtype)])
+  # Float32 rounding of distances is ~1e-7 R; the margin keeps the band test conservative.
+  band = np.float32(preset.voxel_radius + 1e-4 * preset.support_radius)
+  buckets = _candidate_buckets(n)
+  slot = jnp.arange(preset.points_per_voxel)[None, :]
+
+  def shell(args):
+    shell_centres, radius = args
+    candidate = jnp.abs(distance - radius) < band
+
+    def scan(size):
+      def run(_):
+        (rows,) = jnp.nonzero(candidate, size=size, fill_value=n)  # ascending: order is kept
+        words = pack_hits(shell_centres, padded[rows], preset.voxel_radius)
+        hits, hit_counts = first_hits(words, preset.points_per_voxel)
+        return jnp.where(slot < hit_counts[:, None], rows[hits], 0), hit_counts
+      return run
+
+    count = jnp.sum(candidate)
+    bucket = sum((count > size).astype(jnp.int32) for size in buckets[:-1])
+    return jax.lax.switch(bucket, [scan(size) for size in buckets], None)
+
+  indices, counts = jax.lax.map(shell, (centres, shell_radii))
+  return indices.reshape(-1, preset.points_per_voxel), counts.reshape(-1)
 
 
 def spun_voxels(aligned: jax.Array, preset: Preset) -> jax.Array:
