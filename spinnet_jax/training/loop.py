@@ -178,7 +178,10 @@ class Trainer:
     optimizer = optim.make_optimizer(config.optim, steps_per_epoch)
     state = dict(params=variables["params"], batch_stats=variables["batch_stats"],
                  opt_state=optimizer.init(variables["params"]), step=jnp.zeros((), jnp.int32))
-    self.state = jax.device_put(state, self.replicated)
+    # Copies: the step donates its input buffers, which may otherwise be shared with the module
+    # (or with a cached pretrained model that `init_from` copied from).
+    self.state = jax.device_put(jax.tree.map(lambda x: jnp.array(x, copy=True), state),
+                                self.replicated)
     self.train_step = jax.jit(
         make_train_step(train_graphdef, self.preset, optimizer, self.schedule, config.loss),
         in_shardings=(self.replicated, self.sharded),
