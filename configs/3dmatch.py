@@ -4,9 +4,11 @@ Command (the 3DMatch training fragments, one folder per scene, as in the officia
 
   python train.py --config configs/3dmatch.py --config.data.root=/data/3DMatch/train
 
-Expected: 20 epochs of hardest-in-batch contrastive training at batch 76; the validation loss
-falls to about the published model's and the best checkpoint (lowest validation loss) reaches
-FMR ~97% on the 3DMatch benchmark (`python evaluate.py --model runs/3dmatch`). The schedule printed
+Expected: 20 epochs of hardest-in-batch contrastive training at batch 76 (one epoch visits every
+pair with more than 30% overlap once, 19 anchors from each of 4 pairs per batch); the best
+checkpoint (lowest validation loss) should approach the published FMR of 97.6% on the benchmark
+(`python evaluate.py --dataset 3dmatch --model runs/3dmatch`; not yet measured with this code:
+that needs the 3DMatch training set and a GPU). The schedule printed
 at start-up is "reference schedule over 20 epochs: epoch 0: 1.000e-03; epochs 1-5: 5.000e-04;
 epochs 6-10: 2.500e-04; epochs 11-15: 1.250e-04; epochs 16-19: 6.250e-05".
 Fine-tune the released weights instead with --config.init_from=3dmatch.

@@ -7,8 +7,9 @@ ideally icp/<seq>_<t0>_<t1>.npy with ICP-refined ground truth):
 
 Expected: 20 epochs at batch 60 over sequences 0-5 (validation 6-7), the learning rate halved
 after epochs 0, 7 and 14 ("reference schedule over 20 epochs: epoch 0: 1.000e-03; epochs 1-7:
-5.000e-04; epochs 8-14: 2.500e-04; epochs 15-19: 1.250e-04"); the best checkpoint registers the
-KITTI test pairs with success ~99% (`python evaluate.py --dataset kitti --model runs/kitti`).
+5.000e-04; epochs 8-14: 2.500e-04; epochs 15-19: 1.250e-04"); the best checkpoint should approach
+the published 99.1% registration success on the test pairs (`python evaluate.py --dataset kitti
+--model runs/kitti`; not yet measured with this code).
 """
 
 from spinnet_jax.training import configs as base

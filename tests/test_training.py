@@ -259,3 +259,43 @@ def test_one_step_on_two_devices_matches_one_device(dataset_root, tmp_path):
   assert len(noise) == 1 + 4 + 6, sorted(noise)  # point layer, 3D convs, first six 2D convs
   assert max(exact.values()) < 1e-5, exact
   assert max(noise.values()) <= 2 * 1e-3 + 1e-6, noise
+
+
+def test_kitti_layout_batches_rotate_about_z_only(tmp_path):
+  """KITTI odometry layout: pairs 10 m apart from the poses, positives spun about the Z axis."""
+  root = tmp_path / "kitti"
+  (root / "poses").mkdir(parents=True)
+  velodyne = root / "sequences" / "00" / "velodyne"
+  velodyne.mkdir(parents=True)
+  (root / "sequences" / "00" / "calib.txt").write_text(
+      "Tr: " + " ".join(map(str, np.eye(4)[:3].ravel())) + "\n")
+  poses = np.tile(np.eye(4)[:3], (20, 1, 1))
+  poses[:, 0, 3] = np.arange(20.0)  # 1 m per frame along x: frames 0 and 10 are a pair
+  np.savetxt(root / "poses" / "00.txt", poses.reshape(20, 12))
+  rng = np.random.default_rng(0)
+  world = _surface(rng, size=16.0, spacing=0.12) - [0.0, 8.0, 1.0]
+  for frame in (0, 10):
+    local = world - [frame, 0.0, 0.0]
+    local = local[np.linalg.norm(local, axis=1) < 12]
+    np.column_stack([local, np.zeros(len(local))]).astype(np.float32).tofile(
+        velodyne / f"{frame:06d}.bin")
+  config = tiny_config(root, tmp_path / "cache", **{"data.dataset": "kitti",
+                                                     "data.train_sequences": (0,),
+                                                     "data.val_sequences": (0,)})
+  train, _ = loop.build_datasets(config)
+  assert [p.name for p in train.pairs] == ["00/000000->000010"]
+  preset = presets.get_preset("kitti").replace(name="tiny_kitti", elevation_rings=10,
+                                               azimuth_sectors=8, points_per_voxel=4,
+                                               points_per_patch=64)
+  batches = data_lib.PatchBatches(train, preset, batch_size=4, pairs_per_batch=1, seed=0,
+                                  rotation="z", positive_radius=0.2)
+  batch = batches.batch(0)
+  chex.assert_shape(batch["positive_offsets"], (4, 64, 3))
+  transform = train.pairs[0].transform
+  anchors_in_target = batch["anchor_keypoints"] @ transform[:3, :3].T + transform[:3, 3]
+  # A rotation about Z keeps heights and distances to the Z axis: the positive matches the
+  # anchor's ground-truth point in both, up to the correspondence radius.
+  np.testing.assert_allclose(batch["positive_keypoints"][:, 2], anchors_in_target[:, 2], atol=0.2)
+  np.testing.assert_allclose(np.linalg.norm(batch["positive_keypoints"][:, :2], axis=1),
+                             np.linalg.norm(anchors_in_target[:, :2], axis=1), atol=0.2)
+  assert np.max(np.abs(batch["positive_keypoints"][:, :2] - anchors_in_target[:, :2])) > 0.5

@@ -8,6 +8,8 @@ KITTI odometry: sequences 0-5 train, 6-7 validate, 8-10 are the test benchmark (
 
 from __future__ import annotations
 
+from spinnet_jax.datasets import kitti, threedmatch
+
 THREEDMATCH_TRAIN_SCENES = (
     "sun3d-brown_bm_1-brown_bm_1",
     "sun3d-brown_cogsci_1-brown_cogsci_1",
@@ -68,18 +70,9 @@ THREEDMATCH_VAL_SCENES = (
     "analysis-by-synthesis-apt2-kitchen",
 )
 
-# The benchmark scenes: never trained on.
-THREEDMATCH_TEST_SCENES = (
-    "7-scenes-redkitchen",
-    "sun3d-home_at-home_at_scan1_2013_jan_1",
-    "sun3d-home_md-home_md_scan9_2012_sep_30",
-    "sun3d-hotel_uc-scan3",
-    "sun3d-hotel_umd-maryland_hotel1",
-    "sun3d-hotel_umd-maryland_hotel3",
-    "sun3d-mit_76_studyroom-76-1studyroom2",
-    "sun3d-mit_lab_hj-lab_hj_tea_nov_2_2012_scan1_erika",
-)
+# The benchmark scenes and sequences: never trained on.
+THREEDMATCH_TEST_SCENES = threedmatch.SCENES
+KITTI_TEST_SEQUENCES = kitti.TEST_SEQUENCES
 
 KITTI_TRAIN_SEQUENCES = (0, 1, 2, 3, 4, 5)
 KITTI_VAL_SEQUENCES = (6, 7)
-KITTI_TEST_SEQUENCES = (8, 9, 10)
