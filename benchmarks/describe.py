@@ -82,7 +82,7 @@ def measure(batch: int, repeats: int) -> dict:
   return {"batch": batch, "transformer_patches_per_s": batch / t_transformer,
           "network_patches_per_s": batch / t_network, "end_to_end_patches_per_s": batch / t_total,
           "network_gflops": NETWORK_GFLOP_PER_PATCH * batch / t_network, "peak_rss_mb": peak_mb,
-          "backend": jax.default_backend()}
+          "backend": jax.default_backend(), "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
 
 def matmul_gflops(size: int = 4096, repeats: int = 5) -> float:
@@ -110,7 +110,8 @@ def main() -> None:
                           str(args.repeats)], capture_output=True, text=True, check=True,
                          env=dict(os.environ))
     rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-  print(f"backend: {rows[0]['backend']}   XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
+  print(f"backend: {rows[0]['backend']}   XLA_FLAGS={rows[0]['xla_flags']!r}   "
+        f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
   print(f"{'batch':>5} {'transformer/s':>14} {'network/s':>10} {'end-to-end/s':>13} "
         f"{'net GFLOP/s':>12} {'peak RSS MB':>12}")
   for r in rows:
