@@ -299,3 +299,20 @@ def test_kitti_layout_batches_rotate_about_z_only(tmp_path):
   np.testing.assert_allclose(np.linalg.norm(batch["positive_keypoints"][:, :2], axis=1),
                              np.linalg.norm(anchors_in_target[:, :2], axis=1), atol=0.2)
   assert np.max(np.abs(batch["positive_keypoints"][:, :2] - anchors_in_target[:, :2])) > 0.5
+
+
+def test_init_from_a_saved_model_copies_its_weights(tmp_path):
+  from flax import nnx  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import model as model_lib, network  # pylint: disable=g-import-not-at-top
+  source = network.SpinNet(rngs=nnx.Rngs(42))
+  source.eval()
+  path = checkpoints.save_model(model_lib.SpinNetModel(source, TINY_PRESET, "test"),
+                                tmp_path / "weights")
+  config = base.default_config("3dmatch")
+  config.init_from = str(path)
+  chex.assert_trees_all_equal(checkpoints.network_variables(loop.initial_network(config)),
+                              checkpoints.network_variables(source))
+  config.init_from = ""
+  fresh = checkpoints.network_variables(loop.initial_network(config))
+  assert not np.array_equal(jax.tree.leaves(fresh["params"])[0],
+                            jax.tree.leaves(checkpoints.network_variables(source)["params"])[0])
