@@ -73,6 +73,7 @@ class DescriptorBackend:
   describe: Callable[[np.ndarray, np.ndarray, int], np.ndarray]
   name: str = "spinnet"
   preset: Optional[object] = None
+  label: str = ""
 
 
 def spinnet_backend(model="3dmatch", *, batch_size: Optional[int] = None,
@@ -90,7 +91,7 @@ def spinnet_backend(model="3dmatch", *, batch_size: Optional[int] = None,
                                            batch_size=batch_size))
 
   return DescriptorBackend(identity=identity, describe=describe, name="spinnet",
-                           preset=loaded.preset)
+                           preset=loaded.preset, label=f"SpinNet ({loaded.preset.name})")
 
 
 def fpfh_backend(support_radius: float) -> DescriptorBackend:
@@ -100,7 +101,8 @@ def fpfh_backend(support_radius: float) -> DescriptorBackend:
     del seed  # FPFH is deterministic
     return registration.fpfh_descriptors(points, keypoints, support_radius=support_radius)
 
-  return DescriptorBackend(identity=f"fpfh:r={support_radius:g}", describe=describe, name="fpfh")
+  return DescriptorBackend(identity=f"fpfh:r={support_radius:g}", describe=describe, name="fpfh",
+                           label=f"FPFH (r = {support_radius:g} m)")
 
 
 def _weights_digest(loaded) -> str:
@@ -246,7 +248,8 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
              if all(k in s for s in scenes.values())]
   return {
       "protocol": {**dataclasses.asdict(protocol), **dataset.describe_protocol(),
-                   "descriptor": backend.identity},
+                   "descriptor": backend.identity,
+                   "descriptor_label": backend.label or backend.name},
       "scenes": scenes,
       "mean": {k: float(np.mean([s[k] for s in scenes.values()])) for k in numeric},
       "std": {k: float(np.std([s[k] for s in scenes.values()])) for k in numeric},
@@ -308,7 +311,8 @@ def plot_curves(results_list: list[dict], directory, labels: Optional[list[str]]
   import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
   directory = pathlib.Path(directory)
   directory.mkdir(parents=True, exist_ok=True)
-  labels = labels or [r["protocol"]["descriptor"] for r in results_list]
+  labels = labels or [r["protocol"].get("descriptor_label", r["protocol"]["descriptor"])
+                      for r in results_list]
   written = []
   for axis, fixed, fixed_name in (("tau_1", "tau_2", "inlier ratio threshold"),
                                   ("tau_2", "tau_1", "inlier distance threshold")):

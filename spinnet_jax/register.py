@@ -1,7 +1,7 @@
 """`spinnet-register`: align two scans with SpinNet descriptors, RANSAC and ICP.
 
   spinnet-register source.ply target.ply [--preset 3dmatch] [--model PATH] [--out T.txt]
-                   [--plot before_after.png] [--num_keypoints 2000] [--no-icp]
+                   [--plot before_after.png] [--num_keypoints 1000] [--no-icp]
                    [--ground_truth T_gt.txt]
 
 Reads .ply/.pcd/.npz/.npy/.pth/KITTI .bin, warns when the clouds' scale does not fit the preset,
@@ -61,7 +61,7 @@ def sample_keypoints(points: np.ndarray, count: int, voxel_size: float, seed: in
 
 
 def align(source: np.ndarray, target: np.ndarray, *, model="3dmatch", preset=None,
-          num_keypoints: int = 2000, icp: bool = True, seed: int = 0,
+          num_keypoints: int = 1000, icp: bool = True, seed: int = 0,
           ransac_iterations: int = 50_000) -> AlignResult:
   """Registers `source` onto `target` (both (N, 3), metres); returns the transform and scores.
 
@@ -144,7 +144,8 @@ def _parser() -> argparse.ArgumentParser:
                            "or 3dmatch)")
   parser.add_argument("--out", default=None, help="write the 4x4 transform here (text)")
   parser.add_argument("--plot", default=None, help="write a before/after PNG here")
-  parser.add_argument("--num_keypoints", type=int, default=2000)
+  parser.add_argument("--num_keypoints", type=int, default=1000,
+                      help="keypoints per cloud (about 0.1 s each on a 2-core CPU)")
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--no-icp", dest="icp", action="store_false", help="skip ICP refinement")
   parser.add_argument("--ground_truth", default=None,
