@@ -80,10 +80,9 @@ def test_fpfh_is_invariant_to_moving_the_cloud_and_sensor(shared_dir):
 def test_registration_is_the_only_open3d_pipelines_user():
   import pathlib  # pylint: disable=g-import-not-at-top
   package = pathlib.Path(registration.__file__).parent
-  users = [p.name for p in package.rglob("*.py") if "pipelines" in p.read_text()
-           and "registration" in p.read_text() and p.name != "registration.py"
-           and "o3d.pipelines" in p.read_text()]
-  assert not users, f"open3d registration pipelines used outside registration.py: {users}"
+  users = [str(p.relative_to(package)) for p in package.rglob("*.py")
+           if p.name != "registration.py" and "pipelines" in p.read_text()]
+  assert not users, f"open3d's registration pipelines are used outside registration.py: {users}"
 
 
 def test_scale_warning():
