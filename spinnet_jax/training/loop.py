@@ -132,7 +132,7 @@ def make_train_step(graphdef, preset: presets.Preset, optimizer: optax.GradientT
         state["params"])
     updates, opt_state = optimizer.update(grads, state["opt_state"], state["params"])
     params = optax.apply_updates(state["params"], updates)
-    metrics = dict(metrics, loss=loss, grad_norm=optax.global_norm(grads),
+    metrics = dict(metrics, loss=loss, grad_norm=optax.tree.norm(grads),
                    learning_rate=schedule(state["step"]))
     return dict(params=params, batch_stats=batch_stats, opt_state=opt_state,
                 step=state["step"] + 1), metrics
@@ -309,7 +309,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
     """Checks and records the metrics of the step dispatched last (one step behind the device)."""
     nonlocal pending
     if pending is not None:
-      step, metrics = pending[0], jax.device_get(pending[1])
+      step, metrics = pending[0], jax.device_get(pending[1])  # waits for that step
       _check_finite(step, metrics, manager.directory, last_saved)
       window.append(metrics)
       pending = None
