@@ -12,8 +12,12 @@ point: noise that a grid this sparse is mostly made of), and the learning rate i
 Elevation needs more than 8 rings: the last convolution (kernel 2, dilation 16) reaches 8 rings
 up and down, so with K <= 8 it sees only zero padding and every descriptor is the same.
 These fragments are 3DMatch *test* scenes: this trains a smoke test, not a model to benchmark.
-Expected (2-core CPU, about 3-4 minutes): the training loss falls from ~1.4 to well below 1 and
-the hardest-pair accuracy on the held-out pairs rises above that of the random initialisation.
+Expected (measured on the 2-core CPU): 200 steps; the training loss (mean over each 20-step log
+window) falls from 1.331 at step 1 to about 1.27 at step 200 and the hardest-pair accuracy from
+0.06 to about 0.6. On the held-out scene the best checkpoint reaches a hardest-pair accuracy of
+0.43-0.50 against 0.29 for the random initialisation, and FMR 0.50-0.67 on its 6 pairs (500
+keypoints) against 0.17. About 4 minutes with the two cores to itself (0.9 steps/s), 14 minutes
+measured while other jobs shared them.
 """
 
 import os
