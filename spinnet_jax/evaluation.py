@@ -328,7 +328,7 @@ def plot_curves(results_list: list[dict], directory, labels: Optional[list[str]]
     ax.set_title(f"{p['dataset']}: FMR over {axis} ({fixed_name} {fixed} = {p[fixed]})",
                  fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="lower left")
     path = directory / f"fmr_over_{axis}.png"
     fig.tight_layout()
     fig.savefig(path, dpi=120)
