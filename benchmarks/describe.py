@@ -48,15 +48,15 @@ def _time(fn, repeats: int) -> float:
   return statistics.median(times)
 
 
-def _network():
+def _model():
   from flax import nnx  # pylint: disable=g-import-not-at-top
   import spinnet_jax  # pylint: disable=g-import-not-at-top
   try:
-    return spinnet_jax.load_pretrained("3dmatch", download=False).network
+    return spinnet_jax.load_pretrained("3dmatch", download=False)
   except Exception:  # pylint: disable=broad-except
     net = spinnet_jax.network.SpinNet(rngs=nnx.Rngs(0))
     net.eval()
-    return net
+    return spinnet_jax.model.SpinNetModel(net, spinnet_jax.get_preset("3dmatch"), "random")
 
 
 def measure(batch: int, repeats: int) -> dict:
@@ -69,15 +69,17 @@ def measure(batch: int, repeats: int) -> dict:
 
   preset = get_preset("3dmatch")
   patches = jnp.asarray(_patches(batch))
-  graphdef, state = nnx.split(_network())
+  model = _model()
+  graphdef, state = nnx.split(model.network)
   transformer = jax.jit(lambda p: spatial_transformer.cylindrical_volume(p, preset))
   network = jax.jit(lambda s, v: nnx.merge(graphdef, s)(v))
-  end_to_end = jax.jit(lambda s, p: nnx.merge(graphdef, s)(
-      spatial_transformer.cylindrical_volume(p, preset)))
+  # End to end is what describe/describe_patches run per chunk: centred patches -> descriptors.
+  keypoints = patches[:, -1]
+  offsets = patches - keypoints[:, None]
   volume = transformer(patches).block_until_ready()
   t_transformer = _time(lambda: transformer(patches).block_until_ready(), repeats)
   t_network = _time(lambda: network(state, volume).block_until_ready(), repeats)
-  t_total = _time(lambda: end_to_end(state, patches).block_until_ready(), repeats)
+  t_total = _time(lambda: model.describe_offsets(offsets, keypoints).block_until_ready(), repeats)
   peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
   return {"batch": batch, "transformer_patches_per_s": batch / t_transformer,
           "network_patches_per_s": batch / t_network, "end_to_end_patches_per_s": batch / t_total,

@@ -51,8 +51,10 @@ class SpinNetModel:
     @jax.jit
     def apply(state, offsets, keypoints):
       network = nnx.merge(graphdef, state)
-      volume = spatial_transformer.cylindrical_volume_from_offsets(offsets, keypoints, preset)
-      return network(volume)
+      # Planar coordinates straight into the network: XLA fuses the voxel gathers into the point
+      # layer, so the (B, J, K, L, k_v, 3) volume is never stored.
+      return network.from_coordinates(
+          *spatial_transformer.voxel_coordinates(offsets, keypoints, preset))
 
     return functools.partial(apply, state)
 

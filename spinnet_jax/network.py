@@ -8,7 +8,9 @@ along azimuth only; elevation is zero-padded (it is not periodic) and the radial
 
 For speed on CPU each 3x3x3 convolution is evaluated as one 2D convolution over (elevation,
 azimuth) with the three radial slices stacked into channels: XLA:CPU runs that 3-6x faster than its
-native 3D convolution (PERF_NOTES.md). The arithmetic is the same cross-correlation.
+native 3D convolution (PERF_NOTES.md). The arithmetic is the same cross-correlation. In inference
+mode (`eval()`) every BatchNorm is folded into the layer before it (about 5 % faster, rounding-level
+differences); in training mode they normalise with batch statistics as usual.
 """
 
 from __future__ import annotations
@@ -41,6 +43,14 @@ def cylindrical_pad(x: jax.Array, pad: int, elevation_axis: int, azimuth_axis: i
   return jnp.pad(x, widths)
 
 
+def _scaled(kernel: jax.Array, bias: jax.Array, scale: jax.Array | None,
+            shift: jax.Array | None) -> tuple[jax.Array, jax.Array]:
+  """Kernel and bias of `conv(x) * scale + shift` (scale per output channel, the last axis)."""
+  if scale is None:
+    return kernel, bias
+  return kernel * scale, bias * scale + shift
+
+
 class CylindricalConv3d(nnx.Module):
   """3x3x3 convolution over (radial, elevation, azimuth): valid radially, cylindrical otherwise.
 
@@ -57,7 +67,9 @@ class CylindricalConv3d(nnx.Module):
     self.bias = nnx.Param(jax.random.uniform(rngs.params(), (out_features,), minval=-bound,
                                              maxval=bound))
 
-  def __call__(self, x: jax.Array) -> jax.Array:
+  def __call__(self, x: jax.Array, kernel_scale: jax.Array | None = None,
+               bias_shift: jax.Array | None = None) -> jax.Array:
+    """Convolves; `kernel_scale`/`bias_shift` apply a per-channel affine map to the output."""
     batch, shells, rings, sectors, channels = x.shape
     x = cylindrical_pad(x, 1, elevation_axis=2, azimuth_axis=3)
     out_shells = shells - 2
@@ -65,11 +77,11 @@ class CylindricalConv3d(nnx.Module):
     # (radial offset, channel) to match the kernel reshaped below.
     stacked = jnp.concatenate([x[:, d:d + out_shells] for d in range(3)], axis=-1)
     stacked = stacked.reshape(batch * out_shells, rings + 2, sectors + 2, 3 * channels)
-    kernel = self.kernel[...]
+    kernel, bias = _scaled(self.kernel[...], self.bias[...], kernel_scale, bias_shift)
     kernel = jnp.transpose(kernel, (1, 2, 0, 3, 4)).reshape(3, 3, 3 * channels, kernel.shape[-1])
     y = jax.lax.conv_general_dilated(stacked, kernel, (1, 1), "VALID",
                                      dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    y = y + self.bias[...]
+    y = y + bias
     return y.reshape(batch, out_shells, rings, sectors, -1)
 
 
@@ -94,13 +106,16 @@ class CylindricalConv2d(nnx.Module):
     self.bias = nnx.Param(jax.random.uniform(rngs.params(), (out_features,), minval=-bound,
                                              maxval=bound))
 
-  def __call__(self, x: jax.Array) -> jax.Array:
+  def __call__(self, x: jax.Array, kernel_scale: jax.Array | None = None,
+               bias_shift: jax.Array | None = None) -> jax.Array:
+    """Convolves; `kernel_scale`/`bias_shift` apply a per-channel affine map to the output."""
     pad = (self.kernel_size - 1) * self.dilation // 2
     x = cylindrical_pad(x, pad, elevation_axis=1, azimuth_axis=2)
-    y = jax.lax.conv_general_dilated(x, self.kernel[...], (1, 1), "VALID",
+    kernel, bias = _scaled(self.kernel[...], self.bias[...], kernel_scale, bias_shift)
+    y = jax.lax.conv_general_dilated(x, kernel, (1, 1), "VALID",
                                      rhs_dilation=(self.dilation, self.dilation),
                                      dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    return y + self.bias[...]
+    return y + bias
 
 
 def _batch_norm(features: int, affine: bool, rngs: nnx.Rngs) -> nnx.BatchNorm:
@@ -140,13 +155,23 @@ class SpinNet(nnx.Module):
 
   def point_features(self, volume: jax.Array) -> jax.Array:
     """Point layer + max over each voxel's points: (B, J, K, L, k_v, 3) -> (B, J, K, L, 16)."""
+    return self._point_features(volume[..., 0], volume[..., 1], volume[..., 2])
+
+  def _point_features(self, x: jax.Array, y: jax.Array, z: jax.Array) -> jax.Array:
     w = self.point_kernel[...]
-    # Three broadcast multiply-adds rather than a 3-wide dot: XLA fuses them with the BatchNorm,
-    # ReLU and max (PERF_NOTES.md), so the (.., k_v, 16) embedding is never stored.
-    h = (volume[..., 0:1] * w[0] + volume[..., 1:2] * w[1]) + volume[..., 2:3] * w[2]
-    h = h + self.point_bias[...]
-    h = jax.nn.relu(self.point_norm(h))
-    return jnp.max(h, axis=-2)
+    bias = self.point_bias[...]
+    folded = bool(self.point_norm.use_running_average)
+    if folded:
+      # BatchNorm with fixed statistics is affine, so it folds into the layer; ReLU is monotone,
+      # so it commutes with the max and runs once per voxel instead of once per point.
+      scale, shift = _folded_norm(self.point_norm)
+      w, bias = w * scale, bias * scale + shift
+    # Three broadcast multiply-adds rather than a 3-wide dot: XLA fuses them with the max
+    # (PERF_NOTES.md), so the (.., k_v, 16) embedding is never stored.
+    h = (x[..., None] * w[0] + y[..., None] * w[1]) + z[..., None] * w[2]
+    if folded:
+      return jax.nn.relu(jnp.max(h, axis=-2) + bias)
+    return jnp.max(jax.nn.relu(self.point_norm(h + bias)), axis=-2)
 
   def radial_features(self, features: jax.Array) -> jax.Array:
     """The four 3D convolutions: (B, 9, K, L, 16) -> (B, K, L, 64)."""
@@ -154,16 +179,14 @@ class SpinNet(nnx.Module):
       raise ValueError(f"SpinNet needs 9 radial shells, got a volume with {features.shape[1]}.")
     x = features
     for conv, norm in zip(self.conv3d, self.norm3d):
-      x = jax.nn.relu(norm(conv(x)))
+      x = jax.nn.relu(_conv_norm(conv, norm, x))
     return x[:, 0]
 
   def feature_map(self, x: jax.Array) -> jax.Array:
     """The seven 2D convolutions: (B, K, L, 64) -> (B, K, L, 32), before the global max."""
     norms = iter(self.norm2d)
     for conv, (_, _, _, has_norm, has_relu) in zip(self.conv2d, CONV2D_LAYERS):
-      x = conv(x)
-      if has_norm:
-        x = next(norms)(x)
+      x = _conv_norm(conv, next(norms), x) if has_norm else conv(x)
       if has_relu:
         x = jax.nn.relu(x)
     return x
@@ -171,8 +194,39 @@ class SpinNet(nnx.Module):
   def __call__(self, volume: jax.Array) -> jax.Array:
     if volume.ndim != 6 or volume.shape[-1] != 3:
       raise ValueError(f"SpinNet expects volumes of shape (B, J, K, L, k_v, 3), got {volume.shape}.")
-    x = self.feature_map(self.radial_features(self.point_features(volume)))
-    return jnp.max(x, axis=(1, 2))
+    return self.from_coordinates(volume[..., 0], volume[..., 1], volume[..., 2])
+
+  def from_coordinates(self, x: jax.Array, y: jax.Array, z: jax.Array) -> jax.Array:
+    """Raw descriptors (B, 32) of volumes given as planar x, y, z arrays (B, J, K, L, k_v).
+
+    The same as calling the network on `stack([x, y, z], -1)`; inside one jit it lets XLA fuse
+    the voxel gathers (`spatial_transformer.voxel_coordinates`) into the point layer.
+    """
+    if x.ndim != 5 or not x.shape == y.shape == z.shape:
+      raise ValueError(f"SpinNet expects three (B, J, K, L, k_v) arrays, got {x.shape}, "
+                       f"{y.shape}, {z.shape}.")
+    features = self.feature_map(self.radial_features(self._point_features(x, y, z)))
+    return jnp.max(features, axis=(1, 2))
+
+
+def _folded_norm(norm: nnx.BatchNorm) -> tuple[jax.Array, jax.Array]:
+  """(scale, shift) with norm(h) == h * scale + shift when `norm` uses its running averages."""
+  scale = jax.lax.rsqrt(norm.var[...] + norm.epsilon)
+  if norm.scale is not None:
+    scale = scale * norm.scale[...]
+  shift = -norm.mean[...] * scale
+  if norm.bias is not None:
+    shift = shift + norm.bias[...]
+  return scale, shift
+
+
+def _conv_norm(conv: "CylindricalConv3d | CylindricalConv2d", norm: nnx.BatchNorm,
+               x: jax.Array) -> jax.Array:
+  """norm(conv(x)); in inference mode the BatchNorm is folded into the kernel and bias."""
+  if not norm.use_running_average:
+    return norm(conv(x))
+  scale, shift = _folded_norm(norm)
+  return conv(x, kernel_scale=scale, bias_shift=shift)
 
 
 def torch_state_dict_to_variables(state_dict: dict[str, np.ndarray]) -> dict:

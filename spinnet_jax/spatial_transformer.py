@@ -180,7 +180,40 @@ def first_hits(words: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
   before = jnp.take_along_axis(cumulative - counts_per_word, word, axis=1)
   rank = slot - before  # which set bit inside the word
   bits = jnp.take_along_axis(words, word, axis=1)
-  # Select the rank-th set bit of a 32-bit word by halving: 5 popcount steps.
+  position = _select_bit(bits, rank)
+  indices = word * _WORD_BITS + position
+  return jnp.where(slot < counts[:, None], indices, 0), counts
+
+
+def first_hits_few_words(words: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
+  """`first_hits` for rows of a few words (up to ~64): a scan over the words, no gathers.
+
+  Slot s of a row lies in the word whose exclusive and inclusive prefix counts bracket s; one
+  pass over the words finds it for every slot at once with selects, which XLA:CPU vectorises,
+  where the binary search of `first_hits` needs a gather per step (2-3x slower at this size).
+  Same results as `first_hits`, except that slots past a row's count are unspecified (callers
+  mask them with the returned counts).
+  """
+  num_rows, num_words = words.shape
+  words_t = words.T  # (w, q): the rows run along the vectorised axis
+  per_word = jax.lax.population_count(words_t).astype(jnp.int32)
+  inclusive = jnp.cumsum(per_word, axis=0)
+  exclusive = inclusive - per_word
+  slot = jnp.arange(k, dtype=jnp.int32)[:, None]
+  word = jnp.zeros((k, num_rows), jnp.int32)
+  bits = jnp.zeros((k, num_rows), jnp.uint32)
+  before = jnp.zeros((k, num_rows), jnp.int32)
+  for w in range(num_words):
+    here = (exclusive[w][None] <= slot) & (slot < inclusive[w][None])
+    word = jnp.where(here, w, word)
+    bits = jnp.where(here, words_t[w][None], bits)
+    before = jnp.where(here, exclusive[w][None], before)
+  position = _select_bit(bits, slot - before)
+  return (word * _WORD_BITS + position).T, inclusive[-1]
+
+
+def _select_bit(bits: jax.Array, rank: jax.Array) -> jax.Array:
+  """Position of the rank-th (0-based) set bit of each 32-bit word, by halving: 5 popcounts."""
   position = jnp.zeros_like(rank)
   width = _WORD_BITS // 2
   while width:
@@ -191,41 +224,72 @@ def first_hits(words: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
     rank = jnp.where(go_high, rank - low, rank)
     position = jnp.where(go_high, position + width, position)
     width //= 2
-  indices = word * _WORD_BITS + position
-  return jnp.where(slot < counts[:, None], indices, 0), counts
+  return position
 
 
 def _candidate_buckets(num_points: int) -> tuple[int, ...]:
-  """Candidate-list sizes the voxel query chooses from: n/8, n/4, n/2 and n, multiples of 32."""
+  """Candidate-list sizes the voxel query chooses from: n, n/2, n/4, ... down to 64 points."""
   n = num_points + (-num_points) % _WORD_BITS
   sizes = {n}
-  for divisor in (2, 4, 8):
-    size = (n // divisor) // _WORD_BITS * _WORD_BITS
-    if size:
-      sizes.add(size)
+  divisor = 2
+  while n // divisor >= 2 * _WORD_BITS:
+    sizes.add((n // divisor) // _WORD_BITS * _WORD_BITS)
+    divisor *= 2
   return tuple(sorted(sizes))
+
+
+def _rings_per_group(preset: Preset) -> int:
+  """Elevation rings queried together: the divisor of K giving groups nearest 640 voxels."""
+  target = 640 / preset.azimuth_sectors
+  divisors = [d for d in range(1, preset.elevation_rings + 1) if preset.elevation_rings % d == 0]
+  return min(divisors, key=lambda d: (abs(d - target), d))
+
+
+@functools.lru_cache(maxsize=None)
+def _query_groups(preset: Preset) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+  """The voxel query's work items: blocks of rings of one shell, with their candidate windows.
+
+  Returns centres (G, rings * L, 3), and per group the shell radius and the polar-angle window
+  [low, high] that holds every point of its voxel balls. A ball of radius R_v centred at
+  distance r from the keypoint subtends at most asin(R_v / r) (everything when R_v >= r), and a
+  point's polar angle differs from its ball centre's by at most the angle between them.
+  """
+  shells, rings, sectors = preset.radial_shells, preset.elevation_rings, preset.azimuth_sectors
+  group = _rings_per_group(preset)
+  radii = (np.arange(shells) + 0.5) / shells * preset.support_radius
+  polar = (np.arange(rings) + 0.5) * np.pi / rings
+  margin = 1e-3  # radians: far above float32 rounding of the points' polar angles
+  low, high, radius = [], [], []
+  for r in radii:
+    half = np.pi if preset.voxel_radius >= r else np.arcsin(preset.voxel_radius / r)
+    for first in range(0, rings, group):
+      low.append(polar[first] - half - margin)
+      high.append(polar[first + group - 1] + half + margin)
+      radius.append(r)
+  centres = voxel_centres(preset).reshape(shells * rings // group, group * sectors, 3)
+  as32 = lambda x: np.asarray(x, np.float32)
+  return centres, as32(radius), as32(low), as32(high)
 
 
 def voxel_query(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Array]:
   """Ball query of every voxel centre over one aligned patch.
 
-  Exact (the same hits as a brute-force scan of all points), but each radial shell only tests
-  the points whose distance from the keypoint can put them in that shell: a point is in a voxel
-  of shell j only if that distance is within R_v of r_j. On a surface patch that band holds
-  4-45 % of the points, so the shells together test ~3x fewer pairs than a full scan. The
-  candidates keep their row order, so the first-k_v selection is unchanged. Each shell picks the
-  smallest of four list sizes that fits (one compiled body per size, shared by the shells).
+  Exact (the same hits as a brute-force scan of all points), but each block of rings of one
+  radial shell only tests the points that can fall in its balls: those whose distance from the
+  keypoint is within R_v of the shell radius and whose polar angle is inside the block's window
+  (`_query_groups`). On a surface patch that is a few percent of the pairs of a full scan. The
+  candidates keep their row order, so the first-k_v selection is unchanged. Each block picks the
+  smallest candidate-list size that fits (one compiled body per size, shared by the blocks).
 
   Returns:
     indices: (V, k_v) int32 first hits in row order (0 in unused slots).
     counts: (V,) int32 number of points strictly inside each voxel ball (not capped).
   """
   n = aligned.shape[0]
-  per_shell = preset.elevation_rings * preset.azimuth_sectors
-  centres = jnp.asarray(voxel_centres(preset)).reshape(preset.radial_shells, per_shell, 3)
-  shell_radii = jnp.asarray((np.arange(preset.radial_shells) + 0.5) / preset.radial_shells *
-                            preset.support_radius, jnp.float32)
+  centres, radius, low, high = (jnp.asarray(a) for a in _query_groups(preset))
   distance = jnp.sqrt(jnp.sum(aligned * aligned, axis=1))
+  polar = jnp.arctan2(jnp.sqrt(aligned[:, 0] * aligned[:, 0] + aligned[:, 1] * aligned[:, 1]),
+                      aligned[:, 2])
   # The row past the end is a point far outside every ball: candidate lists are padded with it.
   padded = jnp.concatenate([aligned, jnp.full((1, 3), np.float32(1e30), aligned.dtype)])
   # Float32 rounding of distances is ~1e-7 R; the margin keeps the band test conservative.
@@ -233,15 +297,16 @@ def voxel_query(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Arra
   buckets = _candidate_buckets(n)
   slot = jnp.arange(preset.points_per_voxel)[None, :]
 
-  def shell(args):
-    shell_centres, radius = args
-    candidate = jnp.abs(distance - radius) < band
+  def block(args):
+    block_centres, shell_radius, polar_low, polar_high = args
+    candidate = ((jnp.abs(distance - shell_radius) < band) & (polar >= polar_low) &
+                 (polar <= polar_high))
 
     def scan(size):
       def run(_):
         (rows,) = jnp.nonzero(candidate, size=size, fill_value=n)  # ascending: order is kept
-        words = pack_hits(shell_centres, padded[rows], preset.voxel_radius)
-        hits, hit_counts = first_hits(words, preset.points_per_voxel)
+        words = pack_hits(block_centres, padded[rows], preset.voxel_radius)
+        hits, hit_counts = first_hits_few_words(words, preset.points_per_voxel)
         return jnp.where(slot < hit_counts[:, None], rows[hits], 0), hit_counts
       return run
 
@@ -249,27 +314,44 @@ def voxel_query(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Arra
     bucket = sum((count > size).astype(jnp.int32) for size in buckets[:-1])
     return jax.lax.switch(bucket, [scan(size) for size in buckets], None)
 
-  indices, counts = jax.lax.map(shell, (centres, shell_radii))
+  indices, counts = jax.lax.map(block, (centres, radius, low, high))
   return indices.reshape(-1, preset.points_per_voxel), counts.reshape(-1)
+
+
+def spun_coordinates(aligned: jax.Array, indices: jax.Array, counts: jax.Array,
+                     preset: Preset) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """Local, azimuth-canonical coordinates of every voxel's points as three (..., V, k_v) arrays.
+
+  Works on one patch or a batch (leading axes of `aligned` (..., n, 3), `indices` (..., V, k_v)
+  and `counts` (..., V)). Planar x, y, z arrays vectorise better than a trailing axis of 3 and
+  let the network's point layer consume them without a stored volume (`SpinNet.describe_voxels`).
+  """
+  if aligned.ndim not in (2, 3):
+    raise ValueError(f"aligned points must be (n, 3) or (B, n, 3), got {aligned.shape}.")
+  centres = voxel_centres(preset)
+  slot = jnp.arange(preset.points_per_voxel)
+  filled = slot < counts[..., None]
+  if preset.empty_voxel == "published":
+    # Quirk kept for weight parity: the published kernel leaves index 0 in every slot of an empty
+    # voxel and masks all but slot 0, so an empty voxel carries the offset of patch row 0.
+    filled = filled | ((counts[..., None] == 0) & (slot == 0))
+  take = jax.vmap(lambda points, rows: points[rows]) if aligned.ndim == 3 else (
+      lambda points, rows: points[rows])
+  local = [jnp.where(filled, take(aligned[..., axis], indices) - centres[:, axis, None], 0.0)
+           for axis in range(3)]
+  # Sector l is turned by -2 pi l / L about +Z: (x, y) -> (c x - s y, s x + c y).
+  spins = _sector_spins(preset)
+  voxels_per_sector = centres.shape[0] // preset.azimuth_sectors
+  cos = jnp.asarray(np.tile(spins[:, 0, 0], voxels_per_sector))[:, None]
+  sin = jnp.asarray(np.tile(spins[:, 1, 0], voxels_per_sector))[:, None]
+  x, y, z = local
+  return cos * x - sin * y, sin * x + cos * y, z
 
 
 def spun_voxels(aligned: jax.Array, preset: Preset) -> jax.Array:
   """Local, azimuth-canonical coordinates of every voxel's points: (V, k_v, 3)."""
   indices, counts = voxel_query(aligned, preset)
-  centres = jnp.asarray(voxel_centres(preset))
-  slot = jnp.arange(preset.points_per_voxel)[None, :]
-  local = aligned[indices] - centres[:, None, :]
-  filled = slot < counts[:, None]
-  if preset.empty_voxel == "published":
-    # Quirk kept for weight parity: the published kernel leaves index 0 in every slot of an empty
-    # voxel and masks all but slot 0, so an empty voxel carries the offset of patch row 0.
-    filled = filled | ((counts[:, None] == 0) & (slot == 0))
-  local = jnp.where(filled[..., None], local, 0.0)
-  spins = jnp.asarray(_sector_spins(preset))
-  spins = jnp.tile(spins, (preset.radial_shells * preset.elevation_rings, 1, 1))  # (V, 2, 2)
-  xy = jnp.einsum("vij,vsj->vsi", spins, local[..., :2],
-                  precision=jax.lax.Precision.HIGHEST)
-  return jnp.concatenate([xy, local[..., 2:]], axis=-1)
+  return jnp.stack(spun_coordinates(aligned, indices, counts, preset), axis=-1)
 
 
 def patch_volume(offsets: jax.Array, keypoint: jax.Array, preset: Preset) -> jax.Array:
@@ -284,6 +366,39 @@ def patch_volume(offsets: jax.Array, keypoint: jax.Array, preset: Preset) -> jax
   return spun_voxels(aligned, preset).reshape(preset.volume_shape)
 
 
+def voxel_lookup(offsets: jax.Array, keypoints: jax.Array, preset: Preset
+                 ) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """Aligned points and voxel query results of a batch of centred patches.
+
+  Args:
+    offsets: (B, n, 3) float32, points minus their keypoint.
+    keypoints: (B, 3) keypoints in the sensor frame.
+    preset: the grid geometry (static).
+
+  Returns:
+    aligned (B, n, 3), indices (B, V, k_v) and counts (B, V), as `voxel_query` gives them.
+  """
+  offsets = jnp.asarray(offsets, jnp.float32)
+  keypoints = jnp.asarray(keypoints, jnp.float32)
+
+  def one(args):
+    aligned = aligned_patch(*args, preset.use_reference_axis)
+    return (aligned,) + voxel_query(aligned, preset)
+
+  # A loop rather than vmap over the batch keeps one patch's bit masks alive at a time and stops
+  # XLA from duplicating the ordered selection into its consumers (see PERF_NOTES.md). The
+  # gathers that follow are batched outside the loop, where XLA:CPU runs them 3x faster.
+  return jax.lax.map(one, (offsets, keypoints))
+
+
+def voxel_coordinates(offsets: jax.Array, keypoints: jax.Array, preset: Preset
+                      ) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """A batch's cylindrical volumes as planar x, y, z arrays, each (B, J, K, L, k_v)."""
+  aligned, indices, counts = voxel_lookup(offsets, keypoints, preset)
+  shape = (aligned.shape[0],) + preset.volume_shape[:-1]
+  return tuple(c.reshape(shape) for c in spun_coordinates(aligned, indices, counts, preset))
+
+
 def cylindrical_volume_from_offsets(offsets: jax.Array, keypoints: jax.Array,
                                     preset: Preset) -> jax.Array:
   """Cylindrical volumes of a batch of centred patches.
@@ -296,11 +411,7 @@ def cylindrical_volume_from_offsets(offsets: jax.Array, keypoints: jax.Array,
   Returns:
     (B, J, K, L, k_v, 3) float32.
   """
-  offsets = jnp.asarray(offsets, jnp.float32)
-  keypoints = jnp.asarray(keypoints, jnp.float32)
-  # A loop rather than vmap over the batch keeps one patch's bit masks alive at a time and stops
-  # XLA from duplicating the ordered selection into its consumers (see PERF_NOTES.md).
-  return jax.lax.map(lambda args: patch_volume(*args, preset), (offsets, keypoints))
+  return jnp.stack(voxel_coordinates(offsets, keypoints, preset), axis=-1)
 
 
 def cylindrical_volume(patches: jax.Array, preset: Preset) -> jax.Array:
