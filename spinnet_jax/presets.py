@@ -58,6 +58,13 @@ class Preset:
       # published architecture drops it when exactly one shell is left.
       raise ValueError(f"Preset {self.name!r}: radial_shells must be 9 (the network reduces 9 "
                        f"shells to 1), got {self.radial_shells}.")
+    if self.elevation_rings <= 8:
+      # The last convolution (kernel 2, dilation 16, 8 cells of zero padding each side) reads
+      # rings r - 8 and r + 8: with 8 rings or fewer it sees only padding and every descriptor
+      # would be the same constant.
+      raise ValueError(f"Preset {self.name!r}: elevation_rings must be at least 9 (the last "
+                       f"dilated convolution reaches 8 rings up and down), got "
+                       f"{self.elevation_rings}.")
     if not self.support_radius > 0 or not self.voxel_radius > 0:
       raise ValueError(f"Preset {self.name!r}: support_radius and voxel_radius must be > 0, got "
                        f"{self.support_radius!r} and {self.voxel_radius!r}.")
