@@ -251,13 +251,16 @@ def test_one_step_on_two_devices_matches_one_device(dataset_root, tmp_path):
   # A convolution bias followed by BatchNorm has a true gradient of exactly zero (the
   # normalisation removes it); its float noise differs with the reduction order across devices
   # and Adam's first step scales any non-zero gradient to +-lr. Those biases may differ by up to
-  # 2 lr; every other parameter and running statistic agrees to 1e-5.
+  # 2 lr. Every other parameter and running statistic agrees to 5e-5 (5 % of lr): Adam's first
+  # update is lr * g / (|g| + eps), so an element whose gradient is a few eps (1e-8) carries the
+  # reduction-order noise of g at up to ~2 % of lr (measured: 1.7e-5 at |g| ~ 6e-8, all other
+  # elements <= 1.2e-6).
   before_norm = lambda key: (key.startswith("params") and key.endswith("bias']")
                              and "norm" not in key and "['conv2d'][6]" not in key)
   noise = {k: v for k, v in report["diffs"].items() if before_norm(k)}
   exact = {k: v for k, v in report["diffs"].items() if not before_norm(k)}
   assert len(noise) == 1 + 4 + 6, sorted(noise)  # point layer, 3D convs, first six 2D convs
-  assert max(exact.values()) < 1e-5, exact
+  assert max(exact.values()) < 5e-5, exact
   assert max(noise.values()) <= 2 * 1e-3 + 1e-6, noise
 
 
