@@ -119,8 +119,12 @@ class CylindricalConv2d(nnx.Module):
 
 
 def _batch_norm(features: int, affine: bool, rngs: nnx.Rngs) -> nnx.BatchNorm:
+  # Two-pass batch variance (use_fast_variance=False), as torch computes it. Flax's default
+  # E[x^2] - E[x]^2 cancels catastrophically in float32 when a channel's mean is large against its
+  # spread: on the golden patches three point-layer channels (|mean| ~ 1, std ~ 0.02) got a batch
+  # variance of 0 and others 20-100x too much, which broke training-mode forward passes.
   return nnx.BatchNorm(features, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, use_scale=affine,
-                       use_bias=affine, rngs=rngs)
+                       use_bias=affine, use_fast_variance=False, rngs=rngs)
 
 
 class SpinNet(nnx.Module):

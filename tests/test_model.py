@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 import pytest
 
@@ -45,3 +46,61 @@ def test_orbax_round_trip_keeps_descriptors(weights_home, golden, tmp_path):
   np.testing.assert_array_equal(
       spinnet_jax.describe_patches(patches, model=restored, normalize=False),
       spinnet_jax.describe_patches(patches, model=model, normalize=False))
+
+
+def _batch_statistics(network, volumes) -> tuple[dict, dict]:
+  """(running averages, batch statistics) of every BatchNorm after one training-mode forward."""
+  from flax import nnx  # pylint: disable=g-import-not-at-top
+  running = nnx.to_pure_dict(nnx.state(network, nnx.BatchStat))
+  graphdef, state = nnx.split(network)
+
+  def forward(state, volumes):
+    trained = nnx.merge(graphdef, state)
+    trained.train()
+    trained(volumes)
+    return nnx.to_pure_dict(nnx.state(trained, nnx.BatchStat))
+
+  updated = jax.jit(forward)(state, volumes)
+  # Running averages move as new = 0.9 old + 0.1 batch (momentum 0.9): recover the batch values.
+  batch = jax.tree.map(lambda new, old: (np.asarray(new) - 0.9 * np.asarray(old)) / 0.1,
+                       updated, running)
+  return running, batch
+
+
+def _norm_layers(tree, path=""):
+  if "mean" in tree:
+    yield path, tree
+    return
+  for key, value in tree.items():
+    yield from _norm_layers(value, f"{path}/{key}")
+
+
+def test_training_mode_batch_statistics_match_the_released_running_averages(weights_home, golden):
+  # The released running averages were accumulated by the published trainer on 3DMatch; the
+  # golden 3DMatch patches in training mode must give batch statistics close to them in every
+  # layer. This checks the weight mapping in training mode (the batch-statistics path), which
+  # inference parity does not reach. Flax's default one-pass variance failed it (a variance of 0
+  # for three point-layer channels, 100x too much for others).
+  model = spinnet_jax.load_pretrained("3dmatch")
+  patches = golden("3dmatch")["patches"][:16]
+  volumes = spinnet_jax.cylindrical_volume(patches, model.preset)
+  running, batch = _batch_statistics(model.network, volumes)
+  layers = dict(_norm_layers(running))
+  assert len(layers) == 1 + 4 + 6
+  for path, stats in _norm_layers(batch):
+    std = np.sqrt(layers[path]["var"] + 1e-5)
+    mean_shift = np.abs(stats["mean"] - layers[path]["mean"]) / std
+    var_ratio = stats["var"] / layers[path]["var"]
+    assert np.median(mean_shift) < 0.1 and mean_shift.max() < 1.0, (path, mean_shift)
+    assert 0.8 < np.median(var_ratio) < 1.25, (path, var_ratio)
+    assert 0.3 < var_ratio.min() and var_ratio.max() < 3.0, (path, var_ratio)
+
+
+def test_batch_norm_variance_is_stable_for_channels_with_a_large_mean():
+  from flax import nnx  # pylint: disable=g-import-not-at-top
+  network = spinnet_jax.network.SpinNet(rngs=nnx.Rngs(0))
+  network.train()
+  x = 1000.0 + 0.01 * jax.random.normal(jax.random.key(0), (4096, 16))
+  y = np.asarray(network.point_norm(x))
+  # A one-pass float32 variance would be pure rounding noise here (E[x^2] ~ 1e6, var ~ 1e-4).
+  np.testing.assert_allclose(y.std(axis=0), 0.01 / np.sqrt(1e-4 + 1e-5), rtol=0.05)
