@@ -319,3 +319,22 @@ def test_init_from_a_saved_model_copies_its_weights(tmp_path):
   fresh = checkpoints.network_variables(loop.initial_network(config))
   assert not np.array_equal(jax.tree.leaves(fresh["params"])[0],
                             jax.tree.leaves(checkpoints.network_variables(source)["params"])[0])
+
+
+@pytest.mark.parametrize("freeze", [False, True])
+def test_freeze_batch_stats_keeps_the_running_averages(dataset_root, tmp_path, freeze):
+  config = tiny_config(dataset_root, tmp_path / "cache", freeze_batch_stats=freeze)
+  trainer = loop.Trainer(config, steps_per_epoch=10, devices=jax.devices()[:1])
+  before = jax.device_get(trainer.state)
+  rng = np.random.default_rng(0)
+  offsets = lambda: (rng.normal(size=(4, 64, 3)) * 0.12).astype(np.float32)
+  batch = dict(anchor_offsets=offsets(), positive_offsets=offsets(),
+               anchor_keypoints=rng.normal(size=(4, 3)).astype(np.float32) + [0, 0, 2],
+               positive_keypoints=rng.normal(size=(4, 3)).astype(np.float32) + [0, 0, 2])
+  state, _ = trainer.train_step(trainer.state, trainer.device_batch(batch))
+  state = jax.device_get(state)
+  stats_equal = jax.tree.leaves(jax.tree.map(np.array_equal, before["batch_stats"],
+                                             state["batch_stats"]))
+  params_equal = jax.tree.leaves(jax.tree.map(np.array_equal, before["params"], state["params"]))
+  assert all(stats_equal) == freeze
+  assert not any(params_equal)

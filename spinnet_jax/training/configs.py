@@ -28,6 +28,10 @@ def default_config(preset_name: str) -> ml_collections.ConfigDict:
   config.preset = preset_config(presets.get_preset(preset_name))
   # '' trains from a random initialisation; '3dmatch', 'kitti' or a path fine-tunes those weights.
   config.init_from = ""
+  # True: BatchNorm layers keep their running averages fixed and normalise with them, as at
+  # inference (usual when fine-tuning: the released statistics stay those of 3DMatch).
+  # False: BatchNorm uses batch statistics and updates its averages (the published trainer).
+  config.freeze_batch_stats = False
 
   config.batch_size = 76
   config.num_epochs = 20

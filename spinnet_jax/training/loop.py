@@ -173,6 +173,11 @@ class Trainer:
     train_graphdef, _, _ = nnx.split(network, nnx.Param, nnx.BatchStat)
     network.eval()
     eval_graphdef, _, _ = nnx.split(network, nnx.Param, nnx.BatchStat)
+    if config.freeze_batch_stats:
+      # The network has no dropout, so "train mode with frozen BatchNorm" is the eval graph:
+      # running averages normalise, and the step returns them unchanged.
+      train_graphdef = eval_graphdef
+      logging.info("BatchNorm statistics are frozen (config.freeze_batch_stats).")
     variables = checkpoints.network_variables(network)
     self.schedule = optim.learning_rate_schedule(config.optim, steps_per_epoch)
     optimizer = optim.make_optimizer(config.optim, steps_per_epoch)

@@ -1,0 +1,48 @@
+"""The 3DMatch protocol on the real fragments staged in ../shared/data (62 official pairs).
+
+Lays the 37 staged 2.5 cm fragments out in SpinNet's layout (symbolic links, with the official
+gt.log/gt.info restricted to the staged fragments) and runs `evaluate.py` on them, once per
+requested configuration, writing results JSON and plots under --out. Keypoints are sampled
+(--num_keypoints, seeded), as the staged fragments have no keypoint files.
+
+Run:  python benchmarks/shared_3dmatch.py --out /tmp/shared_3dmatch \\
+          [--runs spinnet:3dmatch,fpfh:3dmatch,spinnet:3dmatch_rotated] [--num_keypoints 500]
+About 18,500 patches per SpinNet run at 500 keypoints: tens of minutes on 2 CPU cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+DATA = ROOT.parent / "shared" / "data" / "3dmatch"
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--out", type=pathlib.Path, required=True)
+  parser.add_argument("--runs", default="spinnet:3dmatch,fpfh:3dmatch,spinnet:3dmatch_rotated",
+                      help="descriptor:dataset pairs, comma separated")
+  parser.add_argument("--num_keypoints", type=int, default=500)
+  parser.add_argument("--seed", type=int, default=0)
+  args = parser.parse_args()
+  sys.path.insert(0, str(ROOT))
+  from spinnet_jax.datasets import threedmatch  # pylint: disable=g-import-not-at-top
+  layout = threedmatch.layout_from_predator(DATA / "fragments_2p5cm", DATA / "benchmarks",
+                                            args.out / "layout")
+  for run in args.runs.split(","):
+    descriptor, dataset = run.split(":")
+    name = f"{descriptor}_{dataset}_{args.num_keypoints}"
+    command = [sys.executable, str(ROOT / "evaluate.py"), "--dataset", dataset, "--data_dir",
+               str(layout), "--descriptor", descriptor, "--num_keypoints",
+               str(args.num_keypoints), "--seed", str(args.seed), "--output",
+               str(args.out / f"{name}.json"), "--plots", str(args.out / f"plots_{name}")]
+    print("+", " ".join(command), flush=True)
+    subprocess.run(command, check=True)
+
+
+if __name__ == "__main__":
+  main()
