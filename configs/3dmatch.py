@@ -11,7 +11,11 @@ checkpoint (lowest validation loss) should approach the published FMR of 97.6% o
 that needs the 3DMatch training set and a GPU). The schedule printed
 at start-up is "reference schedule over 20 epochs: epoch 0: 1.000e-03; epochs 1-5: 5.000e-04;
 epochs 6-10: 2.500e-04; epochs 11-15: 1.250e-04; epochs 16-19: 6.250e-05".
-Fine-tune the released weights instead with --config.init_from=3dmatch.
+Fine-tune the released weights instead with --config.init_from=3dmatch, usually with
+--config.freeze_batch_stats=True: the released BatchNorm statistics then stay those of 3DMatch
+(`python benchmarks/finetune_drift.py` measures the difference: at lr 1e-7 on the staged 2.5 cm
+fragments the golden descriptors keep cosine 1.000000 for 3 steps when frozen, and 0.983, 0.973,
+0.974 when the running averages follow the new data, exactly as at lr 0).
 """
 
 from spinnet_jax.training import configs as base

@@ -10,14 +10,14 @@ embedded synthetic rooms. Grid 9 x 16 x 16 with 8 points per voxel and 256 point
 Empty voxels are zeros (not the published model's quirk, which fills them with a random patch
 point: noise that a grid this sparse is mostly made of), and the learning rate is 3e-3.
 Elevation needs more than 8 rings: the last convolution (kernel 2, dilation 16) reaches 8 rings
-up and down, so with K <= 8 it sees only zero padding and every descriptor is the same.
+up and down, so with K <= 8 it would see only zero padding (Preset refuses such grids).
 These fragments are 3DMatch *test* scenes: this trains a smoke test, not a model to benchmark.
-Expected (measured on the 2-core CPU): 200 steps; the training loss (mean over each 20-step log
-window) falls from 1.331 at step 1 to about 1.27 at step 200 and the hardest-pair accuracy from
-0.06 to about 0.6. On the held-out scene the best checkpoint reaches a hardest-pair accuracy of
-0.43-0.50 against 0.29 for the random initialisation, and FMR 0.50-0.67 on its 6 pairs (500
-keypoints) against 0.17. About 4 minutes with the two cores to itself (0.9 steps/s), 14 minutes
-measured while other jobs shared them.
+Expected (measured on the 2-core CPU; `python benchmarks/smoke_heldout.py --out DIR` reruns it):
+200 steps; the training loss (mean over each 20-step log window) falls from 1.339 at step 1 to
+1.291 at step 200 and the hardest-pair accuracy from 0.06 to 0.57. On the held-out scene the best
+checkpoint (step 200) reaches a validation hardest-pair accuracy of 0.50, and FMR 0.375 on its 8
+pairs (500 keypoints) against 0.125 for the random initialisation. 9 minutes measured while an
+evaluation shared the two cores (about 4 with the cores to itself).
 """
 
 import os
