@@ -324,7 +324,7 @@ def spun_coordinates(aligned: jax.Array, indices: jax.Array, counts: jax.Array,
 
   Works on one patch or a batch (leading axes of `aligned` (..., n, 3), `indices` (..., V, k_v)
   and `counts` (..., V)). Planar x, y, z arrays vectorise better than a trailing axis of 3 and
-  let the network's point layer consume them without a stored volume (`SpinNet.describe_voxels`).
+  let the network's point layer consume them without a stored volume (`SpinNet.from_coordinates`).
   """
   if aligned.ndim not in (2, 3):
     raise ValueError(f"aligned points must be (n, 3) or (B, n, 3), got {aligned.shape}.")
