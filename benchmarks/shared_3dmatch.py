@@ -1,13 +1,14 @@
 """The 3DMatch protocol on the real fragments staged in ../shared/data (62 official pairs).
 
 Lays the 37 staged 2.5 cm fragments out in SpinNet's layout (symbolic links, with the official
-gt.log/gt.info restricted to the staged fragments) and runs `evaluate.py` on them, once per
-requested configuration, writing results JSON and plots under --out. Keypoints are sampled
-(--num_keypoints, seeded), as the staged fragments have no keypoint files.
+gt.log/gt.info restricted to the staged fragments; 34 of them form the pairs) and runs
+`evaluate.py` on them, once per requested configuration, writing results JSON and plots under
+--out. Keypoints are sampled (--num_keypoints, seeded), as the staged fragments have no keypoint
+files.
 
 Run:  python benchmarks/shared_3dmatch.py --out /tmp/shared_3dmatch \\
           [--runs spinnet:3dmatch,fpfh:3dmatch,spinnet:3dmatch_rotated] [--num_keypoints 500]
-About 18,500 patches per SpinNet run at 500 keypoints: tens of minutes on 2 CPU cores.
+About 17,000 patches per SpinNet run at 500 keypoints: 20-35 minutes on 2 CPU cores.
 """
 
 from __future__ import annotations
