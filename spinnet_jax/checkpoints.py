@@ -1,21 +1,28 @@
-"""Orbax checkpoints of SpinNet models and of training runs (the only module importing orbax).
+"""Orbax checkpoints of SpinNet models and of training runs, with checksums (the only orbax user).
 
 A *model directory* holds two Orbax items: `model` (the network's parameters and BatchNorm running
 statistics as plain nested dicts of arrays) and `metadata` (JSON: the preset the weights go with
-and where they came from). `save_model` writes one; `restore_model` reads one back as a
-`SpinNetModel`. A *training workdir* keeps a `CheckpointManager` under `<workdir>/checkpoints/`
-whose every step directory is a model directory plus the training items (optimizer state, step,
-RNG, data position, config, data manifest), so `restore_model(workdir)` can load the step with the
-lowest validation loss directly and `TrainCheckpoints` can resume a run exactly where it stopped.
+and where they came from). `save_model` writes one; `restore_network` reads one back. A *training
+workdir* keeps a `CheckpointManager` under `<workdir>/checkpoints/` whose every step directory is
+a model directory plus the training items (optimizer state, step, RNG, data position, config,
+data manifest), so the step with the lowest validation loss loads directly and `TrainCheckpoints`
+resumes a run exactly where it stopped. Every save records the SHA-256 of each file it wrote in
+`checksums.json`; every load verifies them first, because a flipped byte in an array file
+otherwise loads as plausible, different weights. On resume a damaged step is moved aside to
+`checkpoints_damaged/` (never deleted) and the newest step that verifies is used instead.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import logging
 import os
 import pathlib
-from typing import Any, Mapping
+import shutil
+import tempfile
+from typing import Any, Iterable, Mapping
 
 import jax
 import numpy as np
@@ -32,7 +39,13 @@ CONFIG_ITEM = "config"
 MANIFEST_ITEM = "manifest"
 CHECKPOINT_SUBDIR = "checkpoints"
 VALIDATION_METRIC = "val_loss"
+CHECKSUMS_FILE = "checksums.json"
+DAMAGED_SUBDIR = "checkpoints_damaged"
 _FORMAT = "spinnet_jax.model/1"
+_CHECKSUMS_FORMAT = "spinnet_jax.checksums/1"
+_CHUNK_BYTES = 1 << 20
+
+logger = logging.getLogger(__name__)
 
 PathLike = str | os.PathLike
 
@@ -84,6 +97,103 @@ def _preset_from_metadata(metadata: Mapping[str, Any], where: pathlib.Path) -> p
                      f"spinnet_jax.presets.Preset ({e}).") from e
 
 
+class CheckpointIntegrityError(ValueError):
+  """A checkpoint's files differ from the checksums recorded when it was saved, or are missing."""
+
+
+def _sha256(path: pathlib.Path) -> str:
+  digest = hashlib.sha256()
+  with open(path, "rb") as f:
+    for chunk in iter(lambda: f.read(_CHUNK_BYTES), b""):
+      digest.update(chunk)
+  return digest.hexdigest()
+
+
+def _checkpoint_files(directory: pathlib.Path) -> list[pathlib.Path]:
+  return sorted(p for p in directory.rglob("*") if p.is_file() and p.name != CHECKSUMS_FILE
+                and not p.name.startswith(f".{CHECKSUMS_FILE}."))
+
+
+def record_checksums(directory: PathLike) -> pathlib.Path:
+  """Writes `<directory>/checksums.json`: the size and SHA-256 of every file under `directory`.
+
+  Written through a uniquely named temporary file and an atomic rename, so a reader sees either
+  no record or a whole one.
+  """
+  directory = pathlib.Path(directory)
+  files = {p.relative_to(directory).as_posix(): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
+           for p in _checkpoint_files(directory)}
+  record = {"format": _CHECKSUMS_FORMAT, "files": files}
+  fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{CHECKSUMS_FILE}.", suffix=".tmp")
+  try:
+    with os.fdopen(fd, "w") as f:
+      json.dump(record, f, indent=1, sort_keys=True)
+    os.replace(tmp, directory / CHECKSUMS_FILE)
+  except BaseException:
+    pathlib.Path(tmp).unlink(missing_ok=True)
+    raise
+  return directory / CHECKSUMS_FILE
+
+
+def _describe_checkpoint(directory: pathlib.Path) -> str:
+  if directory.name.isdigit() and directory.parent.name == CHECKPOINT_SUBDIR:
+    return f"step {directory.name} of the training run in {directory.parent.parent}"
+  return f"the model directory {directory}"
+
+
+def verify_checksums(directory: PathLike, items: Iterable[str] | None = None, *,
+                     fix: str = "") -> bool:
+  """Checks the files of a checkpoint against the checksums recorded when it was saved.
+
+  Args:
+    directory: a model directory or one step folder of a training workdir.
+    items: only check files inside these Orbax items (and the top-level files); all if None.
+    fix: what the user should do, appended to the error message.
+
+  Returns:
+    True when every file verified; False when the checkpoint has no checksum record (written by
+    spinnet_jax before checksums were recorded), after a warning.
+
+  Raises:
+    CheckpointIntegrityError: a recorded file is missing, has another size or another SHA-256,
+      or the record itself is unreadable. The message names the step, the file and `fix`.
+  """
+  directory = pathlib.Path(directory)
+  what = _describe_checkpoint(directory)
+  record_path = directory / CHECKSUMS_FILE
+  if not record_path.exists():
+    logger.warning("%s has no %s (saved before spinnet_jax recorded checksums): its files cannot "
+                   "be verified.", what, CHECKSUMS_FILE)
+    return False
+  try:
+    record = json.loads(record_path.read_text())
+    files = record["files"]
+    if record.get("format") != _CHECKSUMS_FORMAT or not isinstance(files, dict):
+      raise ValueError(f"format {record.get('format')!r}")
+  except (ValueError, KeyError, TypeError, AttributeError) as e:
+    raise CheckpointIntegrityError(f"{what} is damaged: its checksum record {record_path} is "
+                                   f"unreadable ({e}). {fix}".rstrip()) from e
+  wanted = None if items is None else set(items)
+  problems = []
+  for name, entry in files.items():
+    parts = name.split("/")
+    if wanted is not None and len(parts) > 1 and parts[0] not in wanted:
+      continue
+    path = directory / name
+    if not path.is_file():
+      problems.append(f"{path} is missing")
+    elif path.stat().st_size != entry["bytes"]:
+      problems.append(f"{path} has {path.stat().st_size} bytes, {entry['bytes']} when saved "
+                      "(truncated or overwritten)")
+    elif _sha256(path) != entry["sha256"]:
+      problems.append(f"{path} differs from its SHA-256 recorded at save time (the data is "
+                      "corrupted)")
+  if problems:
+    more = f" (and {len(problems) - 1} more damaged files)" if len(problems) > 1 else ""
+    raise CheckpointIntegrityError(f"{what} is damaged: {problems[0]}{more}. {fix}".rstrip())
+  return True
+
+
 def save_model(model, directory: PathLike, *, overwrite: bool = False) -> pathlib.Path:
   """Saves a `SpinNetModel` (parameters, batch statistics and preset) as an Orbax checkpoint.
 
@@ -93,7 +203,7 @@ def save_model(model, directory: PathLike, *, overwrite: bool = False) -> pathli
     overwrite: replace an existing checkpoint at `directory`.
 
   Returns:
-    The absolute directory written, loadable with `restore_model` or `load_pretrained`.
+    The absolute directory written (with its checksums), loadable with `load_pretrained`.
   """
   directory = pathlib.Path(directory).absolute()
   if directory.exists() and not overwrite:
@@ -106,6 +216,7 @@ def save_model(model, directory: PathLike, *, overwrite: bool = False) -> pathli
             METADATA_ITEM: ocp.args.JsonSave(_metadata(model.preset, model.source)),
         }),
         force=overwrite)
+  record_checksums(directory)
   return directory
 
 
@@ -120,6 +231,23 @@ def _step_dirs(checkpoint_dir: pathlib.Path) -> list[int]:
                 if p.name.isdigit() and _is_model_directory(p))
 
 
+def _read_metrics(step_dir: pathlib.Path) -> dict | None:
+  """The metrics Orbax stored with a step (`metrics/metrics`), or None if absent or unreadable.
+
+  Read directly rather than through a CheckpointManager, which fails as a whole on one damaged
+  step, so a damaged step only drops out of the choice of the best one.
+  """
+  path = step_dir / "metrics" / "metrics"
+  try:
+    metrics = json.loads(path.read_text())
+  except (OSError, ValueError) as e:
+    if path.exists():
+      logger.warning("Cannot read the metrics of %s (%s); it is not considered for the best "
+                     "step.", _describe_checkpoint(step_dir), e)
+    return None
+  return metrics if isinstance(metrics, dict) else None
+
+
 def best_step(workdir: PathLike) -> int:
   """The step of a training workdir's checkpoint with the lowest validation loss.
 
@@ -132,23 +260,14 @@ def best_step(workdir: PathLike) -> int:
     raise FileNotFoundError(
         f"No checkpoint steps in {checkpoint_dir} (expected step folders such as "
         f"{checkpoint_dir}/1000/{MODEL_ITEM}); has the training run saved its first checkpoint?")
-  # A read-only manager warns that it is read-only: expected here.
-  quiet = _OrbaxBelow(logging.ERROR)
-  logging.getLogger("absl").addFilter(quiet)
-  manager = ocp.CheckpointManager(checkpoint_dir, options=ocp.CheckpointManagerOptions(
-      read_only=True, create=False))
-  try:
-    losses = {}
-    for step in steps:
-      metrics = manager.metrics(step)
-      if metrics and VALIDATION_METRIC in metrics:
-        losses[step] = float(metrics[VALIDATION_METRIC])
-  finally:
-    manager.close()
-    logging.getLogger("absl").removeFilter(quiet)
+  losses = {}
+  for step in steps:
+    metrics = _read_metrics(checkpoint_dir / str(step))
+    if metrics and isinstance(metrics.get(VALIDATION_METRIC), (int, float)):
+      losses[step] = float(metrics[VALIDATION_METRIC])
   if not losses:
-    logging.warning("No checkpoint in %s has a %s; using the latest step %d.", checkpoint_dir,
-                    VALIDATION_METRIC, steps[-1])
+    logger.warning("No checkpoint in %s has a %s; using the latest step %d.", checkpoint_dir,
+                   VALIDATION_METRIC, steps[-1])
     return steps[-1]
   return min(losses, key=lambda s: (losses[s], -s))
 
@@ -163,8 +282,8 @@ def resolve_model_directory(path: PathLike) -> pathlib.Path:
   workdir = path.parent if path.name == CHECKPOINT_SUBDIR else path
   if (workdir / CHECKPOINT_SUBDIR).is_dir():
     step = best_step(workdir)
-    logging.info("Loading step %d (lowest %s) of the training run in %s.", step,
-                 VALIDATION_METRIC, workdir)
+    logger.info("Loading step %d (lowest %s) of the training run in %s.", step,
+                VALIDATION_METRIC, workdir)
     return workdir / CHECKPOINT_SUBDIR / str(step)
   contents = sorted(p.name for p in path.iterdir())[:10] if path.is_dir() else "not a folder"
   raise ValueError(
@@ -173,21 +292,34 @@ def resolve_model_directory(path: PathLike) -> pathlib.Path:
       f"(sub-folder {CHECKPOINT_SUBDIR}/<step>/); found: {contents}.")
 
 
-def restore_model(path: PathLike):
-  """Loads a `SpinNetModel` from a model directory or a training workdir.
+def _load_fix(directory: pathlib.Path) -> str:
+  if directory.name.isdigit() and directory.parent.name == CHECKPOINT_SUBDIR:
+    others = [s for s in _step_dirs(directory.parent) if str(s) != directory.name]
+    return (f"To fix: load another step ({directory.parent}/<step>; steps there: {others}), or "
+            f"rerun the training command on {directory.parent.parent}: resuming moves a damaged "
+            f"step to {DAMAGED_SUBDIR}/ and continues from the newest step that verifies.")
+  return ("To fix: copy the model directory again from where it came from (a backup or the "
+          "training workdir), or save the model again with save_model.")
+
+
+def restore_network(path: PathLike):
+  """Reads a model directory (or a workdir's best step) after verifying its checksums.
 
   Args:
-    path: a directory written by `save_model`; or a training workdir (or its `checkpoints/`
-      folder), in which case the checkpoint with the lowest validation loss is loaded; or one
-      step folder `<workdir>/checkpoints/<step>`.
+    path: as for `spinnet_jax.model.restore_model`.
 
   Returns:
-    A `SpinNetModel` in inference mode (BatchNorm uses the running averages).
+    (network, preset, source): a `SpinNet` in inference mode, its `Preset` and a description of
+    where it came from.
+
+  Raises:
+    CheckpointIntegrityError: a file differs from its recorded checksum (names step, file, fix).
   """
-  from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top
   from spinnet_jax import network as network_lib  # pylint: disable=g-import-not-at-top
 
   directory = resolve_model_directory(path)
+  fix = _load_fix(directory)
+  verify_checksums(directory, items=(MODEL_ITEM, METADATA_ITEM), fix=fix)
   network = network_lib.SpinNet(rngs=nnx.Rngs(0))
   target = jax.tree.map(np.asarray, network_variables(network))
   with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as checkpointer:
@@ -196,31 +328,49 @@ def restore_model(path: PathLike):
           MODEL_ITEM: ocp.args.StandardRestore(target),
           METADATA_ITEM: ocp.args.JsonRestore(),
       }))
-    except (ValueError, KeyError) as e:
-      raise ValueError(f"Could not restore the SpinNet variables from {directory}: {e}") from e
+    # Orbax and tensorstore raise many types on damaged files (an unverifiable old checkpoint).
+    except Exception as e:  # pylint: disable=broad-except
+      raise CheckpointIntegrityError(
+          f"Could not restore the SpinNet variables of {_describe_checkpoint(directory)} "
+          f"({type(e).__name__}: {str(e)[:300]}). {fix}") from e
   preset = _preset_from_metadata(restored[METADATA_ITEM], directory)
   load_network_variables(network, restored[MODEL_ITEM])
   network.eval()
-  return model_lib.SpinNetModel(network=network, preset=preset,
-                                source=f"{restored[METADATA_ITEM]['source']} via {directory}")
+  return network, preset, f"{restored[METADATA_ITEM]['source']} via {directory}"
+
+
+def move_aside(step_dir: pathlib.Path) -> pathlib.Path:
+  """Moves a damaged step folder to `<workdir>/checkpoints_damaged/<step>[-n]` (never deletes)."""
+  damaged = step_dir.parent.parent / DAMAGED_SUBDIR
+  damaged.mkdir(exist_ok=True)
+  target, n = damaged / step_dir.name, 1
+  while target.exists():
+    target, n = damaged / f"{step_dir.name}-{n}", n + 1
+  shutil.move(str(step_dir), str(target))
+  return target
 
 
 class TrainCheckpoints:
   """A training workdir's checkpoints: periodic saves, the last few and the best kept.
 
-  Every step folder holds the model items (so `restore_model` reads it), the training state
-  (optimizer state, step, RNG), the data position, the config and the data manifest.
+  Every step folder holds the model items (so `restore_network` reads it), the training state
+  (optimizer state, step, RNG), the data position, the config, the data manifest and the
+  checksums of all its files.
   """
 
   def __init__(self, workdir: PathLike, *, keep_last: int = 3):
     self.directory = pathlib.Path(workdir).absolute() / CHECKPOINT_SUBDIR
+    self._keep_last = keep_last
+    self._manager = self._open()
+
+  def _open(self) -> ocp.CheckpointManager:
     policy = ocp.checkpoint_managers.AnyPreservationPolicy([
-        ocp.checkpoint_managers.LatestN(n=keep_last),
+        ocp.checkpoint_managers.LatestN(n=self._keep_last),
         # reverse=True sorts by descending loss; BestN keeps the tail, the lowest loss.
         ocp.checkpoint_managers.BestN(get_metric_fn=lambda m: m[VALIDATION_METRIC],
                                       reverse=True, n=1, keep_checkpoints_without_metrics=False),
     ])
-    self._manager = ocp.CheckpointManager(
+    return ocp.CheckpointManager(
         self.directory,
         options=ocp.CheckpointManagerOptions(
             preservation_policy=policy, best_fn=lambda m: m[VALIDATION_METRIC],
@@ -241,7 +391,7 @@ class TrainCheckpoints:
            preset: presets.Preset, source: str, data_position: Mapping[str, Any],
            config: Mapping[str, Any], manifest: Mapping[str, Any],
            metrics: Mapping[str, float] | None = None) -> None:
-    """Saves one step (atomically: a half-written step is never listed)."""
+    """Saves one step (atomically: a half-written step is never listed) and its checksums."""
     self._manager.save(step, args=ocp.args.Composite(**{
         MODEL_ITEM: ocp.args.StandardSave(dict(network_vars)),
         METADATA_ITEM: ocp.args.JsonSave(_metadata(preset, source)),
@@ -252,17 +402,24 @@ class TrainCheckpoints:
     }), metrics=None if metrics is None else {k: float(v) for k, v in metrics.items()},
         force=True)
     self._manager.wait_until_finished()
+    if jax.process_index() == 0:
+      record_checksums(self.directory / str(step))
 
   def restore(self, step: int, *, network_vars: Any, train_state: Any) -> dict[str, Any]:
     """Restores a step into the given target trees (their shapes, dtypes and shardings).
 
     Returns:
       A dict with keys 'network_vars', 'train_state', 'data_position', 'config', 'manifest'.
+
+    Raises:
+      CheckpointIntegrityError: a file of the step differs from its recorded checksum.
     """
     steps = self.all_steps()
     if step not in steps:
       raise FileNotFoundError(f"No checkpoint step {step} in {self.directory}; steps that exist: "
                               f"{steps}.")
+    step_dir = self.directory / str(step)
+    verify_checksums(step_dir, fix=_load_fix(step_dir))
     restored = self._manager.restore(step, args=ocp.args.Composite(**{
         MODEL_ITEM: ocp.args.StandardRestore(network_vars),
         TRAIN_ITEM: ocp.args.StandardRestore(train_state),
@@ -273,6 +430,34 @@ class TrainCheckpoints:
     return {"network_vars": restored[MODEL_ITEM], "train_state": restored[TRAIN_ITEM],
             "data_position": restored[DATA_ITEM], "config": restored[CONFIG_ITEM],
             "manifest": restored[MANIFEST_ITEM]}
+
+  def restore_latest(self, *, network_vars: Any, train_state: Any
+                     ) -> tuple[int, dict[str, Any] | None]:
+    """Restores the newest step that verifies, moving damaged newer steps aside.
+
+    A damaged step (a file that differs from its checksum, a missing item, anything Orbax cannot
+    read) is moved to `<workdir>/checkpoints_damaged/` with a warning that says so, and the next
+    older step is tried: earlier steps and the damaged files are all kept.
+
+    Returns:
+      (step, restored as from `restore`), or (0, None) when no step is left to resume from.
+    """
+    for step in sorted(self.all_steps(), reverse=True):
+      step_dir = self.directory / str(step)
+      try:
+        return step, self.restore(step, network_vars=network_vars, train_state=train_state)
+      # A parse boundary: whatever a damaged step makes Orbax or tensorstore raise.
+      except Exception as e:  # pylint: disable=broad-except
+        problem = (str(e).split(" To fix:")[0] if isinstance(e, CheckpointIntegrityError) else
+                   f"step {step} cannot be restored ({type(e).__name__}: {str(e)[:300]})")
+        self._manager.close()
+        moved = move_aside(step_dir)
+        self._manager = self._open()  # it lists the steps once, when opened
+        older = self.all_steps()
+        logger.warning("%s. Moved it to %s (kept for inspection, not deleted); %s", problem,
+                       moved, f"falling back to step {older[-1]}." if older else
+                       "no older step is left: training starts from the beginning.")
+    return 0, None
 
   def close(self) -> None:
     self._manager.close()

@@ -24,6 +24,8 @@ import numpy as np
 
 from spinnet_jax import metrics, registration
 from spinnet_jax.datasets import RegistrationDataset, fragment_seed
+# Re-exported: the cache lives in its own module (integrity checks), evaluate() uses it.
+from spinnet_jax.evaluation_cache import DescriptorCache
 
 TAU_1_GRID = tuple(np.round(np.arange(0.01, 0.2001, 0.01), 3))
 TAU_2_GRID = tuple(np.round(np.arange(0.0, 0.2001, 0.01), 3))
@@ -113,36 +115,6 @@ def _weights_digest(loaded) -> str:
   for leaf in jax.tree_util.tree_leaves(nnx.state(loaded.network)):
     h.update(np.asarray(leaf).tobytes())
   return h.hexdigest()[:16]
-
-
-class DescriptorCache:
-  """One .npz per fragment under `root`, keyed by descriptor, points, keypoints and seed."""
-
-  def __init__(self, root: Optional[pathlib.Path]):
-    self.root = None if root is None else pathlib.Path(root)
-    self.hits = 0
-
-  def key(self, backend: DescriptorBackend, points, keypoints, seed: int) -> str:
-    h = hashlib.sha1(backend.identity.encode())
-    for array in (points, keypoints):
-      h.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
-    h.update(str(seed).encode())
-    return h.hexdigest()
-
-  def get_or_compute(self, backend, points, keypoints, seed) -> np.ndarray:
-    if self.root is None:
-      return backend.describe(points, keypoints, seed)
-    path = self.root / backend.name / f"{self.key(backend, points, keypoints, seed)}.npz"
-    if path.exists():
-      self.hits += 1
-      with np.load(path) as f:
-        return f["descriptors"]
-    descriptors = np.asarray(backend.describe(points, keypoints, seed), dtype=np.float32)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, descriptors=descriptors, keypoints=np.asarray(keypoints, np.float32))
-    tmp.replace(path)  # atomic: an interrupted run never leaves a half-written entry
-    return descriptors
 
 
 def _progress(iterable, **kwargs):

@@ -135,16 +135,117 @@ def _checked_points(points: np.ndarray, path: pathlib.Path) -> np.ndarray:
 
 def _read_with_open3d(path: pathlib.Path) -> np.ndarray:
   import open3d as o3d  # pylint: disable=g-import-not-at-top
+  # open3d only prints a warning on a truncated file and returns the declared number of rows,
+  # the missing ones as (0, 0, 0): the header is checked against the file's size first.
+  declared = _check_header_against_size(path)
   cloud = o3d.io.read_point_cloud(str(path))
   points = np.asarray(cloud.points)
   if points.shape[0] == 0:
     # open3d returns an empty cloud both for a valid file with no vertices and for garbage; the
     # header tells the two apart so the message can say which.
-    declared = _declared_point_count(path)
-    if declared == 0:
+    if _declared_point_count(path) == 0:
       raise PointCloudError(f"{path} holds an empty point cloud (its header declares 0 points).")
     raise PointCloudError(f"{path} could not be read as a {path.suffix} point cloud (open3d found "
                           "no points: the file is corrupt or not in this format).")
+  if declared is not None and points.shape[0] != declared:
+    raise PointCloudError(f"{path}: its header declares {declared} points but open3d read "
+                          f"{points.shape[0]}; the file is damaged. Re-export or copy it again.")
+  return points
+
+
+_PLY_TYPE_BYTES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2,
+                   "int16": 2, "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4,
+                   "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def _read_header(path: pathlib.Path, end: bytes) -> tuple[list[list[str]], int] | None:
+  """The header's lines (as words) and its length in bytes, or None without an `end` line."""
+  with open(path, "rb") as f:
+    head = f.read(65536)
+  lines, offset = [], 0
+  for raw in head.split(b"\n")[:-1]:
+    offset += len(raw) + 1
+    words = raw.decode("ascii", "replace").split()
+    lines.append(words)
+    if words[:1] == [end.decode()]:
+      return lines, offset
+  return None
+
+
+def _truncated(path: pathlib.Path, declared: int, needed: int, have: int, unit: str) -> str:
+  return (f"{path} is truncated or its header is wrong: the header declares {declared} points, "
+          f"which need {needed} {unit} of data, but the file holds {have}. Copy or export the "
+          "file again (an interrupted download or copy cuts a file short).")
+
+
+def _check_header_against_size(path: pathlib.Path) -> int | None:
+  """Checks a .ply/.pcd header's point count against the data the file holds.
+
+  Returns:
+    The declared point count, or None where the file has no header this check understands.
+
+  Raises:
+    PointCloudError: the file is too short for what its header declares.
+  """
+  suffix = path.suffix.lower()
+  if suffix == ".ply":
+    return _check_ply(path)
+  if suffix == ".pcd":
+    return _check_pcd(path)
+  return None
+
+
+def _check_ply(path: pathlib.Path) -> int | None:
+  header = _read_header(path, b"end_header")
+  if header is None:
+    return None
+  lines, offset = header
+  fmt = next((w[1] for w in lines if w[:1] == ["format"] and len(w) > 1), None)
+  elements = []  # [name, count, fixed row bytes or None for rows holding lists]
+  for words in lines:
+    if words[:1] == ["element"] and len(words) == 3 and words[2].isdigit():
+      elements.append([words[1], int(words[2]), 0])
+    elif words[:1] == ["property"] and elements and elements[-1][2] is not None:
+      size = _PLY_TYPE_BYTES.get(words[1]) if len(words) == 3 else None
+      elements[-1][2] = None if size is None else elements[-1][2] + size
+  names = [e[0] for e in elements]
+  if "vertex" not in names:
+    return None
+  vertices = elements[names.index("vertex")][1]
+  before = elements[:names.index("vertex") + 1]
+  if fmt in ("binary_little_endian", "binary_big_endian"):
+    if any(size is None for _, _, size in before):
+      return vertices  # a list property before the vertices: sizes vary, nothing to compare
+    needed = sum(count * size for _, count, size in before)
+    have = path.stat().st_size - offset
+    if have < needed:
+      raise PointCloudError(_truncated(path, vertices, needed, have, "bytes"))
+  elif fmt == "ascii":
+    needed = sum(count for _, count, _ in before)
+    with open(path, "rb") as f:
+      f.seek(offset)
+      have = sum(1 for line in f if line.strip())
+    if have < needed:
+      raise PointCloudError(_truncated(path, vertices, needed, have, "lines"))
+  return vertices
+
+
+def _check_pcd(path: pathlib.Path) -> int | None:
+  header = _read_header(path, b"DATA")
+  if header is None:
+    return None
+  lines, offset = header
+  fields = {w[0]: w[1:] for w in lines if w}
+  try:
+    points = int(fields["POINTS"][0])
+    row = sum(int(s) * int(c) for s, c in zip(fields["SIZE"], fields.get("COUNT") or
+                                                 ["1"] * len(fields["SIZE"])))
+  except (KeyError, IndexError, ValueError):
+    return None
+  if fields["DATA"][:1] == ["binary"]:
+    have = path.stat().st_size - offset
+    if have < points * row:
+      raise PointCloudError(_truncated(path, points, points * row, have, "bytes"))
   return points
 
 
@@ -227,9 +328,38 @@ def _read_predator_pth(path: pathlib.Path) -> np.ndarray:
   return array
 
 
+# KITTI Velodyne returns lie within ~120 m of the sensor and reflectance is in [0, 1] (some
+# converters store 0-255, never negative). Values far outside mean the bytes are not float32 x 4
+# records.
+_KITTI_MAX_RANGE_M = 1000.0
+_KITTI_MAX_REFLECTANCE = 1000.0
+
+
 def _read_kitti_bin(path: pathlib.Path) -> np.ndarray:
   size = path.stat().st_size
+  layout = ("N x 4 little-endian float32 records (x, y, z in metres, then a reflectance in "
+            "[0, 1])")
   if size % 16:
-    raise PointCloudError(f"{path}: a KITTI Velodyne .bin holds N x 4 float32 (x, y, z, "
-                          f"reflectance), i.e. a multiple of 16 bytes; this file has {size}.")
-  return np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3]
+    raise PointCloudError(f"{path}: a KITTI Velodyne .bin holds {layout}, i.e. a multiple of 16 "
+                          f"bytes; this file has {size}. "
+                          "Save other layouts as .npy or .ply instead.")
+  with np.errstate(all="ignore"):
+    records = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    finite = np.isfinite(records).all(axis=1)
+    magnitude = np.abs(np.where(finite[:, None], records, 0.0))
+    far = magnitude[:, :3].max(axis=1) > _KITTI_MAX_RANGE_M
+    odd_reflectance = (magnitude[:, 3] > _KITTI_MAX_REFLECTANCE) | (records[:, 3] < 0)
+  # A float64 file read as float32 gives NaN/huge halves; an (N, 3) float32 file puts
+  # coordinates into the reflectance column (and misaligns rows). Either breaks these checks in
+  # a large fraction of rows, which real scans never do.
+  bad = ~finite | far | odd_reflectance
+  if bad.mean() > 0.01:
+    raise PointCloudError(
+        f"{path}: {int(bad.sum())} of {len(records)} records are implausible for a KITTI Velodyne "
+        f".bin, which holds {layout}: "
+        f"{int((~finite).sum())} non-finite, {int(far.sum())} beyond {_KITTI_MAX_RANGE_M:g} m, "
+        f"{int(odd_reflectance.sum())} with a negative reflectance or one beyond "
+        f"{_KITTI_MAX_REFLECTANCE:g}. The "
+        "file is probably another layout (float64, or N x 3 without reflectance); save such "
+        "points as .npy or .ply, or convert them to N x 4 float32.")
+  return records[:, :3]

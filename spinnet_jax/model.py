@@ -20,6 +20,7 @@ from flax import nnx
 from spinnet_jax import network as network_lib
 from spinnet_jax import presets as presets_lib
 from spinnet_jax import spatial_transformer
+from spinnet_jax import torch_checkpoint
 from spinnet_jax import weights as weights_lib
 
 logger = logging.getLogger(__name__)
@@ -67,15 +68,32 @@ class SpinNetModel:
     return self._apply(offsets, keypoints)
 
 
+# The preset each release's weights go with, by release name and by the name a file carries.
 _PRESET_FOR_WEIGHTS = {"3dmatch": "3dmatch", "kitti": "kitti"}
 
 
 def _preset_for_checkpoint_file(path: pathlib.Path) -> presets_lib.Preset:
+  """The preset of weights given by path: an official file by its SHA-256, else by its name.
+
+  Both releases have the same tensor shapes, so the content decides where it can (KITTI weights
+  saved as `3DMatch_best.pkl` still get the kitti preset); any other file is matched by name.
+  """
+  official = weights_lib.official_weights_for_sha256(weights_lib.sha256_file(path))
+  if official is not None:
+    preset = _PRESET_FOR_WEIGHTS[official.name.lower()]
+    if official.name.lower() not in path.stem.lower():
+      logger.warning("%s holds the official %s weights (by its SHA-256), whatever its name says; "
+                     "using the %s preset (pass preset=... to choose another).", path,
+                     official.filename, preset)
+    return presets_lib.get_preset(preset)
   stem = path.stem.lower()
   for key, preset in _PRESET_FOR_WEIGHTS.items():
     if key in stem:
+      logger.info("%s is not an official release file (its SHA-256 matches neither); choosing the "
+                  "%s preset from its file name. Pass preset=... if that is wrong.", path, preset)
       return presets_lib.get_preset(preset)
-  raise ValueError(f"Cannot tell which preset goes with {path}; pass preset=..., one of "
+  raise ValueError(f"Cannot tell which preset goes with {path}: it is not an official release "
+                   f"file and its name names neither release; pass preset=..., one of "
                    f"{sorted(presets_lib.PRESETS)}.")
 
 
@@ -93,7 +111,7 @@ def network_from_state_dict(state_dict: dict) -> network_lib.SpinNet:
 def _official(preset_name: str, download: bool) -> SpinNetModel:
   preset = presets_lib.get_preset(preset_name)
   path = weights_lib.fetch_official_weights(preset.weights, download=download)
-  network = network_from_state_dict(weights_lib.read_torch_state_dict(path))
+  network = network_from_state_dict(torch_checkpoint.read_torch_state_dict(path))
   return SpinNetModel(network, preset, f"official {path.name} ({preset.name} preset)")
 
 
@@ -124,15 +142,36 @@ def load_pretrained(name_or_path: "str | os.PathLike | SpinNetModel", *,
           f"No model at {path}: expected a preset name (one of {sorted(presets_lib.PRESETS)}), an "
           "official checkpoint file such as 3DMatch_best.pkl, or a checkpoint directory.")
     if path.is_dir():
-      from spinnet_jax import checkpoints  # pylint: disable=g-import-not-at-top
-      model = checkpoints.restore_model(path)
+      model = restore_model(path)
     else:
-      network = network_from_state_dict(weights_lib.read_torch_state_dict(path))
+      network = network_from_state_dict(torch_checkpoint.read_torch_state_dict(path))
       model = SpinNetModel(network, preset and presets_lib.get_preset(preset) or
                            _preset_for_checkpoint_file(path), f"checkpoint file {path}")
   if preset is not None and presets_lib.get_preset(preset) != model.preset:
     model = model.with_preset(preset)
   return model
+
+
+def restore_model(path: "str | os.PathLike") -> SpinNetModel:
+  """Loads a `SpinNetModel` from a model directory or a training workdir (checksums verified).
+
+  Args:
+    path: a directory written by `checkpoints.save_model`; or a training workdir (or its
+      `checkpoints/` folder), in which case the checkpoint with the lowest validation loss is
+      loaded; or one step folder `<workdir>/checkpoints/<step>`.
+
+  Returns:
+    A `SpinNetModel` in inference mode (BatchNorm uses the running averages).
+
+  Raises:
+    checkpoints.CheckpointIntegrityError: a file of the checkpoint differs from the checksum
+      recorded when it was saved (the message names the step, the file and what to do).
+  """
+  # Imported here, not at the top: orbax is heavy and only checkpoint directories need it.
+  # checkpoints.py never imports this module, so there is no import cycle.
+  from spinnet_jax import checkpoints  # pylint: disable=g-import-not-at-top
+  network, preset, source = checkpoints.restore_network(path)
+  return SpinNetModel(network=network, preset=preset, source=source)
 
 
 def normalize(descriptors: jax.Array) -> jax.Array:

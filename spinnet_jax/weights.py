@@ -1,32 +1,30 @@
-"""The released SpinNet checkpoints: where they live, how to fetch them, and how to read them.
+"""The released SpinNet checkpoints: where they live in the local cache and how to fetch them.
 
-The official weights are PyTorch zip checkpoints (`torch.save` since 1.6: a zip archive holding
-`<archive>/data.pkl` plus one raw little-endian storage per `<archive>/data/<key>` member).
-`read_torch_state_dict` reads them with only `zipfile`, a restricted `pickle.Unpickler` and numpy,
-so the project needs no torch and a checkpoint can never run code while it is read: the unpickler
-resolves only the handful of globals a state dict of tensors uses and refuses everything else.
-`fetch_official_weights` downloads a release file once into `cache_dir()`, checks its SHA-256
-before it is used, and tells the user how to place the file by hand when there is no network.
+`fetch_official_weights` downloads a release file once into `cache_dir()` (`$SPINNET_JAX_HOME`),
+checks its SHA-256 before it is used, and tells the user how to place the file by hand when there
+is no network or the cache folder cannot be written. Downloads go to a uniquely named `.part`
+file beside the target and are renamed into place only once verified, so concurrent processes
+sharing a cache never see a partial file; `.part` files left by a killed download are removed
+later. The files are PyTorch checkpoints, read without torch by `spinnet_jax.torch_checkpoint`.
 """
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import hashlib
 import http.client
 import logging
 import os
 import pathlib
-import pickle
-import sys
 import tempfile
+import time
 import urllib.error
 import urllib.request
-import zipfile
-from typing import Any
 
 import numpy as np
+
+# Also importable from here, where they lived before the reader got its own module.
+from spinnet_jax.torch_checkpoint import CheckpointFormatError, read_torch_state_dict
 
 logger = logging.getLogger(__name__)
 
@@ -35,16 +33,13 @@ DEFAULT_WEIGHTS_URL = ("https://raw.githubusercontent.com/QingyongHu/SpinNet/"
 WEIGHTS_URL_ENV = "SPINNET_JAX_WEIGHTS_URL"
 HOME_ENV = "SPINNET_JAX_HOME"
 
-_EXPECTED = "expected a PyTorch zip checkpoint such as 3DMatch_best.pkl from the SpinNet release"
 _CHUNK_BYTES = 1 << 20
 # Generous for a 2 MB file on a slow link, short enough that an unreachable host fails promptly.
 _TIMEOUT_S = 60.0
-# The first object of a legacy (pre-1.6, non-zip) torch.save file.
-_LEGACY_MAGIC = 0x1950A86A20F9469CFC6C
-
-
-class CheckpointFormatError(ValueError):
-  """A file is not a PyTorch zip checkpoint holding a plain state dict of tensors."""
+# A .part file this old belongs to no running download (one takes seconds): it is left over.
+_STALE_PART_S = 3600.0
+# Shared caches: every user may read the weights (mkstemp creates files 0600).
+_FILE_MODE = 0o644
 
 
 class WeightsUnavailableError(RuntimeError):
@@ -87,237 +82,6 @@ OFFICIAL_WEIGHTS: dict[str, OfficialWeights] = {
 }
 
 # ----------------------------------------------------------------------------------------------
-# Reading torch checkpoints without torch.
-
-# torch's legacy typed-storage class names, as written into data.pkl, and the element type each
-# stands for. UntypedStorage (torch >= 2.0) is bytes.
-_STORAGE_DTYPES = {
-    "DoubleStorage": "float64", "FloatStorage": "float32", "HalfStorage": "float16",
-    "BFloat16Storage": "bfloat16", "LongStorage": "int64", "IntStorage": "int32",
-    "ShortStorage": "int16", "CharStorage": "int8", "ByteStorage": "uint8", "BoolStorage": "bool",
-    "ComplexFloatStorage": "complex64", "ComplexDoubleStorage": "complex128",
-    "UntypedStorage": "uint8",
-}
-
-
-class _StorageType:
-  """Stands in for a `torch.<X>Storage` class inside data.pkl; only its name is kept."""
-
-  __slots__ = ("name",)
-
-  def __init__(self, name: str):
-    self.name = name
-
-
-def _numpy_dtype(name: str) -> np.dtype:
-  if name == "bfloat16":
-    import ml_dtypes  # pylint: disable=import-outside-toplevel  # only bf16 checkpoints need it
-    return np.dtype(ml_dtypes.bfloat16)
-  return np.dtype(name)
-
-
-def _is_index(value: Any) -> bool:
-  return isinstance(value, int) and not isinstance(value, bool) and value >= 0
-
-
-def _rebuild_tensor(storage, storage_offset, size, stride, *unused) -> np.ndarray:
-  """numpy version of torch._utils._rebuild_tensor(_v2): a strided view copied out of a storage."""
-  del unused  # requires_grad, backward_hooks, metadata: meaningless for numpy arrays.
-  if not isinstance(storage, np.ndarray):
-    raise CheckpointFormatError(f"a tensor is rebuilt from {type(storage).__name__}, not a storage")
-  size, stride = tuple(size), tuple(stride)
-  if (not _is_index(storage_offset) or len(size) != len(stride)
-      or not all(map(_is_index, size + stride))):
-    raise CheckpointFormatError(f"invalid tensor layout: offset {storage_offset!r}, size {size}, "
-                                f"stride {stride}")
-  if 0 in size:
-    return np.empty(size, storage.dtype)
-  # as_strided does no bounds checking: reject any layout reaching past the storage, so a
-  # malformed file cannot make numpy read foreign memory.
-  last = storage_offset + sum((n - 1) * s for n, s in zip(size, stride))
-  if last >= storage.size:
-    raise CheckpointFormatError(f"tensor (offset {storage_offset}, size {size}, stride {stride}) "
-                                f"reaches element {last} of a storage holding {storage.size}")
-  view = np.lib.stride_tricks.as_strided(
-      storage[storage_offset:], shape=size,
-      strides=tuple(s * storage.itemsize for s in stride), writeable=False)
-  return np.array(view, order="C", copy=True)
-
-
-def _rebuild_parameter(data, *unused) -> np.ndarray:
-  del unused  # requires_grad, backward_hooks (and state): meaningless for numpy arrays.
-  return data
-
-
-# Globals that do appear in torch files but cannot be read without torch; named in the error.
-_UNSUPPORTED_GLOBALS = {
-    ("torch.storage", "_load_from_bytes"):
-        "it holds a storage pickled with torch.storage._load_from_bytes (a torch object saved "
-        "inside another pickle), which needs torch itself to read; re-save the state dict with "
-        "torch.save(model.state_dict(), path)",
-}
-
-# The only globals a state dict of tensors refers to; all are harmless here because each maps to
-# a numpy stand-in or a plain container.
-_ALLOWED_GLOBALS = {
-    ("collections", "OrderedDict"): collections.OrderedDict,
-    ("torch._utils", "_rebuild_tensor"): _rebuild_tensor,
-    ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor,
-    ("torch._utils", "_rebuild_parameter"): _rebuild_parameter,
-    ("torch._utils", "_rebuild_parameter_with_state"): _rebuild_parameter,
-    ("torch", "Size"): tuple,
-}
-
-
-class _StateDictUnpickler(pickle.Unpickler):
-  """Unpickles data.pkl, resolving only `_ALLOWED_GLOBALS` and storages read from the archive."""
-
-  def __init__(self, file, read_storage):
-    super().__init__(file)
-    self._read_storage = read_storage
-    self._storages: dict[str, np.ndarray] = {}
-
-  def find_class(self, module: str, name: str):
-    if (module, name) in _ALLOWED_GLOBALS:
-      return _ALLOWED_GLOBALS[module, name]
-    if module == "torch" and name in _STORAGE_DTYPES:
-      return _StorageType(name)
-    if (module, name) in _UNSUPPORTED_GLOBALS:
-      raise CheckpointFormatError(_UNSUPPORTED_GLOBALS[module, name])
-    raise CheckpointFormatError(
-        f"it refers to the Python global {module}.{name}, which a state dict of tensors never "
-        "needs; refusing to resolve it because unpickling it could run arbitrary code")
-
-  def persistent_load(self, pid):
-    if not (isinstance(pid, tuple) and len(pid) >= 5 and pid[0] == "storage"):
-      raise CheckpointFormatError(f"unknown persistent id {pid!r:.80} (expected a storage record)")
-    storage_type, key, _, numel = pid[1:5]
-    dtype_name = _STORAGE_DTYPES.get(getattr(storage_type, "name", None))
-    if type(storage_type) is not _StorageType or dtype_name is None or not _is_index(numel):
-      raise CheckpointFormatError(f"malformed storage record {pid!r:.120}")
-    key = str(key)
-    if key not in self._storages:
-      self._storages[key] = self._read_storage(key, _numpy_dtype(dtype_name), numel)
-    return self._storages[key]
-
-
-def _describe(path: pathlib.Path) -> str:
-  """A short account of what a file that is not a checkpoint looks like."""
-  size = path.stat().st_size
-  with open(path, "rb") as f:
-    head = f.read(64)
-  if head.startswith(b"PK\x03\x04"):
-    return (f"a {size}-byte file that starts like a zip archive but has no readable central "
-            "directory: it looks truncated (an interrupted download?)")
-  if head.startswith(b"\x93NUMPY"):
-    return "a NumPy .npy array (load it with np.load)"
-  if head.startswith(b"\x80"):
-    try:
-      with open(path, "rb") as f:
-        # Restricted like any checkpoint read; the legacy magic number is a plain int.
-        first = _StateDictUnpickler(f, read_storage=None).load()
-    except Exception:  # pylint: disable=broad-except  # any failure just means "not legacy"
-      first = None
-    if first == _LEGACY_MAGIC:
-      return ("a legacy (pre-1.6, non-zip) torch.save file, which is not supported; re-save it "
-              "with a current torch: torch.save(torch.load(path), path)")
-    return f"a {size}-byte pickle that is not a zip archive"
-  if b"\x00" not in head:
-    try:
-      return f"a text file starting with {head.decode('utf-8')[:40]!r}"
-    except UnicodeDecodeError:
-      pass
-  return f"{size} bytes of binary data starting with {head[:16]!r}"
-
-
-def _data_pkl_name(archive: zipfile.ZipFile) -> str:
-  names = archive.namelist()
-  candidates = [n for n in names if n.endswith("/data.pkl") and n.count("/") == 1]
-  if len(candidates) == 1:
-    return candidates[0]
-  if names and all(n.endswith(".npy") for n in names):
-    found = "a NumPy .npz archive (load it with np.load)"
-  else:
-    found = f"a zip archive with {len(names)} members {names[:5]} but no single <archive>/data.pkl"
-  raise CheckpointFormatError(f"found {found}")
-
-
-def read_torch_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
-  """Reads a PyTorch zip checkpoint holding a state dict, without torch and without running code.
-
-  Args:
-    path: a file written by `torch.save(model.state_dict(), path)` (torch >= 1.6), such as the
-      released 3DMatch_best.pkl / KITTI_best.pkl.
-
-  Returns:
-    The tensors as C-contiguous numpy arrays with the checkpoint's dtypes and shapes, in the
-    checkpoint's order, keyed by parameter name with a leading `module.` (left by
-    `nn.DataParallel`) removed.
-
-  Raises:
-    CheckpointFormatError: the file is not such a checkpoint (text, another zip, an .npz, a
-      truncated or corrupted download, a legacy torch file), or its pickle refers to anything
-      besides tensors and ordered dicts.
-    FileNotFoundError: there is no file at `path`.
-  """
-  path = pathlib.Path(path)
-  if not zipfile.is_zipfile(path):
-    raise CheckpointFormatError(f"{path}: found {_describe(path)}; {_EXPECTED}.")
-  try:
-    with zipfile.ZipFile(path) as archive:
-      pkl_name = _data_pkl_name(archive)
-      prefix = pkl_name[:-len("data.pkl")]
-      names = set(archive.namelist())
-      # Storages are in the byte order of the machine that saved them. Newer torch records it;
-      # files without the record, such as the SpinNet release, are little-endian.
-      byteorder = "little"
-      if f"{prefix}byteorder" in names:
-        byteorder = archive.read(f"{prefix}byteorder").decode("ascii", "replace").strip()
-        if byteorder not in ("little", "big"):
-          raise CheckpointFormatError(f"unknown byte order {byteorder!r:.20} in {prefix}byteorder")
-
-      def read_storage(key: str, dtype: np.dtype, numel: int) -> np.ndarray:
-        member = f"{prefix}data/{key}"
-        if member not in names:
-          raise CheckpointFormatError(f"storage {member} is missing from the archive")
-        raw = archive.read(member)
-        if len(raw) != numel * dtype.itemsize:
-          raise CheckpointFormatError(f"storage {member} holds {len(raw)} bytes, expected "
-                                      f"{numel} x {dtype.itemsize}")
-        storage = np.frombuffer(raw, dtype=dtype)
-        return storage.byteswap() if byteorder != sys.byteorder else storage
-
-      with archive.open(pkl_name) as f:
-        state = _StateDictUnpickler(f, read_storage).load()
-  except CheckpointFormatError as e:
-    raise CheckpointFormatError(f"{path}: {e}; {_EXPECTED}.") from None
-  # A parse boundary: whatever else goes wrong inside a damaged archive (bad CRC, cut-off pickle,
-  # wrong argument types) is a property of the file, reported as such.
-  except Exception as e:  # pylint: disable=broad-except
-    raise CheckpointFormatError(f"{path}: the archive is damaged ({type(e).__name__}: {e}); "
-                                f"{_EXPECTED}. Delete the file and download it again.") from e
-  return _strip_data_parallel(state, path)
-
-
-def _strip_data_parallel(state: Any, path: pathlib.Path) -> dict[str, np.ndarray]:
-  if not isinstance(state, dict):
-    raise CheckpointFormatError(f"{path}: data.pkl holds a {type(state).__name__}, not a state "
-                                f"dict; {_EXPECTED} (torch.save(model.state_dict(), path)).")
-  arrays = {}
-  for key, value in state.items():
-    if not isinstance(value, np.ndarray):
-      raise CheckpointFormatError(
-          f"{path}: entry {key!r} holds {type(value).__name__} {value!r:.40}, not a tensor; "
-          f"{_EXPECTED} (reduce a training checkpoint to torch.save(model.state_dict(), path)).")
-    name = key[len("module."):] if key.startswith("module.") else key
-    if name in arrays:
-      raise CheckpointFormatError(f"{path}: both {key!r} and {name!r} are present; cannot strip "
-                                  "the nn.DataParallel 'module.' prefix unambiguously.")
-    arrays[name] = value
-  return arrays
-
-
-# ----------------------------------------------------------------------------------------------
 # The local cache of released files.
 
 
@@ -348,14 +112,39 @@ def _unavailable(entry: OfficialWeights, target: pathlib.Path, problem: str) -> 
           f"and put it at {target}, or set {HOME_ENV} to a folder that holds {entry.filename}.")
 
 
+def _unwritable(entry: OfficialWeights, target: pathlib.Path, error: OSError) -> str:
+  return (f"Cannot write the SpinNet {entry.name} weights into the cache folder {target.parent} "
+          f"({type(error).__name__}: {error.strerror or error}). To fix: set {HOME_ENV} to a "
+          f"folder you can write (export {HOME_ENV}=$HOME/.cache/spinnet_jax), or ask the owner "
+          f"of {target.parent} to put {entry.filename} there (download {entry.default_url}, "
+          f"SHA-256 {entry.sha256}).")
+
+
+def _remove_stale_parts(entry: OfficialWeights, folder: pathlib.Path) -> None:
+  """Deletes `.part` files of `entry` that no running download can still own (killed ones)."""
+  now = time.time()
+  for part in folder.glob(f".{entry.filename}.*.part"):
+    try:
+      if now - part.stat().st_mtime > _STALE_PART_S:
+        part.unlink()
+        logger.info("Removed %s, left over from an interrupted download.", part)
+    except OSError:  # gone already (another process cleaned it) or not ours to delete
+      pass
+
+
 def _download(entry: OfficialWeights, target: pathlib.Path) -> None:
   """Streams `entry.url` into `target`, verifying its SHA-256; leaves nothing behind on failure."""
   url = entry.url
-  target.parent.mkdir(parents=True, exist_ok=True)
+  try:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # The temporary file sits next to the target so os.replace is an atomic rename: a reader sees
+    # either no file or the whole verified file, never a partial download. Its name is unique,
+    # so two processes downloading at once do not write into each other's file.
+    fd, tmp_name = tempfile.mkstemp(dir=target.parent, prefix=f".{entry.filename}.",
+                                    suffix=".part")
+  except OSError as e:
+    raise WeightsUnavailableError(_unwritable(entry, target, e)) from e
   logger.info("Downloading the official SpinNet %s weights from %s to %s", entry.name, url, target)
-  # The temporary file sits next to the target so os.replace is an atomic rename: a reader sees
-  # either no file or the whole verified file, never a partial download.
-  fd, tmp_name = tempfile.mkstemp(dir=target.parent, prefix=f".{entry.filename}.", suffix=".part")
   try:
     digest = hashlib.sha256()
     with os.fdopen(fd, "wb") as out:
@@ -375,6 +164,7 @@ def _download(entry: OfficialWeights, target: pathlib.Path) -> None:
       raise WeightsUnavailableError(_unavailable(
           entry, target, f"The file downloaded from {url} has SHA-256 {digest.hexdigest()}, "
           f"expected {entry.sha256} (a corrupted or wrong file; it was discarded)"))
+    os.chmod(tmp_name, _FILE_MODE)
     os.replace(tmp_name, target)
   except BaseException:
     pathlib.Path(tmp_name).unlink(missing_ok=True)
@@ -394,13 +184,20 @@ def fetch_official_weights(name: str, *, download: bool = True) -> pathlib.Path:
 
   Raises:
     ValueError: `name` is not a released checkpoint.
-    WeightsUnavailableError: the file is not cached (or its hash is wrong) and could not be
-      downloaded or `download` is False; the message says where to put the file by hand.
+    WeightsUnavailableError: the file is not cached (or its hash is wrong, or it cannot be read)
+      and could not be downloaded (offline, the cache folder is not writable) or `download` is
+      False; the message says where to put the file by hand.
   """
   entry = _lookup(name)
   target = cache_dir() / entry.filename
+  if target.parent.is_dir():
+    _remove_stale_parts(entry, target.parent)
   if target.is_file():
-    found = sha256_file(target)
+    try:
+      found = sha256_file(target)
+    except OSError as e:
+      raise WeightsUnavailableError(_unavailable(
+          entry, target, f"The cached {target} cannot be read ({e.strerror or e})")) from e
     if found == entry.sha256:
       logger.debug("Using cached %s", target)
       return target
@@ -414,6 +211,14 @@ def fetch_official_weights(name: str, *, download: bool = True) -> pathlib.Path:
         _unavailable(entry, target, f"{target} does not exist and download=False"))
   _download(entry, target)
   return target
+
+
+def official_weights_for_sha256(digest: str) -> OfficialWeights | None:
+  """The released checkpoint whose file has this SHA-256, or None for any other file."""
+  for entry in OFFICIAL_WEIGHTS.values():
+    if entry.sha256 == digest:
+      return entry
+  return None
 
 
 def load_official_state_dict(name: str, *, download: bool = True) -> dict[str, np.ndarray]:

@@ -31,7 +31,7 @@ def _perturbed_model(seed: int) -> model_lib.SpinNetModel:
 def test_save_restore_model_round_trip(tmp_path):
   model = _perturbed_model(seed=3)
   written = checkpoints.save_model(model, tmp_path / "model")
-  restored = checkpoints.restore_model(written)
+  restored = model_lib.restore_model(written)
   assert restored.preset == model.preset
   chex.assert_trees_all_equal(checkpoints.network_variables(restored.network),
                               checkpoints.network_variables(model.network))
@@ -72,7 +72,7 @@ def test_workdir_restores_best_by_validation_loss(tmp_path):
     assert manager.best_step() == 20
   assert checkpoints.best_step(tmp_path) == 20
   for path in (tmp_path, tmp_path / "checkpoints"):
-    restored = checkpoints.restore_model(path)
+    restored = model_lib.restore_model(path)
     chex.assert_trees_all_equal(checkpoints.network_variables(restored.network),
                                 checkpoints.network_variables(models[20].network))
 
@@ -98,11 +98,11 @@ def test_training_state_round_trip_and_missing_step(tmp_path):
 
 def test_restore_model_errors_say_what_was_expected(tmp_path):
   with pytest.raises(FileNotFoundError, match="does not exist"):
-    checkpoints.restore_model(tmp_path / "nowhere")
+    model_lib.restore_model(tmp_path / "nowhere")
   (tmp_path / "junk").mkdir()
   (tmp_path / "junk" / "weights.bin").write_bytes(b"x")
   with pytest.raises(ValueError, match=r"model/ and metadata/.*weights\.bin"):
-    checkpoints.restore_model(tmp_path / "junk")
+    model_lib.restore_model(tmp_path / "junk")
   (tmp_path / "run" / "checkpoints").mkdir(parents=True)
   with pytest.raises(FileNotFoundError, match="No checkpoint steps"):
-    checkpoints.restore_model(tmp_path / "run")
+    model_lib.restore_model(tmp_path / "run")

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from spinnet_jax import checkpoints
+from spinnet_jax import model as model_lib
 from spinnet_jax import presets
 from spinnet_jax.datasets import DatasetLayoutError
 from spinnet_jax.training import configs as base
@@ -154,13 +155,13 @@ def test_resume_gives_the_parameters_of_an_uninterrupted_run(dataset_root, tmp_p
   for name in ("whole", "split"):
     with checkpoints.TrainCheckpoints(tmp_path / name) as manager:
       assert manager.latest_step() == 4
-    restored[name] = checkpoints.restore_model(tmp_path / name / "checkpoints" / "4")
+    restored[name] = model_lib.restore_model(tmp_path / name / "checkpoints" / "4")
   chex.assert_trees_all_equal(checkpoints.network_variables(restored["whole"].network),
                               checkpoints.network_variables(restored["split"].network))
   steps = [json.loads(line)["step"] for line in
            (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()]
   assert steps == sorted(steps) and steps[-1] == 4
-  best = checkpoints.restore_model(tmp_path / "whole")  # the workdir: the best checkpoint
+  best = model_lib.restore_model(tmp_path / "whole")  # the workdir: the best checkpoint
   assert best.preset == TINY_PRESET
 
 
@@ -306,7 +307,7 @@ def test_kitti_layout_batches_rotate_about_z_only(tmp_path):
 
 def test_init_from_a_saved_model_copies_its_weights(tmp_path):
   from flax import nnx  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import model as model_lib, network  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import network  # pylint: disable=g-import-not-at-top
   source = network.SpinNet(rngs=nnx.Rngs(42))
   source.eval()
   path = checkpoints.save_model(model_lib.SpinNetModel(source, TINY_PRESET, "test"),

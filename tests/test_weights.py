@@ -1,4 +1,4 @@
-"""Tests of spinnet_jax.weights: torch-free checkpoint reading, its safety, and the weights cache.
+"""Tests of the torch-free checkpoint reader (spinnet_jax.torch_checkpoint) and the weights cache.
 
 No test reaches the internet: an autouse fixture points the download URL at a local port that
 refuses connections and disables proxies, and the download tests use a local http.server.
@@ -25,7 +25,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from spinnet_jax import weights
+from spinnet_jax import torch_checkpoint, weights
 
 OFFICIAL_NPZ = {"3DMatch_best.pkl": "spinnet_3dmatch_official.npz",
                 "KITTI_best.pkl": "spinnet_kitti_official.npz"}
@@ -124,7 +124,7 @@ class _Malicious:
 
 @pytest.mark.parametrize("pkl_name", sorted(OFFICIAL_NPZ))
 def test_official_checkpoints_match_shared_npz_bit_for_bit(shared_dir, pkl_name):
-  state = weights.read_torch_state_dict(shared_dir / "weights" / pkl_name)
+  state = torch_checkpoint.read_torch_state_dict(shared_dir / "weights" / pkl_name)
   with np.load(shared_dir / "weights" / OFFICIAL_NPZ[pkl_name]) as ref:
     assert list(state) == list(ref.files)  # same keys, same order, 'module.' stripped
     for key in ref.files:
@@ -151,7 +151,7 @@ def test_strided_views_offsets_shared_storage_and_scalars(tmp_path):
   path = _write_checkpoint(tmp_path / "c.pkl", _torch_pickle(state),
                            {"0": base.astype("<f4").tobytes(),
                             "1": np.array([7], "<i8").tobytes()})
-  got = weights.read_torch_state_dict(path)
+  got = torch_checkpoint.read_torch_state_dict(path)
   assert list(got) == ["transposed", "whole", "count", "unprefixed.empty"]
   rows, cols = np.arange(3)[:, None], np.arange(4)[None, :]
   np.testing.assert_array_equal(got["transposed"], base[2 + rows + 3 * cols])
@@ -166,7 +166,7 @@ def test_big_endian_storages_are_byte_swapped(tmp_path):
   state = {"w": _Tensor(_StorageRef(FloatStorage, "0", 3), 0, (3,), (1,))}
   path = _write_checkpoint(tmp_path / "c.pkl", _torch_pickle(state),
                            {"0": values.astype(">f4").tobytes()}, byteorder=b"big")
-  got = weights.read_torch_state_dict(path)["w"]
+  got = torch_checkpoint.read_torch_state_dict(path)["w"]
   assert got.dtype == np.float32
   assert got.tobytes() == values.tobytes()
 
@@ -183,8 +183,8 @@ def test_big_endian_storages_are_byte_swapped(tmp_path):
 ], ids=["out-of-bounds", "missing-storage", "short-storage", "negative-stride"])
 def test_inconsistent_tensor_records_are_rejected(tmp_path, tensor, storages, message):
   path = _write_checkpoint(tmp_path / "c.pkl", _torch_pickle({"w": tensor}), storages)
-  with pytest.raises(weights.CheckpointFormatError, match=message) as info:
-    weights.read_torch_state_dict(path)
+  with pytest.raises(torch_checkpoint.CheckpointFormatError, match=message) as info:
+    torch_checkpoint.read_torch_state_dict(path)
   assert str(path) in str(info.value)
 
 
@@ -198,8 +198,8 @@ def test_forbidden_global_is_rejected_and_never_run(tmp_path, make_payload):
   # The payload is inside a perfectly shaped state dict, as an attacker would place it.
   data_pkl = _torch_pickle(collections.OrderedDict([("module.w", payload)]))
   path = _write_checkpoint(tmp_path / "evil.pkl", data_pkl, {})
-  with pytest.raises(weights.CheckpointFormatError) as info:
-    weights.read_torch_state_dict(path)
+  with pytest.raises(torch_checkpoint.CheckpointFormatError) as info:
+    torch_checkpoint.read_torch_state_dict(path)
   func = payload.func
   assert f"{func.__module__}.{func.__name__}" in str(info.value)
   assert "arbitrary code" in str(info.value)
@@ -216,9 +216,9 @@ def test_forbidden_global_payload_is_live_under_plain_pickle(tmp_path):
 def test_storage_pickled_inside_a_pickle_is_not_supported(tmp_path):
   data_pkl = _torch_pickle({"w": _Malicious(_load_from_bytes, (b"\x80\x02.",))})
   path = _write_checkpoint(tmp_path / "c.pkl", data_pkl, {})
-  with pytest.raises(weights.CheckpointFormatError,
+  with pytest.raises(torch_checkpoint.CheckpointFormatError,
                      match=r"torch\.storage\._load_from_bytes.*torch\.save\(model\.state_dict"):
-    weights.read_torch_state_dict(path)
+    torch_checkpoint.read_torch_state_dict(path)
 
 
 @pytest.mark.parametrize("obj,message", [
@@ -227,13 +227,13 @@ def test_storage_pickled_inside_a_pickle_is_not_supported(tmp_path):
 ])
 def test_pickles_that_are_not_state_dicts_are_rejected(tmp_path, obj, message):
   path = _write_checkpoint(tmp_path / "c.pkl", _torch_pickle(obj), {})
-  with pytest.raises(weights.CheckpointFormatError, match=message):
-    weights.read_torch_state_dict(path)
+  with pytest.raises(torch_checkpoint.CheckpointFormatError, match=message):
+    torch_checkpoint.read_torch_state_dict(path)
 
 
 def _assert_format_error(path, *fragments):
-  with pytest.raises(weights.CheckpointFormatError) as info:
-    weights.read_torch_state_dict(path)
+  with pytest.raises(torch_checkpoint.CheckpointFormatError) as info:
+    torch_checkpoint.read_torch_state_dict(path)
   message = str(info.value)
   assert isinstance(info.value, ValueError)
   for fragment in (str(path), "expected a PyTorch zip checkpoint such as 3DMatch_best.pkl",

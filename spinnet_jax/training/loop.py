@@ -15,7 +15,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import pathlib
+import tempfile
 import time
 from typing import Any, Callable
 
@@ -219,15 +221,78 @@ def _config_json(config: ml_collections.ConfigDict) -> dict:
   return json.loads(config.to_json_best_effort())
 
 
+# Config fields a resumed run may change: they decide how long it runs, what it logs and where
+# it finds its files, not what is learnt. Any other change (preset, batch, data, loss, optimiser,
+# seed, validation draws) would mix two experiments in one workdir, and the best step would be
+# chosen by validation losses that are not comparable.
+HARMLESS_CONFIG_FIELDS = frozenset({
+    "name", "num_epochs", "num_train_steps", "log_every_steps", "checkpoint_every_steps",
+    "keep_checkpoints", "data.root", "data.cache_dir", "data.prefetch",
+})
+
+
+def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
+  if not isinstance(tree, dict):
+    return {prefix: tree}
+  out = {}
+  for key, value in tree.items():
+    out.update(_flatten(value, f"{prefix}{key}."))
+  return {k.rstrip("."): v for k, v in out.items()}
+
+
+def check_resumed_config(stored: dict, config: ml_collections.ConfigDict,
+                         workdir: pathlib.Path, step: int) -> None:
+  """Raises if the config differs from a resumed checkpoint's in a field that shapes the run.
+
+  Harmless changes (`HARMLESS_CONFIG_FIELDS`) and fields the checkpoint predates are logged.
+  """
+  old, new = _flatten(stored), _flatten(_config_json(config))
+  changed = {k: (old[k], new.get(k)) for k in old if old[k] != new.get(k)}
+  added = sorted(k for k in new if k not in old)
+  harmful = {k: v for k, v in changed.items() if k not in HARMLESS_CONFIG_FIELDS}
+  if harmful:
+    listing = "; ".join(f"{k}: {a!r} in the checkpoint, {b!r} now" for k, (a, b) in
+                        sorted(harmful.items()))
+    restore = " ".join(f"--config.{k}={json.dumps(a)}" for k, (a, _) in sorted(harmful.items()))
+    raise ValueError(
+        f"Cannot resume step {step} of {workdir} with this config: {listing}. These fields shape "
+        "the model, the batches or the loss, so one workdir would mix two experiments. To fix: "
+        f"start a new run in a new workdir (--workdir {workdir}-2), or resume with the stored "
+        f"values ({restore}).")
+  for key in sorted(set(changed) - set(harmful)):
+    logging.info("Resuming with %s changed from %r to %r (a harmless field).", key,
+                 *changed[key])
+  if added:
+    logging.info("The checkpoint predates the config fields %s; using their current values.",
+                 ", ".join(added))
+
+
 def _trim_metrics(path: pathlib.Path, last_step: int) -> None:
-  """Drops lines past `last_step` (written by a run that died after its last checkpoint)."""
+  """Drops lines past `last_step` (written by a run that died after its last checkpoint).
+
+  A line that does not parse (the partial last line of a run killed mid-write) is dropped too,
+  with a warning.
+  """
   if not path.exists():
     return
-  kept = [line for line in path.read_text().splitlines()
-          if line.strip() and json.loads(line).get("step", 0) <= last_step]
-  tmp = path.with_suffix(".tmp")
-  tmp.write_text("".join(line + "\n" for line in kept))
-  tmp.replace(path)
+  kept, broken = [], 0
+  for line in path.read_text().splitlines():
+    if not line.strip():
+      continue
+    try:
+      record = json.loads(line)
+    except ValueError:
+      broken += 1
+      continue
+    if record.get("step", 0) <= last_step:
+      kept.append(line)
+  if broken:
+    logging.warning("%s: dropped %d unreadable line(s) (a run killed while writing it).", path,
+                    broken)
+  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+  with os.fdopen(fd, "w") as f:
+    f.write("".join(line + "\n" for line in kept))
+  os.replace(tmp, path)
 
 
 def _check_finite(step: int, metrics: dict, checkpoint_dir: pathlib.Path, last_saved) -> None:
@@ -275,19 +340,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
   workdir.mkdir(parents=True, exist_ok=True)
   metrics_path = workdir / METRICS_FILE
   manager = checkpoints.TrainCheckpoints(workdir, keep_last=config.keep_checkpoints)
-  start = manager.latest_step() or 0
+  start, restored = manager.restore_latest(
+      network_vars=trainer.network_vars(),
+      train_state={"opt_state": trainer.state["opt_state"], "step": trainer.state["step"]})
   if start:
-    restored = manager.restore(start, network_vars=trainer.network_vars(),
-                               train_state={"opt_state": trainer.state["opt_state"],
-                                            "step": trainer.state["step"]})
+    try:
+      check_resumed_config(restored["config"], config, workdir, start)
+    except ValueError:
+      manager.close()
+      raise
     trainer.state = dict(restored["network_vars"], **restored["train_state"])
-    stored = restored["config"]
-    changed = sorted(k for k, v in _config_json(config).items() if stored.get(k) != v)
     logging.warning("Resuming from step %d of %d in %s (data position %s).", start,
                     duration.total_steps, manager.directory, restored["data_position"])
-    if changed:
-      logging.warning("The config differs from the checkpoint's in: %s.", ", ".join(changed))
-    _trim_metrics(metrics_path, start)
+  _trim_metrics(metrics_path, start)
   if start >= duration.total_steps:
     logging.warning("The run in %s is already complete (%d steps).", workdir, start)
   source = f"trained with {config.name} config in {workdir.absolute()}"

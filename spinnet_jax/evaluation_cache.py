@@ -1,0 +1,124 @@
+"""The evaluation's on-disk descriptor cache: one verified .npz per fragment, safe to share.
+
+An entry is keyed by everything that decides its descriptors: the backend's identity (weights,
+preset), the package version, a fingerprint of the source of the modules that compute them,
+the points, the keypoints and the seed, so a fix to the code never reuses stale descriptors.
+Each entry stores the descriptors' shape and SHA-256; a read checks them and that every value is
+finite, and anything else (a damaged zip, a zero-byte file, NaN or overwritten values, another
+shape) is recomputed with a warning rather than fed to the metrics. Writes go to a uniquely named
+temporary file and are renamed into place, so several evaluations can share one cache folder.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib.metadata
+import logging
+import os
+import pathlib
+import tempfile
+import zipfile
+from typing import Optional
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+_FORMAT = "spinnet_jax.descriptor_cache/2"
+_PACKAGE = pathlib.Path(__file__).resolve().parent
+# The modules whose code decides a backend's descriptors; any other backend name fingerprints
+# the whole package (safe, if it invalidates more often).
+_CODE_FOR_BACKEND = {
+    "spinnet": ("api.py", "model.py", "network.py", "patches.py", "presets.py",
+                "spatial_transformer.py", "torch_checkpoint.py"),
+    "fpfh": ("registration.py",),
+}
+
+
+def package_version() -> str:
+  try:
+    return importlib.metadata.version("spinnet-jax")
+  except importlib.metadata.PackageNotFoundError:  # run from a source tree, not installed
+    return "0+unknown"
+
+
+@functools.lru_cache(maxsize=None)
+def code_fingerprint(backend_name: str) -> str:
+  """A hash of the source files that compute `backend_name`'s descriptors."""
+  names = _CODE_FOR_BACKEND.get(backend_name)
+  files = ([_PACKAGE / n for n in names] if names is not None
+           else sorted(_PACKAGE.rglob("*.py")))
+  digest = hashlib.sha256()
+  for path in files:
+    digest.update(path.relative_to(_PACKAGE).as_posix().encode() + b"\0")
+    digest.update(path.read_bytes() if path.exists() else b"(missing)")
+  return digest.hexdigest()[:16]
+
+
+def _array_sha256(array: np.ndarray) -> str:
+  return hashlib.sha256(np.ascontiguousarray(array).tobytes()).hexdigest()
+
+
+class DescriptorCache:
+  """One .npz per fragment under `root`, keyed by descriptor, code, points, keypoints and seed."""
+
+  def __init__(self, root: Optional[pathlib.Path]):
+    self.root = None if root is None else pathlib.Path(root)
+    self.hits = 0
+    self.recomputed = 0
+
+  def key(self, backend, points, keypoints, seed: int) -> str:
+    h = hashlib.sha1(backend.identity.encode())
+    h.update(f"|{_FORMAT}|{package_version()}|{code_fingerprint(backend.name)}|".encode())
+    for array in (points, keypoints):
+      h.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
+    h.update(str(seed).encode())
+    return h.hexdigest()
+
+  def _read(self, path: pathlib.Path, num_keypoints: int) -> np.ndarray:
+    """The verified descriptors of an entry; ValueError saying what is wrong otherwise."""
+    try:
+      with np.load(path, allow_pickle=False) as f:
+        descriptors = f["descriptors"]
+        shape, checksum = tuple(int(n) for n in f["shape"]), str(f["sha256"])
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+      raise ValueError(f"unreadable ({type(e).__name__}: {e})") from e
+    if descriptors.shape != shape or shape[:1] != (num_keypoints,):
+      raise ValueError(f"shape {descriptors.shape}, recorded {shape}, expected "
+                       f"({num_keypoints}, D)")
+    if _array_sha256(descriptors) != checksum:
+      raise ValueError("its descriptors differ from the SHA-256 recorded when it was written")
+    if not np.isfinite(descriptors).all():
+      raise ValueError(f"{int((~np.isfinite(descriptors)).sum())} non-finite values")
+    return descriptors
+
+  def _write(self, path: pathlib.Path, descriptors: np.ndarray, keypoints) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.npz")
+    try:
+      with os.fdopen(fd, "wb") as f:
+        np.savez(f, descriptors=descriptors, keypoints=np.asarray(keypoints, np.float32),
+                 shape=np.asarray(descriptors.shape, np.int64),
+                 sha256=np.asarray(_array_sha256(descriptors)))
+      os.replace(tmp, path)  # atomic: readers see the old entry or the whole new one
+    except BaseException:
+      pathlib.Path(tmp).unlink(missing_ok=True)
+      raise
+
+  def get_or_compute(self, backend, points, keypoints, seed) -> np.ndarray:
+    if self.root is None:
+      return backend.describe(points, keypoints, seed)
+    path = self.root / backend.name / f"{self.key(backend, points, keypoints, seed)}.npz"
+    if path.exists():
+      try:
+        descriptors = self._read(path, len(keypoints))
+        self.hits += 1
+        return descriptors
+      except ValueError as e:
+        self.recomputed += 1
+        logger.warning("Cached descriptors %s are damaged (%s); recomputing them and replacing "
+                       "the entry.", path, e)
+    descriptors = np.asarray(backend.describe(points, keypoints, seed), dtype=np.float32)
+    self._write(path, descriptors, keypoints)
+    return descriptors
