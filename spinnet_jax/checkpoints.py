@@ -22,7 +22,7 @@ import os
 import pathlib
 import shutil
 import tempfile
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import jax
 import numpy as np
@@ -99,6 +99,10 @@ def _preset_from_metadata(metadata: Mapping[str, Any], where: pathlib.Path) -> p
 
 class CheckpointIntegrityError(ValueError):
   """A checkpoint's files differ from the checksums recorded when it was saved, or are missing."""
+
+
+class ConfigMismatchError(ValueError):
+  """A run cannot resume: its config differs from the checkpoint's in a field that matters."""
 
 
 def _sha256(path: pathlib.Path) -> str:
@@ -405,7 +409,13 @@ class TrainCheckpoints:
     if jax.process_index() == 0:
       record_checksums(self.directory / str(step))
 
-  def restore(self, step: int, *, network_vars: Any, train_state: Any) -> dict[str, Any]:
+  def read_config(self, step: int) -> dict[str, Any]:
+    """The config stored with a step (JSON), without reading its arrays."""
+    return self._manager.restore(step, args=ocp.args.Composite(**{
+        CONFIG_ITEM: ocp.args.JsonRestore()}))[CONFIG_ITEM]
+
+  def restore(self, step: int, *, network_vars: Any, train_state: Any,
+              verify: bool = True) -> dict[str, Any]:
     """Restores a step into the given target trees (their shapes, dtypes and shardings).
 
     Returns:
@@ -418,8 +428,9 @@ class TrainCheckpoints:
     if step not in steps:
       raise FileNotFoundError(f"No checkpoint step {step} in {self.directory}; steps that exist: "
                               f"{steps}.")
-    step_dir = self.directory / str(step)
-    verify_checksums(step_dir, fix=_load_fix(step_dir))
+    if verify:
+      step_dir = self.directory / str(step)
+      verify_checksums(step_dir, fix=_load_fix(step_dir))
     restored = self._manager.restore(step, args=ocp.args.Composite(**{
         MODEL_ITEM: ocp.args.StandardRestore(network_vars),
         TRAIN_ITEM: ocp.args.StandardRestore(train_state),
@@ -431,13 +442,21 @@ class TrainCheckpoints:
             "data_position": restored[DATA_ITEM], "config": restored[CONFIG_ITEM],
             "manifest": restored[MANIFEST_ITEM]}
 
-  def restore_latest(self, *, network_vars: Any, train_state: Any
+  def restore_latest(self, *, network_vars: Any, train_state: Any,
+                     check_config: Callable[[dict, int], None] | None = None
                      ) -> tuple[int, dict[str, Any] | None]:
     """Restores the newest step that verifies, moving damaged newer steps aside.
 
-    A damaged step (a file that differs from its checksum, a missing item, anything Orbax cannot
-    read) is moved to `<workdir>/checkpoints_damaged/` with a warning that says so, and the next
-    older step is tried: earlier steps and the damaged files are all kept.
+    A step whose files differ from their checksums (flipped, truncated or missing files, a lost
+    item) is moved to `<workdir>/checkpoints_damaged/` with a warning that says so, and the next
+    older step is tried: earlier steps and the damaged files are all kept. A step that verifies
+    but still cannot be restored is an error, not moved: its files are as saved, so the cause
+    is elsewhere (usually a config that changed the state's structure).
+
+    Args:
+      network_vars, train_state: target trees, as for `restore`.
+      check_config: called with (stored config, step) before the arrays are read; it raises to
+        refuse resuming (a changed config).
 
     Returns:
       (step, restored as from `restore`), or (0, None) when no step is left to resume from.
@@ -445,18 +464,32 @@ class TrainCheckpoints:
     for step in sorted(self.all_steps(), reverse=True):
       step_dir = self.directory / str(step)
       try:
-        return step, self.restore(step, network_vars=network_vars, train_state=train_state)
-      # A parse boundary: whatever a damaged step makes Orbax or tensorstore raise.
-      except Exception as e:  # pylint: disable=broad-except
-        problem = (str(e).split(" To fix:")[0] if isinstance(e, CheckpointIntegrityError) else
-                   f"step {step} cannot be restored ({type(e).__name__}: {str(e)[:300]})")
+        verified = verify_checksums(step_dir)
+      except CheckpointIntegrityError as e:
         self._manager.close()
         moved = move_aside(step_dir)
         self._manager = self._open()  # it lists the steps once, when opened
         older = self.all_steps()
-        logger.warning("%s. Moved it to %s (kept for inspection, not deleted); %s", problem,
-                       moved, f"falling back to step {older[-1]}." if older else
-                       "no older step is left: training starts from the beginning.")
+        logger.warning("%s. Moved it to %s (kept for inspection, not deleted); %s",
+                       str(e).rstrip("."), moved, f"resuming from step {older[-1]} instead."
+                       if older else "no older step is left: training starts from the beginning.")
+        continue
+      try:
+        if check_config is not None:
+          check_config(self.read_config(step), step)
+        return step, self.restore(step, network_vars=network_vars, train_state=train_state,
+                                  verify=False)
+      except (ValueError, KeyError, OSError) as e:
+        if isinstance(e, ConfigMismatchError):
+          raise
+        state = ("its files match the checksums recorded at save time" if verified else
+                 "it has no checksums to verify its files")
+        raise CheckpointIntegrityError(
+            f"Cannot resume from {_describe_checkpoint(step_dir)}: {state}, but Orbax cannot "
+            f"restore it ({type(e).__name__}: {str(e)[:300]}). To fix: if the config changed "
+            "the model or optimiser, start a new workdir; if the step is damaged, move "
+            f"{step_dir} into {step_dir.parent.parent / DAMAGED_SUBDIR}/ and rerun to resume "
+            "from the step before it.") from e
     return 0, None
 
   def close(self) -> None:

@@ -9,8 +9,10 @@ seconds on a CPU.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -21,6 +23,7 @@ import ml_collections
 import numpy as np
 import pytest
 
+import fault_injection as faults
 from spinnet_jax import checkpoints
 from spinnet_jax import model as model_lib
 from spinnet_jax import presets
@@ -141,9 +144,21 @@ def test_batches_are_deterministic_and_positives_correspond(dataset_root, tmp_pa
   np.testing.assert_array_equal(local["anchor_keypoints"], first["anchor_keypoints"][2:])
 
 
-def test_resume_gives_the_parameters_of_an_uninterrupted_run(dataset_root, tmp_path):
-  cache = tmp_path / "cache"
-  whole = loop.train_and_evaluate(tiny_config(dataset_root, cache), tmp_path / "whole")
+@pytest.fixture(scope="module")
+def whole_run(dataset_root, tmp_path_factory):
+  """One uninterrupted tiny run (checkpoints at steps 2 and 4): (workdir, overlap cache, summary)."""
+  cache = tmp_path_factory.mktemp("overlap")
+  workdir = tmp_path_factory.mktemp("whole") / "run"
+  return workdir, cache, loop.train_and_evaluate(tiny_config(dataset_root, cache), workdir)
+
+
+def _step_variables(workdir: pathlib.Path, step: int) -> dict:
+  return checkpoints.network_variables(
+      model_lib.restore_model(workdir / "checkpoints" / str(step)).network)
+
+
+def test_resume_gives_the_parameters_of_an_uninterrupted_run(dataset_root, whole_run, tmp_path):
+  workdir, cache, whole = whole_run
   assert whole["steps"] == 4 and whole["start_step"] == 0
   losses = [loss for _, loss in whole["train_losses"]]
   assert all(np.isfinite(losses))
@@ -151,18 +166,45 @@ def test_resume_gives_the_parameters_of_an_uninterrupted_run(dataset_root, tmp_p
   loop.train_and_evaluate(tiny_config(dataset_root, cache, num_train_steps=2), tmp_path / "split")
   resumed = loop.train_and_evaluate(tiny_config(dataset_root, cache), tmp_path / "split")
   assert resumed["start_step"] == 2 and resumed["steps"] == 4
-  restored = {}
-  for name in ("whole", "split"):
-    with checkpoints.TrainCheckpoints(tmp_path / name) as manager:
+  for run in (workdir, tmp_path / "split"):
+    with checkpoints.TrainCheckpoints(run) as manager:
       assert manager.latest_step() == 4
-    restored[name] = model_lib.restore_model(tmp_path / name / "checkpoints" / "4")
-  chex.assert_trees_all_equal(checkpoints.network_variables(restored["whole"].network),
-                              checkpoints.network_variables(restored["split"].network))
+  chex.assert_trees_all_equal(_step_variables(workdir, 4), _step_variables(tmp_path / "split", 4))
   steps = [json.loads(line)["step"] for line in
            (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()]
   assert steps == sorted(steps) and steps[-1] == 4
-  best = model_lib.restore_model(tmp_path / "whole")  # the workdir: the best checkpoint
+  best = model_lib.restore_model(workdir)  # the workdir: the best checkpoint
   assert best.preset == TINY_PRESET
+
+
+def test_resume_past_a_damaged_step_gives_the_uninterrupted_parameters(dataset_root, whole_run,
+                                                                       tmp_path, caplog):
+  workdir, cache, _ = whole_run
+  run = pathlib.Path(shutil.copytree(workdir, tmp_path / "run"))
+  faults.flip_bytes(faults.array_files(run / "checkpoints" / "4" / "train_state")[0])
+  with open(run / "metrics.jsonl", "a") as f:
+    f.write('{"step": 5, "loss": 0.')  # and a run killed while writing its metrics
+  caplog.set_level(logging.WARNING)
+  summary = loop.train_and_evaluate(tiny_config(dataset_root, cache), run)
+  assert summary["start_step"] == 2 and "resuming from step 2 instead" in caplog.text
+  assert "step 4 of the training run" in caplog.text and "train_state/" in caplog.text
+  assert (run / checkpoints.DAMAGED_SUBDIR / "4" / "train_state").is_dir()  # kept, not deleted
+  # Steps 2 -> 4 again from the intact step 2: the same parameters as the undamaged run.
+  chex.assert_trees_all_equal(_step_variables(run, 4), _step_variables(workdir, 4))
+  steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+  assert steps == sorted(steps) and steps[-1] == 4
+
+
+def test_resume_with_another_batch_size_is_refused_and_changes_nothing(dataset_root, whole_run,
+                                                                       tmp_path):
+  workdir, cache, _ = whole_run
+  run = pathlib.Path(shutil.copytree(workdir, tmp_path / "run"))
+  with pytest.raises(checkpoints.ConfigMismatchError,
+                     match=r"batch_size: 4 in the checkpoint, 8 now.*new workdir"):
+    loop.train_and_evaluate(tiny_config(dataset_root, cache, batch_size=8, num_train_steps=6), run)
+  for step in (2, 4):
+    assert checkpoints.verify_checksums(run / "checkpoints" / str(step))
+  assert not (run / checkpoints.DAMAGED_SUBDIR).exists()
 
 
 def test_non_finite_loss_stops_with_the_step(dataset_root, tmp_path):

@@ -254,7 +254,7 @@ def check_resumed_config(stored: dict, config: ml_collections.ConfigDict,
     listing = "; ".join(f"{k}: {a!r} in the checkpoint, {b!r} now" for k, (a, b) in
                         sorted(harmful.items()))
     restore = " ".join(f"--config.{k}={json.dumps(a)}" for k, (a, _) in sorted(harmful.items()))
-    raise ValueError(
+    raise checkpoints.ConfigMismatchError(
         f"Cannot resume step {step} of {workdir} with this config: {listing}. These fields shape "
         "the model, the batches or the loss, so one workdir would mix two experiments. To fix: "
         f"start a new run in a new workdir (--workdir {workdir}-2), or resume with the stored "
@@ -340,15 +340,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
   workdir.mkdir(parents=True, exist_ok=True)
   metrics_path = workdir / METRICS_FILE
   manager = checkpoints.TrainCheckpoints(workdir, keep_last=config.keep_checkpoints)
-  start, restored = manager.restore_latest(
-      network_vars=trainer.network_vars(),
-      train_state={"opt_state": trainer.state["opt_state"], "step": trainer.state["step"]})
+  try:
+    start, restored = manager.restore_latest(
+        network_vars=trainer.network_vars(),
+        train_state={"opt_state": trainer.state["opt_state"], "step": trainer.state["step"]},
+        check_config=lambda stored, step: check_resumed_config(stored, config, workdir, step))
+  except Exception:
+    manager.close()
+    raise
   if start:
-    try:
-      check_resumed_config(restored["config"], config, workdir, start)
-    except ValueError:
-      manager.close()
-      raise
     trainer.state = dict(restored["network_vars"], **restored["train_state"])
     logging.warning("Resuming from step %d of %d in %s (data position %s).", start,
                     duration.total_steps, manager.directory, restored["data_position"])
