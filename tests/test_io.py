@@ -129,3 +129,62 @@ def test_transform_round_trip(tmp_path):
   transform[:3, 3] = [1.0, -2.0, 0.5]
   io.write_transform(tmp_path / "T.txt", transform)
   np.testing.assert_array_equal(io.read_transform(tmp_path / "T.txt"), transform)
+
+
+# ----------------------------------------------------------------------------------------------
+# Truncated or lying files: open3d returns the declared number of rows (the missing ones as
+# zeros, or garbage) with only a printed warning, so the header is checked against the file.
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd"])
+def test_truncated_binary_cloud_is_an_error(tmp_path, points, suffix):
+  path = io.write_point_cloud(tmp_path / f"cloud{suffix}", points)
+  data = path.read_bytes()
+  path.write_bytes(data[:len(data) // 2])
+  with pytest.raises(io.PointCloudError, match=rf"{path} is truncated.*declares 200 points.*"
+                     "Copy or export the file again"):
+    io.read_point_cloud(path)
+
+
+def test_header_declaring_more_vertices_than_the_file_holds(tmp_path):
+  path = tmp_path / "lying.ply"
+  header = (b"ply\nformat binary_little_endian 1.0\nelement vertex 100000\nproperty float x\n"
+            b"property float y\nproperty float z\nend_header\n")
+  path.write_bytes(header + np.random.default_rng(0).bytes(1000))
+  with pytest.raises(io.PointCloudError, match=r"declares 100000 points, which need 1200000 "
+                     r"bytes of data, but the file holds 1000"):
+    io.read_point_cloud(path)
+
+
+def test_truncated_ascii_ply_is_an_error(tmp_path, points):
+  path = tmp_path / "cloud.ply"
+  rows = "\n".join(" ".join(f"{v:.6f}" for v in p) for p in points[:150])
+  path.write_text("ply\nformat ascii 1.0\nelement vertex 200\nproperty double x\n"
+                  f"property double y\nproperty double z\nend_header\n{rows}\n")
+  with pytest.raises(io.PointCloudError, match=r"declares 200 points, which need 200 lines.*"
+                     "holds 150"):
+    io.read_point_cloud(path)
+
+
+def test_real_fragment_cut_in_half(shared_dir, tmp_path):
+  original = shared_dir / "data/3dmatch/fullres/7-scenes-redkitchen/cloud_bin_0.ply"
+  cut = tmp_path / "cloud_bin_0.ply"
+  data = original.read_bytes()
+  cut.write_bytes(data[:len(data) // 2])
+  with pytest.raises(io.PointCloudError, match=rf"{cut} is truncated.*258342 points"):
+    io.read_point_cloud(cut)
+
+
+@pytest.mark.parametrize("layout", ["float64 x 4", "float32 x 3"])
+def test_kitti_bin_of_another_layout_names_the_expected_one(tmp_path, layout):
+  rng = np.random.default_rng(0)
+  scan = np.column_stack([rng.uniform(-60, 60, (4000, 2)), rng.uniform(-3, 2, 4000),
+                          rng.uniform(0, 1, 4000)])
+  path = tmp_path / "000000.bin"
+  if layout == "float64 x 4":
+    scan.astype(np.float64).tofile(path)
+  else:
+    scan[:, :3].astype(np.float32).tofile(path)  # 4000 x 12 bytes: a multiple of 16
+  with pytest.raises(io.PointCloudError, match=r"implausible for a KITTI Velodyne \.bin, which "
+                     r"holds N x 4 little-endian float32.*float64, or N x 3"):
+    io.read_point_cloud(path)

@@ -19,6 +19,7 @@ import pickle
 import shutil
 import socket
 import threading
+import time
 import urllib.request
 import zipfile
 
@@ -463,3 +464,76 @@ def test_server_that_never_answers_times_out(cache, monkeypatch):
       weights.fetch_official_weights("3DMatch")
   assert str(cache / "3DMatch_best.pkl") in str(info.value)
   assert list(cache.iterdir()) == []
+
+
+def test_download_is_readable_by_every_user_of_a_shared_cache(shared_dir, served, cache):
+  shutil.copy(shared_dir / "weights" / "KITTI_best.pkl", served)
+  path = weights.fetch_official_weights("KITTI")
+  assert path.stat().st_mode & 0o777 == 0o644
+
+
+def test_stale_part_files_are_removed(weights_home, tmp_path, monkeypatch):
+  home = pathlib.Path(shutil.copytree(weights_home, tmp_path / "home"))
+  monkeypatch.setenv(weights.HOME_ENV, str(home))
+  stale, fresh = home / ".KITTI_best.pkl.abc123.part", home / ".KITTI_best.pkl.def456.part"
+  for part in (stale, fresh):
+    part.write_bytes(b"half a download")
+  old = time.time() - 2 * 3600
+  os.utime(stale, (old, old))
+  assert weights.fetch_official_weights("KITTI", download=False) == home / "KITTI_best.pkl"
+  assert not stale.exists()
+  assert fresh.exists()  # may belong to a download running in another process
+
+
+def test_unwritable_cache_says_what_to_do(served, tmp_path, monkeypatch, urlopen_calls):
+  blocker = tmp_path / "a_file"
+  blocker.write_text("not a folder")
+  monkeypatch.setenv(weights.HOME_ENV, str(blocker / "cache"))  # cannot be created: a file
+  with pytest.raises(weights.WeightsUnavailableError) as info:
+    weights.fetch_official_weights("3DMatch")
+  message = str(info.value)
+  assert f"Cannot write the SpinNet 3DMatch weights into the cache folder {blocker / 'cache'}" \
+      in message
+  assert f"set {weights.HOME_ENV} to a folder you can write" in message
+  assert weights.OFFICIAL_WEIGHTS["3DMatch"].default_url in message
+  assert urlopen_calls == []
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def test_read_only_cache_folder(served, tmp_path, monkeypatch):
+  home = tmp_path / "ro"
+  home.mkdir(mode=0o555)
+  monkeypatch.setenv(weights.HOME_ENV, str(home))
+  with pytest.raises(weights.WeightsUnavailableError, match="PermissionError.*folder you can write"):
+    weights.fetch_official_weights("KITTI")
+
+
+# ----------------------------------------------------------------------------------------------
+# Which preset weights given by path get: the file's SHA-256 decides for official files.
+
+
+def test_official_file_under_another_name_gets_its_own_preset(shared_dir, tmp_path, caplog):
+  from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top
+  disguised = tmp_path / "3DMatch_best.pkl"
+  shutil.copy(shared_dir / "weights" / "KITTI_best.pkl", disguised)
+  caplog.set_level(logging.INFO, logger=model_lib.__name__)
+  assert model_lib.load_pretrained(disguised).preset.name == "kitti"
+  assert "official KITTI_best.pkl weights (by its SHA-256)" in caplog.text
+  assert model_lib.load_pretrained(disguised, preset="3dmatch").preset.name == "3dmatch"
+
+
+def test_other_file_gets_the_preset_its_name_says_with_a_note(shared_dir, tmp_path, caplog):
+  from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top
+  state = torch_checkpoint.read_torch_state_dict(shared_dir / "weights" / "KITTI_best.pkl")
+  retrained = tmp_path / "my_kitti_finetune.pkl"
+  shutil.copy(shared_dir / "weights" / "KITTI_best.pkl", retrained)
+  with open(retrained, "ab") as f:
+    f.write(b"\0")  # another SHA-256; zip readers ignore trailing bytes
+  assert len(torch_checkpoint.read_torch_state_dict(retrained)) == len(state)
+  caplog.set_level(logging.INFO, logger=model_lib.__name__)
+  assert model_lib.load_pretrained(retrained).preset.name == "kitti"
+  assert "not an official release file" in caplog.text and "preset=" in caplog.text
+  unnamed = tmp_path / "weights.pkl"
+  shutil.copy(retrained, unnamed)
+  with pytest.raises(ValueError, match="names neither release; pass preset="):
+    model_lib.load_pretrained(unnamed)

@@ -1,0 +1,131 @@
+"""The evaluation's descriptor cache: damaged or poisoned entries are recomputed, never used."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import zipfile
+
+import numpy as np
+import pytest
+
+from spinnet_jax import evaluation_cache
+from spinnet_jax.evaluation import DescriptorBackend
+
+
+class _Counting:
+  """A deterministic descriptor that counts its calls."""
+
+  def __init__(self):
+    self.calls = 0
+
+  def __call__(self, points, keypoints, seed):
+    self.calls += 1
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=(len(keypoints), 8)).astype(np.float32)
+
+
+@pytest.fixture
+def setup(tmp_path):
+  describe = _Counting()
+  backend = DescriptorBackend(identity="test:v1", describe=describe, name="test")
+  cache = evaluation_cache.DescriptorCache(tmp_path)
+  rng = np.random.default_rng(0)
+  points, keypoints = rng.normal(size=(50, 3)), rng.normal(size=(6, 3))
+  first = cache.get_or_compute(backend, points, keypoints, 3)
+  (path,) = (tmp_path / "test").glob("*.npz")
+  return cache, backend, describe, (points, keypoints, 3), first, path
+
+
+def _poison(path, descriptors):
+  """Rewrites an entry's descriptors, keeping its recorded shape and checksum."""
+  with np.load(path) as f:
+    fields = {k: f[k] for k in f.files}
+  fields["descriptors"] = descriptors
+  np.savez(path, **fields)
+
+
+def _bad_crc(path):
+  with zipfile.ZipFile(path) as archive:
+    info = archive.getinfo("descriptors.npy")
+  data = bytearray(path.read_bytes())
+  data[info.header_offset + 30 + len(info.filename) + 200] ^= 0xFF  # inside the stored array
+  path.write_bytes(bytes(data))
+
+
+FAULTS = {
+    "nan": lambda path, d: _poison(path, np.full_like(d, np.nan)),
+    "random": lambda path, d: _poison(path, np.random.default_rng(1).normal(size=d.shape)
+                                      .astype(np.float32)),
+    "shape": lambda path, d: _poison(path, d[:3]),
+    "zero bytes": lambda path, d: path.write_bytes(b""),
+    "bad zip": lambda path, d: path.write_bytes(b"PK\x03\x04 not really a zip"),
+    "bad crc": lambda path, d: _bad_crc(path),
+}
+
+
+def test_hit_uses_the_entry(setup):
+  cache, backend, describe, args, first, _ = setup
+  np.testing.assert_array_equal(cache.get_or_compute(backend, *args), first)
+  assert describe.calls == 1 and cache.hits == 1
+
+
+@pytest.mark.parametrize("fault", sorted(FAULTS))
+def test_damaged_entry_is_recomputed_with_a_warning(setup, caplog, fault):
+  cache, backend, describe, args, first, path = setup
+  FAULTS[fault](path, first)
+  caplog.set_level(logging.WARNING, logger=evaluation_cache.__name__)
+  again = cache.get_or_compute(backend, *args)
+  np.testing.assert_array_equal(again, first)
+  assert describe.calls == 2 and cache.recomputed == 1 and cache.hits == 0
+  assert str(path) in caplog.text and "recomputing" in caplog.text
+  # The entry was replaced by a good one: the next read is a hit.
+  np.testing.assert_array_equal(cache.get_or_compute(backend, *args), first)
+  assert describe.calls == 2 and cache.hits == 1
+
+
+def test_key_covers_version_and_code(setup, monkeypatch):
+  cache, backend, _, args, _, _ = setup
+  key = cache.key(backend, *args)
+  monkeypatch.setattr(evaluation_cache, "package_version", lambda: "99.0")
+  assert cache.key(backend, *args) != key
+  monkeypatch.undo()
+  monkeypatch.setattr(evaluation_cache, "code_fingerprint", lambda name: "edited")
+  assert cache.key(backend, *args) != key
+
+
+def test_code_fingerprint_follows_the_source(tmp_path, monkeypatch):
+  source = evaluation_cache._PACKAGE / "registration.py"  # pylint: disable=protected-access
+  (tmp_path / "registration.py").write_bytes(source.read_bytes())
+  monkeypatch.setattr(evaluation_cache, "_PACKAGE", tmp_path)
+  evaluation_cache.code_fingerprint.cache_clear()
+  before = evaluation_cache.code_fingerprint("fpfh")
+  with open(tmp_path / "registration.py", "a") as f:
+    f.write("\n# a fix\n")
+  evaluation_cache.code_fingerprint.cache_clear()
+  assert evaluation_cache.code_fingerprint("fpfh") != before
+  monkeypatch.undo()
+  evaluation_cache.code_fingerprint.cache_clear()
+  assert evaluation_cache.code_fingerprint("spinnet") != evaluation_cache.code_fingerprint("fpfh")
+
+
+def test_concurrent_writers_of_one_entry(setup):
+  """Two evaluations sharing a cache used to collide on a fixed temporary name."""
+  cache, backend, _, args, first, path = setup
+  errors = []
+
+  def write():
+    for _ in range(40):
+      try:
+        cache._write(path, first, args[1])  # pylint: disable=protected-access
+      except Exception as e:  # pylint: disable=broad-except
+        errors.append(e)
+
+  threads = [threading.Thread(target=write) for _ in range(3)]
+  for t in threads:
+    t.start()
+  for t in threads:
+    t.join()
+  assert errors == []
+  np.testing.assert_array_equal(cache._read(path, len(args[1])), first)  # pylint: disable=protected-access
+  assert sorted(p.name for p in path.parent.iterdir()) == [path.name]  # no temporary left
