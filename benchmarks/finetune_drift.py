@@ -53,7 +53,7 @@ def main() -> None:
   args = parser.parse_args()
   import numpy as np  # pylint: disable=g-import-not-at-top
   import spinnet_jax  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import checkpoints  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import checkpoints, model as model_lib  # pylint: disable=g-import-not-at-top
 
   with np.load(SHARED / "golden/spinnet_3dmatch_golden.npz") as golden:
     patches = golden["patches"]
@@ -67,7 +67,7 @@ def main() -> None:
       _run(args.steps, args.batch_size, lr, freeze, workdir)
       row = []
       for step in range(1, args.steps + 1):
-        model = checkpoints.restore_model(workdir / checkpoints.CHECKPOINT_SUBDIR / str(step))
+        model = model_lib.restore_model(workdir / checkpoints.CHECKPOINT_SUBDIR / str(step))
         cos = np.sum(spinnet_jax.describe_patches(patches, model=model) * reference, axis=1)
         row.append((step, float(cos.mean()), float(cos.min())))
       results.append((label, row))

@@ -44,7 +44,7 @@ def main() -> None:
   best = checkpoints.best_step(run)
   best_val = [r for r in rows if r.get("step") == best and "val_loss" in r][-1]
 
-  trained = checkpoints.restore_model(run)
+  trained = model.restore_model(run)
   random_net = network.SpinNet(rngs=nnx.Rngs(0))  # the smoke config's seed
   random_net.eval()
   random_dir = checkpoints.save_model(

@@ -26,7 +26,7 @@ def main() -> None:
   parser.add_argument("--compare", type=pathlib.Path)
   args = parser.parse_args()
   sys.path.insert(0, str(ROOT))
-  from spinnet_jax import checkpoints  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import checkpoints, model as model_lib  # pylint: disable=g-import-not-at-top
 
   command = [sys.executable, str(ROOT / "train.py"), "--config", str(ROOT / "configs/smoke.py"),
              "--workdir", str(args.workdir)]
@@ -46,8 +46,8 @@ def main() -> None:
     import jax  # pylint: disable=g-import-not-at-top
     import numpy as np  # pylint: disable=g-import-not-at-top
     ours = checkpoints.network_variables(
-        checkpoints.restore_model(checkpoint_dir / str(final)).network)
-    theirs = checkpoints.network_variables(checkpoints.restore_model(
+        model_lib.restore_model(checkpoint_dir / str(final)).network)
+    theirs = checkpoints.network_variables(model_lib.restore_model(
         args.compare / checkpoints.CHECKPOINT_SUBDIR / str(final)).network)
     diffs = jax.tree.leaves(jax.tree.map(lambda a, b: float(np.max(np.abs(
         np.asarray(a) - np.asarray(b)))), ours, theirs))

@@ -15,14 +15,12 @@ otherwise loads as plausible, different weights. On resume a damaged step is mov
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import os
 import pathlib
 import shutil
-import tempfile
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any, Callable, Mapping
 
 import jax
 import numpy as np
@@ -30,6 +28,9 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from spinnet_jax import presets
+from spinnet_jax.checkpoint_integrity import (CHECKSUMS_FILE, CheckpointIntegrityError,
+                                             describe_checkpoint, record_checksums,
+                                             verify_checksums)
 
 MODEL_ITEM = "model"
 METADATA_ITEM = "metadata"
@@ -39,11 +40,8 @@ CONFIG_ITEM = "config"
 MANIFEST_ITEM = "manifest"
 CHECKPOINT_SUBDIR = "checkpoints"
 VALIDATION_METRIC = "val_loss"
-CHECKSUMS_FILE = "checksums.json"
 DAMAGED_SUBDIR = "checkpoints_damaged"
 _FORMAT = "spinnet_jax.model/1"
-_CHECKSUMS_FORMAT = "spinnet_jax.checksums/1"
-_CHUNK_BYTES = 1 << 20
 
 logger = logging.getLogger(__name__)
 
@@ -97,105 +95,8 @@ def _preset_from_metadata(metadata: Mapping[str, Any], where: pathlib.Path) -> p
                      f"spinnet_jax.presets.Preset ({e}).") from e
 
 
-class CheckpointIntegrityError(ValueError):
-  """A checkpoint's files differ from the checksums recorded when it was saved, or are missing."""
-
-
 class ConfigMismatchError(ValueError):
   """A run cannot resume: its config differs from the checkpoint's in a field that matters."""
-
-
-def _sha256(path: pathlib.Path) -> str:
-  digest = hashlib.sha256()
-  with open(path, "rb") as f:
-    for chunk in iter(lambda: f.read(_CHUNK_BYTES), b""):
-      digest.update(chunk)
-  return digest.hexdigest()
-
-
-def _checkpoint_files(directory: pathlib.Path) -> list[pathlib.Path]:
-  return sorted(p for p in directory.rglob("*") if p.is_file() and p.name != CHECKSUMS_FILE
-                and not p.name.startswith(f".{CHECKSUMS_FILE}."))
-
-
-def record_checksums(directory: PathLike) -> pathlib.Path:
-  """Writes `<directory>/checksums.json`: the size and SHA-256 of every file under `directory`.
-
-  Written through a uniquely named temporary file and an atomic rename, so a reader sees either
-  no record or a whole one.
-  """
-  directory = pathlib.Path(directory)
-  files = {p.relative_to(directory).as_posix(): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
-           for p in _checkpoint_files(directory)}
-  record = {"format": _CHECKSUMS_FORMAT, "files": files}
-  fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{CHECKSUMS_FILE}.", suffix=".tmp")
-  try:
-    with os.fdopen(fd, "w") as f:
-      json.dump(record, f, indent=1, sort_keys=True)
-    os.replace(tmp, directory / CHECKSUMS_FILE)
-  except BaseException:
-    pathlib.Path(tmp).unlink(missing_ok=True)
-    raise
-  return directory / CHECKSUMS_FILE
-
-
-def _describe_checkpoint(directory: pathlib.Path) -> str:
-  if directory.name.isdigit() and directory.parent.name == CHECKPOINT_SUBDIR:
-    return f"step {directory.name} of the training run in {directory.parent.parent}"
-  return f"the model directory {directory}"
-
-
-def verify_checksums(directory: PathLike, items: Iterable[str] | None = None, *,
-                     fix: str = "") -> bool:
-  """Checks the files of a checkpoint against the checksums recorded when it was saved.
-
-  Args:
-    directory: a model directory or one step folder of a training workdir.
-    items: only check files inside these Orbax items (and the top-level files); all if None.
-    fix: what the user should do, appended to the error message.
-
-  Returns:
-    True when every file verified; False when the checkpoint has no checksum record (written by
-    spinnet_jax before checksums were recorded), after a warning.
-
-  Raises:
-    CheckpointIntegrityError: a recorded file is missing, has another size or another SHA-256,
-      or the record itself is unreadable. The message names the step, the file and `fix`.
-  """
-  directory = pathlib.Path(directory)
-  what = _describe_checkpoint(directory)
-  record_path = directory / CHECKSUMS_FILE
-  if not record_path.exists():
-    logger.warning("%s has no %s (saved before spinnet_jax recorded checksums): its files cannot "
-                   "be verified.", what, CHECKSUMS_FILE)
-    return False
-  try:
-    record = json.loads(record_path.read_text())
-    files = record["files"]
-    if record.get("format") != _CHECKSUMS_FORMAT or not isinstance(files, dict):
-      raise ValueError(f"format {record.get('format')!r}")
-  except (ValueError, KeyError, TypeError, AttributeError) as e:
-    raise CheckpointIntegrityError(f"{what} is damaged: its checksum record {record_path} is "
-                                   f"unreadable ({e}). {fix}".rstrip()) from e
-  wanted = None if items is None else set(items)
-  problems = []
-  for name, entry in files.items():
-    parts = name.split("/")
-    if wanted is not None and len(parts) > 1 and parts[0] not in wanted:
-      continue
-    path = directory / name
-    if not path.is_file():
-      problems.append(f"{path} is missing")
-    elif path.stat().st_size != entry["bytes"]:
-      problems.append(f"{path} has {path.stat().st_size} bytes, {entry['bytes']} when saved "
-                      "(truncated or overwritten)")
-    elif _sha256(path) != entry["sha256"]:
-      problems.append(f"{path} differs from its SHA-256 recorded at save time (the data is "
-                      "corrupted)")
-  if problems:
-    more = f" (and {len(problems) - 1} more damaged files)" if len(problems) > 1 else ""
-    raise CheckpointIntegrityError(f"{what} is damaged: {problems[0]}{more}. {fix}".rstrip())
-  return True
 
 
 def save_model(model, directory: PathLike, *, overwrite: bool = False) -> pathlib.Path:
@@ -247,7 +148,7 @@ def _read_metrics(step_dir: pathlib.Path) -> dict | None:
   except (OSError, ValueError) as e:
     if path.exists():
       logger.warning("Cannot read the metrics of %s (%s); it is not considered for the best "
-                     "step.", _describe_checkpoint(step_dir), e)
+                     "step.", describe_checkpoint(step_dir), e)
     return None
   return metrics if isinstance(metrics, dict) else None
 
@@ -335,7 +236,7 @@ def restore_network(path: PathLike):
     # Orbax and tensorstore raise many types on damaged files (an unverifiable old checkpoint).
     except Exception as e:  # pylint: disable=broad-except
       raise CheckpointIntegrityError(
-          f"Could not restore the SpinNet variables of {_describe_checkpoint(directory)} "
+          f"Could not restore the SpinNet variables of {describe_checkpoint(directory)} "
           f"({type(e).__name__}: {str(e)[:300]}). {fix}") from e
   preset = _preset_from_metadata(restored[METADATA_ITEM], directory)
   load_network_variables(network, restored[MODEL_ITEM])
@@ -485,7 +386,7 @@ class TrainCheckpoints:
         state = ("its files match the checksums recorded at save time" if verified else
                  "it has no checksums to verify its files")
         raise CheckpointIntegrityError(
-            f"Cannot resume from {_describe_checkpoint(step_dir)}: {state}, but Orbax cannot "
+            f"Cannot resume from {describe_checkpoint(step_dir)}: {state}, but Orbax cannot "
             f"restore it ({type(e).__name__}: {str(e)[:300]}). To fix: if the config changed "
             "the model or optimiser, start a new workdir; if the step is damaged, move "
             f"{step_dir} into {step_dir.parent.parent / DAMAGED_SUBDIR}/ and rerun to resume "

@@ -4,7 +4,9 @@ One entry point, `read_point_cloud(path)`, turns every format the SpinNet ecosys
 (N, 3) float64 array in the file's own units: `.ply`/`.pcd` (and the other formats open3d reads),
 `.npz` with a `points` array, `.npy`, Predator's `.pth` (a legacy torch pickle of one numpy array,
 read here without torch through a restricted unpickler) and KITTI Velodyne `.bin` (N x 4 float32).
-Failures say what was wrong with which file: missing, empty, or not a point cloud at all.
+Failures say what was wrong with which file: missing, empty, or not a point cloud at all. A
+`.ply`/`.pcd` whose header declares more points than the file holds (a cut-off copy, which open3d
+would fill with zeros) and a `.bin` whose records are implausible for KITTI's layout are errors.
 Rigid transforms (4x4 text matrices, as `spinnet-register --out` writes them) live here too.
 """
 

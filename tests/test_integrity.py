@@ -21,7 +21,7 @@ import fault_injection as faults
 from spinnet_jax import checkpoints
 from spinnet_jax import model as model_lib
 from spinnet_jax import network as network_lib
-from spinnet_jax.training import loop
+from spinnet_jax.training import resume
 from test_checkpoints import _perturbed_model
 from test_training import tiny_config
 
@@ -131,25 +131,29 @@ def test_metrics_with_a_partial_last_line_are_trimmed(tmp_path, caplog):
   lines = [json.dumps({"step": s, "loss": 1.0 / s}) for s in (1, 2, 3, 4)]
   path.write_text("\n".join(lines) + '\n{"step": 5, "lo')  # killed mid-write
   caplog.set_level(logging.WARNING)
-  loop._trim_metrics(path, last_step=3)  # pylint: disable=protected-access
+  resume.trim_metrics(path, last_step=3)
   assert path.read_text().splitlines() == lines[:3]
   assert "dropped 1 unreadable line" in caplog.text
 
 
+def _as_json(config) -> dict:
+  return json.loads(config.to_json_best_effort())
+
+
 def test_config_change_that_shapes_the_run_is_an_error(tmp_path, caplog):
   config = tiny_config(tmp_path, tmp_path / "cache")
-  stored = loop._config_json(config)  # pylint: disable=protected-access
+  stored = _as_json(config)
   for field, value in (("batch_size", 8), ("preset.points_per_patch", 128),
                        ("loss.negative_margin", 1.0), ("data.pairs_per_batch", 4)):
     changed = tiny_config(tmp_path, tmp_path / "cache", **{field: value})
     with pytest.raises(checkpoints.ConfigMismatchError) as info:
-      loop.check_resumed_config(stored, changed, tmp_path / "run", 2)
+      resume.check_resumed_config(stored, _as_json(changed), tmp_path / "run", 2)
     message = str(info.value)
     assert field in message and "new workdir" in message and "step 2" in message
     assert f"--config.{field}=" in message
   caplog.set_level(logging.INFO)
   harmless = tiny_config(tmp_path, tmp_path / "cache", num_train_steps=40, log_every_steps=7,
                          **{"data.prefetch": 0})
-  loop.check_resumed_config(stored, harmless, tmp_path / "run", 2)
+  resume.check_resumed_config(stored, _as_json(harmless), tmp_path / "run", 2)
   assert "num_train_steps changed from 4 to 40" in caplog.text
   assert "log_every_steps changed from 1 to 7" in caplog.text

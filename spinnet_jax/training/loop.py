@@ -15,9 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
 import pathlib
-import tempfile
 import time
 from typing import Any, Callable
 
@@ -35,6 +33,7 @@ from spinnet_jax import presets
 from spinnet_jax import spatial_transformer
 from spinnet_jax.training import data as data_lib
 from spinnet_jax.training import losses, optim
+from spinnet_jax.training import resume as resume_lib
 
 State = dict[str, Any]
 METRICS_FILE = "metrics.jsonl"
@@ -221,80 +220,6 @@ def _config_json(config: ml_collections.ConfigDict) -> dict:
   return json.loads(config.to_json_best_effort())
 
 
-# Config fields a resumed run may change: they decide how long it runs, what it logs and where
-# it finds its files, not what is learnt. Any other change (preset, batch, data, loss, optimiser,
-# seed, validation draws) would mix two experiments in one workdir, and the best step would be
-# chosen by validation losses that are not comparable.
-HARMLESS_CONFIG_FIELDS = frozenset({
-    "name", "num_epochs", "num_train_steps", "log_every_steps", "checkpoint_every_steps",
-    "keep_checkpoints", "data.root", "data.cache_dir", "data.prefetch",
-})
-
-
-def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
-  if not isinstance(tree, dict):
-    return {prefix: tree}
-  out = {}
-  for key, value in tree.items():
-    out.update(_flatten(value, f"{prefix}{key}."))
-  return {k.rstrip("."): v for k, v in out.items()}
-
-
-def check_resumed_config(stored: dict, config: ml_collections.ConfigDict,
-                         workdir: pathlib.Path, step: int) -> None:
-  """Raises if the config differs from a resumed checkpoint's in a field that shapes the run.
-
-  Harmless changes (`HARMLESS_CONFIG_FIELDS`) and fields the checkpoint predates are logged.
-  """
-  old, new = _flatten(stored), _flatten(_config_json(config))
-  changed = {k: (old[k], new.get(k)) for k in old if old[k] != new.get(k)}
-  added = sorted(k for k in new if k not in old)
-  harmful = {k: v for k, v in changed.items() if k not in HARMLESS_CONFIG_FIELDS}
-  if harmful:
-    listing = "; ".join(f"{k}: {a!r} in the checkpoint, {b!r} now" for k, (a, b) in
-                        sorted(harmful.items()))
-    restore = " ".join(f"--config.{k}={json.dumps(a)}" for k, (a, _) in sorted(harmful.items()))
-    raise checkpoints.ConfigMismatchError(
-        f"Cannot resume step {step} of {workdir} with this config: {listing}. These fields shape "
-        "the model, the batches or the loss, so one workdir would mix two experiments. To fix: "
-        f"start a new run in a new workdir (--workdir {workdir}-2), or resume with the stored "
-        f"values ({restore}).")
-  for key in sorted(set(changed) - set(harmful)):
-    logging.info("Resuming with %s changed from %r to %r (a harmless field).", key,
-                 *changed[key])
-  if added:
-    logging.info("The checkpoint predates the config fields %s; using their current values.",
-                 ", ".join(added))
-
-
-def _trim_metrics(path: pathlib.Path, last_step: int) -> None:
-  """Drops lines past `last_step` (written by a run that died after its last checkpoint).
-
-  A line that does not parse (the partial last line of a run killed mid-write) is dropped too,
-  with a warning.
-  """
-  if not path.exists():
-    return
-  kept, broken = [], 0
-  for line in path.read_text().splitlines():
-    if not line.strip():
-      continue
-    try:
-      record = json.loads(line)
-    except ValueError:
-      broken += 1
-      continue
-    if record.get("step", 0) <= last_step:
-      kept.append(line)
-  if broken:
-    logging.warning("%s: dropped %d unreadable line(s) (a run killed while writing it).", path,
-                    broken)
-  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-  with os.fdopen(fd, "w") as f:
-    f.write("".join(line + "\n" for line in kept))
-  os.replace(tmp, path)
-
-
 def _check_finite(step: int, metrics: dict, checkpoint_dir: pathlib.Path, last_saved) -> None:
   bad = {k: float(metrics[k]) for k in ("loss", "grad_norm") if not np.isfinite(metrics[k])}
   if bad:
@@ -344,7 +269,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
     start, restored = manager.restore_latest(
         network_vars=trainer.network_vars(),
         train_state={"opt_state": trainer.state["opt_state"], "step": trainer.state["step"]},
-        check_config=lambda stored, step: check_resumed_config(stored, config, workdir, step))
+        check_config=lambda stored, step: resume_lib.check_resumed_config(
+            stored, _config_json(config), workdir, step))
   except Exception:
     manager.close()
     raise
@@ -352,7 +278,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
     trainer.state = dict(restored["network_vars"], **restored["train_state"])
     logging.warning("Resuming from step %d of %d in %s (data position %s).", start,
                     duration.total_steps, manager.directory, restored["data_position"])
-  _trim_metrics(metrics_path, start)
+  resume_lib.trim_metrics(metrics_path, start)
   if start >= duration.total_steps:
     logging.warning("The run in %s is already complete (%d steps).", workdir, start)
   source = f"trained with {config.name} config in {workdir.absolute()}"
