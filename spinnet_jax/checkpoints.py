@@ -28,6 +28,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from spinnet_jax import presets
+# CHECKSUMS_FILE, CheckpointIntegrityError and verify_checksums are part of this module's API too.
 from spinnet_jax.checkpoint_integrity import (CHECKSUMS_FILE, CheckpointIntegrityError,
                                              describe_checkpoint, record_checksums,
                                              verify_checksums)

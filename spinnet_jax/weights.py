@@ -23,7 +23,7 @@ import urllib.request
 
 import numpy as np
 
-# Also importable from here, where they lived before the reader got its own module.
+# Also importable from here (public names), where they lived before the reader got its module.
 from spinnet_jax.torch_checkpoint import CheckpointFormatError, read_torch_state_dict
 
 logger = logging.getLogger(__name__)

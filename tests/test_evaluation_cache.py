@@ -127,5 +127,6 @@ def test_concurrent_writers_of_one_entry(setup):
   for t in threads:
     t.join()
   assert errors == []
-  np.testing.assert_array_equal(cache._read(path, len(args[1])), first)  # pylint: disable=protected-access
+  read = cache._read(path, len(args[1]))  # pylint: disable=protected-access
+  np.testing.assert_array_equal(read, first)
   assert sorted(p.name for p in path.parent.iterdir()) == [path.name]  # no temporary left

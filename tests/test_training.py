@@ -146,7 +146,7 @@ def test_batches_are_deterministic_and_positives_correspond(dataset_root, tmp_pa
 
 @pytest.fixture(scope="module")
 def whole_run(dataset_root, tmp_path_factory):
-  """One uninterrupted tiny run (checkpoints at steps 2 and 4): (workdir, overlap cache, summary)."""
+  """One uninterrupted tiny run (checkpoints at steps 2, 4): (workdir, overlap cache, summary)."""
   cache = tmp_path_factory.mktemp("overlap")
   workdir = tmp_path_factory.mktemp("whole") / "run"
   return workdir, cache, loop.train_and_evaluate(tiny_config(dataset_root, cache), workdir)

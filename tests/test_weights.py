@@ -504,7 +504,8 @@ def test_read_only_cache_folder(served, tmp_path, monkeypatch):
   home = tmp_path / "ro"
   home.mkdir(mode=0o555)
   monkeypatch.setenv(weights.HOME_ENV, str(home))
-  with pytest.raises(weights.WeightsUnavailableError, match="PermissionError.*folder you can write"):
+  with pytest.raises(weights.WeightsUnavailableError,
+                     match="PermissionError.*folder you can write"):
     weights.fetch_official_weights("KITTI")
 
 
