@@ -15,7 +15,7 @@ import pathlib
 
 from absl import app, flags, logging
 
-from spinnet_jax import evaluation
+from spinnet_jax import evaluation, protocols
 
 FLAGS = flags.FLAGS
 flags.DEFINE_enum("dataset", "synthetic", list(evaluation.DATASETS), "Benchmark to run.")
@@ -29,8 +29,12 @@ flags.DEFINE_integer("num_keypoints", None, "Keypoints per fragment (default 500
 flags.DEFINE_integer("seed", 0, "Seeds keypoints, patches, rotations, RANSAC and synthetic data.")
 flags.DEFINE_float("tau_1", 0.10, "Inlier distance threshold (m).")
 flags.DEFINE_float("tau_2", 0.05, "Inlier ratio threshold of feature matching recall.")
+flags.DEFINE_enum("protocol", "default", list(evaluation.PROTOCOLS),
+                  "Evaluation rules: 'published' follows the official SpinNet scripts exactly; "
+                  "'default' differs in: " + protocols.DIFFERENCES_HELP)
 flags.DEFINE_bool("register", True, "Also run RANSAC and report registration recall.")
-flags.DEFINE_integer("ransac_iterations", 50_000, "RANSAC iterations per pair.")
+flags.DEFINE_integer("ransac_iterations", None, "RANSAC iterations per pair (default: the "
+                     "protocol's; 50,000 for 'default').")
 flags.DEFINE_list("scenes", None, "Only these scenes (KITTI: sequences).")
 flags.DEFINE_integer("max_pairs", None, "Only the first N pairs (a partial run).")
 flags.DEFINE_string("output", None, "Write results JSON here.")
@@ -56,11 +60,13 @@ def main(argv):
     from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
     preset = get_preset(FLAGS.preset or dataset.default_preset)
     backend = evaluation.fpfh_backend(preset.support_radius)
-  num_keypoints = FLAGS.num_keypoints or (250 if FLAGS.dataset == "synthetic" else 5000)
-  protocol = evaluation.Protocol(
-      num_keypoints=num_keypoints, seed=FLAGS.seed, tau_1=FLAGS.tau_1, tau_2=FLAGS.tau_2,
-      register=FLAGS.register, ransac_iterations=FLAGS.ransac_iterations,
-      ransac_distance=preset.support_radius / 6)
+  num_keypoints = FLAGS.num_keypoints or (250 if FLAGS.dataset.startswith("synthetic") else 5000)
+  protocol = protocols.make_protocol(
+      FLAGS.protocol, dataset, preset, num_keypoints=num_keypoints, seed=FLAGS.seed,
+      tau_1=FLAGS.tau_1, tau_2=FLAGS.tau_2, register=FLAGS.register,
+      ransac_iterations=FLAGS.ransac_iterations)
+  print(f"Protocol in force: {FLAGS.protocol}" + (" (the official scripts' rules)"
+                                                  if FLAGS.protocol == "published" else ""))
   cache_dir = None
   if FLAGS.cache:
     home = os.environ.get("SPINNET_JAX_HOME", os.path.expanduser("~/.cache/spinnet_jax"))

@@ -1,12 +1,14 @@
-"""The published evaluation protocols, run on any `RegistrationDataset` with any descriptor.
+"""The evaluation protocols, run on any `RegistrationDataset` with any descriptor.
 
 `evaluate(dataset, backend, protocol)` describes every fragment once (cached on disk per fragment,
-keyed by the descriptor, the points and the keypoints, so a rerun with other thresholds is
-matching only), matches each pair by mutual nearest neighbours, and scores it: inlier ratio and
-feature matching recall at (tau_1, tau_2), registration by RANSAC on the matches, with the 3DMatch
-RMSE criterion (gt.info) or KITTI's RTE/RRE thresholds. The result is one JSON-able dict holding
-the protocol, per-pair numbers, per-scene summaries with mean and std over scenes, and FMR curves
-over tau_1 and tau_2; `format_table` and `plot_curves` turn it into the paper's table and Figure 4.
+keyed by the descriptor, the points and the keypoints, so a rerun with other thresholds, or the
+other protocol, is matching only), matches each pair by mutual nearest neighbours, and scores it:
+inlier ratio and feature matching recall at (tau_1, tau_2), registration by RANSAC with the
+3DMatch RMSE criterion (gt.info) or KITTI's RTE/RRE thresholds. The rules (which RANSAC, how IR
+and the KITTI errors are averaged) are the `Protocol`'s, `default` or `published`
+(`spinnet_jax.protocols`). The result is one JSON-able dict holding the protocol, per-pair
+numbers, per-scene summaries with mean and std over scenes, and FMR curves over tau_1 and tau_2;
+`format_table` and `plot_curves` turn it into the paper's table and Figure 4.
 """
 
 from __future__ import annotations
@@ -24,45 +26,10 @@ import numpy as np
 
 from spinnet_jax import metrics, registration
 from spinnet_jax.datasets import RegistrationDataset, fragment_seed
+from spinnet_jax.protocols import DIFFERENCES, PROTOCOLS, Protocol, make_protocol  # noqa: F401
 
 TAU_1_GRID = tuple(np.round(np.arange(0.01, 0.2001, 0.01), 3))
 TAU_2_GRID = tuple(np.round(np.arange(0.0, 0.2001, 0.01), 3))
-
-
-@dataclasses.dataclass(frozen=True)
-class Protocol:
-  """Everything that decides the numbers; printed before a run and stored in its JSON."""
-
-  num_keypoints: int = 5000
-  seed: int = 0
-  tau_1: float = metrics.TAU_1
-  tau_2: float = metrics.TAU_2
-  matching: str = "mutual nearest neighbours in descriptor space"
-  register: bool = True
-  ransac_distance: float = 0.05
-  ransac_iterations: int = 50_000
-  rmse_threshold: float = metrics.RMSE_THRESHOLD
-  max_rte: float = metrics.KITTI_MAX_RTE
-  max_rre: float = metrics.KITTI_MAX_RRE
-
-  def lines(self, dataset: RegistrationDataset, backend: "DescriptorBackend") -> list[str]:
-    data = dataset.describe_protocol()
-    out = [f"Protocol: {data['dataset']} ({data['num_pairs']} pairs, {len(data['scenes'])} scenes)",
-           f"  descriptor: {backend.identity}",
-           f"  keypoints: {self.num_keypoints} per fragment; source: {data['keypoint_source']}",
-           f"  matching: {self.matching}",
-           f"  inlier: ||T p_src - p_tgt|| < tau_1 = {self.tau_1:.3f} m; FMR: IR > tau_2 = "
-           f"{self.tau_2:.3f}"]
-    if self.register and dataset.success_criterion == "rmse":
-      out.append(f"  registration: RANSAC (open3d, {self.ransac_iterations} iterations, "
-                 f"{self.ransac_distance:.3f} m) on the matches; success when the gt.info RMSE "
-                 f"< {self.rmse_threshold:.2f} m")
-    elif self.register and dataset.success_criterion == "rte_rre":
-      out.append(f"  registration: RANSAC ({self.ransac_iterations} iterations, "
-                 f"{self.ransac_distance:.3f} m); success when RTE < {self.max_rte:g} m and RRE < "
-                 f"{self.max_rre:g} deg")
-    out.append(f"  seed: {self.seed}")
-    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,7 +127,14 @@ def describe_fragments(dataset: RegistrationDataset, backend: DescriptorBackend,
   for n, key in enumerate(_progress(fragments, desc=f"describing ({backend.name})"), start=1):
     start = time.perf_counter()
     points = dataset.load_points(key)
-    keypoints = dataset.keypoints(key, points, protocol.num_keypoints)
+    if protocol.keypoints_with_replacement:
+      keypoints = dataset.keypoints(key, points, protocol.num_keypoints, replace=True)
+    elif protocol.shared_subsets and dataset.has_keypoint_file(key):
+      # Shared per-pair subsets (published 3DMatch) are drawn at matching time: describe every
+      # keypoint of the file here.
+      keypoints = dataset.keypoints(key, points, 2**31 - 1)
+    else:
+      keypoints = dataset.keypoints(key, points, protocol.num_keypoints)
     hits = cache.hits
     descriptors = cache.get_or_compute(backend, points, keypoints,
                                        fragment_seed(protocol.seed, key))
@@ -174,10 +148,28 @@ def describe_fragments(dataset: RegistrationDataset, backend: DescriptorBackend,
   return out
 
 
+def _pair_keypoints(pair, described: dict, protocol: Protocol):
+  """Both fragments' keypoints and descriptors; the published per-pair subset where it applies.
+
+  The 3DMatch script draws one index set of --num_keypoints rows from the source's keypoint file
+  and applies it to both fragments, anew for each pair.
+  """
+  (src_kp, src_desc), (tgt_kp, tgt_desc) = described[pair.source_key], described[pair.target_key]
+  if protocol.shared_subsets and len(src_kp) > protocol.num_keypoints:
+    if len(tgt_kp) < len(src_kp):
+      raise ValueError(f"{pair.name}: a shared keypoint subset needs the target to have as many "
+                       f"keypoints as the source ({len(tgt_kp)} < {len(src_kp)}).")
+    rng = np.random.default_rng([protocol.seed, fragment_seed(protocol.seed, pair.source_key),
+                                 fragment_seed(protocol.seed, pair.target_key)])
+    take = rng.choice(len(src_kp), protocol.num_keypoints, replace=False)
+    src_kp, src_desc, tgt_kp, tgt_desc = src_kp[take], src_desc[take], tgt_kp[take], tgt_desc[take]
+  return src_kp, src_desc, tgt_kp, tgt_desc
+
+
 def evaluate_pair(pair, described: dict, protocol: Protocol,
                   criterion: str) -> tuple[dict, np.ndarray]:
   """Every per-pair number of the protocol, plus the match residuals (for the curves)."""
-  (src_kp, src_desc), (tgt_kp, tgt_desc) = described[pair.source_key], described[pair.target_key]
+  src_kp, src_desc, tgt_kp, tgt_desc = _pair_keypoints(pair, described, protocol)
   matches = metrics.mutual_nearest_neighbours(src_desc, tgt_desc)
   residuals = metrics.match_residuals(src_kp, tgt_kp, matches, pair.transform)
   row = {"scene": pair.scene, "source": pair.source, "target": pair.target,
@@ -186,9 +178,13 @@ def evaluate_pair(pair, described: dict, protocol: Protocol,
          "inlier_ratio": metrics.inlier_ratio(residuals, protocol.tau_1)}
   row["matched"] = bool(row["inlier_ratio"] > protocol.tau_2)
   if protocol.register and criterion in ("rmse", "rte_rre"):
-    result = registration.ransac_on_correspondences(
-        src_kp, tgt_kp, matches, distance_threshold=protocol.ransac_distance,
-        max_iterations=protocol.ransac_iterations, seed=protocol.seed)
+    settings = dict(distance_threshold=protocol.ransac_distance, ransac_n=protocol.ransac_n,
+                    checkers=protocol.ransac_checkers, max_iterations=protocol.ransac_iterations,
+                    confidence=protocol.ransac_confidence, seed=protocol.seed)
+    if protocol.ransac_matches == "features":
+      result = registration.ransac_on_features(src_kp, tgt_kp, src_desc, tgt_desc, **settings)
+    else:
+      result = registration.ransac_on_correspondences(src_kp, tgt_kp, matches, **settings)
     estimate = result.transform
     row.update(estimated_transform=estimate.round(8).ravel().tolist(),
                rte=metrics.translation_error(estimate, pair.transform),
@@ -206,18 +202,28 @@ def evaluate_pair(pair, described: dict, protocol: Protocol,
 
 
 def _summary(rows: list[dict], residuals: list[np.ndarray], protocol: Protocol) -> dict:
+  ratios = [r["inlier_ratio"] for r in rows]
+  matched = [r for r in rows if r["matched"]]
   out = {"pairs": len(rows),
-         "FMR": metrics.feature_matching_recall([r["inlier_ratio"] for r in rows], protocol.tau_2),
-         "IR": float(np.mean([r["inlier_ratio"] for r in rows])),
-         "matches": float(np.mean([r["num_matches"] for r in rows]))}
+         "FMR": metrics.feature_matching_recall(ratios, protocol.tau_2),
+         "IR": metrics.mean_inlier_ratio(ratios, protocol.tau_2, protocol.ir_pairs),
+         "matches": float(np.mean([r["num_matches"] for r in rows])),
+         # The scripts' "average num inliers": over the matched pairs.
+         "inliers_matched": (float(np.mean([r["num_inliers"] for r in matched])) if matched
+                             else float("nan"))}
   scored = [r for r in rows if r.get("eligible")]
   if scored:
     out["RR"] = float(np.mean([r["registered"] for r in scored]))
     out["registration_pairs"] = len(scored)
-    good = [r for r in scored if r["registered"]]
-    if good:
-      out["RTE_cm"] = float(np.mean([100 * r["rte"] for r in good]))
-      out["RRE_deg"] = float(np.mean([r["rre"] for r in good]))
+    if protocol.kitti_errors == "per_criterion" and "rmse" not in scored[0]:  # KITTI criterion
+      errors = metrics.kitti_mean_errors([r["rte"] for r in scored], [r["rre"] for r in scored],
+                                         max_rte=protocol.max_rte, max_rre=protocol.max_rre)
+      out.update({k: v for k, v in errors.items() if v == v})  # NaN: no pair under a threshold
+    else:
+      good = [r for r in scored if r["registered"]]
+      if good:
+        out["RTE_cm"] = float(np.mean([100 * r["rte"] for r in good]))
+        out["RRE_deg"] = float(np.mean([r["rre"] for r in good]))
   out["curves"] = {
       "tau_1": list(TAU_1_GRID),
       "fmr_over_tau_1": metrics.fmr_curve_over_tau1(residuals, TAU_1_GRID, protocol.tau_2).tolist(),

@@ -88,6 +88,25 @@ def feature_matching_recall(inlier_ratios: Sequence[float], tau_2: float = TAU_2
   return float(np.mean(inlier_ratios > tau_2))
 
 
+def mean_inlier_ratio(inlier_ratios: Sequence[float], tau_2: float = TAU_2,
+                      pairs: str = "all") -> float:
+  """Mean inlier ratio over all pairs, or over the matched pairs (IR > tau_2) only.
+
+  The published 3DMatch and ETH scripts report the second ("average num inlier ratio" sums the
+  ratios of the pairs above tau_2 and divides by their count); it is NaN when no pair is matched,
+  as the script's division by zero is.
+  """
+  ratios = np.asarray(inlier_ratios, dtype=np.float64)
+  if ratios.size == 0:
+    raise ValueError("mean_inlier_ratio needs at least one pair.")
+  if pairs == "all":
+    return float(ratios.mean())
+  if pairs != "matched":
+    raise ValueError(f"pairs must be 'all' or 'matched', got {pairs!r}.")
+  matched = ratios[ratios > tau_2]
+  return float(matched.mean()) if matched.size else float("nan")
+
+
 def fmr_curve_over_tau1(residuals_per_pair: Sequence[np.ndarray], tau_1s: Sequence[float],
                         tau_2: float = TAU_2) -> np.ndarray:
   """FMR at each inlier distance tau_1 (tau_2 fixed), from each pair's match residuals."""
@@ -193,3 +212,21 @@ def success_rate(rtes: Sequence[float], rres: Sequence[float], *, max_rte: float
     raise ValueError(f"success_rate needs equally many RTEs and RREs, got {rtes.shape} and "
                      f"{rres.shape}.")
   return float(np.mean((rtes < max_rte) & (rres < max_rre)))
+
+
+def kitti_mean_errors(rtes: Sequence[float], rres: Sequence[float], *,
+                      max_rte: float = KITTI_MAX_RTE, max_rre: float = KITTI_MAX_RRE
+                      ) -> dict[str, float]:
+  """The published KITTI script's mean errors: each over the pairs its own threshold accepts.
+
+  RTE (reported in cm) is averaged over the pairs with RTE < max_rte whatever their rotation,
+  RRE over the pairs with RRE < max_rre whatever their translation (`KITTI/Test/test_kitti.py`
+  updates one meter per criterion). NaN where no pair passes.
+  """
+  rtes, rres = np.asarray(rtes, dtype=np.float64), np.asarray(rres, dtype=np.float64)
+  if rtes.shape != rres.shape:
+    raise ValueError(f"kitti_mean_errors needs equally many RTEs and RREs, got {rtes.shape} and "
+                     f"{rres.shape}.")
+  good_t, good_r = rtes[rtes < max_rte], rres[rres < max_rre]
+  return {"RTE_cm": float(100 * good_t.mean()) if good_t.size else float("nan"),
+          "RRE_deg": float(good_r.mean()) if good_r.size else float("nan")}

@@ -1,20 +1,22 @@
 """Patch building: the n points around each keypoint that the spatial point transformer consumes.
 
-SPEC.md section 1. Both published schemes reduce to one ordered selection over the cloud: keep
-the first n points inside the support ball, scanning the cloud in some order.
-  * "index_order" (KITTI scripts): scan in the cloud's own order; rows beyond the hits hold the
-    keypoint.
-  * "random" (3DMatch/ETH scripts): scan in a random order drawn from the seed, which takes a
-    uniformly random n-subset of the neighbours; with m < n neighbours, every neighbour is
-    repeated t = ceil((n - m) / m) times and the remaining n - m t rows are the first neighbours of
-    that random order (a draw without replacement). The published scripts draw with a KD-tree and
-    numpy's legacy RNG, so individual patches differ from theirs; the distribution is the same.
-In both, the last row is the keypoint. One random order is shared by all keypoints of a call,
-which keeps the selection a single bit-packed scan per keypoint; each keypoint's subset is still
-uniform.
-
-The functions here are pure JAX (jit/vmap-able); `spinnet_jax.api` adds the float64-precise
-centring for user-facing calls.
+SPEC.md section 1. Both published schemes reduce to one ordered selection: shuffle the cloud once
+per call with a permutation drawn from the seed (`scan_order`, shared by `describe`,
+`make_describe_fn`, evaluation and training), then keep the first n points inside the support
+ball in that order. "index_order" (KITTI scripts, which `np.random.shuffle` the scan first) fills
+rows beyond the hits with the keypoint. "random" (3DMatch/ETH scripts) takes a uniformly random
+n-subset when there are m >= n neighbours, in uniformly random row order, as the published
+`np.random.choice` does. With m < n it repeats every neighbour t = ceil((n - m) / m) times and
+fills the remaining n - m t rows with neighbours drawn without replacement, the published counts;
+one difference remains: the published builder lays the t copies out in its KD-tree's
+(`query_radius`) order and draws the extra rows independently, while here the copies follow the
+random scan order and the extra rows are the first n - m t of that same order. Row order matters
+to the published model (an empty voxel carries row 0, the voxel query keeps its first hits in row
+order), so sparse patches are not distributed exactly as the published ones; dense patches and all
+KITTI patches are. In every scheme the last row is the keypoint. One permutation serves all
+keypoints of a call, which keeps the selection a single bit-packed scan per keypoint; each
+keypoint's subset is still uniform. The functions here are pure JAX (jit/vmap-able);
+`spinnet_jax.api` adds the float64-precise centring for user-facing calls.
 """
 
 from __future__ import annotations
@@ -31,12 +33,25 @@ KEYPOINT_ROW = -1  # index meaning "the keypoint itself" in neighbour index arra
 
 
 def scan_order(num_points: int, preset: Preset, key: jax.Array | None) -> jax.Array:
-  """The order in which the cloud is scanned: a random permutation or the identity."""
-  if preset.patch_sampling == "random":
-    if key is None:
-      raise ValueError(f"Preset {preset.name!r} samples patches at random: pass a PRNG key.")
-    return jax.random.permutation(key, num_points).astype(jnp.int32)
-  return jnp.arange(num_points, dtype=jnp.int32)
+  """The order in which the cloud is scanned: one permutation of its rows drawn from `key`.
+
+  Every preset scans a shuffled cloud. The published KITTI scripts shuffle each scan once before
+  their first-n ball query ("index_order"): without it a dense patch of a Velodyne file, which is
+  stored in sweep order, would be a wedge of the first n points of the sweep, not a sample of the
+  support ball. For "random" presets the permutation makes each patch a uniform subset.
+
+  Args:
+    num_points: N, the cloud's size.
+    preset: unused beyond the error message; kept so callers need not know the sampling scheme.
+    key: a JAX PRNG key (e.g. `jax.random.key(seed)`).
+
+  Returns:
+    (N,) int32 permutation of range(N).
+  """
+  if key is None:
+    raise ValueError(f"Preset {preset.name!r}: patches are cut from a shuffled cloud; pass a PRNG "
+                     "key (jax.random.key(seed)).")
+  return jax.random.permutation(key, num_points).astype(jnp.int32)
 
 
 def neighbour_rows(scanned: jax.Array, keypoints: jax.Array, preset: Preset
@@ -89,7 +104,7 @@ def neighbour_indices(points: jax.Array, keypoints: jax.Array, preset: Preset, *
     points: (N, 3) cloud (float32 arithmetic is used for the radius test).
     keypoints: (K, 3) keypoints in the same frame.
     preset: patch size, radius and sampling scheme.
-    key: PRNG key for the random scan order (defaults to `jax.random.key(seed)`).
+    key: PRNG key of the scan order (defaults to `jax.random.key(seed)`), every preset.
     seed: used when `key` is None.
 
   Returns:
@@ -98,7 +113,7 @@ def neighbour_indices(points: jax.Array, keypoints: jax.Array, preset: Preset, *
   """
   points = jnp.asarray(points, jnp.float32)
   keypoints = jnp.asarray(keypoints, jnp.float32)
-  if key is None and preset.patch_sampling == "random":
+  if key is None:
     key = jax.random.key(seed)
   order = scan_order(points.shape[0], preset, key)
   rows, counts = neighbour_rows(pad_cloud(points[order]), keypoints, preset)

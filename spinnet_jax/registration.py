@@ -45,8 +45,9 @@ def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
 def ransac_on_correspondences(source_keypoints: np.ndarray, target_keypoints: np.ndarray,
                               matches: np.ndarray, *, distance_threshold: float,
                               max_iterations: int = 50_000, confidence: float = 0.999,
-                              edge_length_similarity: float = 0.9,
-                              seed: Optional[int] = 0) -> RegistrationResult:
+                              edge_length_similarity: float = 0.9, ransac_n: int = 3,
+                              checkers: bool = True, seed: Optional[int] = 0
+                              ) -> RegistrationResult:
   """Estimates the transform from putative matches with open3d's RANSAC.
 
   Args:
@@ -55,17 +56,21 @@ def ransac_on_correspondences(source_keypoints: np.ndarray, target_keypoints: np
     matches: (M, 2) rows (source index, target index), e.g. mutual nearest neighbours.
     distance_threshold: inlier distance for RANSAC, in the clouds' units (0.05 m for 3DMatch).
     max_iterations: RANSAC iterations (SPEC.md: up to 50,000).
-    confidence: stop early at this confidence.
+    confidence: stop early at this confidence (1.0 never stops early).
     edge_length_similarity: prune samples whose edge lengths disagree by more than this ratio.
+    ransac_n: correspondences per sample.
+    checkers: prune samples with the edge-length and distance checkers (the published 3DMatch
+      script uses none).
     seed: open3d's global random seed for reproducible runs (None leaves it alone).
 
   Returns:
-    A RegistrationResult; the identity with fitness 0 when there are fewer than 3 matches.
+    A RegistrationResult; the identity with fitness 0 when there are fewer than `ransac_n`
+    matches.
   """
   matches = np.asarray(matches, dtype=np.int32).reshape(-1, 2)
-  if len(matches) < 3:
-    logging.warning("RANSAC needs at least 3 matches, got %d: returning the identity.",
-                    len(matches))
+  if len(matches) < max(3, ransac_n):
+    logging.warning("RANSAC needs at least %d matches, got %d: returning the identity.",
+                    max(3, ransac_n), len(matches))
     return RegistrationResult(np.eye(4), 0.0, 0.0, len(matches))
   if seed is not None:
     o3d.utility.random.seed(int(seed))
@@ -74,17 +79,81 @@ def ransac_on_correspondences(source_keypoints: np.ndarray, target_keypoints: np
       corres=o3d.utility.Vector2iVector(matches),
       max_correspondence_distance=float(distance_threshold),
       estimation_method=_reg.TransformationEstimationPointToPoint(with_scaling=False),
-      ransac_n=3,
-      checkers=[
-          _reg.CorrespondenceCheckerBasedOnEdgeLength(
-              similarity_threshold=float(edge_length_similarity)),
-          _reg.CorrespondenceCheckerBasedOnDistance(
-              distance_threshold=float(distance_threshold)),
-      ],
+      ransac_n=int(ransac_n),
+      checkers=_checkers(distance_threshold, edge_length_similarity) if checkers else [],
       criteria=_reg.RANSACConvergenceCriteria(max_iteration=int(max_iterations),
                                               confidence=float(confidence)))
   return RegistrationResult(np.asarray(result.transformation).copy(), float(result.fitness),
                             float(result.inlier_rmse), len(matches))
+
+
+def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarray,
+                       source_descriptors: np.ndarray, target_descriptors: np.ndarray, *,
+                       distance_threshold: float, ransac_n: int = 4,
+                       max_iterations: int = 50_000, confidence: float = 1.0,
+                       edge_length_similarity: float = 0.9, checkers: bool = True,
+                       seed: Optional[int] = 0) -> RegistrationResult:
+  """open3d's feature-matching RANSAC, as the published KITTI and ETH scripts register.
+
+  Every source keypoint is paired with its nearest target descriptor (no mutual filter), and
+  RANSAC samples `ransac_n` of those pairs. The defaults are the KITTI script's (4-point samples,
+  edge-length 0.9 and distance checkers, 50,000 iterations; see `spinnet_jax.protocols` for how
+  its `RANSACConvergenceCriteria(50000, 1000)` maps onto today's open3d).
+
+  Args:
+    source_keypoints: (Ks, 3).
+    target_keypoints: (Kt, 3).
+    source_descriptors: (Ks, D).
+    target_descriptors: (Kt, D).
+    distance_threshold: RANSAC inlier distance (0.3 m in the KITTI script, 0.05 m for ETH).
+    ransac_n: correspondences per sample.
+    max_iterations: RANSAC iterations.
+    confidence: early-stop confidence (1.0 never stops early).
+    edge_length_similarity: the edge-length checker's ratio.
+    checkers: use the edge-length and distance checkers.
+    seed: open3d's global random seed (None leaves it alone).
+
+  Returns:
+    A RegistrationResult (num_correspondences: the source keypoints).
+  """
+  source_descriptors = np.asarray(source_descriptors, np.float64)
+  target_descriptors = np.asarray(target_descriptors, np.float64)
+  if source_descriptors.ndim != 2 or target_descriptors.ndim != 2 or \
+      source_descriptors.shape[1] != target_descriptors.shape[1] or \
+      len(source_descriptors) != len(source_keypoints) or \
+      len(target_descriptors) != len(target_keypoints):
+    raise ValueError(f"Descriptors must be (K, D) rows of their keypoints with one D; got "
+                     f"{source_descriptors.shape} for {len(source_keypoints)} and "
+                     f"{target_descriptors.shape} for {len(target_keypoints)} keypoints.")
+  if min(len(source_keypoints), len(target_keypoints)) < ransac_n:
+    logging.warning("Feature-matching RANSAC needs at least %d keypoints per side, got %d and "
+                    "%d: returning the identity.", ransac_n, len(source_keypoints),
+                    len(target_keypoints))
+    return RegistrationResult(np.eye(4), 0.0, 0.0, 0)
+  if seed is not None:
+    o3d.utility.random.seed(int(seed))
+  features = []
+  for descriptors in (source_descriptors, target_descriptors):
+    feature = _reg.Feature()
+    feature.data = np.ascontiguousarray(descriptors.T)
+    features.append(feature)
+  result = _reg.registration_ransac_based_on_feature_matching(
+      source=_cloud(source_keypoints), target=_cloud(target_keypoints),
+      source_feature=features[0], target_feature=features[1], mutual_filter=False,
+      max_correspondence_distance=float(distance_threshold),
+      estimation_method=_reg.TransformationEstimationPointToPoint(with_scaling=False),
+      ransac_n=int(ransac_n),
+      checkers=_checkers(distance_threshold, edge_length_similarity) if checkers else [],
+      criteria=_reg.RANSACConvergenceCriteria(max_iteration=int(max_iterations),
+                                              confidence=float(confidence)))
+  return RegistrationResult(np.asarray(result.transformation).copy(), float(result.fitness),
+                            float(result.inlier_rmse), len(source_keypoints))
+
+
+def _checkers(distance_threshold: float, edge_length_similarity: float) -> list:
+  return [_reg.CorrespondenceCheckerBasedOnEdgeLength(
+              similarity_threshold=float(edge_length_similarity)),
+          _reg.CorrespondenceCheckerBasedOnDistance(distance_threshold=float(distance_threshold))]
 
 
 def refine_with_icp(source_points: np.ndarray, target_points: np.ndarray,

@@ -176,7 +176,7 @@ def test_evaluate_py_fpfh_on_synthetic(tmp_path):
   result = _evaluate_py("--descriptor", "fpfh", "--num_keypoints", "100", "--output",
                         tmp_path / "r.json", "--plots", tmp_path / "plots", "--nocache")
   assert result.returncode == 0, result.stderr[-3000:]
-  assert "Protocol: synthetic" in result.stderr and "tau_1 = 0.100 m" in result.stderr
+  assert "Protocol 'default': synthetic" in result.stderr and "tau_1 = 0.100 m" in result.stderr
   assert "FMR %" in result.stdout and "room_0_0" in result.stdout
   assert json.loads((tmp_path / "r.json").read_text())["protocol"]["descriptor"].startswith("fpfh")
   assert (tmp_path / "plots" / "fmr_over_tau_2.png").exists()

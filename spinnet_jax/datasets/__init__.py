@@ -67,9 +67,16 @@ def fragment_seed(seed: int, key: FragmentKey) -> int:
   return (int(seed) * 1_000_003 + zlib.crc32("/".join(key).encode())) % (2**32)
 
 
-def sample_keypoints(points: np.ndarray, num_keypoints: int, seed: int) -> np.ndarray:
-  """Draws `num_keypoints` distinct points (all of them when the cloud is smaller)."""
+def sample_keypoints(points: np.ndarray, num_keypoints: int, seed: int, *,
+                     replace: bool = False) -> np.ndarray:
+  """Draws `num_keypoints` distinct points (all of them when the cloud is smaller).
+
+  With `replace`, draws exactly `num_keypoints` with replacement, as the published KITTI script
+  does (`np.random.choice(N, 5000)`), in draw order.
+  """
   rng = np.random.default_rng(seed)
+  if replace:
+    return points[rng.choice(points.shape[0], size=int(num_keypoints), replace=True)]
   count = min(int(num_keypoints), points.shape[0])
   return points[np.sort(rng.choice(points.shape[0], size=count, replace=False))]
 
@@ -110,9 +117,19 @@ class RegistrationDataset:
   def load_points(self, key: FragmentKey) -> np.ndarray:
     raise NotImplementedError
 
-  def keypoints(self, key: FragmentKey, points: np.ndarray, num_keypoints: int) -> np.ndarray:
-    """Keypoints of one fragment; the default is a seeded random draw from its points."""
-    return sample_keypoints(points, num_keypoints, fragment_seed(self.seed, key))
+  def keypoints(self, key: FragmentKey, points: np.ndarray, num_keypoints: int, *,
+                replace: bool = False) -> np.ndarray:
+    """Keypoints of one fragment; the default is a seeded random draw from its points.
+
+    `replace` draws with replacement (the published KITTI protocol); data sets with keypoint
+    files need not accept it.
+    """
+    return sample_keypoints(points, num_keypoints, fragment_seed(self.seed, key), replace=replace)
+
+  def has_keypoint_file(self, key: FragmentKey) -> bool:
+    """Whether the fragment's keypoints come from the benchmark's own file (not sampled)."""
+    del key
+    return False
 
   def describe_protocol(self) -> dict:
     """What a results file must record about this data set."""
@@ -167,6 +184,9 @@ class RotatedDataset(RegistrationDataset):
 
   def load_points(self, key):
     return self.base.load_points(key) @ self.rotations[key][:3, :3].T
+
+  def has_keypoint_file(self, key):
+    return self.base.has_keypoint_file(key)
 
   def keypoints(self, key, points, num_keypoints):
     # The base's keypoints on the unrotated cloud, moved with it: same surface points as 3dmatch.

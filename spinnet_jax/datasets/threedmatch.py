@@ -193,6 +193,9 @@ class ThreeDMatch(RegistrationDataset):
   def _has_keypoint_files(self, scene: str) -> bool:
     return any(self._keypoint_file(s, n) is not None for s, n in self.fragments if s == scene)
 
+  def has_keypoint_file(self, key):
+    return self._keypoint_file(*key) is not None
+
   def load_points(self, key):
     return io.read_point_cloud(self._fragment_file(*key))
 

@@ -219,10 +219,10 @@ def _patch_offsets(padded_points, keypoints, key, preset):
 
 def build_patches(points: np.ndarray, keypoints: np.ndarray, preset: presets.Preset,
                   seed: int) -> np.ndarray:
-  """(K, n, 3) float32 offsets of the patches around `keypoints` (SPEC.md section 1)."""
-  if preset.patch_sampling == "index_order":
-    # The KITTI scripts shuffle the scan once and take the first hits in that order.
-    points = points[np.random.default_rng(seed).permutation(len(points))]
+  """(K, n, 3) float32 offsets of the patches around `keypoints` (SPEC.md section 1).
+
+  The cloud is scanned in `patches.scan_order` drawn from `seed`, as `describe` scans it.
+  """
   pad = (-len(points)) % _CLOUD_BUCKET
   padded = np.concatenate([points, np.full((pad, 3), 1e30)]) if pad else points
   return np.asarray(_patch_offsets(padded.astype(np.float32), keypoints.astype(np.float32),
