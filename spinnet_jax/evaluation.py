@@ -343,18 +343,24 @@ def plot_curves(results_list: list[dict], directory, labels: Optional[list[str]]
   return written
 
 
-DATASETS = ("3dmatch", "3dmatch_rotated", "3dlomatch", "eth", "kitti", "synthetic")
+DATASETS = ("3dmatch", "3dmatch_rotated", "3dlomatch", "eth", "kitti", "synthetic",
+            "synthetic_lidar")
 
 
 def make_dataset(name: str, data_dir=None, *, seed: int = 0, scenes=None,
                  synthetic_config=None) -> RegistrationDataset:
-  """The data set `evaluate.py --dataset` names, read from `data_dir` (none for synthetic)."""
+  """The data set `evaluate.py --dataset` names, read from `data_dir` (none for the synthetic
+  ones; `synthetic_config` sizes them)."""
   from spinnet_jax.datasets import RotatedDataset  # pylint: disable=g-import-not-at-top
   if name not in DATASETS:
     raise ValueError(f"Unknown dataset {name!r}; choose one of {', '.join(DATASETS)}.")
   if name == "synthetic":
     from spinnet_jax.datasets import synthetic  # pylint: disable=g-import-not-at-top
     return synthetic.SyntheticIndoor(synthetic_config or synthetic.SyntheticConfig(), seed=seed)
+  if name == "synthetic_lidar":
+    from spinnet_jax.datasets import synthetic_lidar  # pylint: disable=g-import-not-at-top
+    return synthetic_lidar.SyntheticLidar(
+        synthetic_config or synthetic_lidar.SyntheticLidarConfig(), seed=seed)
   if data_dir is None:
     raise ValueError(f"--dataset {name} needs --data_dir (the folder holding the data set).")
   if name in ("3dmatch", "3dmatch_rotated", "3dlomatch"):

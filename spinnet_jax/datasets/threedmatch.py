@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import pathlib
+import re
 from typing import Iterable, Optional
 
 import numpy as np
@@ -37,7 +38,8 @@ SCENES = (
     "sun3d-mit_76_studyroom-76-1studyroom2",
     "sun3d-mit_lab_hj-lab_hj_tea_nov_2_2012_scan1_erika",
 )
-FRAGMENT_SUFFIXES = (".ply", ".npz", ".pth", ".npy", ".pcd")
+FRAGMENT_SUFFIXES = (".ply", ".npz", ".pth", ".npy", ".pcd")  # preferred first
+_FRAGMENT = re.compile(r"^(cloud_bin_\d+)(\.ply|\.npz|\.pth|\.npy|\.pcd)$")
 
 
 def read_gt_log(path) -> list[tuple[int, int, int, np.ndarray]]:
@@ -104,7 +106,56 @@ def write_keypts_bin(path, keypoints: np.ndarray) -> None:
 
 
 def fragment_index(name: str) -> int:
+  """The i of "cloud_bin_<i>" (also of "seq-01/cloud_bin_<i>")."""
   return int(name.rsplit("_", 1)[-1])
+
+
+def scene_fragments(scene_dir) -> dict[str, pathlib.Path]:
+  """Every fragment of a scene folder: name ("cloud_bin_3", "seq-01/cloud_bin_3") -> its file.
+
+  The one 3DMatch fragment reader, used by the test pairs and the training pairs alike: files
+  `cloud_bin_<i>` with a suffix of FRAGMENT_SUFFIXES in `scene_dir` and its `seq-*/` subfolders
+  (the raw training layout), one file per fragment (the first suffix in FRAGMENT_SUFFIXES order
+  where several copies exist), sorted by subfolder and index.
+  """
+  scene_dir = pathlib.Path(scene_dir)
+  found, rank = {}, {}
+  if not scene_dir.is_dir():
+    return found
+  for folder in [scene_dir] + sorted(p for p in scene_dir.glob("seq-*") if p.is_dir()):
+    prefix = "" if folder == scene_dir else folder.name + "/"
+    for path in folder.iterdir():
+      match = _FRAGMENT.match(path.name)
+      if not match:
+        continue
+      name = prefix + match.group(1)
+      order = FRAGMENT_SUFFIXES.index(match.group(2))
+      if name not in found or order < rank[name]:
+        found[name], rank[name] = path, order
+  return dict(sorted(found.items(), key=lambda kv: (kv[0].rpartition("/")[0],
+                                                    fragment_index(kv[0]))))
+
+
+def read_fragment_pose(path_without_suffix: pathlib.Path) -> np.ndarray:
+  """The (4, 4) fragment-to-scene pose from `<name>.info.txt` (3DMatch) or `<name>.pose.npy`."""
+  info = path_without_suffix.with_name(path_without_suffix.name + ".info.txt")
+  npy = path_without_suffix.with_name(path_without_suffix.name + ".pose.npy")
+  if info.exists():
+    try:
+      # First line: "scene seq first_frame last_frame"; then the 4 x 4 pose.
+      pose = np.loadtxt(info, skiprows=1, dtype=np.float64)
+    except ValueError as e:
+      raise ValueError(f"{info}: could not read a 4x4 pose after the header line ({e}).") from e
+  elif npy.exists():
+    pose = np.load(npy)
+  else:
+    raise DatasetLayoutError(f"No pose for fragment {path_without_suffix}: expected {info.name} "
+                             f"(3DMatch) or {npy.name} beside it.")
+  pose = np.asarray(pose, np.float64)
+  if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+    raise ValueError(f"The pose of {path_without_suffix} is not a finite 4x4 matrix "
+                     f"(shape {pose.shape}).")
+  return pose
 
 
 class ThreeDMatch(RegistrationDataset):
@@ -177,11 +228,9 @@ class ThreeDMatch(RegistrationDataset):
     return None
 
   def _fragment_file(self, scene: str, name: str) -> Optional[pathlib.Path]:
-    key = (scene, name)
-    if key not in self._files:
-      self._files[key] = next((p for p in (self.root / "fragments" / scene / f"{name}{s}"
-                                           for s in FRAGMENT_SUFFIXES) if p.exists()), None)
-    return self._files[key]
+    if scene not in self._files:
+      self._files[scene] = scene_fragments(self.root / "fragments" / scene)
+    return self._files[scene].get(name)
 
   def _keypoint_file(self, scene: str, name: str) -> Optional[pathlib.Path]:
     for candidate in (self.root / "intermediate-files-real" / scene / f"{name}.keypts.bin",

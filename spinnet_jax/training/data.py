@@ -21,7 +21,6 @@ import logging
 import os
 import pathlib
 import queue
-import re
 import threading
 from typing import Any, Callable, Iterator, Sequence
 
@@ -34,58 +33,13 @@ from spinnet_jax import io
 from spinnet_jax import patches as patches_lib
 from spinnet_jax import presets
 from spinnet_jax.datasets import DatasetLayoutError, FragmentPair, RegistrationDataset, random_rotation
+from spinnet_jax.datasets.threedmatch import read_fragment_pose, scene_fragments
 
-_FRAGMENT = re.compile(r"^(cloud_bin_\d+)\.(ply|pcd|npz|npy|pth)$")
-_SUFFIX_PRIORITY = {"npz": 0, "npy": 1, "ply": 2, "pcd": 3, "pth": 4}
 _OVERLAP_CACHE_VERSION = 1
 # Clouds are padded to a multiple of this many rows (far outside every ball) so that the jitted
 # patch builder compiles once per size class, not once per fragment.
 _CLOUD_BUCKET = 8192
 Batch = dict[str, np.ndarray]
-
-
-def _fragment_index(name: str) -> int:
-  return int(name.rsplit("_", 1)[-1])
-
-
-def read_fragment_pose(path_without_suffix: pathlib.Path) -> np.ndarray:
-  """The (4, 4) fragment-to-scene pose from `<name>.info.txt` (3DMatch) or `<name>.pose.npy`."""
-  info = path_without_suffix.with_name(path_without_suffix.name + ".info.txt")
-  npy = path_without_suffix.with_name(path_without_suffix.name + ".pose.npy")
-  if info.exists():
-    try:
-      # First line: "scene seq first_frame last_frame"; then the 4 x 4 pose.
-      pose = np.loadtxt(info, skiprows=1, dtype=np.float64)
-    except ValueError as e:
-      raise ValueError(f"{info}: could not read a 4x4 pose after the header line ({e}).") from e
-  elif npy.exists():
-    pose = np.load(npy)
-  else:
-    raise DatasetLayoutError(f"No pose for fragment {path_without_suffix}: expected {info.name} "
-                             f"(3DMatch) or {npy.name} beside it.")
-  pose = np.asarray(pose, np.float64)
-  if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
-    raise ValueError(f"The pose of {path_without_suffix} is not a finite 4x4 matrix "
-                     f"(shape {pose.shape}).")
-  return pose
-
-
-def _scene_fragments(root: pathlib.Path, scene: str) -> dict[str, pathlib.Path]:
-  """Fragment name ("cloud_bin_3" or "seq-01/cloud_bin_3") -> its file, in index order."""
-  scene_dir = root / scene
-  found, rank = {}, {}
-  for folder in [scene_dir] + sorted(p for p in scene_dir.glob("seq-*") if p.is_dir()):
-    prefix = "" if folder == scene_dir else folder.name + "/"
-    for path in folder.iterdir():
-      match = _FRAGMENT.match(path.name)
-      if not match:
-        continue
-      name = prefix + match.group(1)
-      # One file per fragment; the staged data has .npz and .pth copies of the same points.
-      if name not in found or _SUFFIX_PRIORITY[match.group(2)] < rank[name]:
-        found[name], rank[name] = path, _SUFFIX_PRIORITY[match.group(2)]
-  return dict(sorted(found.items(), key=lambda kv: (kv[0].rpartition("/")[0],
-                                                    _fragment_index(kv[0]))))
 
 
 def _voxel_points(points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
@@ -125,7 +79,7 @@ class ThreeDMatchFragments(RegistrationDataset):
     self.poses: dict[tuple[str, str], np.ndarray] = {}
     pairs = []
     for scene in scenes:
-      fragments = _scene_fragments(self.root, scene)
+      fragments = scene_fragments(self.root / scene)
       if len(fragments) < 2:
         raise DatasetLayoutError(f"Scene {self.root / scene} holds {len(fragments)} fragment "
                                  "files (cloud_bin_<i>.ply/.npz/...); a training scene needs at "
