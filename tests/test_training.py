@@ -338,3 +338,64 @@ def test_freeze_batch_stats_keeps_the_running_averages(dataset_root, tmp_path, f
   params_equal = jax.tree.leaves(jax.tree.map(np.array_equal, before["params"], state["params"]))
   assert all(stats_equal) == freeze
   assert not any(params_equal)
+
+
+def _published_config(name: str) -> ml_collections.ConfigDict:
+  """configs/<name>.py, loaded as train.py loads it."""
+  import importlib.util  # pylint: disable=g-import-not-at-top
+  spec = importlib.util.spec_from_file_location(f"config_{name}", REPO / "configs" / f"{name}.py")
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config()
+
+
+def test_3dmatch_config_batches_span_the_pairs_as_published(dataset_root, tmp_path):
+  """Published: 20 fixed patches per pair, shuffled pools, so a batch of 76 mixes ~76 pairs."""
+  config = _published_config("3dmatch")
+  d = config.data
+  assert (config.batch_size, d.batch_mode, d.anchors_per_pair, d.pool_pairs) == (76, "pool", 20,
+                                                                                 2000)
+  dataset = data_lib.ThreeDMatchFragments(dataset_root, ["scene_a", "scene_b"],
+                                          cache_dir=tmp_path)
+  batches = data_lib.PatchBatches(
+      dataset, TINY_PRESET, batch_size=config.batch_size, pairs_per_batch=d.pairs_per_batch,
+      seed=0, anchors_per_pair=d.anchors_per_pair, pool_pairs=d.pool_pairs)
+  assert batches.steps_per_epoch == len(dataset.pairs) * 20 // 76
+  spans = [len(batches.pairs_of_step(step)) for step in range(batches.steps_per_epoch)]
+  # All the fixture's pairs (12 x 20 slots, 76 drawn) rather than the "pairs" mode's 4.
+  assert min(spans) >= len(dataset.pairs) - 1 > d.pairs_per_batch, spans
+  slots = batches.pool.slots(0)
+  # A pair's anchors are fixed: the same slot gives the same anchor in a later batch. Rows are
+  # built one at a time here (multi-host style) to keep the test fast.
+  later = next(s for s in range(1, 40) if set(batches.pool.slots(s)) & set(slots))
+  shared = sorted(set(batches.pool.slots(later)) & set(slots))[0]
+  row0 = int(np.flatnonzero(slots == shared)[0])
+  row1 = int(np.flatnonzero(batches.pool.slots(later) == shared)[0])
+  first = batches.batch(0, rows=slice(row0, row0 + 1))
+  chex.assert_shape(first["anchor_offsets"], (1, 64, 3))
+  np.testing.assert_array_equal(batches.batch(later, rows=slice(row1, row1 + 1))[
+      "anchor_keypoints"], first["anchor_keypoints"])
+  pairs_mode = data_lib.PatchBatches(dataset, TINY_PRESET, batch_size=76, pairs_per_batch=4,
+                                     seed=0)
+  assert len(pairs_mode.pairs_of_step(0)) == 4
+
+
+def test_pool_schedule_serves_each_slot_once_per_cycle_with_leftovers_carried():
+  from spinnet_jax.training import pool  # pylint: disable=g-import-not-at-top
+  schedule = pool.PoolSchedule(23, anchors_per_pair=20, pool_pairs=5, batch_size=76,
+                               shuffle=True, seed=1)
+  cycle = schedule._cycle_batches  # pylint: disable=protected-access
+  served = np.concatenate([schedule.slots(s) for s in range(cycle)])
+  assert len(set(served.tolist())) == len(served)  # no slot twice within a cycle
+  # Only the last pool's leftovers (< one batch) are dropped; earlier ones join the next pool.
+  assert 23 * 20 - len(served) < 76
+  np.testing.assert_array_equal(schedule.slots(cycle + 2), pool.PoolSchedule(
+      23, anchors_per_pair=20, pool_pairs=5, batch_size=76, shuffle=True, seed=1).slots(cycle + 2))
+  assert not np.array_equal(schedule.slots(cycle), schedule.slots(0))  # reshuffled next cycle
+  unshuffled = pool.PoolSchedule(23, anchors_per_pair=20, pool_pairs=5, batch_size=76,
+                                 shuffle=False, seed=1)
+  np.testing.assert_array_equal(unshuffled.slots(0), np.arange(76))
+  assert unshuffled.pairs_of_step(0) == [0, 1, 2, 3]  # validation: consecutive pairs
+  assert len(schedule.pairs_of_step(0)) == 5  # every pair of the first pool of 5
+  with pytest.raises(ValueError, match="fewer patches than one batch"):
+    pool.PoolSchedule(2, anchors_per_pair=20, pool_pairs=5, batch_size=76, shuffle=True, seed=0)

@@ -1,9 +1,10 @@
 """The default training configuration every `configs/*.py` file starts from.
 
 All durations are in epochs (or an explicit step count) and are turned into optimiser steps in
-one place, `loop.training_duration`. An epoch visits every training pair once: it has
-ceil(num_train_pairs / data.pairs_per_batch) steps, each drawing batch_size / pairs_per_batch
-anchors from each of its pairs.
+one place, `loop.training_duration`. An epoch visits every training pair once. With
+data.batch_mode 'pairs' it has ceil(num_train_pairs / data.pairs_per_batch) steps, each drawing
+batch_size / pairs_per_batch anchors from each of its pairs; with 'pool' (the published trainer)
+num_train_pairs * data.anchors_per_pair // batch_size steps of patches mixed across pairs.
 """
 
 from __future__ import annotations
@@ -47,6 +48,10 @@ def default_config(preset_name: str) -> ml_collections.ConfigDict:
       min_overlap=0.3,          # pairs with more overlap than this are trained on
       overlap_radius=0.03,      # metres; the published cal_overlap.py voxel and match radius
       positive_radius=0.03,     # metres; anchor-to-ground-truth-point distance accepted
+      # 'pool': the published trainer's batches (anchors_per_pair fixed anchors per pair, pools
+      # of pool_pairs pairs shuffled, a batch spans ~batch_size pairs); 'pairs': pairs_per_batch
+      # pairs per batch with fresh anchors (far fewer fragment loads per batch).
+      batch_mode="pairs", anchors_per_pair=20, pool_pairs=2000,
       pairs_per_batch=4,
       rotation="so3",           # random rotation of the positive fragment: 'so3' | 'z' | 'none'
       cache_dir="",             # overlap cache; '' means $SPINNET_JAX_HOME/overlap

@@ -4,11 +4,14 @@ A training set is a list of `FragmentPair`s with ground truth (x_target = T x_so
 3DMatch they come from the raw fragment layout, `<root>/<scene>/cloud_bin_<i>.{ply,npz,...}` with
 a pose per fragment (`cloud_bin_<i>.info.txt` or `cloud_bin_<i>.pose.npy`, also under
 `<scene>/seq-XX/`): every pair of a scene whose overlap exceeds 30% (computed once with a progress
-bar and cached). KITTI uses the odometry layout and its pairs 10 m apart. Each batch takes
-`pairs_per_batch` pairs and, per pair, anchors drawn from the overlap of the source fragment with
-their positives at the ground-truth corresponding point of the target fragment, which is rotated
-about its origin by a random rotation (SO(3); KITTI: about Z). Patches are built as SPEC.md
-section 1 says. A batch is a pure function of (seed, step), which makes resuming exact.
+bar and cached). KITTI uses the odometry layout and its pairs 10 m apart. Anchors are drawn from the overlap of
+the source fragment, their positives at the ground-truth corresponding point of the target
+fragment, which is rotated about its origin by a random rotation (SO(3); KITTI: about Z). Batches
+come in two modes: "pool", the published trainer's (fixed anchors per pair, shuffled pools of
+pairs, so a batch spans about as many pairs as it has rows; `spinnet_jax.training.pool`), and
+"pairs" (`pairs_per_batch` pairs per batch, B / pairs_per_batch anchors each, fresh draws every
+time: far fewer fragment loads per batch when streaming from raw fragments). Patches are built as
+SPEC.md section 1 says. A batch is a pure function of (seed, step), which makes resuming exact.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from spinnet_jax import patches as patches_lib
 from spinnet_jax import presets
 from spinnet_jax.datasets import DatasetLayoutError, FragmentPair, RegistrationDataset, random_rotation
 from spinnet_jax.datasets.threedmatch import read_fragment_pose, scene_fragments
+from spinnet_jax.training import pool as pool_lib
 
 _OVERLAP_CACHE_VERSION = 1
 # Clouds are padded to a multiple of this many rows (far outside every ball) so that the jitted
@@ -208,17 +212,25 @@ class PatchBatches:
     dataset: pairs with ground truth and `load_points`.
     preset: the patch geometry (radius R, points per patch, patch sampling rule).
     batch_size: B anchor/positive pairs per batch.
-    pairs_per_batch: fragment pairs one batch draws from (B is split evenly over them).
-    seed: the data seed; batch `step` of epoch e uses a permutation of the pairs seeded by
-      (seed, e) and anchor draws seeded by (seed, step).
+    pairs_per_batch: "pairs" mode: fragment pairs one batch draws from (B is split evenly over
+      them).
+    seed: the data seed; in "pairs" mode batch `step` of epoch e uses a permutation of the pairs
+      seeded by (seed, e) and anchor draws seeded by (seed, step).
     rotation: 'so3' (3DMatch), 'z' (KITTI, about the vertical axis) or 'none'.
     positive_radius: the largest distance from the transformed anchor to its positive.
     cache_fragments: loaded fragments kept in memory (least recently used are dropped).
+    anchors_per_pair: > 0 selects "pool" mode, the published trainer's batches
+      (`spinnet_jax.training.pool`): every pair has this many fixed anchors (published: 20),
+      with a fixed rotation and fixed patches, and batches take B of the (pair, anchor) slots of
+      a shuffled pool of `pool_pairs` pairs, so one batch spans about B pairs.
+    pool_pairs: pairs per pool (the published 3DMatch files hold 2000).
+    shuffle: shuffle the pools (the published trainer shuffles training, not validation).
   """
 
   def __init__(self, dataset: RegistrationDataset, preset: presets.Preset, *, batch_size: int,
                pairs_per_batch: int, seed: int, rotation: str = "so3",
-               positive_radius: float = 0.03, cache_fragments: int = 64):
+               positive_radius: float = 0.03, cache_fragments: int = 64,
+               anchors_per_pair: int = 0, pool_pairs: int = 2000, shuffle: bool = True):
     if not dataset.pairs:
       raise ValueError(f"{dataset.name}: no fragment pairs to train on.")
     if batch_size < 2 or not 1 <= pairs_per_batch <= batch_size:
@@ -230,6 +242,12 @@ class PatchBatches:
     self.batch_size, self.pairs_per_batch = batch_size, pairs_per_batch
     self.seed, self.rotation, self.positive_radius = seed, rotation, positive_radius
     self.steps_per_epoch = -(-len(dataset.pairs) // pairs_per_batch)
+    self.pool = None
+    if anchors_per_pair > 0:
+      self.pool = pool_lib.PoolSchedule(len(dataset.pairs), anchors_per_pair=anchors_per_pair,
+                                        pool_pairs=pool_pairs, batch_size=batch_size,
+                                        shuffle=shuffle, seed=seed)
+      self.steps_per_epoch = self.pool.steps_per_epoch
     self._cache: collections.OrderedDict = collections.OrderedDict()
     self._cache_size = cache_fragments
     self._lock = threading.Lock()
@@ -250,7 +268,9 @@ class PatchBatches:
     return fragment
 
   def pairs_of_step(self, step: int) -> list[int]:
-    """Indices of the pairs batch `step` draws from (each pair once per epoch)."""
+    """Indices of the pairs batch `step` draws from ("pairs" mode: each pair once per epoch)."""
+    if self.pool is not None:
+      return self.pool.pairs_of_step(step)
     epoch, index = divmod(step, self.steps_per_epoch)
     order = np.random.default_rng([self.seed, epoch]).permutation(len(self.dataset.pairs))
     order = np.concatenate([order, order])  # the last batch of an epoch wraps around
@@ -293,6 +313,8 @@ class PatchBatches:
       step: the global training step.
       rows: the rows of the global batch to build (one host's share in multi-host training).
     """
+    if self.pool is not None:
+      return self._pool_batch(step, rows)
     rng = np.random.default_rng([self.seed, 1 << 20, step])
     counts = np.full(self.pairs_per_batch, self.batch_size // self.pairs_per_batch)
     counts[:self.batch_size % self.pairs_per_batch] += 1
@@ -319,6 +341,35 @@ class PatchBatches:
       parts["anchor_keypoints"].append(anchors.astype(np.float32))
       parts["positive_keypoints"].append(positives.astype(np.float32))
     return {name: np.concatenate(values) for name, values in parts.items()}
+
+
+  def _pool_batch(self, step: int, rows: slice) -> Batch:
+    """A "pool" mode batch: rows in the shuffled slot order, each pair's anchors fixed."""
+    slots = self.pool.slots(step)[rows]
+    pair_of, anchor_of = np.divmod(slots, self.pool.anchors_per_pair)
+    out = {name: [None] * len(slots) for name in
+           ("anchor_offsets", "positive_offsets", "anchor_keypoints", "positive_keypoints")}
+    for pair_index in dict.fromkeys(pair_of.tolist()):
+      where = np.flatnonzero(pair_of == pair_index)
+      pair = self.dataset.pairs[pair_index]
+      # Everything about a pair is seeded by the pair alone: its anchors, rotation and patches
+      # are the same whenever it is drawn, like the published pre-generated patch files.
+      pair_seed = int(np.random.default_rng([self.seed, 1 << 21, pair_index]).integers(2**31))
+      pair_rng = np.random.default_rng(pair_seed)
+      anchors, positives = self._correspondences(pair, self.pool.anchors_per_pair, pair_rng)
+      rotation = self._rotation(pair_rng)
+      take = anchor_of[where]
+      anchors, positives = anchors[take], positives[take] @ rotation.T
+      target = self.fragment(pair.target_key).points @ rotation.T
+      parts = {"anchor_offsets": build_patches(self.fragment(pair.source_key).points, anchors,
+                                               self.preset, pair_seed),
+               "positive_offsets": build_patches(target, positives, self.preset, pair_seed + 1),
+               "anchor_keypoints": anchors.astype(np.float32),
+               "positive_keypoints": positives.astype(np.float32)}
+      for name, values in parts.items():
+        for row, value in zip(where, values):
+          out[name][row] = value
+    return {name: np.stack(values) for name, values in out.items()}
 
 
 class Prefetcher:

@@ -254,11 +254,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
   # Everything that can fail on bad input happens before the workdir is touched.
   train_set, val_set = build_datasets(config)
   d = config.data
-  make_batches = lambda dataset, seed: data_lib.PatchBatches(
+  if d.batch_mode not in ("pool", "pairs"):
+    raise ValueError(f"config.data.batch_mode must be 'pool' or 'pairs', got {d.batch_mode!r}.")
+  make_batches = lambda dataset, seed, shuffle: data_lib.PatchBatches(
       dataset, preset, batch_size=config.batch_size, pairs_per_batch=d.pairs_per_batch,
-      seed=seed, rotation=d.rotation, positive_radius=d.positive_radius)
-  train_batches = make_batches(train_set, config.seed)
-  val_batches = make_batches(val_set, config.seed + config.eval.seed_offset)
+      seed=seed, rotation=d.rotation, positive_radius=d.positive_radius,
+      anchors_per_pair=d.anchors_per_pair if d.batch_mode == "pool" else 0,
+      pool_pairs=d.pool_pairs, shuffle=shuffle)
+  train_batches = make_batches(train_set, config.seed, True)
+  # The published trainer does not shuffle its validation patches.
+  val_batches = make_batches(val_set, config.seed + config.eval.seed_offset, False)
   duration = training_duration(config, train_batches.steps_per_epoch)
   logging.info("Training pairs: %d (%d steps per epoch), validation pairs: %d; %d steps in all "
                "on %d device(s), global batch %d.", len(train_set.pairs),
