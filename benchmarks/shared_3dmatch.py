@@ -10,7 +10,7 @@ and RANSAC only.
 
 Run:  python benchmarks/shared_3dmatch.py --out /tmp/shared_3dmatch \\
           [--runs spinnet:3dmatch,fpfh:3dmatch,spinnet:3dmatch_rotated] [--num_keypoints 500] \\
-          [--protocols default,published]
+          [--protocols default,published] [--scenes 7-scenes-redkitchen,...]
 About 17,000 patches per SpinNet run at 500 keypoints: 20-35 minutes on 2 CPU cores.
 """
 
@@ -34,6 +34,8 @@ def main() -> None:
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--protocols", default="default",
                       help="evaluate.py --protocol values, comma separated")
+  parser.add_argument("--scenes", default=None,
+                      help="only these scenes, comma separated (a shorter run)")
   parser.add_argument("--cache_dir", type=pathlib.Path, default=None,
                       help="descriptor cache shared by the protocols (default: evaluate.py's)")
   args = parser.parse_args()
@@ -55,6 +57,8 @@ def main() -> None:
                  str(args.out / f"plots_{name}")]
       if args.cache_dir is not None:
         command += ["--cache_dir", str(args.cache_dir)]
+      if args.scenes:
+        command += ["--scenes", args.scenes]
       print("+", " ".join(command), flush=True)
       subprocess.run(command, check=True)
 

@@ -273,3 +273,46 @@ def test_synthetic_fragments_look_like_3dmatch(small_synthetic):
     target = small_synthetic.load_points(pair.target_key)
     assert synthetic.overlap_mask(source, target, np.eye(4)).mean() < pair.overlap
     assert metrics.rotation_error_deg(pair.transform, np.eye(4)) > 5.0
+
+
+@pytest.fixture(scope="module")
+def small_lidar():
+  from spinnet_jax.datasets import synthetic_lidar  # pylint: disable=g-import-not-at-top
+  return synthetic_lidar.SyntheticLidar(synthetic_lidar.SyntheticLidarConfig(
+      scans_per_scene=2, azimuth_steps=600), seed=3)
+
+
+def test_synthetic_lidar_scans_are_sweeps_in_firing_order(small_lidar):
+  from spinnet_jax.datasets import synthetic_lidar  # pylint: disable=g-import-not-at-top
+  assert small_lidar.scenes == ["forest_3_1", "street_3_0"]
+  assert small_lidar.success_criterion == "rte_rre" and small_lidar.default_preset == "kitti"
+  points = small_lidar.load_points(small_lidar.fragments[0])
+  azimuth = np.mod(np.arctan2(points[:, 1], points[:, 0]), 2 * np.pi)
+  # Stored firing by firing: the azimuth only grows along the file (a Velodyne sweep).
+  assert np.all(np.diff(azimuth) > -1e-6)
+  elevation = np.degrees(np.arcsin(points[:, 2] / np.linalg.norm(points, axis=1)))
+  assert -25.5 < elevation.min() and elevation.max() < 2.5
+  for pair in small_lidar.pairs:
+    assert np.linalg.norm(pair.transform[:3, 3]) >= synthetic_lidar.MIN_SPACING
+    source = small_lidar.load_points(pair.source_key)[::10]
+    source = source[source[:, 2] > -1.0]  # off the ground, which overlaps under any shift
+    target = small_lidar.load_points(pair.target_key)
+    near = synthetic.overlap_mask(source, target, pair.transform, distance=0.15).mean()
+    unaligned = synthetic.overlap_mask(source, target, np.eye(4), distance=0.15).mean()
+    assert near > 0.15 and near > 2 * unaligned, (near, unaligned)  # the ground truth aligns
+  again = synthetic_lidar.SyntheticLidar(small_lidar.config, seed=3)
+  np.testing.assert_array_equal(again.load_points(again.fragments[1]),
+                                small_lidar.load_points(small_lidar.fragments[1]))
+  with pytest.raises(ValueError, match="at least 10 m"):
+    synthetic_lidar.SyntheticLidarConfig(spacing=5.0)
+
+
+def test_synthetic_lidar_keypoints_are_shared_surface_samples(small_lidar):
+  for pair in small_lidar.pairs:
+    source = small_lidar.keypoints(pair.source_key, small_lidar.load_points(pair.source_key), 200)
+    target = small_lidar.keypoints(pair.target_key, small_lidar.load_points(pair.target_key), 200)
+    assert len(source) == len(target) == 200 and len(np.unique(source, axis=0)) == 200
+    moved = source @ pair.transform[:3, :3].T + pair.transform[:3, 3]
+    nearest = np.min(np.linalg.norm(moved[:, None] - target[None], axis=-1), axis=1)
+    assert np.mean(nearest < 0.1) > 0.15  # counterparts exist, unlike 200 random scan points
+  assert small_lidar.has_keypoint_file(small_lidar.fragments[0])

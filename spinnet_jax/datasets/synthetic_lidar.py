@@ -209,13 +209,10 @@ def _shared_keypoint_order(scans: dict, poses: dict, scene: str,
   for name, pts in scans.items():
     pose = poses[name]
     local = (samples - pose[:3, 3]) @ pose[:3, :3]  # world to scan frame
-    tree = o3d.geometry.KDTreeFlann(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
-    nearest = np.full(len(local), -1)
-    for k, q in enumerate(local):
-      _, idx, sq = tree.search_knn_vector_3d(q, 1)
-      if sq[0] < OBSERVED ** 2:
-        nearest[k] = idx[0]
-    nearest = nearest[nearest >= 0]
+    search = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(pts))
+    search.knn_index()
+    index, sq = search.knn_search(o3d.core.Tensor(local), 1)
+    nearest = index.numpy()[:, 0].astype(np.int64)[sq.numpy()[:, 0] < OBSERVED ** 2]
     _, first = np.unique(nearest, return_index=True)
     out[(scene, name)] = nearest[np.sort(first)]
   return out
