@@ -127,7 +127,7 @@ def describe_fragments(dataset: RegistrationDataset, backend: DescriptorBackend,
   for n, key in enumerate(_progress(fragments, desc=f"describing ({backend.name})"), start=1):
     start = time.perf_counter()
     points = dataset.load_points(key)
-    if protocol.keypoints_with_replacement:
+    if protocol.keypoints_with_replacement and not dataset.has_keypoint_file(key):
       keypoints = dataset.keypoints(key, points, protocol.num_keypoints, replace=True)
     elif protocol.shared_subsets and dataset.has_keypoint_file(key):
       # Shared per-pair subsets (published 3DMatch) are drawn at matching time: describe every
@@ -290,8 +290,8 @@ def format_table(results: dict) -> str:
                "  ".join(fmt(results["mean"], c) for c in columns))
   lines.append(f"{'std':<{width}}  {'':>5}  " + "  ".join(fmt(results["std"], c) for c in columns))
   p = results["protocol"]
-  lines.append(f"(tau_1 = {p['tau_1']} m, tau_2 = {p['tau_2']}, {p['num_keypoints']} keypoints, "
-               f"{p['descriptor']})")
+  lines.append(f"(protocol {p.get('name', 'custom')}, tau_1 = {p['tau_1']} m, tau_2 = "
+               f"{p['tau_2']}, {p['num_keypoints']} keypoints, {p['descriptor']})")
   return "\n".join(lines)
 
 

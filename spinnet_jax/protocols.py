@@ -73,7 +73,8 @@ class Protocol:
     max_rre: KITTI success: RRE below this (degrees).
     kitti_errors: "successful" (mean RTE and RRE over successful pairs) or "per_criterion"
       (mean RTE over pairs with RTE < max_rte, RRE over pairs with RRE < max_rre, published).
-    keypoints_with_replacement: draw sampled keypoints with replacement (KITTI script).
+    keypoints_with_replacement: draw sampled keypoints with replacement (KITTI script; data
+      sets with keypoint files keep theirs).
     shared_subsets: subsample keypoint files per pair with one index set for both fragments.
   """
 
@@ -113,7 +114,8 @@ class Protocol:
   def lines(self, dataset, backend) -> list[str]:
     """The protocol as printed before a run."""
     data = dataset.describe_protocol()
-    draw = " with replacement" if self.keypoints_with_replacement else ""
+    sampled = not any(dataset.has_keypoint_file(key) for key in dataset.fragments[:1])
+    draw = " with replacement" if self.keypoints_with_replacement and sampled else ""
     subsets = "; keypoint-file subsets shared per pair" if self.shared_subsets else ""
     out = [f"Protocol '{self.name}': {data['dataset']} ({data['num_pairs']} pairs, "
            f"{len(data['scenes'])} scenes)",

@@ -273,7 +273,8 @@ class SyntheticLidar(RegistrationDataset):
   def keypoints(self, key, points, num_keypoints, *, replace=False):
     if self.config.keypoints == "random":
       return super().keypoints(key, points, num_keypoints, replace=replace)
-    # Shared samples are the data set's keypoint file; a draw with replacement does not apply.
+    # Shared samples play the part of a keypoint file (`has_keypoint_file`), which the published
+    # KITTI protocol's draw with replacement leaves alone.
     return points[self._keypoint_order[key][:num_keypoints]]
 
   def has_keypoint_file(self, key):
