@@ -9,25 +9,29 @@ The published KITTI test shuffles the scan once before its first-n ball query; w
 shuffle a dense patch is a wedge of the first 2048 points in sweep order.
 
 Run:  python benchmarks/kitti_golden.py [--seeds 0,1,2]
-      (PYTHONPATH=/path/to/other/checkout python benchmarks/kitti_golden.py measures that copy)
+It measures the checkout it lives in (`--root` names another, e.g. an older commit's worktree).
 """
 
 from __future__ import annotations
 
 import argparse
 import pathlib
+import sys
 
 import numpy as np
 
-import spinnet_jax
-
-SHARED = pathlib.Path(__file__).resolve().parent.parent.parent / "shared"
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+SHARED = ROOT.parent / "shared"
 
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--seeds", default="0,1,2")
+  parser.add_argument("--root", type=pathlib.Path, default=ROOT,
+                      help="checkout whose spinnet_jax to measure")
   args = parser.parse_args()
+  sys.path.insert(0, str(args.root))
+  import spinnet_jax  # pylint: disable=g-import-not-at-top
   with np.load(SHARED / "golden" / "spinnet_kitti_golden.npz") as f:
     golden = f["descriptor"].reshape(-1, 32)
     keypoints = f["patches"][:, -1, :]
