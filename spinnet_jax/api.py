@@ -1,20 +1,24 @@
 """The public descriptor API: clouds or patches in, SpinNet descriptors out.
 
-`describe` is the user-facing path (validation, float64-precise centring, memory-bounded chunks,
-a progress bar on a terminal); `describe_patches` takes ready patches; `make_describe_fn` returns
-a pure function for use under `jax.jit`/`jax.vmap` in the user's own JAX code.
+`describe` is the user-facing path. Given concrete arrays it validates them, centres patches in
+float64, runs in memory-bounded chunks with a progress bar and splits each chunk across the local
+devices; given tracers (inside the user's `jax.jit` or `jax.vmap`) it runs the pure float32 path.
+`describe_patches` takes ready patches; `make_describe_fn` returns a pure function, with a form
+that takes the weights as an argument, for the user's own JAX code.
 """
 
 from __future__ import annotations
 
 import logging
 import sys
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from spinnet_jax import compilation
+from spinnet_jax import input_checks
 from spinnet_jax import model as model_lib
 from spinnet_jax import patches as patches_lib
 from spinnet_jax import spatial_transformer
@@ -22,12 +26,16 @@ from spinnet_jax.presets import Preset, get_preset
 
 logger = logging.getLogger(__name__)
 
+ModelLike = Any  # a preset name, a checkpoint path, or a `SpinNetModel`
 # Peak memory per patch of the jitted pipeline is ~30 MB (3dmatch grid); this default keeps a
 # chunk within a few hundred MB on CPU. GPUs amortise better over larger chunks.
 DEFAULT_CPU_BATCH = 8
 DEFAULT_ACCELERATOR_BATCH = 64
 # Keypoints whose neighbour search runs at once (bit masks of N/8 bytes each).
 _SEARCH_CHUNK = 256
+# Clouds are padded to a bucket of rows so that clouds of similar sizes share one compiled
+# neighbour search (as training/data.py buckets its fragments).
+_CLOUD_BUCKET = 8192
 
 
 def _default_batch_size() -> int:
@@ -38,50 +46,8 @@ def _is_jax(x) -> bool:
   return isinstance(x, jax.Array)
 
 
-def _as_points(x, what: str, *, allow_empty: bool = False) -> np.ndarray:
-  try:
-    arr = np.asarray(x)
-  except Exception as e:  # pylint: disable=broad-except
-    raise TypeError(f"{what} must be an array of shape (N, 3), got {type(x).__name__}.") from e
-  if arr.ndim != 2 or arr.shape[1] != 3:
-    raise ValueError(f"{what} must have shape (N, 3), got {arr.shape}. Pass xyz columns only "
-                     "(drop colours, normals or intensity).")
-  if not np.issubdtype(arr.dtype, np.floating) and not np.issubdtype(arr.dtype, np.integer):
-    raise TypeError(f"{what} must be numeric, got dtype {arr.dtype}.")
-  if arr.shape[0] == 0 and not allow_empty:
-    raise ValueError(f"{what} is empty (shape {arr.shape}); give at least one point.")
-  bad = ~np.isfinite(arr).all(axis=1)
-  if bad.any():
-    rows = np.flatnonzero(bad)
-    raise ValueError(f"{what} has {rows.size} rows with NaN or Inf (first rows: "
-                     f"{rows[:5].tolist()}); remove them before describing.")
-  return arr
-
-
-def _check_scale(points: np.ndarray, counts: np.ndarray, preset: Preset) -> None:
-  """Stops clouds whose units do not fit the preset (millimetres for a metre preset)."""
-  extent = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
-  hint = ""
-  if extent > 1000 * preset.support_radius:
-    hint = (f" The cloud spans {extent:.4g} units; with radius {preset.support_radius} this looks "
-            "like millimetres: divide the coordinates by 1000.")
-  elif extent < 2 * preset.support_radius:
-    hint = (f" The cloud spans only {extent:.4g} units, smaller than the patch diameter "
-            f"{2 * preset.support_radius}; rescale it or use a preset with a smaller radius.")
-  lonely = counts <= 1
-  if lonely.all():
-    raise ValueError(
-        f"No keypoint has a neighbour within the support radius {preset.support_radius} of preset "
-        f"{preset.name!r}.{hint or ' Check the units of the cloud and that the keypoints lie on it.'}")
-  median = float(np.median(counts))
-  if hint and median < 0.05 * preset.points_per_patch:
-    logger.warning("Median neighbour count %.0f is low for preset %r.%s", median, preset.name,
-                   hint)
-  if lonely.any():
-    logger.warning("%d of %d keypoints have no neighbour within %.3g (rows %s...); their patches "
-                   "hold only the keypoint and their descriptors carry no information.",
-                   int(lonely.sum()), counts.size, preset.support_radius,
-                   np.flatnonzero(lonely)[:5].tolist())
+def _is_traced(*xs) -> bool:
+  return any(isinstance(leaf, jax.core.Tracer) for x in xs for leaf in jax.tree.leaves(x))
 
 
 def _progress(total: int, desc: str):
@@ -103,16 +69,45 @@ def _progress(total: int, desc: str):
   return _Silent()
 
 
-def _run_chunks(model: model_lib.SpinNetModel, offsets: np.ndarray, keypoints: np.ndarray,
-                batch_size: int, progress) -> np.ndarray:
-  """Raw descriptors of centred patches in fixed-size chunks (one compilation)."""
-  total = offsets.shape[0]
+def _round_up(value: int, multiple: int) -> int:
+  return -(-value // multiple) * multiple
+
+
+def network_batch(total: int, batch_size: int, num_devices: int = 1) -> int:
+  """Patches per network call for `total` patches: one compiled shape serves every chunk.
+
+  A call with more patches than `batch_size` runs full batches, its last one padded; a smaller
+  call pads only to the next power of two, so 24 patches at batch_size=300 run as 32 (a few
+  compiled sizes in all, not one per count). Sizes are multiples of the device count.
+  """
+  full = _round_up(batch_size, num_devices)
+  if total >= batch_size:
+    return full
+  return min(full, _round_up(1 << max(total - 1, 0).bit_length(), num_devices))
+
+
+def cloud_rows(num_points: int) -> int:
+  """Padded row count of a cloud for the neighbour search (a few compiled sizes in all)."""
+  if num_points <= _CLOUD_BUCKET:
+    return max(32, 1 << (num_points - 1).bit_length())
+  return _round_up(num_points, _CLOUD_BUCKET)
+
+
+def _run_network(model: model_lib.SpinNetModel, offsets_of: Callable[[int, int], np.ndarray],
+                 keypoints: np.ndarray, batch_size: int, progress) -> np.ndarray:
+  """Raw descriptors of `keypoints.shape[0]` centred patches, in batches of one compiled shape.
+
+  `offsets_of(start, stop)` gives the (stop - start, n, 3) float32 offsets of those patches, so
+  only one batch of patches is held at a time.
+  """
+  total = keypoints.shape[0]
+  batch = network_batch(total, batch_size, len(jax.local_devices()))
   out = np.empty((total, 32), np.float32)
-  for start in range(0, total, batch_size):
-    stop = min(start + batch_size, total)
-    chunk_offsets, chunk_keypoints = offsets[start:stop], keypoints[start:stop]
-    if stop - start < batch_size:  # pad the last chunk so its shape, and the program, stay fixed
-      pad = batch_size - (stop - start)
+  for start in range(0, total, batch):
+    stop = min(start + batch, total)
+    chunk_offsets, chunk_keypoints = offsets_of(start, stop), keypoints[start:stop]
+    if stop - start < batch:  # pad the last chunk so its shape, and the program, stay fixed
+      pad = batch - (stop - start)
       chunk_offsets = np.concatenate([chunk_offsets, np.repeat(chunk_offsets[:1], pad, 0)])
       chunk_keypoints = np.concatenate([chunk_keypoints, np.repeat(chunk_keypoints[:1], pad, 0)])
     out[start:stop] = np.asarray(model.describe_offsets(chunk_offsets, chunk_keypoints))[
@@ -129,39 +124,89 @@ def _finish(raw: np.ndarray, normalize: bool, where: str) -> np.ndarray:
   return np.asarray(model_lib.normalize(raw)) if normalize else raw
 
 
-def describe(points, keypoints, *, model="3dmatch", seed: int = 0, batch_size: int | None = None,
-             normalize: bool = True, sensor=(0.0, 0.0, 0.0)):
+_SEARCHES: dict = {}
+
+
+def neighbour_search(preset: Preset) -> compilation.Program:
+  """`(scanned, num_points, keypoints) -> (rows, counts)`, one program per preset and shape."""
+  if preset not in _SEARCHES:
+    _SEARCHES[preset] = compilation.Program(
+        lambda scanned, num, k: patches_lib.neighbour_rows(scanned, k, preset, num),
+        f"the neighbour search ({preset.name} preset)")
+  return _SEARCHES[preset]
+
+
+def _neighbours(cloud32: jax.Array, order: np.ndarray, local: np.ndarray, preset: Preset
+                ) -> tuple[np.ndarray, np.ndarray]:
+  """Cloud row indices (K, n) of every keypoint's patch (-1: the keypoint) and counts (K,)."""
+  num = local.shape[0]
+  scanned, num_points = patches_lib.pad_cloud(cloud32[order], cloud_rows(order.shape[0]))
+  search = neighbour_search(preset)
+  chunk = min(_SEARCH_CHUNK, 1 << max(num - 1, 0).bit_length())
+  indices = np.empty((num, preset.points_per_patch), np.int32)
+  counts = np.empty(num, np.int32)
+  for start in range(0, num, chunk):
+    stop = min(start + chunk, num)
+    queries = local[start:stop]
+    if stop - start < chunk:
+      queries = np.concatenate([queries, np.repeat(queries[:1], chunk - (stop - start), 0)])
+    rows, found = search(scanned, num_points, queries)
+    rows, found = np.asarray(rows)[:stop - start], np.asarray(found)[:stop - start]
+    indices[start:stop] = np.where(rows == patches_lib.KEYPOINT_ROW, -1,
+                                   order[np.maximum(rows, 0)])
+    counts[start:stop] = found
+  return indices, counts
+
+
+def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, *,
+             model: ModelLike = "3dmatch", seed: int = 0, key: jax.Array | None = None,
+             batch_size: int | None = None, normalize: bool = True,
+             sensor: np.ndarray | jax.Array | tuple[float, float, float] = (0.0, 0.0, 0.0)
+             ) -> np.ndarray | jax.Array:
   """SpinNet descriptors of keypoints on a point cloud.
 
-  Builds one patch per keypoint (SPEC.md section 1, reproducible from `seed`), maps it to a
-  cylindrical volume and runs the network, in memory-bounded chunks.
+  Builds one patch per keypoint (SPEC.md section 1, reproducible from `seed` or `key`), maps it
+  to a cylindrical volume and runs the network, in memory-bounded chunks split across
+  `jax.local_devices()`. Inside `jax.jit` or `jax.vmap` (traced arguments) it runs the pure path
+  instead: float32 arithmetic throughout, no value checks, progress bar or warnings.
 
   Args:
-    points: (N, 3) cloud in the sensor frame (the reference axis is oriented towards the origin),
-      in the preset's units (metres for the published presets). float64 keeps its precision:
-      patches are centred on their keypoint in float64 before the cast to float32, so large
-      offsets (UTM coordinates) are fine.
-    keypoints: (K, 3) keypoints in the same frame (usually points of the cloud). K = 0 gives a
-      (0, 32) result.
+    points: (N, 3) cloud in the sensor frame (the reference axis is oriented towards the sensor),
+      in the preset's units (metres for the published presets). float64 keeps its precision on
+      concrete input: patches are centred on their keypoint in float64 before the cast to
+      float32, so large offsets (UTM coordinates) are fine.
+    keypoints: (K, 3) keypoints in the same frame (usually points of the cloud). K = 0 (or
+      `[]`) gives a (0, 32) result.
     model: a preset name, a checkpoint path, or a loaded `SpinNetModel`.
-    seed: seed of the random patch sampling ("random" presets).
-    batch_size: patches per network call (default 8 on CPU, 64 on accelerators).
+    seed: seed of the random patch sampling, used when `key` is None.
+    key: a PRNG key (`jax.random.key`) for the patch sampling, instead of `seed`.
+    batch_size: patches per network call (default 8 on CPU, 64 on accelerators); calls with
+      fewer patches run at the next power of two.
     normalize: return L2-normalised descriptors (what matching uses) rather than the raw output.
     sensor: (3,) sensor position in the cloud's frame. The reference axis of each patch is
       oriented towards it; the published model assumes the sensor at the origin (the default).
       Moving the cloud, keypoints and sensor together leaves the descriptors unchanged.
 
   Returns:
-    (K, 32) float32 descriptors, numpy for numpy input and a jax.Array for jax input.
+    (K, 32) float32 descriptors: numpy for numpy input, a jax.Array for jax input.
   """
-  return_jax = _is_jax(points) or _is_jax(keypoints)
-  cloud = _as_points(points, "points")
-  queries = _as_points(keypoints, "keypoints", allow_empty=True)
+  input_checks.check_shape(points, "points")
+  input_checks.check_shape(keypoints, "keypoints", rows="K")
+  if key is not None:
+    input_checks.check_key(key)
+  if batch_size is not None:
+    input_checks.check_batch_size(batch_size)
   loaded = model_lib.load_pretrained(model)
-  preset = loaded.preset
   batch_size = batch_size or _default_batch_size()
-  if batch_size < 1:
-    raise ValueError(f"batch_size must be >= 1, got {batch_size}.")
+  if _is_traced(points, keypoints, key, sensor):
+    return pure_describe(loaded.graphdef, loaded.params, loaded.preset, points, keypoints,
+                         jax.random.key(seed) if key is None else key, sensor=sensor,
+                         batch_size=batch_size, normalize=normalize)
+  return_jax = _is_jax(points) or _is_jax(keypoints)
+  input_checks.warn_low_precision(points, keypoints)
+  cloud = input_checks.as_points(points, "points")
+  queries = input_checks.as_points(keypoints, "keypoints", allow_empty=True)
+  preset = loaded.preset
   if queries.shape[0] == 0:
     empty = np.zeros((0, 32), np.float32)
     return jnp.asarray(empty) if return_jax else empty
@@ -175,51 +220,32 @@ def describe(points, keypoints, *, model="3dmatch", seed: int = 0, batch_size: i
   # do not cost precision; the patches themselves are centred in float64 below.
   origin = np.round(cloud64.mean(axis=0)) if np.abs(cloud64).max() > 1e4 else np.zeros(3)
   cloud32 = jnp.asarray((cloud64 - origin).astype(np.float32))
-  search = _neighbour_search(preset)
-  order = patches_lib.scan_order(cloud.shape[0], preset, jax.random.key(seed))
-  scanned = patches_lib.pad_cloud(cloud32[order])
-  num = queries.shape[0]
-  descriptors = np.empty((num, 32), np.float32)
-  progress = _progress(num, f"SpinNet ({preset.name})")
-  chunk = max(_SEARCH_CHUNK, batch_size)
-  chunk -= chunk % batch_size
-  all_counts = []
+  order = np.asarray(patches_lib.scan_order(
+      cloud.shape[0], preset, jax.random.key(seed) if key is None else key))
+  indices, counts = _neighbours(cloud32, order, (queries64 - origin).astype(np.float32), preset)
+  # Every keypoint's count is known before the network runs: the warnings cover all of them and
+  # the error comes before any expensive work.
+  input_checks.check_scale(cloud64, counts, preset)
+
+  def offsets_of(start: int, stop: int) -> np.ndarray:
+    rows = indices[start:stop]
+    centred = cloud64[np.maximum(rows, 0)] - queries64[start:stop, None, :]
+    return np.where((rows < 0)[..., None], 0.0, centred).astype(np.float32)
+
+  progress = _progress(queries.shape[0], f"SpinNet ({preset.name})")
   try:
-    for start in range(0, num, chunk):
-      stop = min(start + chunk, num)
-      local = jnp.asarray((queries64[start:stop] - origin).astype(np.float32))
-      if stop - start < chunk:
-        local = jnp.concatenate([local, jnp.repeat(local[:1], chunk - (stop - start), 0)])
-      rows, counts = search(scanned, local)
-      indices = np.asarray(jnp.where(rows == patches_lib.KEYPOINT_ROW, -1,
-                                     order[jnp.maximum(rows, 0)]))[:stop - start]
-      counts = np.asarray(counts)[:stop - start]
-      if start == 0:
-        _check_scale(cloud64, counts, preset)
-      all_counts.append(counts)
-      centre = queries64[start:stop]
-      offsets = np.where((indices < 0)[..., None], 0.0,
-                         cloud64[np.maximum(indices, 0)] - centre[:, None, :]).astype(np.float32)
-      # The network sees keypoints only through the axis orientation: relative to the sensor.
-      descriptors[start:stop] = _run_chunks(loaded, offsets, (centre - sensor64).astype(np.float32),
-                                            batch_size, progress)
+    # The network sees keypoints only through the axis orientation: relative to the sensor.
+    raw = _run_network(loaded, offsets_of, (queries64 - sensor64).astype(np.float32), batch_size,
+                       progress)
   finally:
     progress.close()
-  out = _finish(descriptors, normalize, "keypoints")
+  out = _finish(raw, normalize, "keypoints")
   return jnp.asarray(out) if return_jax else out
 
 
-_SEARCHES: dict = {}
-
-
-def _neighbour_search(preset: Preset) -> Callable:
-  if preset not in _SEARCHES:
-    _SEARCHES[preset] = jax.jit(lambda scanned, k: patches_lib.neighbour_rows(scanned, k, preset))
-  return _SEARCHES[preset]
-
-
-def describe_patches(patches, *, model="3dmatch", normalize: bool = True,
-                     batch_size: int | None = None):
+def describe_patches(patches: np.ndarray | jax.Array, *, model: ModelLike = "3dmatch",
+                     normalize: bool = True, batch_size: int | None = None
+                     ) -> np.ndarray | jax.Array:
   """SpinNet descriptors of ready patches whose LAST row is the keypoint.
 
   Args:
@@ -227,7 +253,7 @@ def describe_patches(patches, *, model="3dmatch", normalize: bool = True,
       for weight parity (other n work but change the statistics the network was trained on).
     model: a preset name, a checkpoint path, or a loaded `SpinNetModel`.
     normalize: L2-normalise the descriptors.
-    batch_size: patches per network call.
+    batch_size: patches per network call; each call is split across `jax.local_devices()`.
 
   Returns:
     (B, 32) float32 descriptors, numpy for numpy input, jax.Array for jax input.
@@ -239,6 +265,9 @@ def describe_patches(patches, *, model="3dmatch", normalize: bool = True,
                      f"row, got {arr.shape}.")
   if not np.isfinite(arr).all():
     raise ValueError("patches contain NaN or Inf; remove those points first.")
+  if batch_size is not None:
+    input_checks.check_batch_size(batch_size)
+  input_checks.warn_low_precision(arr)
   loaded = model_lib.load_pretrained(model)
   if arr.shape[0] == 0:
     empty = np.zeros((0, 32), np.float32)
@@ -246,10 +275,10 @@ def describe_patches(patches, *, model="3dmatch", normalize: bool = True,
   arr = arr.astype(np.float32)
   keypoints = arr[:, -1, :]
   offsets = arr - keypoints[:, None, :]  # float32 subtraction, as the published model centres
-  batch_size = batch_size or _default_batch_size()
   progress = _progress(arr.shape[0], f"SpinNet ({loaded.preset.name})")
   try:
-    raw = _run_chunks(loaded, offsets, keypoints, min(batch_size, arr.shape[0]), progress)
+    raw = _run_network(loaded, lambda start, stop: offsets[start:stop], keypoints,
+                       batch_size or _default_batch_size(), progress)
   finally:
     progress.close()
   out = _finish(raw, normalize, "patches")
@@ -264,32 +293,80 @@ def cylindrical_volume(patches, preset: str | Preset = "3dmatch") -> jax.Array:
   return spatial_transformer.cylindrical_volume(patches, get_preset(preset))
 
 
-def make_describe_fn(model="3dmatch", *, normalize: bool = True, batch_size: int | None = None
-                     ) -> Callable[[jax.Array, jax.Array, jax.Array], jax.Array]:
+def pure_describe(graphdef, params, preset: Preset, points: jax.Array, keypoints: jax.Array,
+                  key: jax.Array, *, sensor=None, batch_size: int = DEFAULT_CPU_BATCH,
+                  normalize: bool = True) -> jax.Array:
+  """Descriptors (K, 32) of keypoints on a cloud, pure JAX (float32 arithmetic throughout).
+
+  The computation behind `make_describe_fn` and `describe` on traced input: the patches are
+  built from `key`, and the network runs on `batch_size` patches at a time with `lax.map`, as the
+  eager path's compiled program does, to bound memory.
+  """
+  input_checks.check_shape(points, "points")
+  input_checks.check_shape(keypoints, "keypoints", rows="K")
+  input_checks.check_key(key)
+  points = jnp.asarray(points, jnp.float32)
+  keypoints = jnp.asarray(keypoints, jnp.float32)
+  num = keypoints.shape[0]
+  if num == 0:
+    return jnp.zeros((0, 32), jnp.float32)
+  offsets, _ = patches_lib.extract_patches(points, keypoints, preset, key=key)
+  if sensor is not None:
+    keypoints = keypoints - jnp.asarray(sensor, jnp.float32)
+  batch = min(batch_size, num)
+  pad = (-num) % batch
+  if pad:
+    offsets = jnp.concatenate([offsets, jnp.repeat(offsets[:1], pad, 0)])
+    keypoints = jnp.concatenate([keypoints, jnp.repeat(keypoints[:1], pad, 0)])
+
+  def one_batch(args):
+    return model_lib.batch_coordinates_descriptors(graphdef, params, *args, preset)
+
+  raw = jax.lax.map(one_batch, (offsets.reshape(-1, batch, *offsets.shape[1:]),
+                                keypoints.reshape(-1, batch, 3)))
+  raw = raw.reshape(-1, raw.shape[-1])[:num]
+  return model_lib.normalize(raw) if normalize else raw
+
+
+class DescribeFn:
+  """A pure `(points (N, 3), keypoints (K, 3), key) -> (K, 32)` descriptor function.
+
+  Calling it uses the model's weights as constants of the user's program; `apply(params, ...)`
+  takes them as an argument instead (pass `fn.params`, or other weights of the same network),
+  so that a jitted caller gets them as a device buffer rather than baked into the executable.
+
+  Attributes:
+    params: the model's weights (an `nnx.State` pytree).
+    preset: the patch geometry.
+  """
+
+  def __init__(self, model: model_lib.SpinNetModel, normalize: bool, batch_size: int):
+    self.params = model.params
+    self.preset = model.preset
+    self._graphdef = model.graphdef
+    self._normalize = normalize
+    self._batch_size = batch_size
+
+  def apply(self, params, points: jax.Array, keypoints: jax.Array, key: jax.Array) -> jax.Array:
+    """Descriptors with `params` as the network's weights."""
+    return pure_describe(self._graphdef, params, self.preset, points, keypoints, key,
+                         batch_size=self._batch_size, normalize=self._normalize)
+
+  def __call__(self, points: jax.Array, keypoints: jax.Array, key: jax.Array) -> jax.Array:
+    return self.apply(self.params, points, keypoints, key)
+
+
+def make_describe_fn(model: ModelLike = "3dmatch", *, normalize: bool = True,
+                     batch_size: int | None = None) -> DescribeFn:
   """A pure function `(points (N, 3), keypoints (K, 3), key) -> (K, 32)` descriptors.
 
   Usable under `jax.jit` and `jax.vmap`. Arithmetic is float32 throughout (centre large-offset
   clouds yourself first), the patch order is drawn from `key` for random-sampling presets, and
-  patches are processed `batch_size` at a time with `lax.map` to bound memory.
+  patches are processed `batch_size` at a time with `lax.map` to bound memory. Its `apply(params,
+  points, keypoints, key)` takes the weights as an argument. Under your own `jax.jit` the
+  program compiles with your XLA options, not spinnet_jax's.
   """
-  loaded = model_lib.load_pretrained(model)
-  preset = loaded.preset
-  from flax import nnx  # pylint: disable=g-import-not-at-top
-  graphdef, state = nnx.split(loaded.network)
-  batch = batch_size or _default_batch_size()
-
-  def describe_fn(points, keypoints, key):
-    points = jnp.asarray(points, jnp.float32)
-    keypoints = jnp.asarray(keypoints, jnp.float32)
-    offsets, _ = patches_lib.extract_patches(points, keypoints, preset, key=key)
-    network = nnx.merge(graphdef, state)
-
-    def one(args):
-      offset, keypoint = args
-      volume = spatial_transformer.patch_volume(offset, keypoint, preset)
-      return network(volume[None])[0]
-
-    raw = jax.lax.map(one, (offsets, keypoints), batch_size=min(batch, max(keypoints.shape[0], 1)))
-    return model_lib.normalize(raw) if normalize else raw
-
-  return describe_fn
+  if batch_size is not None:
+    input_checks.check_batch_size(batch_size)
+  return DescribeFn(model_lib.load_pretrained(model), normalize,
+                    batch_size or _default_batch_size())

@@ -7,7 +7,6 @@ training workdir (its best checkpoint), or an already loaded model.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import logging
 import os
@@ -15,8 +14,10 @@ import pathlib
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
+from spinnet_jax import compilation
 from spinnet_jax import network as network_lib
 from spinnet_jax import presets as presets_lib
 from spinnet_jax import spatial_transformer
@@ -25,46 +26,98 @@ from spinnet_jax import weights as weights_lib
 logger = logging.getLogger(__name__)
 
 
-@dataclasses.dataclass(eq=False)
 class SpinNetModel:
-  """SpinNet weights and the geometry they are used with.
+  """SpinNet weights and the geometry they are used with; immutable.
+
+  The weights are held as a pure pytree (`params`) beside the network's structure, so a model
+  (a cached released one included) cannot be changed by its users: `network` hands out a fresh
+  Flax module each time, and changing that module leaves the model as it was.
 
   Attributes:
-    network: the Flax NNX module (in inference mode unless a trainer switched it).
     preset: the patch and grid geometry.
     source: where the weights came from (for logs and result files).
+    params: the network's variables (an `nnx.State` of jax.Arrays), for pure functions such as
+      `make_describe_fn(model).apply`.
+    graphdef: the network's structure, as `nnx.split` gives it.
   """
 
-  network: network_lib.SpinNet
+  __slots__ = ("graphdef", "params", "preset", "source")
+  graphdef: nnx.GraphDef
+  params: nnx.State
   preset: presets_lib.Preset
   source: str
+
+  def __init__(self, network: network_lib.SpinNet, preset: presets_lib.Preset, source: str):
+    graphdef, params = nnx.split(network)
+    # A new container over the same (immutable) arrays: later in-place changes to `network`
+    # (training, `nnx.update`) do not reach this model.
+    params = jax.tree.map(lambda x: x, params)
+    for name, value in (("graphdef", graphdef), ("params", params), ("preset", preset),
+                        ("source", source)):
+      object.__setattr__(self, name, value)
+
+  def __setattr__(self, name, value):
+    raise AttributeError(f"SpinNetModel is immutable; use with_preset() or build a new model "
+                         f"instead of setting {name!r}.")
+
+  def __repr__(self) -> str:
+    return f"SpinNetModel(preset={self.preset.name!r}, source={self.source!r})"
+
+  @property
+  def network(self) -> network_lib.SpinNet:
+    """A fresh Flax module holding the weights (changing it does not change the model)."""
+    return nnx.merge(self.graphdef, self.params)
 
   def with_preset(self, preset: str | presets_lib.Preset) -> "SpinNetModel":
     """The same weights used with another geometry (the network is fully convolutional)."""
     return SpinNetModel(self.network, presets_lib.get_preset(preset), self.source)
 
-  @functools.cached_property
-  def _apply(self):
-    graphdef, state = nnx.split(self.network)
-    preset = self.preset
+  def describe_offsets(self, offsets: jax.Array | np.ndarray,
+                       keypoints: jax.Array | np.ndarray) -> jax.Array:
+    """Raw descriptors (B, 32) of centred patches (B, n, 3) and their keypoints (B, 3).
 
-    @jax.jit
-    def apply(state, offsets, keypoints):
-      network = nnx.merge(graphdef, state)
-      # Planar coordinates straight into the network: XLA fuses the voxel gathers into the point
-      # layer, so the (B, J, K, L, k_v, 3) volume is never stored.
-      return network.from_coordinates(
-          *spatial_transformer.voxel_coordinates(offsets, keypoints, preset))
-
-    return functools.partial(apply, state)
-
-  def describe_offsets(self, offsets: jax.Array, keypoints: jax.Array) -> jax.Array:
-    """Raw descriptors (B, 32) of centred patches (B, n, 3) and their keypoints (B, 3), jitted.
-
-    The weights are captured when first called; after changing the network (training), use a
-    fresh `SpinNetModel`.
+    Runs one compiled program per (network structure, preset, batch shape), shared by every
+    model of that structure, with the batch split across `jax.local_devices()`; B must be a
+    multiple of the number of local devices (`describe` pads for you).
     """
-    return self._apply(offsets, keypoints)
+    return network_program(self.graphdef, self.preset)(self.params, offsets, keypoints)
+
+
+def batch_coordinates_descriptors(graphdef: nnx.GraphDef, params: nnx.State,
+                                  offsets: jax.Array, keypoints: jax.Array,
+                                  preset: presets_lib.Preset) -> jax.Array:
+  """Raw descriptors of a batch of centred patches, pure (the body of every network program)."""
+  network = nnx.merge(graphdef, params)
+  # Planar coordinates straight into the network: XLA fuses the voxel gathers into the point
+  # layer, so the (B, J, K, L, k_v, 3) volume is never stored.
+  return network.from_coordinates(
+      *spatial_transformer.voxel_coordinates(offsets, keypoints, preset))
+
+
+_PROGRAMS: dict = {}
+
+
+def network_program(graphdef: nnx.GraphDef, preset: presets_lib.Preset
+                    ) -> compilation.Program:
+  """`(params, offsets, keypoints) -> raw descriptors`, compiled once per structure and preset.
+
+  Several local devices each take a slice of the batch (`shard_map`, so that the spatial
+  transformer's per-patch loop is split too rather than gathered onto every device).
+  """
+  devices = tuple(jax.local_devices())
+  key = (graphdef, preset, devices)
+  if key not in _PROGRAMS:
+    def local(params, offsets, keypoints):
+      return batch_coordinates_descriptors(graphdef, params, offsets, keypoints, preset)
+
+    fun = local
+    if len(devices) > 1:
+      mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+      spec = jax.sharding.PartitionSpec
+      fun = jax.shard_map(local, mesh=mesh, in_specs=(spec(), spec("batch"), spec("batch")),
+                          out_specs=spec("batch"))
+    _PROGRAMS[key] = compilation.Program(fun, f"the SpinNet network ({preset.name} preset)")
+  return _PROGRAMS[key]
 
 
 _PRESET_FOR_WEIGHTS = {"3dmatch": "3dmatch", "kitti": "kitti"}
@@ -122,7 +175,8 @@ def load_pretrained(name_or_path: "str | os.PathLike | SpinNetModel", *,
     if not path.exists():
       raise FileNotFoundError(
           f"No model at {path}: expected a preset name (one of {sorted(presets_lib.PRESETS)}), an "
-          "official checkpoint file such as 3DMatch_best.pkl, or a checkpoint directory.")
+          "official checkpoint file such as 3DMatch_best.pkl, or a checkpoint directory."
+          f"{presets_lib.did_you_mean(str(name_or_path))}")
     if path.is_dir():
       from spinnet_jax import checkpoints  # pylint: disable=g-import-not-at-top
       model = checkpoints.restore_model(path)

@@ -39,14 +39,15 @@ def scan_order(num_points: int, preset: Preset, key: jax.Array | None) -> jax.Ar
   return jnp.arange(num_points, dtype=jnp.int32)
 
 
-def neighbour_rows(scanned: jax.Array, keypoints: jax.Array, preset: Preset
-                   ) -> tuple[jax.Array, jax.Array]:
+def neighbour_rows(scanned: jax.Array, keypoints: jax.Array, preset: Preset,
+                   num_points: jax.Array | int | None = None) -> tuple[jax.Array, jax.Array]:
   """Which scanned cloud rows make up each keypoint's patch.
 
   Args:
-    scanned: (N', 3) float32 cloud rows in scan order, N' a multiple of 32 (pad far away).
+    scanned: (N', 3) float32 cloud rows in scan order, N' a multiple of 32 (`pad_cloud`).
     keypoints: (K, 3) float32 keypoints in the same frame.
     preset: patch size and sampling scheme.
+    num_points: rows from this one on are padding and never selected (default: none are).
 
   Returns:
     rows: (K, n) int32 positions into `scanned`, `KEYPOINT_ROW` where the row is the keypoint
@@ -55,6 +56,12 @@ def neighbour_rows(scanned: jax.Array, keypoints: jax.Array, preset: Preset
   """
   n = preset.points_per_patch
   words = pack_hits(keypoints, scanned, preset.support_radius)
+  if num_points is not None:
+    bit = jnp.arange(scanned.shape[0], dtype=jnp.int32).reshape(-1, _WORD_BITS)
+    valid = jnp.sum(jnp.where(bit < num_points, jnp.left_shift(
+        jnp.uint32(1), jnp.arange(_WORD_BITS, dtype=jnp.uint32)), jnp.uint32(0)),
+                    axis=-1, dtype=jnp.uint32)
+    words = words & valid[None, :]
   hits, counts = first_hits(words, n)
   row = jnp.arange(n, dtype=jnp.int32)[None, :]
   m = counts[:, None]
@@ -72,12 +79,29 @@ def neighbour_rows(scanned: jax.Array, keypoints: jax.Array, preset: Preset
   return rows, counts
 
 
-def pad_cloud(points: jax.Array) -> jax.Array:
-  """Pads the cloud to a multiple of 32 rows with points far outside every ball."""
-  pad = (-points.shape[0]) % _WORD_BITS
-  if not pad:
-    return points
-  return jnp.concatenate([points, jnp.full((pad, 3), np.float32(1e30), points.dtype)])
+def pad_cloud(points: jax.Array, size: int | None = None) -> tuple[jax.Array, jax.Array]:
+  """Pads the cloud with zero rows to `size` rows (default: the next multiple of 32).
+
+  The padding is marked by the returned count rather than by a far-away coordinate, so no
+  keypoint, however far out, can ever collide with it.
+
+  Args:
+    points: (N, 3) cloud rows.
+    size: the padded row count, a multiple of 32 and at least N (bucketing a cloud's size lets
+      one compiled program serve clouds of many sizes).
+
+  Returns:
+    padded: (size, 3) rows, the first N of them `points`.
+    num_points: int32 scalar N, for `neighbour_rows(..., num_points=...)`.
+  """
+  num = points.shape[0]
+  size = num + (-num) % _WORD_BITS if size is None else size
+  if size % _WORD_BITS or size < num:
+    raise ValueError(f"pad_cloud: size must be a multiple of {_WORD_BITS} and at least {num}, "
+                     f"got {size}.")
+  padded = jnp.concatenate([points, jnp.zeros((size - num, 3), points.dtype)]) if size > num \
+      else points
+  return padded, jnp.asarray(num, jnp.int32)
 
 
 def neighbour_indices(points: jax.Array, keypoints: jax.Array, preset: Preset, *,
@@ -101,7 +125,8 @@ def neighbour_indices(points: jax.Array, keypoints: jax.Array, preset: Preset, *
   if key is None and preset.patch_sampling == "random":
     key = jax.random.key(seed)
   order = scan_order(points.shape[0], preset, key)
-  rows, counts = neighbour_rows(pad_cloud(points[order]), keypoints, preset)
+  scanned, num_points = pad_cloud(points[order])
+  rows, counts = neighbour_rows(scanned, keypoints, preset, num_points)
   return jnp.where(rows == KEYPOINT_ROW, KEYPOINT_ROW, order[jnp.maximum(rows, 0)]), counts
 
 

@@ -8,6 +8,7 @@ The values are those the published test scripts pass to the model (SPEC.md, gold
 from __future__ import annotations
 
 import dataclasses
+import difflib
 from typing import Literal
 
 EmptyVoxelMode = Literal["published", "zeros"]
@@ -102,11 +103,21 @@ PRESETS: dict[str, Preset] = {
 }
 
 
-def get_preset(preset: str | Preset) -> Preset:
+def get_preset(preset: "str | Preset") -> Preset:
   """Returns the preset named `preset` (or `preset` itself if it already is one)."""
   if isinstance(preset, Preset):
     return preset
   try:
     return PRESETS[preset]
   except KeyError:
-    raise ValueError(f"Unknown preset {preset!r}; choose one of {sorted(PRESETS)}.") from None
+    raise ValueError(f"Unknown preset {preset!r}; choose one of {sorted(PRESETS)}."
+                     f"{did_you_mean(preset)}") from None
+
+
+def did_you_mean(name: object) -> str:
+  """' Did you mean '3dmatch'?' for a name close to a preset's (case and typos), else ''."""
+  if not isinstance(name, str):
+    return ""
+  by_lower = {p.lower(): p for p in PRESETS}
+  close = difflib.get_close_matches(name.lower(), list(by_lower), n=1, cutoff=0.6)
+  return f" Did you mean {by_lower[close[0]]!r}?" if close else ""
