@@ -15,6 +15,7 @@ import pathlib
 
 from absl import app, flags, logging
 
+import spinnet_jax
 from spinnet_jax import evaluation
 
 FLAGS = flags.FLAGS
@@ -44,6 +45,7 @@ flags.DEFINE_integer("batch_size", None, "Patches per describe batch (default: t
 
 def main(argv):
   del argv
+  spinnet_jax.enable_persistent_cache()
   dataset = evaluation.make_dataset(FLAGS.dataset, FLAGS.data_dir, seed=FLAGS.seed,
                                     scenes=FLAGS.scenes)
   if FLAGS.max_pairs is not None:

@@ -29,7 +29,9 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
   import jax  # pylint: disable=g-import-not-at-top
+  import spinnet_jax  # pylint: disable=g-import-not-at-top
   from spinnet_jax.training import loop  # pylint: disable=g-import-not-at-top
+  spinnet_jax.enable_persistent_cache()
   if _DISTRIBUTED.value:
     jax.distributed.initialize()
   workdir = _WORKDIR.value or str(

@@ -64,15 +64,17 @@ def measure(batch: int, repeats: int) -> dict:
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   from flax import nnx  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import spatial_transformer  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import compilation, spatial_transformer  # pylint: disable=g-import-not-at-top
   from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
 
   preset = get_preset("3dmatch")
   patches = jnp.asarray(_patches(batch))
   model = _model()
   graphdef, state = nnx.split(model.network)
-  transformer = jax.jit(lambda p: spatial_transformer.cylindrical_volume(p, preset))
-  network = jax.jit(lambda s, v: nnx.merge(graphdef, s)(v))
+  # With the XLA options describe's own programs use (spinnet_jax.compilation).
+  transformer = compilation.Program(
+      lambda p: spatial_transformer.cylindrical_volume(p, preset), "transformer")
+  network = compilation.Program(lambda s, v: nnx.merge(graphdef, s)(v), "network")
   # End to end is what describe/describe_patches run per chunk: centred patches -> descriptors.
   keypoints = patches[:, -1]
   offsets = patches - keypoints[:, None]
@@ -84,7 +86,8 @@ def measure(batch: int, repeats: int) -> dict:
   return {"batch": batch, "transformer_patches_per_s": batch / t_transformer,
           "network_patches_per_s": batch / t_network, "end_to_end_patches_per_s": batch / t_total,
           "network_gflops": NETWORK_GFLOP_PER_PATCH * batch / t_network, "peak_rss_mb": peak_mb,
-          "backend": jax.default_backend(), "xla_flags": os.environ.get("XLA_FLAGS", "")}
+          "backend": jax.default_backend(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+          "compiler_options": compilation.compiler_options()}
 
 
 def matmul_gflops(size: int = 4096, repeats: int = 5) -> float:
@@ -113,6 +116,7 @@ def main() -> None:
                          env=dict(os.environ))
     rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
   print(f"backend: {rows[0]['backend']}   XLA_FLAGS={rows[0]['xla_flags']!r}   "
+        f"per-program options {rows[0]['compiler_options']}   "
         f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
   print(f"{'batch':>5} {'transformer/s':>14} {'network/s':>10} {'end-to-end/s':>13} "
         f"{'net GFLOP/s':>12} {'peak RSS MB':>12}")

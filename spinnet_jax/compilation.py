@@ -73,8 +73,8 @@ class Program:
   def _traced(self, *args, **kwargs):
     self.traces += 1
     shapes = [getattr(a, "shape", None) for a in jax.tree.leaves(args)]
-    logger.info("Compiling %s for inputs %s (once per shape%s).", self.name,
-                shapes[:4], "; reused from the persistent cache where enabled")
+    logger.info("Compiling %s for input shapes %s (once per shape and process, or loaded from "
+                "the persistent compilation cache where enabled).", self.name, shapes[:4])
     return self._fun(*args, **kwargs)
 
   def _build(self, options: dict[str, Any]) -> Callable:

@@ -155,3 +155,63 @@ def test_real_fragment_describe_and_jit(weights_home, shared_dir):
   fn = jax.jit(spinnet_jax.make_describe_fn("3dmatch"))
   jitted = fn(jnp.asarray(cloud, jnp.float32), jnp.asarray(keypoints, jnp.float32), jax.random.key(0))
   np.testing.assert_allclose(np.asarray(jitted), out, atol=1e-4)
+
+
+def test_every_chunk_is_checked_for_neighbours(model, cloud, monkeypatch, caplog):
+  monkeypatch.setattr(spinnet_jax.api, "_SEARCH_CHUNK", 4)  # three search chunks below
+  far = cloud[:8] + 100.0
+  with caplog.at_level(logging.WARNING):
+    out = spinnet_jax.describe(cloud, np.concatenate([far, cloud[:2]]), model=model)
+  assert "8 of 10 keypoints have no neighbour" in caplog.text and np.isfinite(out).all()
+  with pytest.raises(ValueError, match="No keypoint has a neighbour"):
+    spinnet_jax.describe(cloud, np.concatenate([far, far[:2]]), model=model)
+
+
+def test_small_api_edges(model, cloud):
+  with pytest.raises(ValueError, match="batch_size must be a positive integer"):
+    spinnet_jax.describe(cloud, cloud[:2], model=model, batch_size=0)
+  with pytest.raises(ValueError, match="batch_size"):
+    spinnet_jax.describe_patches(np.zeros((2, 8, 3)), model=model, batch_size=0)
+  assert spinnet_jax.describe(cloud, [], model=model).shape == (0, 32)
+  with pytest.raises(ValueError, match="Did you mean '3dmatch'"):
+    spinnet_jax.get_preset("3dmatc")
+  with pytest.raises(FileNotFoundError, match="Did you mean 'kitti'"):
+    spinnet_jax.load_pretrained("KITTI")
+
+
+def _room(rng: np.random.Generator, num: int = 4000) -> np.ndarray:
+  """Points on the walls, floor and ceiling of a 5 x 5 x 3 m room (metres)."""
+  low, high = np.array([-2.5, -2.5, 0.0]), np.array([2.5, 2.5, 3.0])
+  points = rng.uniform(low, high, (num, 3))
+  axis, side = rng.integers(0, 3, num), rng.integers(0, 2, num)
+  points[np.arange(num), axis] = np.where(side, high[axis], low[axis])
+  return points
+
+
+def test_unit_hints_name_the_likely_unit(model, caplog):
+  room = _room(np.random.default_rng(8))
+  with pytest.raises(ValueError, match="centimetres: divide the coordinates by 100"):
+    spinnet_jax.describe(room * 100, room[:3] * 100, model=model)
+  with pytest.raises(ValueError, match="millimetres: divide the coordinates by 1000"):
+    spinnet_jax.describe(room * 1000, room[:3] * 1000, model=model)
+  with caplog.at_level(logging.WARNING):
+    out = spinnet_jax.describe(room / 1000, room[:3] / 1000, model=model)
+  assert "much smaller than the patch diameter" in caplog.text and "kilometres" in caplog.text
+  assert np.isfinite(out).all()
+
+
+def test_float16_input_is_warned_about(model, cloud, caplog):
+  with caplog.at_level(logging.WARNING):
+    spinnet_jax.describe(cloud.astype(np.float16), cloud[:2], model=model)
+  assert "float16" in caplog.text
+
+
+@pytest.mark.parametrize("where", [0.0, 1e30])
+def test_padding_rows_never_count_as_neighbours(where):
+  """Padding is marked by a count: a keypoint at the padding's old (or any) coordinate is safe."""
+  from spinnet_jax import patches  # pylint: disable=g-import-not-at-top
+  points = np.random.default_rng(1).uniform(5.0, 6.0, (40, 3)).astype(np.float32)  # 24 pad rows
+  indices, counts = patches.neighbour_indices(points, np.full((1, 3), where, np.float32), PRESET)
+  assert int(counts[0]) == 0 and (np.asarray(indices) == patches.KEYPOINT_ROW).all()
+  scanned, num = patches.pad_cloud(jnp.asarray(points), 64)
+  assert scanned.shape == (64, 3) and int(num) == 40

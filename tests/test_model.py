@@ -104,3 +104,17 @@ def test_batch_norm_variance_is_stable_for_channels_with_a_large_mean():
   y = np.asarray(network.point_norm(x))
   # A one-pass float32 variance would be pure rounding noise here (E[x^2] ~ 1e6, var ~ 1e-4).
   np.testing.assert_allclose(y.std(axis=0), 0.01 / np.sqrt(1e-4 + 1e-5), rtol=0.05)
+
+
+def test_models_are_immutable_and_cached_ones_are_not_shared_state(weights_home):
+  model = spinnet_jax.load_pretrained("3dmatch")
+  with pytest.raises(AttributeError, match="immutable"):
+    model.preset = spinnet_jax.get_preset("kitti")
+  before = jax.tree.map(np.asarray, model.params)
+  network = model.network
+  network.train()
+  network.point_norm.var[...] = network.point_norm.var[...] * 0.0
+  again = spinnet_jax.load_pretrained("3dmatch")
+  assert again is model, "still loaded once per process"
+  jax.tree.map(np.testing.assert_array_equal, jax.tree.map(np.asarray, again.params), before)
+  assert again.network.point_norm.use_running_average, "still in inference mode"
