@@ -23,16 +23,19 @@ import sys
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # this checkout's spinnet_jax, not an installed copy
 FRAGMENTS = ROOT.parent / "shared" / "data" / "3dmatch" / "fragments_2p5cm" / "7-scenes-redkitchen"
 
 
 def _clouds(count: int):
+  """`count` clouds of one size (vmap needs one shape): random subsets of the shared fragments."""
   import numpy as np  # pylint: disable=g-import-not-at-top
   from spinnet_jax import io  # pylint: disable=g-import-not-at-top
-  clouds = [io.read_point_cloud(FRAGMENTS / f"cloud_bin_{i}.npz") for i in range(count)]
-  size = min(len(c) for c in clouds)  # vmap needs one shape: a random subset of each
+  fragments = [io.read_point_cloud(FRAGMENTS / f"cloud_bin_{i}.npz") for i in (0, 1, 21)]
+  size = min(len(c) for c in fragments)
   rng = np.random.default_rng(0)
-  return [c[np.sort(rng.choice(len(c), size, replace=False))] for c in clouds]
+  return [c[np.sort(rng.choice(len(c), size, replace=False))]
+          for c in (fragments[i % len(fragments)] for i in range(count))]
 
 
 def _best(fn, rounds: int) -> float:

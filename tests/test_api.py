@@ -152,9 +152,11 @@ def test_real_fragment_describe_and_jit(weights_home, shared_dir):
   keypoints = cloud[::997][:10]
   out = spinnet_jax.describe(cloud, keypoints, model="3dmatch")
   assert out.shape == (10, 32) and np.isfinite(out).all()
-  fn = jax.jit(spinnet_jax.make_describe_fn("3dmatch"))
-  jitted = fn(jnp.asarray(cloud, jnp.float32), jnp.asarray(keypoints, jnp.float32), jax.random.key(0))
+  # The user's own jit around describe (the pure float32 path), same seed: the same patches.
+  jitted = jax.jit(lambda p, k: spinnet_jax.describe(p, k))(
+      jnp.asarray(cloud, jnp.float32), jnp.asarray(keypoints, jnp.float32))
   np.testing.assert_allclose(np.asarray(jitted), out, atol=1e-4)
+  assert np.min(np.sum(np.asarray(jitted) * out, axis=1)) > 0.9999
 
 
 def test_every_chunk_is_checked_for_neighbours(model, cloud, monkeypatch, caplog):

@@ -10,19 +10,8 @@ import pytest
 import spinnet_jax
 from spinnet_jax import api
 from spinnet_jax import model as model_lib
-from helpers import random_model, small_preset, surface_cloud
-
-PRESET = small_preset("3dmatch", points_per_patch=256)
-
-
-@pytest.fixture(scope="module")
-def model():
-  return random_model(PRESET, seed=1)
-
-
-@pytest.fixture(scope="module")
-def cloud():
-  return surface_cloud(np.random.default_rng(0), 3000, 0.5)
+from helpers import random_model, surface_cloud
+from test_api import PRESET, cloud, model  # pylint: disable=unused-import (shared fixtures)
 
 
 def _cosines(a, b) -> np.ndarray:
