@@ -104,30 +104,22 @@ def initial_network(config: ml_collections.ConfigDict) -> network_lib.SpinNet:
   return network
 
 
-def _volumes(batch, preset, mesh: jax.sharding.Mesh | None = None):
-  def volumes(batch):
-    return tuple(spatial_transformer.cylindrical_volume_from_offsets(
-        batch[f"{role}_offsets"], batch[f"{role}_keypoints"], preset)
-                 for role in ("anchor", "positive"))
-
-  if mesh is None or mesh.size == 1:
-    return volumes(batch)
-  # The transformer loops over the batch (lax.map); under GSPMD that loop gathered the whole
-  # global batch onto every device (tests/test_library_manners.py reads the compiled HLO), so
-  # each device builds the volumes of its own rows explicitly.
-  return jax.shard_map(volumes, mesh=mesh, in_specs=PartitionSpec("data"),
-                       out_specs=PartitionSpec("data"))(batch)
+def _volumes(batch, preset):
+  anchors = spatial_transformer.cylindrical_volume_from_offsets(
+      batch["anchor_offsets"], batch["anchor_keypoints"], preset)
+  positives = spatial_transformer.cylindrical_volume_from_offsets(
+      batch["positive_offsets"], batch["positive_keypoints"], preset)
+  return anchors, positives
 
 
 def make_train_step(graphdef, preset: presets.Preset, optimizer: optax.GradientTransformation,
-                    schedule: Callable, loss_config, mesh: jax.sharding.Mesh | None = None
-                    ) -> Callable[[State, dict], tuple[State, dict]]:
+                    schedule: Callable, loss_config) -> Callable[[State, dict], tuple[State, dict]]:
   """The pure train step `(state, batch) -> (state, metrics)`; `graphdef` in train mode."""
   margins = dict(positive_margin=loss_config.positive_margin,
                  negative_margin=loss_config.negative_margin)
 
   def train_step(state: State, batch: dict) -> tuple[State, dict]:
-    anchor_volumes, positive_volumes = _volumes(batch, preset, mesh)
+    anchor_volumes, positive_volumes = _volumes(batch, preset)
 
     def loss_fn(params):
       network = nnx.merge(graphdef, params, state["batch_stats"])
@@ -148,12 +140,11 @@ def make_train_step(graphdef, preset: presets.Preset, optimizer: optax.GradientT
   return train_step
 
 
-def make_eval_step(graphdef, preset: presets.Preset, loss_config,
-                   mesh: jax.sharding.Mesh | None = None) -> Callable:
+def make_eval_step(graphdef, preset: presets.Preset, loss_config) -> Callable:
   """`(params, batch_stats, batch) -> metrics` with BatchNorm on its running averages."""
 
   def eval_step(params, batch_stats, batch):
-    anchor_volumes, positive_volumes = _volumes(batch, preset, mesh)
+    anchor_volumes, positive_volumes = _volumes(batch, preset)
     network = nnx.merge(graphdef, params, batch_stats)
     loss, metrics = losses.hardest_contrastive_loss(
         network(anchor_volumes), network(positive_volumes),
@@ -197,11 +188,10 @@ class Trainer:
     self.state = jax.device_put(jax.tree.map(lambda x: jnp.array(x, copy=True), state),
                                 self.replicated)
     self.train_step = jax.jit(
-        make_train_step(train_graphdef, self.preset, optimizer, self.schedule, config.loss,
-                        self.mesh),
+        make_train_step(train_graphdef, self.preset, optimizer, self.schedule, config.loss),
         in_shardings=(self.replicated, self.sharded),
         out_shardings=(self.replicated, self.replicated), donate_argnums=(0,))
-    self.eval_step = jax.jit(make_eval_step(eval_graphdef, self.preset, config.loss, self.mesh),
+    self.eval_step = jax.jit(make_eval_step(eval_graphdef, self.preset, config.loss),
                              in_shardings=(self.replicated, self.replicated, self.sharded),
                              out_shardings=self.replicated)
 
