@@ -11,6 +11,11 @@ azimuth) with the three radial slices stacked into channels: XLA:CPU runs that 3
 native 3D convolution (PERF_NOTES.md). The arithmetic is the same cross-correlation. In inference
 mode (`eval()`) every BatchNorm is folded into the layer before it (about 5 % faster, rounding-level
 differences); in training mode they normalise with batch statistics as usual.
+
+Precision is chosen per call (`precision=`): "float32" (the default, the parity mode) asks for
+full float32 arithmetic in every convolution (`lax.Precision.HIGHEST`, so that GPUs do not fall
+back to TF32); "bfloat16" rounds each convolution's inputs and kernel to bfloat16 and accumulates
+in float32 (tensor cores on GPU; see README "Speed" for what it costs and gains on CPU).
 """
 
 from __future__ import annotations
@@ -29,6 +34,28 @@ POINT_FEATURES = 16
 DESCRIPTOR_DIM = 32
 BN_MOMENTUM = 0.9  # Flax convention; equals torch's momentum 0.1.
 BN_EPSILON = 1e-5
+PRECISIONS = ("float32", "bfloat16")
+
+
+def check_precision(precision: str) -> str:
+  """Returns `precision` if it is one of PRECISIONS, else raises a ValueError saying which are."""
+  if precision not in PRECISIONS:
+    raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}.")
+  return precision
+
+
+def _convolve(x: jax.Array, kernel: jax.Array, dilation: int, precision: str) -> jax.Array:
+  """Valid NHWC x HWIO cross-correlation in the requested precision, float32 result."""
+  if precision == "bfloat16":
+    x, kernel, config = x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16), None
+  else:
+    # HIGHEST: full float32 on every backend. JAX's default on GPU is TF32 (10-bit mantissa),
+    # which would break parity with the published model; on CPU it changes nothing.
+    config = jax.lax.Precision.HIGHEST
+  return jax.lax.conv_general_dilated(x, kernel, (1, 1), "VALID",
+                                      rhs_dilation=(dilation, dilation),
+                                      dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                      precision=config, preferred_element_type=jnp.float32)
 
 
 def cylindrical_pad(x: jax.Array, pad: int, elevation_axis: int, azimuth_axis: int) -> jax.Array:
@@ -68,7 +95,7 @@ class CylindricalConv3d(nnx.Module):
                                              maxval=bound))
 
   def __call__(self, x: jax.Array, kernel_scale: jax.Array | None = None,
-               bias_shift: jax.Array | None = None) -> jax.Array:
+               bias_shift: jax.Array | None = None, precision: str = "float32") -> jax.Array:
     """Convolves; `kernel_scale`/`bias_shift` apply a per-channel affine map to the output."""
     batch, shells, rings, sectors, channels = x.shape
     x = cylindrical_pad(x, 1, elevation_axis=2, azimuth_axis=3)
@@ -79,9 +106,7 @@ class CylindricalConv3d(nnx.Module):
     stacked = stacked.reshape(batch * out_shells, rings + 2, sectors + 2, 3 * channels)
     kernel, bias = _scaled(self.kernel[...], self.bias[...], kernel_scale, bias_shift)
     kernel = jnp.transpose(kernel, (1, 2, 0, 3, 4)).reshape(3, 3, 3 * channels, kernel.shape[-1])
-    y = jax.lax.conv_general_dilated(stacked, kernel, (1, 1), "VALID",
-                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    y = y + bias
+    y = _convolve(stacked, kernel, 1, precision) + bias
     return y.reshape(batch, out_shells, rings, sectors, -1)
 
 
@@ -107,15 +132,12 @@ class CylindricalConv2d(nnx.Module):
                                              maxval=bound))
 
   def __call__(self, x: jax.Array, kernel_scale: jax.Array | None = None,
-               bias_shift: jax.Array | None = None) -> jax.Array:
+               bias_shift: jax.Array | None = None, precision: str = "float32") -> jax.Array:
     """Convolves; `kernel_scale`/`bias_shift` apply a per-channel affine map to the output."""
     pad = (self.kernel_size - 1) * self.dilation // 2
     x = cylindrical_pad(x, pad, elevation_axis=1, azimuth_axis=2)
     kernel, bias = _scaled(self.kernel[...], self.bias[...], kernel_scale, bias_shift)
-    y = jax.lax.conv_general_dilated(x, kernel, (1, 1), "VALID",
-                                     rhs_dilation=(self.dilation, self.dilation),
-                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    return y + bias
+    return _convolve(x, kernel, self.dilation, precision) + bias
 
 
 def _batch_norm(features: int, affine: bool, rngs: nnx.Rngs) -> nnx.BatchNorm:
@@ -177,39 +199,54 @@ class SpinNet(nnx.Module):
       return jax.nn.relu(jnp.max(h, axis=-2) + bias)
     return jnp.max(jax.nn.relu(self.point_norm(h + bias)), axis=-2)
 
-  def radial_features(self, features: jax.Array) -> jax.Array:
+  def radial_features(self, features: jax.Array, precision: str = "float32") -> jax.Array:
     """The four 3D convolutions: (B, 9, K, L, 16) -> (B, K, L, 64)."""
     if features.shape[1] != 9:
       raise ValueError(f"SpinNet needs 9 radial shells, got a volume with {features.shape[1]}.")
     x = features
     for conv, norm in zip(self.conv3d, self.norm3d):
-      x = jax.nn.relu(_conv_norm(conv, norm, x))
+      x = jax.nn.relu(_conv_norm(conv, norm, x, precision))
     return x[:, 0]
 
-  def feature_map(self, x: jax.Array) -> jax.Array:
+  def feature_map(self, x: jax.Array, precision: str = "float32") -> jax.Array:
     """The seven 2D convolutions: (B, K, L, 64) -> (B, K, L, 32), before the global max."""
     norms = iter(self.norm2d)
     for conv, (_, _, _, has_norm, has_relu) in zip(self.conv2d, CONV2D_LAYERS):
-      x = _conv_norm(conv, next(norms), x) if has_norm else conv(x)
+      x = (_conv_norm(conv, next(norms), x, precision) if has_norm else
+           conv(x, precision=precision))
       if has_relu:
         x = jax.nn.relu(x)
     return x
 
-  def __call__(self, volume: jax.Array) -> jax.Array:
+  def __call__(self, volume: jax.Array, precision: str = "float32") -> jax.Array:
+    """Raw descriptors (B, 32) of volumes (B, J, K, L, k_v, 3); see `from_coordinates`."""
     if volume.ndim != 6 or volume.shape[-1] != 3:
       raise ValueError(f"SpinNet expects volumes of shape (B, J, K, L, k_v, 3), got {volume.shape}.")
-    return self.from_coordinates(volume[..., 0], volume[..., 1], volume[..., 2])
+    return self.from_coordinates(volume[..., 0], volume[..., 1], volume[..., 2], precision)
 
-  def from_coordinates(self, x: jax.Array, y: jax.Array, z: jax.Array) -> jax.Array:
+  def from_coordinates(self, x: jax.Array, y: jax.Array, z: jax.Array,
+                       precision: str = "float32") -> jax.Array:
     """Raw descriptors (B, 32) of volumes given as planar x, y, z arrays (B, J, K, L, k_v).
 
     The same as calling the network on `stack([x, y, z], -1)`; inside one jit it lets XLA fuse
     the voxel gathers (`spatial_transformer.voxel_coordinates`) into the point layer.
+
+    Args:
+      x, y, z: the volumes' coordinates, float32.
+      precision: "float32" (default; full float32 convolutions on every backend, the parity
+        mode) or "bfloat16" (convolution inputs and kernels rounded to bfloat16, float32
+        accumulation; the point layer, BatchNorm, ReLU and max stay float32). Static: it selects
+        the program, so pass it as a Python string, not a traced value.
+
+    Returns:
+      (B, 32) float32 descriptors, not L2-normalised.
     """
+    check_precision(precision)
     if x.ndim != 5 or not x.shape == y.shape == z.shape:
       raise ValueError(f"SpinNet expects three (B, J, K, L, k_v) arrays, got {x.shape}, "
                        f"{y.shape}, {z.shape}.")
-    features = self.feature_map(self.radial_features(self._point_features(x, y, z)))
+    features = self._point_features(x, y, z)
+    features = self.feature_map(self.radial_features(features, precision), precision)
     return jnp.max(features, axis=(1, 2))
 
 
@@ -225,12 +262,12 @@ def _folded_norm(norm: nnx.BatchNorm) -> tuple[jax.Array, jax.Array]:
 
 
 def _conv_norm(conv: "CylindricalConv3d | CylindricalConv2d", norm: nnx.BatchNorm,
-               x: jax.Array) -> jax.Array:
+               x: jax.Array, precision: str) -> jax.Array:
   """norm(conv(x)); in inference mode the BatchNorm is folded into the kernel and bias."""
   if not norm.use_running_average:
-    return norm(conv(x))
+    return norm(conv(x, precision=precision))
   scale, shift = _folded_norm(norm)
-  return conv(x, kernel_scale=scale, bias_shift=shift)
+  return conv(x, kernel_scale=scale, bias_shift=shift, precision=precision)
 
 
 def torch_state_dict_to_variables(state_dict: dict[str, np.ndarray]) -> dict:

@@ -22,6 +22,9 @@ import numpy as np
 from spinnet_jax.presets import Preset
 
 _WORD_BITS = 32
+# Full float32 for the few small products here: JAX's default on GPU is TF32, which would move
+# points across voxel boundaries. On CPU it changes nothing.
+_FULL = jax.lax.Precision.HIGHEST
 
 
 def reference_axis(offsets: jax.Array, keypoint: jax.Array) -> jax.Array:
@@ -42,7 +45,7 @@ def reference_axis(offsets: jax.Array, keypoint: jax.Array) -> jax.Array:
   scatter = _pairwise_sum(offsets[:, :, None] * offsets[:, None, :])
   _, eigenvectors = jnp.linalg.eigh(scatter, symmetrize_input=False)
   axis = eigenvectors[:, 0]
-  axis = jnp.where(jnp.dot(axis, keypoint) > 0, -axis, axis)
+  axis = jnp.where(jnp.dot(axis, keypoint, precision=_FULL) > 0, -axis, axis)
   return axis / jnp.linalg.norm(axis)
 
 
@@ -71,7 +74,8 @@ def alignment_rotation(axis: jax.Array) -> jax.Array:
   cos_theta = jnp.clip(axis[2] / jnp.maximum(jnp.linalg.norm(axis), 1e-8), -1.0, 1.0)
   theta = jnp.arccos(cos_theta)
   k = jnp.array([[0.0, -c[2], c[1]], [c[2], 0.0, -c[0]], [-c[1], c[0], 0.0]], axis.dtype)
-  rotation = jnp.eye(3, dtype=axis.dtype) + jnp.sin(theta) * k + (1.0 - jnp.cos(theta)) * (k @ k)
+  rotation = (jnp.eye(3, dtype=axis.dtype) + jnp.sin(theta) * k +
+              (1.0 - jnp.cos(theta)) * jnp.matmul(k, k, precision=_FULL))
   half_turn_x = jnp.diag(jnp.array([1.0, -1.0, -1.0], axis.dtype))
   degenerate = cross_norm < 1e-12
   return jnp.where(degenerate, jnp.where(axis[2] < 0, half_turn_x, jnp.eye(3, dtype=axis.dtype)),
@@ -84,7 +88,7 @@ def aligned_patch(offsets: jax.Array, keypoint: jax.Array, use_reference_axis: b
     return offsets
   rotation = alignment_rotation(reference_axis(offsets, keypoint))
   # a_k = R d_k, computed as D @ R^T like the published model.
-  return offsets @ rotation.T
+  return jnp.matmul(offsets, rotation.T, precision=_FULL)
 
 
 @functools.lru_cache(maxsize=None)
@@ -272,18 +276,42 @@ def _query_groups(preset: Preset) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
 
 
 def voxel_query(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Array]:
-  """Ball query of every voxel centre over one aligned patch.
+  """Ball query of every voxel centre over one aligned patch, in the backend's best formulation.
 
-  Exact (the same hits as a brute-force scan of all points), but each block of rings of one
-  radial shell only tests the points that can fall in its balls: those whose distance from the
-  keypoint is within R_v of the shell radius and whose polar angle is inside the block's window
-  (`_query_groups`). On a surface patch that is a few percent of the pairs of a full scan. The
-  candidates keep their row order, so the first-k_v selection is unchanged. Each block picks the
-  smallest candidate-list size that fits (one compiled body per size, shared by the blocks).
+  On CPU the pruned per-block query (`voxel_query_pruned`); elsewhere (GPU, TPU) the dense one
+  (`voxel_query_dense`), whose regular work suits wide parallel hardware. Both give the same
+  indices and counts (exact ball membership, first k_v hits in row order). The choice is made when
+  the program is lowered for its device (`lax.platform_dependent`), not from the default backend.
 
   Returns:
     indices: (V, k_v) int32 first hits in row order (0 in unused slots).
     counts: (V,) int32 number of points strictly inside each voxel ball (not capped).
+  """
+  return jax.lax.platform_dependent(aligned, cpu=functools.partial(voxel_query_pruned, preset=preset),
+                                    default=functools.partial(voxel_query_dense, preset=preset))
+
+
+def voxel_query_dense(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Array]:
+  """`voxel_query` as one brute-force scan: every voxel ball tests every point of the patch."""
+  n = aligned.shape[0]
+  padded = jnp.concatenate([aligned, jnp.full(((-n) % _WORD_BITS, 3), np.float32(1e30),
+                                              aligned.dtype)])
+  words = pack_hits(jnp.asarray(voxel_centres(preset)), padded, preset.voxel_radius)
+  indices, counts = first_hits_few_words(words, preset.points_per_voxel)
+  slot = jnp.arange(preset.points_per_voxel)[None, :]
+  return jnp.where(slot < counts[:, None], indices, 0), counts
+
+
+def voxel_query_pruned(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Array]:
+  """`voxel_query` that tests, per block of rings of one shell, only the points that can hit it.
+
+  Exact (the same hits as a brute-force scan of all points), but each block only tests the points
+  whose distance from the keypoint is within R_v of the shell radius and whose polar angle is
+  inside the block's window (`_query_groups`). On a surface patch that is a few percent of the
+  pairs of a full scan. The candidates keep their row order, so the first-k_v selection is
+  unchanged. Each block picks the smallest candidate-list size that fits (one compiled body per
+  size, shared by the blocks); under `jax.vmap` the whole batch takes the size its largest member
+  needs (`_switch_keeping_pruning`), so batching keeps the work proportional to the candidates.
   """
   n = aligned.shape[0]
   centres, radius, low, high = (jnp.asarray(a) for a in _query_groups(preset))
@@ -295,27 +323,56 @@ def voxel_query(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Arra
   # Float32 rounding of distances is ~1e-7 R; the margin keeps the band test conservative.
   band = np.float32(preset.voxel_radius + 1e-4 * preset.support_radius)
   buckets = _candidate_buckets(n)
-  slot = jnp.arange(preset.points_per_voxel)[None, :]
+
+  def scan(size):
+    # Everything arrives as an argument (nothing closed over), as custom_vmap requires.
+    def run(candidate, block_centres, points):
+      (rows,) = jnp.nonzero(candidate, size=size, fill_value=n)  # ascending: order is kept
+      words = pack_hits(block_centres, points[rows], preset.voxel_radius)
+      hits, hit_counts = first_hits_few_words(words, preset.points_per_voxel)
+      slot = jnp.arange(preset.points_per_voxel)[None, :]
+      return jnp.where(slot < hit_counts[:, None], rows[hits], 0), hit_counts
+    return run
 
   def block(args):
     block_centres, shell_radius, polar_low, polar_high = args
     candidate = ((jnp.abs(distance - shell_radius) < band) & (polar >= polar_low) &
                  (polar <= polar_high))
-
-    def scan(size):
-      def run(_):
-        (rows,) = jnp.nonzero(candidate, size=size, fill_value=n)  # ascending: order is kept
-        words = pack_hits(block_centres, padded[rows], preset.voxel_radius)
-        hits, hit_counts = first_hits_few_words(words, preset.points_per_voxel)
-        return jnp.where(slot < hit_counts[:, None], rows[hits], 0), hit_counts
-      return run
-
     count = jnp.sum(candidate)
     bucket = sum((count > size).astype(jnp.int32) for size in buckets[:-1])
-    return jax.lax.switch(bucket, [scan(size) for size in buckets], None)
+    return _switch_keeping_pruning(bucket, tuple(scan(size) for size in buckets), candidate,
+                                   block_centres, padded)
 
   indices, counts = jax.lax.map(block, (centres, radius, low, high))
   return indices.reshape(-1, preset.points_per_voxel), counts.reshape(-1)
+
+
+def _switch_keeping_pruning(index: jax.Array, branches: tuple, *operands: jax.Array):
+  """`lax.switch(index, branches, *operands)` for branches that agree wherever a smaller one fits.
+
+  Branch i handles candidate lists of up to size_i points, and every larger branch gives the same
+  result, so under `jax.vmap` one branch, the largest any batch member needs, serves the whole
+  batch. Plain `lax.switch` with a batched index becomes a select that runs every branch (all
+  candidate sizes, ~2n points per block instead of the few percent a surface needs). Nested vmaps
+  recurse through the rule.
+  """
+
+  @jax.custom_batching.custom_vmap
+  def switch(index, *operands):
+    return jax.lax.switch(index, branches, *operands)
+
+  @switch.def_vmap
+  def rule(axis_size, in_batched, index, *operands):
+    del axis_size
+    index_batched, *operands_batched = in_batched
+    if index_batched:
+      index = jnp.max(index)
+    axes = tuple(0 if b else None for b in operands_batched)
+    batched = tuple(jax.vmap(branch, in_axes=axes) for branch in branches)
+    out = _switch_keeping_pruning(index, batched, *operands)
+    return out, jax.tree_util.tree_map(lambda _: True, out)
+
+  return switch(index, *operands)
 
 
 def spun_coordinates(aligned: jax.Array, indices: jax.Array, counts: jax.Array,
@@ -385,10 +442,13 @@ def voxel_lookup(offsets: jax.Array, keypoints: jax.Array, preset: Preset
     aligned = aligned_patch(*args, preset.use_reference_axis)
     return (aligned,) + voxel_query(aligned, preset)
 
-  # A loop rather than vmap over the batch keeps one patch's bit masks alive at a time and stops
-  # XLA from duplicating the ordered selection into its consumers (see PERF_NOTES.md). The
-  # gathers that follow are batched outside the loop, where XLA:CPU runs them 3x faster.
-  return jax.lax.map(one, (offsets, keypoints))
+  # On CPU a loop rather than vmap over the batch keeps one patch's bit masks alive at a time and
+  # stops XLA from duplicating the ordered selection into its consumers (see PERF_NOTES.md); the
+  # gathers that follow are batched outside the loop, where XLA:CPU runs them 3x faster. Wide
+  # parallel devices want the whole batch at once.
+  return jax.lax.platform_dependent(
+      offsets, keypoints, cpu=lambda o, k: jax.lax.map(one, (o, k)),
+      default=lambda o, k: jax.vmap(lambda *a: one(a))(o, k))
 
 
 def voxel_coordinates(offsets: jax.Array, keypoints: jax.Array, preset: Preset

@@ -90,21 +90,23 @@ def test_descriptor_is_invariant_to_sector_rotations(sectors, m):
   assert np.abs(rotated - base).max() <= (1e-2 if exact else 0.1) * scale
 
 
+@pytest.mark.parametrize("precision", network_lib.PRECISIONS)
 @pytest.mark.parametrize("m", [1, 5, 37])
-def test_conv3d_commutes_with_azimuth_rolls(keys, m):
+def test_conv3d_commutes_with_azimuth_rolls(keys, m, precision):
   conv = network_lib.CylindricalConv3d(4, 6, rngs=nnx.Rngs(m))
   x = jax.random.normal(keys(), (2, 9, 10, 40, 4))
-  chex.assert_trees_all_close(conv(jnp.roll(x, m, axis=3)), jnp.roll(conv(x), m, axis=3),
-                              atol=1e-5)
+  chex.assert_trees_all_close(conv(jnp.roll(x, m, axis=3), precision=precision),
+                              jnp.roll(conv(x, precision=precision), m, axis=3), atol=1e-5)
   chex.assert_shape(conv(x), (2, 7, 10, 40, 6))
 
 
+@pytest.mark.parametrize("precision", network_lib.PRECISIONS)
 @pytest.mark.parametrize("kernel,dilation,m", [(3, 1, 3), (3, 4, 11), (2, 16, 5), (2, 8, 79)])
-def test_conv2d_commutes_with_azimuth_rolls(keys, kernel, dilation, m):
+def test_conv2d_commutes_with_azimuth_rolls(keys, kernel, dilation, m, precision):
   conv = network_lib.CylindricalConv2d(5, 3, kernel, dilation, rngs=nnx.Rngs(0))
   x = jax.random.normal(keys(), (2, 40, 80, 5))
-  chex.assert_trees_all_close(conv(jnp.roll(x, m, axis=2)), jnp.roll(conv(x), m, axis=2),
-                              atol=1e-5)
+  chex.assert_trees_all_close(conv(jnp.roll(x, m, axis=2), precision=precision),
+                              jnp.roll(conv(x, precision=precision), m, axis=2), atol=1e-5)
   chex.assert_shape(conv(x), (2, 40, 80, 3))
 
 
