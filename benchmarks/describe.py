@@ -1,11 +1,16 @@
-"""Throughput and peak memory of `describe_patches` for the 3dmatch preset.
+"""Throughput and peak memory of SpinNet's descriptor pipeline for the 3dmatch preset, per precision.
 
-Prints, for batch sizes 1, 8 and 32: patches/second of the spatial point transformer alone, the
-network alone and end to end (median of several timed calls after compilation), the network's
-achieved GFLOP/s (5.65 GFLOP per patch on the 9 x 40 x 80 grid), and the peak resident memory of a
-fresh process running that batch size; then a large float32 matmul's GFLOP/s for scale.
+For each batch size and precision ("float32", the parity mode, and "bfloat16") a fresh process
+times, after compilation: the spatial point transformer alone (as `describe` runs it, and under
+`jax.vmap` over the batch), the network alone, and end to end (centred patches -> descriptors, what
+`describe`/`describe_patches` run per chunk); the network's achieved GFLOP/s (5.65 GFLOP per patch
+on the 9 x 40 x 80 grid); and the peak resident memory of that process. Every jitted function is
+compiled twice in the same process, with XLA's default options and with YNNPACK fusions off
+(`compiler_options={"xla_cpu_experimental_ynn_fusion_type": ""}`), and the two are timed
+interleaved, best of `--repeats`, because the machine may be shared. Then the float32 matmul rate
+of the same run and the load average.
 
-Run:  python benchmarks/describe.py [--repeats 5] [--batch_sizes 1,8,32]
+Run:  SPINNET_JAX_KEEP_XLA_FLAGS=1 python benchmarks/describe.py [--repeats 5] [--batch_sizes 1,8,32]
 Uses the golden 3DMatch patches from ../shared when present, else random patches.
 """
 
@@ -16,13 +21,13 @@ import json
 import os
 import pathlib
 import resource
-import statistics
 import subprocess
 import sys
 import time
 
 NETWORK_GFLOP_PER_PATCH = 5.65
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+OPTIONS = {"defaults": None, "ynn_off": {"xla_cpu_experimental_ynn_fusion_type": ""}}
 
 
 def _patches(num: int):
@@ -38,91 +43,131 @@ def _patches(num: int):
   return np.concatenate([base] * reps)[:num]
 
 
-def _time(fn, repeats: int) -> float:
-  fn()  # compile and warm up
-  times = []
-  for _ in range(repeats):
-    start = time.perf_counter()
+def best_times(fns: dict, repeats: int) -> dict:
+  """Best wall time of each zero-argument function, called interleaved after one warm-up each."""
+  for fn in fns.values():
     fn()
-    times.append(time.perf_counter() - start)
-  return statistics.median(times)
+  best = {name: float("inf") for name in fns}
+  for _ in range(repeats):
+    for name, fn in fns.items():
+      start = time.perf_counter()
+      fn()
+      best[name] = min(best[name], time.perf_counter() - start)
+  return best
 
 
-def _model():
+def _network(download: bool = False):
   from flax import nnx  # pylint: disable=g-import-not-at-top
   import spinnet_jax  # pylint: disable=g-import-not-at-top
   try:
-    return spinnet_jax.load_pretrained("3dmatch", download=False)
+    return spinnet_jax.load_pretrained("3dmatch", download=download).network
   except Exception:  # pylint: disable=broad-except
-    net = spinnet_jax.network.SpinNet(rngs=nnx.Rngs(0))
-    net.eval()
-    return spinnet_jax.model.SpinNetModel(net, spinnet_jax.get_preset("3dmatch"), "random")
+    network = spinnet_jax.network.SpinNet(rngs=nnx.Rngs(0))
+    network.eval()
+    return network
 
 
-def measure(batch: int, repeats: int) -> dict:
-  """Times one batch size in this process; returns figures as a dict."""
+def measure(batch: int, precision: str, repeats: int) -> dict:
+  """Times one batch size and precision in this process; returns figures as a dict."""
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   from flax import nnx  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import spatial_transformer  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import spatial_transformer as st  # pylint: disable=g-import-not-at-top
   from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
 
   preset = get_preset("3dmatch")
   patches = jnp.asarray(_patches(batch))
-  model = _model()
-  graphdef, state = nnx.split(model.network)
-  transformer = jax.jit(lambda p: spatial_transformer.cylindrical_volume(p, preset))
-  network = jax.jit(lambda s, v: nnx.merge(graphdef, s)(v))
-  # End to end is what describe/describe_patches run per chunk: centred patches -> descriptors.
   keypoints = patches[:, -1]
   offsets = patches - keypoints[:, None]
-  volume = transformer(patches).block_until_ready()
-  t_transformer = _time(lambda: transformer(patches).block_until_ready(), repeats)
-  t_network = _time(lambda: network(state, volume).block_until_ready(), repeats)
-  t_total = _time(lambda: model.describe_offsets(offsets, keypoints).block_until_ready(), repeats)
-  peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-  return {"batch": batch, "transformer_patches_per_s": batch / t_transformer,
-          "network_patches_per_s": batch / t_network, "end_to_end_patches_per_s": batch / t_total,
-          "network_gflops": NETWORK_GFLOP_PER_PATCH * batch / t_network, "peak_rss_mb": peak_mb,
-          "backend": jax.default_backend(), "xla_flags": os.environ.get("XLA_FLAGS", "")}
+  graphdef, state = nnx.split(_network())
+
+  def transformer(o, k):
+    return st.voxel_coordinates(o, k, preset)
+
+  def transformer_vmap(o, k):
+    # What a user's jax.vmap over patches makes of the per-patch query.
+    aligned = jax.vmap(lambda a, b: st.aligned_patch(a, b, preset.use_reference_axis))(o, k)
+    indices, counts = jax.vmap(lambda a: st.voxel_query(a, preset))(aligned)
+    return st.spun_coordinates(aligned, indices, counts, preset)
+
+  def network(s, x, y, z):
+    return nnx.merge(graphdef, s).from_coordinates(x, y, z, precision=precision)
+
+  def end_to_end(s, o, k):
+    return network(s, *transformer(o, k))
+
+  coordinates = jax.jit(transformer)(offsets, keypoints)
+  fns, stages = {}, {"transformer": (transformer, (offsets, keypoints)),
+                     "transformer_vmap": (transformer_vmap, (offsets, keypoints)),
+                     "network": (network, (state,) + tuple(coordinates)),
+                     "end_to_end": (end_to_end, (state, offsets, keypoints))}
+  for option, compiler_options in OPTIONS.items():
+    for stage, (fn, args) in stages.items():
+      compiled = jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
+      fns[(stage, option)] = (lambda c=compiled, a=args: jax.block_until_ready(c(*a)))
+  times = best_times(fns, repeats)
+  row = {"batch": batch, "precision": precision, "backend": jax.default_backend(),
+         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+         "xla_flags": os.environ.get("XLA_FLAGS", "")}
+  for (stage, option), t in times.items():
+    row[f"{stage}/{option}"] = batch / t
+  return row
 
 
 def matmul_gflops(size: int = 4096, repeats: int = 5) -> float:
+  """Float32 matmul rate (best of `repeats`, XLA's default options)."""
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   a = jax.random.normal(jax.random.key(0), (size, size), jnp.float32)
   b = jax.random.normal(jax.random.key(1), (size, size), jnp.float32)
   mm = jax.jit(lambda x, y: x @ y)
-  return 2 * size**3 / _time(lambda: mm(a, b).block_until_ready(), repeats) / 1e9
+  t = best_times({"mm": lambda: mm(a, b).block_until_ready()}, repeats)["mm"]
+  return 2 * size**3 / t / 1e9
 
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--batch_sizes", default="1,8,32")
+  parser.add_argument("--precisions", default="float32,bfloat16")
   parser.add_argument("--repeats", type=int, default=5)
-  parser.add_argument("--single", type=int, help=argparse.SUPPRESS)  # child process mode
+  parser.add_argument("--single", help=argparse.SUPPRESS)  # child process mode: batch,precision
   args = parser.parse_args()
   if args.single:
-    print(json.dumps(measure(args.single, args.repeats)))
+    batch, precision = args.single.split(",")
+    print(json.dumps(measure(int(batch), precision, args.repeats)))
     return
-  rows = []
-  for batch in [int(b) for b in args.batch_sizes.split(",")]:
-    # A fresh process per batch size, so that peak memory belongs to that batch size alone.
-    out = subprocess.run([sys.executable, __file__, "--single", str(batch), "--repeats",
-                          str(args.repeats)], capture_output=True, text=True, check=True,
-                         env=dict(os.environ))
-    rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+  rows, loads = [], [os.getloadavg()[0]]
+  env = dict(os.environ, SPINNET_JAX_KEEP_XLA_FLAGS="1",
+             PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+  for precision in args.precisions.split(","):
+    for batch in [int(b) for b in args.batch_sizes.split(",")]:
+      # A fresh process per row, so that peak memory belongs to that batch size alone.
+      out = subprocess.run([sys.executable, __file__, "--single", f"{batch},{precision}",
+                            "--repeats", str(args.repeats)], capture_output=True, text=True,
+                           check=True, env=env)
+      rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+      loads.append(os.getloadavg()[0])
   print(f"backend: {rows[0]['backend']}   XLA_FLAGS={rows[0]['xla_flags']!r}   "
-        f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
-  print(f"{'batch':>5} {'transformer/s':>14} {'network/s':>10} {'end-to-end/s':>13} "
-        f"{'net GFLOP/s':>12} {'peak RSS MB':>12}")
+        f"load average (1 min) during the run: {min(loads):.1f}-{max(loads):.1f} on "
+        f"{os.cpu_count()} CPUs")
+  print("patches/s, best of interleaved runs; 'defaults' = XLA's default options, 'ynn_off' = "
+        "YNNPACK fusions off")
+  print(f"{'precision':>9} {'batch':>5} {'options':>8} {'transformer':>11} {'(vmap)':>7} "
+        f"{'network':>8} {'end-to-end':>10} {'net GFLOP/s':>11} {'peak RSS MB':>11}")
   for r in rows:
-    print(f"{r['batch']:>5} {r['transformer_patches_per_s']:>14.2f} {r['network_patches_per_s']:>10.2f}"
-          f" {r['end_to_end_patches_per_s']:>13.2f} {r['network_gflops']:>12.1f} {r['peak_rss_mb']:>12.0f}")
-  if len(rows) > 1:
-    growth = (rows[-1]["peak_rss_mb"] - rows[0]["peak_rss_mb"]) / (rows[-1]["batch"] - rows[0]["batch"])
-    print(f"peak memory growth per patch in a batch: {growth:.1f} MB")
-  print(f"float32 matmul 4096^3: {matmul_gflops():.1f} GFLOP/s")
+    for option in OPTIONS:
+      print(f"{r['precision']:>9} {r['batch']:>5} {option:>8} {r[f'transformer/{option}']:>11.1f}"
+            f" {r[f'transformer_vmap/{option}']:>7.1f} {r[f'network/{option}']:>8.1f}"
+            f" {r[f'end_to_end/{option}']:>10.1f}"
+            f" {NETWORK_GFLOP_PER_PATCH * r[f'network/{option}']:>11.1f} {r['peak_rss_mb']:>11.0f}")
+  for precision in args.precisions.split(","):
+    mine = [r for r in rows if r["precision"] == precision]
+    if len(mine) > 1:
+      growth = ((mine[-1]["peak_rss_mb"] - mine[0]["peak_rss_mb"]) /
+                (mine[-1]["batch"] - mine[0]["batch"]))
+      print(f"{precision}: peak memory growth per patch in a batch: {growth:.1f} MB")
+  print(f"float32 matmul 4096^3: {matmul_gflops():.1f} GFLOP/s   load average now: "
+        f"{os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

@@ -61,6 +61,7 @@ def test_pruned_query_survives_nested_vmap():
   np.testing.assert_array_equal(counts.reshape(4, -1), flat(aligned.reshape(4, -1, 3))[1])
 
 
+@pytest.mark.slow
 def test_dense_query_equals_pruned_on_golden_patches(golden):
   g = golden("3dmatch")
   preset = get_preset("3dmatch")
