@@ -10,7 +10,8 @@ compiled twice in the same process, with XLA's default options and with YNNPACK 
 interleaved, best of `--repeats`, because the machine may be shared. Then the float32 matmul rate
 of the same run and the load average.
 
-Run:  SPINNET_JAX_KEEP_XLA_FLAGS=1 python benchmarks/describe.py [--repeats 5] [--batch_sizes 1,8,32]
+Run:  python benchmarks/describe.py [--repeats 5] [--batch_sizes 1,8,32] [--precisions ...]
+(the children run with SPINNET_JAX_KEEP_XLA_FLAGS=1, so the package leaves XLA's options alone.)
 Uses the golden 3DMatch patches from ../shared when present, else random patches.
 """
 
@@ -137,8 +138,8 @@ def main() -> None:
     print(json.dumps(measure(int(batch), precision, args.repeats)))
     return
   rows, loads = [], [os.getloadavg()[0]]
-  env = dict(os.environ, SPINNET_JAX_KEEP_XLA_FLAGS="1",
-             PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+  path = [str(ROOT)] + [p for p in [os.environ.get("PYTHONPATH")] if p]
+  env = dict(os.environ, SPINNET_JAX_KEEP_XLA_FLAGS="1", PYTHONPATH=os.pathsep.join(path))
   for precision in args.precisions.split(","):
     for batch in [int(b) for b in args.batch_sizes.split(",")]:
       # A fresh process per row, so that peak memory belongs to that batch size alone.

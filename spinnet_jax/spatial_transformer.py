@@ -287,8 +287,9 @@ def voxel_query(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Arra
     indices: (V, k_v) int32 first hits in row order (0 in unused slots).
     counts: (V,) int32 number of points strictly inside each voxel ball (not capped).
   """
-  return jax.lax.platform_dependent(aligned, cpu=functools.partial(voxel_query_pruned, preset=preset),
-                                    default=functools.partial(voxel_query_dense, preset=preset))
+  return jax.lax.platform_dependent(
+      aligned, cpu=functools.partial(voxel_query_pruned, preset=preset),
+      default=functools.partial(voxel_query_dense, preset=preset))
 
 
 def voxel_query_dense(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Array]:
