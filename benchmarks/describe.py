@@ -4,7 +4,8 @@ For each batch size and precision ("float32", the parity mode, and "bfloat16") a
 times, after compilation: the spatial point transformer alone (as `describe` runs it, and under
 `jax.vmap` over the batch), the network alone, and end to end (centred patches -> descriptors, what
 `describe`/`describe_patches` run per chunk); the network's achieved GFLOP/s (5.65 GFLOP per patch
-on the 9 x 40 x 80 grid); and the peak resident memory of that process. Every jitted function is
+on the 9 x 40 x 80 grid); and the peak resident memory of that process after the end-to-end
+program alone has run (before the other variants are compiled). Every jitted function is
 compiled twice in the same process, with XLA's default options and with YNNPACK fusions off
 (`compiler_options={"xla_cpu_experimental_ynn_fusion_type": ""}`), and the two are timed
 interleaved, best of `--repeats`, because the machine may be shared. Then the float32 matmul rate
@@ -97,6 +98,11 @@ def measure(batch: int, precision: str, repeats: int) -> dict:
   def end_to_end(s, o, k):
     return network(s, *transformer(o, k))
 
+  # Peak memory of what describe runs (end to end, one program) before anything else is compiled:
+  # the vmap variant holds every patch's bit masks at once and would dominate the process's peak.
+  jax.block_until_ready(jax.jit(end_to_end, compiler_options=OPTIONS["ynn_off"])(
+      state, offsets, keypoints))
+  describe_peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
   coordinates = jax.jit(transformer)(offsets, keypoints)
   fns, stages = {}, {"transformer": (transformer, (offsets, keypoints)),
                      "transformer_vmap": (transformer_vmap, (offsets, keypoints)),
@@ -108,7 +114,7 @@ def measure(batch: int, precision: str, repeats: int) -> dict:
       fns[(stage, option)] = (lambda c=compiled, a=args: jax.block_until_ready(c(*a)))
   times = best_times(fns, repeats)
   row = {"batch": batch, "precision": precision, "backend": jax.default_backend(),
-         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+         "peak_rss_mb": describe_peak_mb,
          "xla_flags": os.environ.get("XLA_FLAGS", "")}
   for (stage, option), t in times.items():
     row[f"{stage}/{option}"] = batch / t
