@@ -1,31 +1,45 @@
-"""Evaluates SpinNet (or FPFH) descriptors under the published protocols.
+r"""Evaluates SpinNet and FPFH descriptors side by side under the published protocols.
 
   python evaluate.py                        # the embedded synthetic benchmark, a few minutes
   python evaluate.py --dataset 3dmatch --data_dir data/3DMatch --num_keypoints 5000 \
       --output results.json --plots plots/
-  python evaluate.py --dataset synthetic --descriptor fpfh
+  python evaluate.py --dataset synthetic --descriptor fpfh --keypoints fps:500
 
-The protocol (thresholds, keypoints, pairs, matching) is printed first and stored in the JSON.
-All logic lives in `spinnet_jax.evaluation`.
+Both descriptors see the same pairs and keypoints. The protocol (thresholds, keypoints, pairs,
+matching) is printed first; the results JSON (one per descriptor), the table and the FMR curves go
+into a run folder, results/<dataset>-<time>/ unless --run_dir, --output or --plots say otherwise.
+Descriptors are cached per fragment in $SPINNET_JAX_HOME/descriptor_cache (--nocache to
+recompute), so a rerun with other thresholds is matching only. A bad input ends with one error
+line and exit status 2 (--verbose adds the traceback). All logic lives in
+`spinnet_jax.evaluation`.
 """
 
+import datetime
 import json
+import logging as std_logging
 import os
 import pathlib
+import sys
 
 from absl import app, flags, logging
 
-from spinnet_jax import evaluation
+from spinnet_jax import cli, evaluation
 
 FLAGS = flags.FLAGS
-flags.DEFINE_enum("dataset", "synthetic", list(evaluation.DATASETS), "Benchmark to run.")
+flags.DEFINE_enum("dataset", "synthetic", list(evaluation.DATASETS),
+                  "Benchmark to run; its --data_dir layout is listed below the flags.")
 flags.DEFINE_string("data_dir", None, "Folder of the data set (not needed for synthetic).")
 flags.DEFINE_string("model", None, "Preset name, official .pkl or training checkpoint "
                     "(default: the data set's preset).")
 flags.DEFINE_string("preset", None, "Geometry preset override (default: the model's).")
-flags.DEFINE_enum("descriptor", "spinnet", ["spinnet", "fpfh"], "Descriptor to evaluate.")
+flags.DEFINE_list("descriptor", ["spinnet", "fpfh"], "Descriptors to evaluate, comma-separated "
+                  "(spinnet, fpfh).")
 flags.DEFINE_integer("num_keypoints", None, "Keypoints per fragment (default 5000; 250 for the "
                      "synthetic benchmark so it runs in minutes on a CPU).")
+flags.DEFINE_string("keypoints", None, "How keypoints are chosen where the benchmark ships no "
+                    "keypoint files (and instead of them when given): random:COUNT, "
+                    "voxel:SIZE:COUNT, fps:COUNT, or a path template of files of indices or "
+                    "coordinates with {scene} and {fragment}. Default random:--num_keypoints.")
 flags.DEFINE_integer("seed", 0, "Seeds keypoints, patches, rotations, RANSAC and synthetic data.")
 flags.DEFINE_float("tau_1", 0.10, "Inlier distance threshold (m).")
 flags.DEFINE_float("tau_2", 0.05, "Inlier ratio threshold of feature matching recall.")
@@ -33,30 +47,88 @@ flags.DEFINE_bool("register", True, "Also run RANSAC and report registration rec
 flags.DEFINE_integer("ransac_iterations", 50_000, "RANSAC iterations per pair.")
 flags.DEFINE_list("scenes", None, "Only these scenes (KITTI: sequences).")
 flags.DEFINE_integer("max_pairs", None, "Only the first N pairs (a partial run).")
-flags.DEFINE_string("output", None, "Write results JSON here.")
-flags.DEFINE_string("plots", None, "Write FMR curves (PNG) into this folder.")
+flags.DEFINE_string("run_dir", None, "Run folder for JSON, table and plots (default "
+                    "results/<dataset>-<time>/ under the working directory).")
+flags.DEFINE_string("output", None, "Write the results JSON here instead (with several "
+                    "descriptors, the first; the others as <stem>_<descriptor>.json beside it).")
+flags.DEFINE_string("plots", None, "Write the FMR curves (PNG) into this folder instead.")
 flags.DEFINE_list("compare", [], "Results JSON files of other runs to overlay in the plots.")
 flags.DEFINE_string("cache_dir", None, "Descriptor cache (default $SPINNET_JAX_HOME/"
                     "descriptor_cache, i.e. ~/.cache/spinnet_jax/descriptor_cache).")
-flags.DEFINE_bool("cache", True, "Cache descriptors per fragment.")
+flags.DEFINE_bool("cache", True, "Cache descriptors per fragment (--nocache recomputes).")
 flags.DEFINE_integer("batch_size", None, "Patches per describe batch (default: the core's).")
+flags.DEFINE_bool("verbose", False, "Show the traceback of an error.")
+
+_DESCRIPTORS = ("spinnet", "fpfh")
 
 
-def main(argv):
-  del argv
+def _help_text() -> str:
+  layouts = "\n".join(f"  {name}: {text}" for name, text in evaluation.DATA_LAYOUTS.items())
+  return (f"{__doc__}\nData set layouts (--data_dir):\n{layouts}\n\nFlags:\n"
+          f"{FLAGS.main_module_help()}")
+
+
+def _backends(dataset):
+  unknown = [d for d in FLAGS.descriptor if d not in _DESCRIPTORS]
+  if unknown or not FLAGS.descriptor:
+    raise ValueError(f"--descriptor {','.join(FLAGS.descriptor)}: choose among "
+                     f"{', '.join(_DESCRIPTORS)} (comma-separated).")
+  from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
+  backends, preset = [], None
+  if "spinnet" in FLAGS.descriptor:
+    spinnet = evaluation.spinnet_backend(FLAGS.model or dataset.default_preset,
+                                         preset=FLAGS.preset, batch_size=FLAGS.batch_size)
+    preset = spinnet.preset
+  preset = preset or get_preset(FLAGS.preset or dataset.default_preset)
+  for name in dict.fromkeys(FLAGS.descriptor):
+    backends.append(spinnet if name == "spinnet" else
+                    evaluation.fpfh_backend(preset.support_radius))
+  return backends, preset
+
+
+def _keypoints(dataset):
+  """The data set with --keypoints applied, and the keypoint count of the protocol."""
+  from spinnet_jax import datasets, keypoints  # pylint: disable=g-import-not-at-top
+  default = 250 if FLAGS.dataset == "synthetic" else 5000
+  if not FLAGS.keypoints:
+    return dataset, FLAGS.num_keypoints or default
+  if "{" in FLAGS.keypoints:
+    spec = keypoints.KeypointSpec("file", path=FLAGS.keypoints)
+    return (datasets.ResampledDataset(dataset, spec, template=FLAGS.keypoints),
+            FLAGS.num_keypoints or 0)
+  spec = keypoints.parse_spec(FLAGS.keypoints)
+  if spec.method == "file":
+    raise ValueError(f"--keypoints {FLAGS.keypoints}: evaluate.py needs a file per fragment; "
+                     "give a path template with {scene} and {fragment}, e.g. "
+                     "kp/{scene}/{fragment}.txt.")
+  if FLAGS.num_keypoints is not None and FLAGS.num_keypoints != spec.count:
+    raise ValueError(f"--keypoints {FLAGS.keypoints} and --num_keypoints {FLAGS.num_keypoints} "
+                     "disagree; give one of them.")
+  return datasets.ResampledDataset(dataset, spec), spec.count
+
+
+def _outputs(dataset_name: str):
+  """(run folder or None, JSON path of the first descriptor or None, plots folder or None).
+
+  A plain run writes everything into a new run folder; --output and --plots alone write only
+  what they name, as before the run folder existed (benchmarks rely on it).
+  """
+  if FLAGS.run_dir or not (FLAGS.output or FLAGS.plots):
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    run_dir = pathlib.Path(FLAGS.run_dir or pathlib.Path("results") / f"{dataset_name}-{stamp}")
+    return (run_dir, pathlib.Path(FLAGS.output or run_dir / "results.json"),
+            pathlib.Path(FLAGS.plots or run_dir))
+  return (None, FLAGS.output and pathlib.Path(FLAGS.output),
+          FLAGS.plots and pathlib.Path(FLAGS.plots))
+
+
+def run() -> pathlib.Path:
   dataset = evaluation.make_dataset(FLAGS.dataset, FLAGS.data_dir, seed=FLAGS.seed,
                                     scenes=FLAGS.scenes)
   if FLAGS.max_pairs is not None:
     dataset.pairs = dataset.pairs[:FLAGS.max_pairs]
-  model = FLAGS.model or dataset.default_preset
-  if FLAGS.descriptor == "spinnet":
-    backend = evaluation.spinnet_backend(model, preset=FLAGS.preset, batch_size=FLAGS.batch_size)
-    preset = backend.preset
-  else:
-    from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
-    preset = get_preset(FLAGS.preset or dataset.default_preset)
-    backend = evaluation.fpfh_backend(preset.support_radius)
-  num_keypoints = FLAGS.num_keypoints or (250 if FLAGS.dataset == "synthetic" else 5000)
+  dataset, num_keypoints = _keypoints(dataset)
+  backends, preset = _backends(dataset)
   protocol = evaluation.Protocol(
       num_keypoints=num_keypoints, seed=FLAGS.seed, tau_1=FLAGS.tau_1, tau_2=FLAGS.tau_2,
       register=FLAGS.register, ransac_iterations=FLAGS.ransac_iterations,
@@ -65,15 +137,51 @@ def main(argv):
   if FLAGS.cache:
     home = os.environ.get("SPINNET_JAX_HOME", os.path.expanduser("~/.cache/spinnet_jax"))
     cache_dir = pathlib.Path(FLAGS.cache_dir or os.path.join(home, "descriptor_cache"))
-  results = evaluation.evaluate(dataset, backend, protocol, cache_dir=cache_dir)
-  print(evaluation.format_table(results))
-  if FLAGS.output:
-    logging.info("Wrote %s", evaluation.write_json(results, FLAGS.output))
-  if FLAGS.plots:
+  results = [evaluation.evaluate(dataset, backend, protocol, cache_dir=cache_dir)
+             for backend in backends]
+  table = evaluation.format_table(results)
+  print(table)
+  run_dir, json_path, plots = _outputs(dataset.name)
+  written = []
+  for n, (backend, result) in enumerate(zip(backends, results)):
+    if json_path:
+      path = json_path if n == 0 else json_path.with_name(f"{json_path.stem}_{backend.name}.json")
+      written.append(evaluation.write_json(result, path))
+  if run_dir:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    written.append(run_dir / "table.txt")
+    written[-1].write_text(table + "\n")
+  if plots:
     others = [json.loads(pathlib.Path(p).read_text()) for p in FLAGS.compare]
-    for path in evaluation.plot_curves([results] + others, FLAGS.plots):
-      logging.info("Wrote %s", path)
+    written += evaluation.plot_curves(results + others, plots)
+  for folder in dict.fromkeys(p.parent for p in written):
+    names = ", ".join(p.name for p in written if p.parent == folder)
+    print(f"Wrote {names} to {folder}/")
+  return run_dir
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"Unexpected arguments: {' '.join(argv[1:])}")
+  if not FLAGS.verbose:
+    # absl's INFO lines (the protocol, progress) stay; library warnings stay too.
+    std_logging.getLogger("jax").setLevel(std_logging.WARNING)
+  try:
+    run()
+  except cli.user_errors() as e:
+    cli.report_user_error("evaluate.py", e, FLAGS.verbose)
+    return 2
+  return 0
+
+
+def _entry():
+  cli.quiet_startup_noise()
+  if any(a in ("-h", "--help", "-?", "--helpshort") for a in sys.argv[1:]):
+    FLAGS(sys.argv[:1])  # parse nothing: only the flag definitions are needed for the help
+    print(_help_text())
+    sys.exit(0)  # absl's own --help exits 1
+  app.run(main)
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _entry()

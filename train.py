@@ -25,19 +25,48 @@ _DISTRIBUTED = flags.DEFINE_bool("distributed", False,
 flags.mark_flags_as_required(["config"])
 
 
+_VERBOSE = flags.DEFINE_bool("verbose", False, "Show the traceback of an error.")
+
+
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
+  from spinnet_jax import cli  # pylint: disable=g-import-not-at-top
+  try:
+    return _train()
+  except cli.user_errors() as e:
+    cli.report_user_error("train.py", e, _VERBOSE.value)
+    return 2
+
+
+def _train() -> int:
   import jax  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import checkpoints  # pylint: disable=g-import-not-at-top
   from spinnet_jax.training import loop  # pylint: disable=g-import-not-at-top
   if _DISTRIBUTED.value:
     jax.distributed.initialize()
   workdir = _WORKDIR.value or str(
       pathlib.Path("runs") / pathlib.Path(config_flags.get_config_filename(flags.FLAGS["config"])).stem)
-  logging.info("Workdir %s; devices: %s", workdir, jax.devices())
+  logging.info("Workdir %s; devices: %s. Preparing data, then compiling the train step (the "
+               "first step takes a while; the ETA starts after it).", workdir, jax.devices())
   summary = loop.train_and_evaluate(_CONFIG.value, workdir)
-  logging.info("Done: %s", {k: v for k, v in summary.items() if k != "train_losses"})
+  best = summary.get("best_step")
+  lines = [f"Trained {summary['steps']} steps in {workdir}."]
+  if summary.get("train_losses"):
+    (first_step, first), (last_step, last) = summary["train_losses"][0], summary["train_losses"][-1]
+    lines.append(f"Training loss {first:.4f} (step {first_step}) -> {last:.4f} (step {last_step}).")
+  if "val_loss" in summary:
+    lines.append(f"Last validation: loss {summary['val_loss']:.4f}, hardest-pair accuracy "
+                 f"{summary['val_accuracy']:.3f}.")
+  if best is not None:
+    lines.append(f"Best checkpoint (lowest validation loss): step {best}, "
+                 f"{pathlib.Path(workdir) / checkpoints.CHECKPOINT_SUBDIR / str(best)}")
+  lines.append(f"Evaluate it with: python evaluate.py --model {workdir}")
+  print("\n".join(lines))
+  return 0
 
 
 if __name__ == "__main__":
+  from spinnet_jax.cli import quiet_startup_noise  # pylint: disable=g-import-not-at-top
+  quiet_startup_noise()
   app.run(main)

@@ -58,7 +58,8 @@ def main() -> None:
     output = args.out / f"heldout_{label}.json"
     subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "--dataset", "3dmatch",
                     "--data_dir", str(layout), "--scenes", HELD_OUT, "--model", str(path),
-                    "--num_keypoints", str(args.num_keypoints), "--noregister", "--output",
+                    "--num_keypoints", str(args.num_keypoints), "--noregister", "--descriptor",
+                    "spinnet", "--output",
                     str(output)], check=True)
     fmr[label] = json.loads(output.read_text())
   print(f"smoke training: {minutes:.1f} min; loss {train_rows[0]['loss']:.3f} (step "

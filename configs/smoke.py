@@ -29,6 +29,7 @@ from spinnet_jax.training import configs as base
 _REPO = pathlib.Path(__file__).resolve().parent.parent
 _FRAGMENTS = "data/3dmatch/fragments_2p5cm"
 _VAL_SCENE = "sun3d-hotel_umd-maryland_hotel1"
+SYNTHETIC_SEED = 7
 
 
 def _shared_fragments() -> pathlib.Path:
@@ -50,7 +51,11 @@ def get_config():
     config.data.train_scenes = tuple(s for s in scenes if s != _VAL_SCENE)
     config.data.val_scenes = (_VAL_SCENE,)
   else:
+    # The embedded rooms of seed s are rooms s*1000 + i, and `evaluate.py`'s default benchmark is
+    # rooms 0 and 1 (seed 0): this seed trains on rooms 7000-7003 and validates on 1007000, which
+    # no default evaluation uses, so `python evaluate.py --model runs/smoke` is held out.
     config.data.dataset = "synthetic"
+    config.seed = SYNTHETIC_SEED
   config.batch_size = 16
   # Two anchors from each of 8 pairs: anchors of one pair are often near-duplicates (one wall),
   # which makes poor negatives for a batch this small.

@@ -260,33 +260,116 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
   }
 
 
-def format_table(results: dict) -> str:
-  """The per-scene table of the paper (FMR, IR, RR in percent), with mean and std over scenes."""
-  columns = [k for k in ("FMR", "IR", "RR", "RTE_cm", "RRE_deg") if k in results["mean"]]
-  percent = {"FMR", "IR", "RR"}
-  width = max([len(s) for s in results["scenes"]] + [10])
-  head = f"{'scene':<{width}}  {'pairs':>5}  " + "  ".join(
-      f"{(c + ' %') if c in percent else c:>8}" for c in columns)
-  lines = [head, "-" * len(head)]
+_COLUMNS = (("FMR", "FMR %"), ("IR", "IR %"), ("RR", "RR %"), ("RTE_cm", "RTE cm"),
+            ("RRE_deg", "RRE deg"))
+_PERCENT = {"FMR", "IR", "RR"}
+# A standard deviation over fewer scenes says nothing a reader can use.
+MIN_SCENES_FOR_STD = 3
+# What a correct installation gets on the default synthetic benchmark (`python evaluate.py`:
+# seed 0..2, 250 keypoints, 50,000 RANSAC iterations), measured with evaluate.py; printed under
+# the table so that a first run can be judged. {descriptor name: {column: (low, high)}}.
+SYNTHETIC_EXPECTED: dict[str, dict[str, tuple[float, float]]] = {}
 
-  def fmt(summary, c):
-    value = summary.get(c)
+
+def _label(results: dict) -> str:
+  p = results["protocol"]
+  return p.get("descriptor_label") or p["descriptor"]
+
+
+def format_table(results) -> str:
+  """The per-scene table of the paper (FMR, IR, RR in percent), descriptors side by side.
+
+  Args:
+    results: one `evaluate` result, or a list of them on the same pairs (one per descriptor).
+
+  Returns:
+    The table, a line on where the descriptors came from (computed or the cache), and a legend
+    of the columns with their thresholds.
+  """
+  runs = [results] if isinstance(results, dict) else list(results)
+  columns = [[c for c in _COLUMNS if c[0] in r["mean"]] for r in runs]
+  scenes = list(runs[0]["scenes"])
+  width = max([len(s) for s in scenes] + [10])
+  groups = ["  ".join(f"{title:>8}" for _, title in cols) for cols in columns]
+  head = f"{'scene':<{width}}  {'pairs':>5}    " + "    ".join(groups)
+  labels = f"{'':<{width}}  {'':>5}    " + "    ".join(
+      f"{_label(r)[:len(g)]:<{len(g)}}" for r, g in zip(runs, groups))
+  lines = [labels.rstrip(), head, "-" * len(head)]
+
+  def fmt(summary, key):
+    value = summary.get(key)
     if value is None:
       return f"{'-':>8}"
-    return f"{100 * value:8.1f}" if c in percent else f"{value:8.2f}"
+    return f"{100 * value:8.1f}" if key in _PERCENT else f"{value:8.2f}"
 
-  for scene, summary in results["scenes"].items():
-    lines.append(f"{scene:<{width}}  {summary['pairs']:>5}  " +
-                 "  ".join(fmt(summary, c) for c in columns))
+  def row(name, pairs, pick):
+    return f"{name:<{width}}  {pairs:>5}    " + "    ".join(
+        "  ".join(fmt(pick(r), key) for key, _ in cols) for r, cols in zip(runs, columns))
+
+  for scene in scenes:
+    lines.append(row(scene, runs[0]["scenes"][scene]["pairs"], lambda r, s=scene: r["scenes"][s]))
   lines.append("-" * len(head))
-  total = sum(s["pairs"] for s in results["scenes"].values())
-  lines.append(f"{'mean':<{width}}  {total:>5}  " +
-               "  ".join(fmt(results["mean"], c) for c in columns))
-  lines.append(f"{'std':<{width}}  {'':>5}  " + "  ".join(fmt(results["std"], c) for c in columns))
-  p = results["protocol"]
-  lines.append(f"(tau_1 = {p['tau_1']} m, tau_2 = {p['tau_2']}, {p['num_keypoints']} keypoints, "
-               f"{p['descriptor']})")
+  total = sum(s["pairs"] for s in runs[0]["scenes"].values())
+  lines.append(row("mean", total, lambda r: r["mean"]))
+  if len(scenes) >= MIN_SCENES_FOR_STD:
+    lines.append(row("std", "", lambda r: r["std"]))
+  lines.extend(_provenance(runs))
+  lines.extend(legend(runs[0]["protocol"]))
+  expected = _expected_lines(runs)
+  lines.extend(expected)
   return "\n".join(lines)
+
+
+def _provenance(runs: list[dict]) -> list[str]:
+  """Where each descriptor's numbers came from: computed now (with the time) or the cache."""
+  out = []
+  for r in runs:
+    t = r.get("timing", {})
+    cached, total = t.get("cached_fragments", 0), t.get("fragments", 0)
+    if total and cached == total:
+      how = (f"all {total} fragments from the descriptor cache (--nocache recomputes); "
+             f"{t['describe_s']:.1f} s was reading, not describing")
+    elif cached:
+      how = (f"{cached} of {total} fragments from the descriptor cache, the rest described; "
+             f"{t['describe_s']:.1f} s in all")
+    else:
+      how = f"{total} fragments described in {t.get('describe_s', 0):.1f} s"
+    out.append(f"{_label(r)}: {how}")
+  return out
+
+
+def legend(protocol: dict) -> list[str]:
+  """What the columns mean, with the thresholds of this run."""
+  lines = [
+      f"FMR: feature matching recall, the share of pairs whose IR exceeds tau_2 = "
+      f"{protocol['tau_2']:g} (higher is better).",
+      f"IR: inlier ratio, the share of mutual matches within tau_1 = {protocol['tau_1']:g} m of "
+      f"each other under the true transform ({protocol['num_keypoints']} keypoints per fragment)."]
+  if protocol.get("register") and protocol.get("success_criterion") == "rmse":
+    lines.append(f"RR: registration recall, the share of pairs RANSAC registers with an RMSE "
+                 f"under {protocol['rmse_threshold']:g} m (gt.info).")
+  elif protocol.get("register"):
+    lines.append(f"RR: registration recall, the share of pairs with RTE < "
+                 f"{protocol['max_rte']:g} m and RRE < {protocol['max_rre']:g} deg.")
+  if protocol.get("register"):
+    lines.append("RTE / RRE: translation (cm) and rotation (deg) error of the registered pairs "
+                 "(lower is better).")
+  return lines
+
+
+def _expected_lines(runs: list[dict]) -> list[str]:
+  p = runs[0]["protocol"]
+  if p.get("dataset") != "synthetic" or p.get("num_keypoints") != 250 or not p.get("register"):
+    return []
+  out = []
+  for r in runs:
+    name = r["protocol"]["descriptor"].split(":")[0]
+    ranges = SYNTHETIC_EXPECTED.get(name)
+    if ranges:
+      out.append(f"A correct installation gets, for {_label(r)} on this benchmark (seeds 0-2): " +
+                 ", ".join(f"{k.split('_')[0]} {lo:.0f}-{hi:.0f}{' %' if k in _PERCENT else ''}"
+                           for k, (lo, hi) in ranges.items()) + ".")
+  return out
 
 
 def write_json(results: dict, path) -> pathlib.Path:
@@ -306,9 +389,7 @@ def _json_default(value):
 
 def plot_curves(results_list: list[dict], directory, labels: Optional[list[str]] = None) -> list:
   """FMR over tau_1 and over tau_2 (the paper's Figure 4) as PNGs; one line per result."""
-  import matplotlib  # pylint: disable=g-import-not-at-top
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
+  from matplotlib.figure import Figure  # pylint: disable=g-import-not-at-top  (no pyplot state)
   directory = pathlib.Path(directory)
   directory.mkdir(parents=True, exist_ok=True)
   labels = labels or [r["protocol"].get("descriptor_label", r["protocol"]["descriptor"])
@@ -316,7 +397,8 @@ def plot_curves(results_list: list[dict], directory, labels: Optional[list[str]]
   written = []
   for axis, fixed, fixed_name in (("tau_1", "tau_2", "inlier ratio threshold"),
                                   ("tau_2", "tau_1", "inlier distance threshold")):
-    fig, ax = plt.subplots(figsize=(5, 4))
+    fig = Figure(figsize=(5, 4))
+    ax = fig.add_subplot()
     for results, label in zip(results_list, labels):
       curves = results["overall"]["curves"]
       ax.plot(curves[axis], curves[f"fmr_over_{axis}"], marker="o", markersize=3, label=label)
@@ -332,12 +414,30 @@ def plot_curves(results_list: list[dict], directory, labels: Optional[list[str]]
     path = directory / f"fmr_over_{axis}.png"
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     written.append(path)
   return written
 
 
 DATASETS = ("3dmatch", "3dmatch_rotated", "3dlomatch", "eth", "kitti", "synthetic")
+# `--data_dir` layout and origin of each data set (evaluate.py --help, and the missing-folder error).
+DATA_LAYOUTS = {
+    "3dmatch": "fragments/<scene>/cloud_bin_<i>.ply (or .npz/.pth/.npy), "
+               "fragments/<scene>-evaluation/gt.log and gt.info, optionally "
+               "intermediate-files-real/<scene>/cloud_bin_<i>.keypts.bin (the keypoint files). "
+               "From: the 3DMatch geometric registration benchmark test set (Zeng et al. 2017) "
+               "as SpinNet's README distributes it.",
+    "3dlomatch": "as 3dmatch, with fragments/<scene>-evaluation-3DLoMatch/ (or "
+                 "benchmarks/3DLoMatch/<scene>/) holding gt.log and gt.info. From: the Predator "
+                 "(Huang et al. 2021) low-overlap benchmark files.",
+    "3dmatch_rotated": "as 3dmatch; every fragment is rotated by a seeded random rotation.",
+    "eth": "<scene>/Hokuyo_<i>.ply, <scene>/gt.log, <scene>/01_Keypoints/Hokuyo_<i>_Keypoints.txt "
+           "for gazebo_summer, gazebo_winter, wood_autmn, wood_summer. From: the ETH test set "
+           "of 3DSmoothNet (Gojcic et al. 2019).",
+    "kitti": "sequences/<seq>/velodyne/<frame>.bin, sequences/<seq>/calib.txt, poses/<seq>.txt "
+             "(test sequences 08-10). From: the KITTI odometry benchmark (Velodyne scans and "
+             "ground-truth poses).",
+    "synthetic": "no folder: seeded rooms ray-cast in memory (exact ground truth).",
+}
 
 
 def make_dataset(name: str, data_dir=None, *, seed: int = 0, scenes=None,
@@ -350,7 +450,8 @@ def make_dataset(name: str, data_dir=None, *, seed: int = 0, scenes=None,
     from spinnet_jax.datasets import synthetic  # pylint: disable=g-import-not-at-top
     return synthetic.SyntheticIndoor(synthetic_config or synthetic.SyntheticConfig(), seed=seed)
   if data_dir is None:
-    raise ValueError(f"--dataset {name} needs --data_dir (the folder holding the data set).")
+    raise ValueError(f"--dataset {name} needs --data_dir, the folder holding the data set. Its "
+                     f"layout: {DATA_LAYOUTS[name]}")
   if name in ("3dmatch", "3dmatch_rotated", "3dlomatch"):
     from spinnet_jax.datasets import threedmatch  # pylint: disable=g-import-not-at-top
     base = threedmatch.ThreeDMatch(data_dir, scenes=scenes, seed=seed,

@@ -171,3 +171,137 @@ def register_descriptors(source_keypoints: np.ndarray, target_keypoints: np.ndar
                                      distance_threshold=distance_threshold,
                                      max_iterations=max_iterations, seed=seed)
   return result, matches
+
+
+class RegistrationError(RuntimeError):
+  """`register` found no transform: too few matches, or no RANSAC consensus among them."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Registration:
+  """What `register` found.
+
+  Attributes:
+    transform: (4, 4), source into target frame (x_tgt = T x_src).
+    fitness: share of the voxel-downsampled source within 2 voxels of the target after the move.
+    inlier_rmse: RMS distance of those points, in the clouds' units.
+    num_matches: mutual nearest-neighbour matches of the descriptors.
+    ransac_transform: RANSAC's estimate before ICP.
+    ransac_fitness: RANSAC's fitness on the keypoints.
+    source_keypoints: (Ks, 3) keypoints of the source.
+    target_keypoints: (Kt, 3) keypoints of the target.
+  """
+
+  transform: np.ndarray
+  fitness: float
+  inlier_rmse: float
+  num_matches: int
+  ransac_transform: np.ndarray
+  ransac_fitness: float
+  source_keypoints: np.ndarray
+  target_keypoints: np.ndarray
+
+
+def _register_keypoints(keypoints, source: np.ndarray, target: np.ndarray,
+                        seed: int) -> tuple[np.ndarray, np.ndarray]:
+  """(source, target) keypoints from a spec string, "SRC_FILE,TGT_FILE" or a pair of arrays."""
+  from spinnet_jax import keypoints as keypoints_lib  # pylint: disable=g-import-not-at-top
+  if isinstance(keypoints, (str, keypoints_lib.KeypointSpec)):
+    text = str(keypoints)
+    if isinstance(keypoints, str) and "," in text:
+      files = [s.strip() for s in text.split(",")]
+      if len(files) != 2:
+        raise ValueError(f"keypoints {text!r}: give two files, 'SOURCE_FILE,TARGET_FILE'.")
+      return (keypoints_lib.read_keypoint_file(files[0], source),
+              keypoints_lib.read_keypoint_file(files[1], target))
+    spec = keypoints if isinstance(keypoints, keypoints_lib.KeypointSpec) else \
+        keypoints_lib.parse_spec(text)
+    if spec.method == "file":
+      raise ValueError(f"keypoints {text!r}: one file cannot hold the keypoints of two clouds; "
+                       "give 'SOURCE_FILE,TARGET_FILE' or a method such as 'random:1000'.")
+    return spec.sample(source, seed=seed), spec.sample(target, seed=seed + 1)
+  try:
+    kp_source, kp_target = keypoints
+  except (TypeError, ValueError):
+    raise ValueError("keypoints must be a spec string ('random:1000', 'voxel:0.05:1000', "
+                     "'fps:1000') or a pair (source_keypoints, target_keypoints) of (K, 3) "
+                     "arrays.") from None
+  return np.asarray(kp_source, np.float64), np.asarray(kp_target, np.float64)
+
+
+def _register_sensors(sensor) -> tuple[np.ndarray, np.ndarray]:
+  """(source sensor, target sensor): None is the origin, one (3,) position is both, or (2, 3)."""
+  if sensor is None:
+    return np.zeros(3), np.zeros(3)
+  array = np.asarray(sensor, np.float64)
+  if array.shape == (3,):
+    return array, array
+  if array.shape == (2, 3):
+    return array[0], array[1]
+  raise ValueError(f"sensor must be (x, y, z) for both clouds or ((x, y, z), (x, y, z)) for "
+                   f"source and target, got shape {array.shape}.")
+
+
+def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoints="random:1000",
+             sensor=None, seed: int = 0, icp: bool = True, preset=None,
+             ransac_iterations: int = 50_000, batch_size: Optional[int] = None) -> Registration:
+  """Aligns `source` onto `target` with SpinNet descriptors, RANSAC and (optionally) ICP.
+
+  Args:
+    source: (N, 3) cloud to move, in metres for the published presets.
+    target: (M, 3) cloud that stays.
+    model: preset name, weights/checkpoint path or loaded model (see `spinnet_jax.describe`).
+    keypoints: a spec ("random:1000", "voxel:0.05:1000", "fps:1000"; see
+      `spinnet_jax.sample_keypoints`), "SOURCE_FILE,TARGET_FILE" (indices or coordinates), or a
+      pair of (K, 3) arrays.
+    sensor: each cloud's sensor position in its own frame (None: the origin); one (x, y, z) for
+      both, or a pair. Scans far from their frame's origin need it (see `describe`).
+    seed: seeds keypoints, patches and RANSAC.
+    icp: refine RANSAC's estimate with point-to-point ICP on the voxel-downsampled clouds.
+    preset: geometry override; default the model's own preset.
+    ransac_iterations: RANSAC iteration budget.
+    batch_size: patches per describe call (default: the device's).
+
+  Returns:
+    A `Registration` with the transform and its fit figures.
+
+  Raises:
+    RegistrationError: fewer than 3 mutual matches, or RANSAC found no consensus; the message
+      says what to try.
+  """
+  import spinnet_jax  # pylint: disable=g-import-not-at-top  (the core imports JAX)
+  from spinnet_jax import keypoints as keypoints_lib  # pylint: disable=g-import-not-at-top
+  loaded = spinnet_jax.load_pretrained(model, preset=preset)
+  radius = loaded.preset.support_radius
+  voxel = radius / 12  # 2.5 cm for the 3DMatch radius: the density the weights were trained at
+  source, target = np.asarray(source), np.asarray(target)
+  kp_source, kp_target = _register_keypoints(keypoints, source, target, seed)
+  sensor_source, sensor_target = _register_sensors(sensor)
+  descriptors = [np.asarray(spinnet_jax.describe(cloud, kp, model=loaded, seed=s, sensor=at,
+                                                 batch_size=batch_size))
+                 for cloud, kp, s, at in ((source, kp_source, seed, sensor_source),
+                                          (target, kp_target, seed + 1, sensor_target))]
+  matches = metrics.mutual_nearest_neighbours(*descriptors)
+  advice = (f" Check that the clouds overlap and are in metres (support radius {radius:g} m), "
+            "give each cloud's sensor position if it is not at the origin, or try more keypoints "
+            "(e.g. keypoints='random:5000').")
+  if len(matches) < 3:
+    raise RegistrationError(f"Registration needs at least 3 mutual descriptor matches, found "
+                            f"{len(matches)} among {len(kp_source)} and {len(kp_target)} "
+                            f"keypoints.{advice}")
+  ransac = ransac_on_correspondences(kp_source, kp_target, matches,
+                                     distance_threshold=radius / 6,
+                                     max_iterations=ransac_iterations, seed=seed)
+  if ransac.fitness <= 0:
+    raise RegistrationError(f"RANSAC found no consensus among {len(matches)} mutual matches."
+                            f"{advice}")
+  logging.getLogger(__name__).info("%d mutual matches; RANSAC fitness %.3f.", len(matches),
+                                   ransac.fitness)
+  down = [keypoints_lib.sample_keypoints(cloud, len(cloud), "voxel", voxel_size=voxel)
+          for cloud in (source, target)]
+  transform = ransac.transform
+  if icp:
+    transform = refine_with_icp(*down, transform, distance_threshold=2 * voxel).transform
+  check = evaluate_alignment(*down, transform, distance_threshold=2 * voxel)
+  return Registration(transform, check.fitness, check.inlier_rmse, len(matches),
+                      ransac.transform, ransac.fitness, kp_source, kp_target)

@@ -112,8 +112,11 @@ def test_outputs_table_json_and_plots(tmp_path):
       num_keypoints=10))
   table = evaluation.format_table(results)
   assert "FMR %" in table and "RR %" in table
-  assert [line.split()[0] for line in table.splitlines()[2:4]] == ["s1", "s2"]
-  assert "mean" in table and "std" in table and "100.0" in table
+  assert [line.split()[0] for line in table.splitlines()[3:5]] == ["s1", "s2"]
+  assert "mean" in table and "100.0" in table
+  # Two scenes: a std row would be noise, so there is none; the legend names the thresholds.
+  assert not any(line.startswith("std") for line in table.splitlines())
+  assert "tau_1 = 0.1 m" in table and "RMSE under 0.2 m" in table
   path = evaluation.write_json(results, tmp_path / "results.json")
   loaded = json.loads(path.read_text())
   assert loaded["protocol"]["tau_1"] == 0.1 and loaded["protocol"]["tau_2"] == 0.05

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from spinnet_jax import io, metrics, register, registration
+from spinnet_jax import cli, io, metrics, registration
 from spinnet_jax.datasets import random_rotation
 
 REDKITCHEN = "data/3dmatch/fragments_2p5cm/7-scenes-redkitchen"
@@ -85,15 +85,20 @@ def test_registration_is_the_only_open3d_pipelines_user():
   assert not users, f"open3d's registration pipelines are used outside registration.py: {users}"
 
 
-def test_scale_warning():
-  metres = np.random.default_rng(0).uniform(0, 3, size=(1000, 3))
-  assert register.scale_warning(metres, 0.3) is None
-  assert "millimetres" in register.scale_warning(metres * 1000, 0.3)
-  assert "under two support radii" in register.scale_warning(metres * 0.01, 0.3)
+def test_scale_warning_names_the_likely_unit():
+  room = np.random.default_rng(0).uniform(0, 1, size=(1000, 3)) * [5.0, 4.0, 2.5]
+  assert cli.scale_warning(room, 0.3) is None
+  assert "centimetres: divide the coordinates by 100" in cli.scale_warning(room * 100, 0.3)
+  assert "millimetres: divide the coordinates by 1000" in cli.scale_warning(room * 1000, 0.3)
+  small = cli.scale_warning(room / 1000, 0.3)
+  assert "under two support radii" in small and "kilometres: multiply" in small
+  assert cli.scale_warning(room * 20, 2.0) is None  # a 100 m scan for the KITTI radius
+  tiny = cli.scale_warning(room * 0.05, 2.0)  # a 25 cm object given to the KITTI preset
+  assert "under two support radii" in tiny and "smaller radius" in tiny
 
 
 def _run_register(*args):
-  return subprocess.run([sys.executable, "-m", "spinnet_jax.register", *map(str, args)],
+  return subprocess.run([sys.executable, "-m", "spinnet_jax.cli", *map(str, args)],
                         capture_output=True, text=True, timeout=600)
 
 
@@ -118,20 +123,88 @@ def test_register_help():
   assert result.returncode == 0 and "--plot" in result.stdout and "--preset" in result.stdout
 
 
-@pytest.mark.slow
-def test_register_aligns_a_real_3dmatch_pair(tmp_path, shared_dir, weights_home):
-  # 3DMatch gt.log (0, 1): fragment 1 is the source, fragment 0 the target.
+def _redkitchen_pair(shared_dir):
+  """Fragment 1 (source), fragment 0 (target) and gt.log (0, 1)'s transform between them."""
   rows = [line.split() for line in (shared_dir / "data/3dmatch/fullres/gt_pairs.txt").open()
           if line.startswith("7-scenes-redkitchen/cloud_bin_1 7-scenes-redkitchen/cloud_bin_0 ")]
-  truth = np.array(rows[0][2:18], float).reshape(4, 4)
+  return (shared_dir / REDKITCHEN / "cloud_bin_1.pth", shared_dir / REDKITCHEN / "cloud_bin_0.npz",
+          np.array(rows[0][2:18], float).reshape(4, 4))
+
+
+@pytest.mark.slow
+def test_register_function_aligns_a_real_3dmatch_pair(shared_dir, weights_home):
+  import spinnet_jax  # pylint: disable=g-import-not-at-top
+  source, target, truth = _redkitchen_pair(shared_dir)
+  result = spinnet_jax.register(io.read_point_cloud(source), io.read_point_cloud(target),
+                                keypoints="random:250")
+  # Measured: RRE 1.0 deg, RTE 2.8 cm after ICP (issue 11's note has 1000 keypoints too).
+  assert metrics.rotation_error_deg(result.transform, truth) < 3.0
+  assert metrics.translation_error(result.transform, truth) < 0.05
+  assert result.fitness > 0.5 and result.num_matches >= 3
+  assert result.source_keypoints.shape == (250, 3)
+
+
+@pytest.mark.slow
+def test_register_cli_aligns_and_writes_its_outputs(tmp_path, shared_dir, weights_home):
+  source, target, truth = _redkitchen_pair(shared_dir)
   io.write_transform(tmp_path / "gt.txt", truth)
-  result = _run_register(shared_dir / REDKITCHEN / "cloud_bin_1.pth",
-                         shared_dir / REDKITCHEN / "cloud_bin_0.npz", "--num_keypoints", 300,
+  result = _run_register(source, target, "--keypoints", "random:250", "--sensor", "0,0,0",
                          "--out", tmp_path / "T.txt", "--plot", tmp_path / "before_after.png",
+                         "--save_aligned", tmp_path / "aligned.ply",
                          "--ground_truth", tmp_path / "gt.txt")
   assert result.returncode == 0, result.stderr[-3000:]
+  assert "Traceback" not in result.stderr and "Unable to initialize backend" not in result.stderr
   estimate = io.read_transform(tmp_path / "T.txt")
-  assert metrics.rotation_error_deg(estimate, truth) < 5.0
-  assert metrics.translation_error(estimate, truth) < 0.10
+  assert metrics.rotation_error_deg(estimate, truth) < 3.0
+  assert metrics.translation_error(estimate, truth) < 0.05
   assert "RRE" in result.stdout and "fitness" in result.stdout
   assert (tmp_path / "before_after.png").stat().st_size > 10_000
+  import open3d as o3d  # pylint: disable=g-import-not-at-top
+  aligned = o3d.io.read_point_cloud(str(tmp_path / "aligned.ply"))
+  assert len(aligned.points) == len(io.read_point_cloud(source)) + len(io.read_point_cloud(target))
+  assert len(np.unique(np.asarray(aligned.colors).round(3), axis=0)) == 2
+
+
+@pytest.mark.slow
+def test_register_failure_exits_1_with_advice(tmp_path, shared_dir, weights_home):
+  # Two keypoints per cloud give at most two matches: RANSAC cannot run, and the command says so
+  # rather than printing the identity with exit 0.
+  source, target, _ = _redkitchen_pair(shared_dir)
+  for name in ("src.txt", "tgt.txt"):
+    (tmp_path / name).write_text("0\n100\n")
+  result = _run_register(source, target, "--keypoints",
+                         f"{tmp_path / 'src.txt'},{tmp_path / 'tgt.txt'}", "--out",
+                         tmp_path / "T.txt")
+  assert result.returncode == 1, result.stderr[-3000:]
+  assert "Traceback" not in result.stderr
+  assert "at least 3 mutual descriptor matches" in result.stderr
+  assert "more keypoints" in result.stderr and not (tmp_path / "T.txt").exists()
+
+
+def test_register_function_errors(cloud):
+  with pytest.raises(ValueError, match="one file cannot hold"):
+    registration._register_keypoints(__file__, cloud, cloud, 0)  # pylint: disable=protected-access
+  with pytest.raises(ValueError, match="spec string"):
+    registration._register_keypoints(5, cloud, cloud, 0)  # pylint: disable=protected-access
+  with pytest.raises(ValueError, match="sensor must be"):
+    registration._register_sensors([1.0, 2.0])  # pylint: disable=protected-access
+  both = registration._register_sensors([1.0, 2.0, 3.0])  # pylint: disable=protected-access
+  np.testing.assert_array_equal(both[0], both[1])
+
+
+def test_register_cli_argument_errors(tmp_path, shared_dir):
+  good = shared_dir / REDKITCHEN / "cloud_bin_0.npz"
+  result = _run_register(good, good, "--sensor", "1,2")
+  assert result.returncode == 2 and "x,y,z" in result.stderr
+  result = _run_register(good, good, "--save_aligned", tmp_path / "out.txt")
+  assert result.returncode == 2 and ".ply or .pcd" in result.stderr
+  assert "Traceback" not in result.stderr
+  result = _run_register(good, good, "--keypoints", "random:10", "--num_keypoints", "10")
+  assert result.returncode == 2 and "not both" in result.stderr
+
+
+def test_import_stays_free_of_open3d():
+  code = ("import sys, spinnet_jax; assert 'open3d' not in sys.modules; "
+          "assert callable(spinnet_jax.sample_keypoints); spinnet_jax.register; "
+          "assert 'open3d' in sys.modules")
+  subprocess.run([sys.executable, "-c", code], check=True, timeout=300)

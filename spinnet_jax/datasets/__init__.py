@@ -16,6 +16,8 @@ from typing import Iterable, Optional
 
 import numpy as np
 
+from spinnet_jax.keypoints import KeypointSpec, sample_keypoints
+
 FragmentKey = tuple[str, str]  # (scene, fragment name)
 
 
@@ -67,13 +69,6 @@ def fragment_seed(seed: int, key: FragmentKey) -> int:
   return (int(seed) * 1_000_003 + zlib.crc32("/".join(key).encode())) % (2**32)
 
 
-def sample_keypoints(points: np.ndarray, num_keypoints: int, seed: int) -> np.ndarray:
-  """Draws `num_keypoints` distinct points (all of them when the cloud is smaller)."""
-  rng = np.random.default_rng(seed)
-  count = min(int(num_keypoints), points.shape[0])
-  return points[np.sort(rng.choice(points.shape[0], size=count, replace=False))]
-
-
 class RegistrationDataset:
   """Base class: subclasses fill `pairs` and implement `load_points`.
 
@@ -112,7 +107,7 @@ class RegistrationDataset:
 
   def keypoints(self, key: FragmentKey, points: np.ndarray, num_keypoints: int) -> np.ndarray:
     """Keypoints of one fragment; the default is a seeded random draw from its points."""
-    return sample_keypoints(points, num_keypoints, fragment_seed(self.seed, key))
+    return sample_keypoints(points, num_keypoints, seed=fragment_seed(self.seed, key))
 
   def describe_protocol(self) -> dict:
     """What a results file must record about this data set."""
@@ -128,8 +123,7 @@ def subsample_keypoints(keypoints: np.ndarray, num_keypoints: int, seed: int) ->
       logging.info("Asked for %d keypoints, the keypoint file has %d: using all of them.",
                    num_keypoints, keypoints.shape[0])
     return keypoints
-  rng = np.random.default_rng(seed)
-  return keypoints[np.sort(rng.choice(keypoints.shape[0], size=num_keypoints, replace=False))]
+  return sample_keypoints(keypoints, num_keypoints, seed=seed)
 
 
 def random_rotation(seed: int) -> np.ndarray:
@@ -185,3 +179,37 @@ def _homogeneous(rotation: np.ndarray) -> np.ndarray:
   out = np.eye(4)
   out[:3, :3] = rotation
   return out
+
+
+class ResampledDataset(RegistrationDataset):
+  """Wraps a data set and chooses every fragment's keypoints by a `KeypointSpec` instead.
+
+  `evaluate.py --keypoints` uses it. A file spec is a path template with `{scene}` and
+  `{fragment}` fields (one file of indices or coordinates per fragment).
+  """
+
+  def __init__(self, base: RegistrationDataset, spec: KeypointSpec, *, template: str = ""):
+    self.base = base
+    self.spec = spec
+    self.template = template
+    self.name = base.name
+    self.default_preset = base.default_preset
+    self.success_criterion = base.success_criterion
+    super().__init__(base.pairs, seed=base.seed)
+    self.keypoint_source = (f"files {template}" if template else
+                            f"{spec} per fragment (seeded; spinnet_jax.sample_keypoints)")
+
+  def load_points(self, key):
+    return self.base.load_points(key)
+
+  def keypoints(self, key, points, num_keypoints):
+    del num_keypoints  # the spec's count
+    if self.template:
+      from spinnet_jax.keypoints import read_keypoint_file  # pylint: disable=g-import-not-at-top
+      return read_keypoint_file(self.template.format(scene=key[0], fragment=key[1]), points)
+    return self.spec.sample(points, seed=fragment_seed(self.seed, key))
+
+  def describe_protocol(self):
+    protocol = self.base.describe_protocol()
+    protocol.update(keypoint_source=self.keypoint_source)
+    return protocol

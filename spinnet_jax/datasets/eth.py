@@ -75,7 +75,7 @@ class ETH(RegistrationDataset):
     seed = fragment_seed(self.seed, key)
     path = self._keypoint_file(*key)
     if path is None:
-      return sample_keypoints(points, num_keypoints, seed)
+      return sample_keypoints(points, num_keypoints, seed=seed)
     indices = np.loadtxt(path, dtype=np.int64, ndmin=1)
     if indices.size and (indices.min() < 0 or indices.max() >= len(points)):
       raise ValueError(f"{path}: keypoint index {indices.max()} is out of range for a scan of "

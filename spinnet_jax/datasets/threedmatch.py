@@ -200,7 +200,7 @@ class ThreeDMatch(RegistrationDataset):
     path = self._keypoint_file(*key)
     seed = fragment_seed(self.seed, key)
     if path is None:
-      return sample_keypoints(points, num_keypoints, seed)
+      return sample_keypoints(points, num_keypoints, seed=seed)
     if path.suffix == ".bin":
       keypoints = read_keypts_bin(path)
     else:

@@ -332,10 +332,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
           flush()
           means = {k: float(np.mean([m[k] for m in window])) for k in window[0]}
           rate = (done - tick_step) / max(time.time() - tick, 1e-9)
-          eta = (duration.total_steps - done) / max(rate, 1e-9)
-          logging.info("step %d/%d loss %.4f acc %.3f lr %.2e grad %.3f | %.2f steps/s, ETA %.0fs",
-                       done, duration.total_steps, means["loss"], means["accuracy"],
-                       means["learning_rate"], means["grad_norm"], rate, eta)
+          if done == start + 1:
+            # This step includes compilation: its rate says nothing about the steps to come.
+            pace = f"compiled and ran in {time.time() - tick:.0f} s; ETA from the next log line"
+          else:
+            pace = f"{rate:.2f} steps/s, ETA {(duration.total_steps - done) / max(rate, 1e-9):.0f}s"
+          logging.info("step %d/%d loss %.4f acc %.3f lr %.2e grad %.3f | %s", done,
+                       duration.total_steps, means["loss"], means["accuracy"],
+                       means["learning_rate"], means["grad_norm"], pace)
           log_file.write(json.dumps(dict(step=done, **means, steps_per_second=rate)) + "\n")
           log_file.flush()
           summary["train_losses"].append((done, means["loss"]))

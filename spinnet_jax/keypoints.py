@@ -1,0 +1,182 @@
+"""How keypoints are chosen: a seeded random draw, one per voxel, or farthest point sampling.
+
+`sample_keypoints` is the one implementation that the benchmarks (where they ship no keypoint
+files), `evaluate.py --keypoints`, `spinnet-register` and `spinnet_jax.register` use. `random` is
+the paper's choice (5000 random points per 3DMatch fragment); `voxel` spreads keypoints evenly over
+the surface whatever the scan density; `fps` gives the widest spread at a higher cost (a jitted
+loop of `count` passes over the cloud). `parse_spec` reads the command-line form
+(`random:5000`, `voxel:0.05:5000`, `fps:5000`) and `read_keypoint_file` a file of indices or
+coordinates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import pathlib
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+METHODS = ("random", "voxel", "fps")
+SPEC_HELP = ("random:COUNT, voxel:VOXEL_SIZE:COUNT (metres), fps:COUNT, or a file of keypoint "
+             "indices (one integer a line) or coordinates (x y z a line; .txt, .npy)")
+
+
+@dataclasses.dataclass(frozen=True)
+class KeypointSpec:
+  """A parsed `--keypoints` value: a sampling method with its count, or a file."""
+
+  method: str
+  count: int = 0
+  voxel_size: Optional[float] = None
+  path: Optional[str] = None
+
+  def sample(self, points: np.ndarray, *, seed: int = 0) -> np.ndarray:
+    """The keypoints of `points` this spec names."""
+    if self.method == "file":
+      return read_keypoint_file(self.path, points)
+    return sample_keypoints(points, self.count, self.method, seed=seed,
+                            voxel_size=self.voxel_size)
+
+  def __str__(self) -> str:
+    if self.method == "file":
+      return str(self.path)
+    if self.method == "voxel":
+      return f"voxel:{self.voxel_size:g}:{self.count}"
+    return f"{self.method}:{self.count}"
+
+
+def sample_keypoints(points: np.ndarray, count: int, method: str = "random", *, seed: int = 0,
+                     voxel_size: Optional[float] = None) -> np.ndarray:
+  """Chooses `count` keypoints among the points of a cloud.
+
+  Args:
+    points: (N, 3) cloud.
+    count: keypoints wanted; a cloud with fewer candidates gives all of them.
+    method: "random" (distinct points drawn uniformly, the paper's choice), "voxel" (the first
+      point of each voxel of `voxel_size`, then `count` of those at random: even coverage whatever
+      the scan density) or "fps" (farthest point sampling from a random first point).
+    seed: seeds the draw (the first point for fps).
+    voxel_size: voxel edge for "voxel", in the cloud's units.
+
+  Returns:
+    (min(count, candidates), 3) points of the cloud in their original dtype, in row order for
+    "random" and "voxel", in sampling order for "fps".
+
+  Raises:
+    ValueError: an unknown method, a negative count, or "voxel" without a positive voxel_size.
+  """
+  return np.asarray(points)[keypoint_indices(points, count, method, seed=seed,
+                                             voxel_size=voxel_size)]
+
+
+def keypoint_indices(points: np.ndarray, count: int, method: str = "random", *, seed: int = 0,
+                     voxel_size: Optional[float] = None) -> np.ndarray:
+  """The row indices `sample_keypoints` picks (same arguments)."""
+  points = np.asarray(points)
+  if points.ndim != 2 or points.shape[1] != 3:
+    raise ValueError(f"points must have shape (N, 3), got {points.shape}.")
+  if int(count) < 0:
+    raise ValueError(f"count must be >= 0, got {count}.")
+  if method not in METHODS:
+    raise ValueError(f"Unknown keypoint method {method!r}; choose one of {', '.join(METHODS)}.")
+  count = int(count)
+  rng = np.random.default_rng(seed)
+  if method == "random":
+    take = min(count, len(points))
+    return np.sort(rng.choice(len(points), size=take, replace=False))
+  if method == "voxel":
+    if voxel_size is None or not voxel_size > 0:
+      raise ValueError(f"method 'voxel' needs a positive voxel_size, got {voxel_size!r} "
+                       "(e.g. voxel_size=0.05 for 5 cm in a cloud in metres).")
+    grid = np.floor((points - points.min(axis=0)) / voxel_size).astype(np.int64)
+    _, first = np.unique(grid, axis=0, return_index=True)
+    candidates = np.sort(first)
+    take = min(count, len(candidates))
+    return candidates[np.sort(rng.choice(len(candidates), size=take, replace=False))]
+  take = min(count, len(points))
+  if take == 0:
+    return np.zeros(0, np.int64)
+  # Centred in float64 before the float32 cast, so that UTM-sized coordinates keep their spacing.
+  local = (points - points.mean(axis=0, dtype=np.float64)).astype(np.float32)
+  start = int(rng.integers(len(points)))
+  return np.asarray(_farthest_point_sampling(local, start, take)).astype(np.int64)
+
+
+@functools.partial(jax.jit, static_argnums=(2,))
+def _farthest_point_sampling(points, start, count: int):
+  """Indices of `count` points, each the farthest from those already chosen (one jitted loop)."""
+
+  def step(i, state):
+    chosen, nearest = state
+    last = points[chosen[i - 1]]
+    nearest = jnp.minimum(nearest, jnp.sum((points - last) ** 2, axis=1))
+    return chosen.at[i].set(jnp.argmax(nearest).astype(jnp.int32)), nearest
+
+  chosen = jnp.zeros(count, jnp.int32).at[0].set(start)
+  nearest = jnp.full(points.shape[0], jnp.inf, points.dtype)
+  chosen, _ = jax.lax.fori_loop(1, count, step, (chosen, nearest))
+  return chosen
+
+
+def parse_spec(spec: str) -> KeypointSpec:
+  """Reads `random:5000`, `voxel:0.05:5000`, `fps:5000` or a file path into a KeypointSpec.
+
+  Raises:
+    ValueError: the text is neither a method spec nor an existing file; the message gives the forms.
+  """
+  text = str(spec).strip()
+  parts = text.split(":")
+  if parts[0] in METHODS:
+    try:
+      if parts[0] == "voxel":
+        if len(parts) != 3:
+          raise ValueError
+        size, count = float(parts[1]), int(parts[2])
+        if not size > 0:
+          raise ValueError
+        return KeypointSpec("voxel", count, voxel_size=size)
+      if len(parts) != 2:
+        raise ValueError
+      return KeypointSpec(parts[0], int(parts[1]))
+    except ValueError:
+      raise ValueError(f"Cannot read keypoints {text!r}: expected {SPEC_HELP}.") from None
+  if not os.path.isfile(text):
+    raise ValueError(f"Keypoints {text!r} is neither a method nor an existing file: expected "
+                     f"{SPEC_HELP}.")
+  return KeypointSpec("file", path=text)
+
+
+def read_keypoint_file(path, points: np.ndarray) -> np.ndarray:
+  """Keypoints from a file: indices into `points` (one integer a line) or (K, 3) coordinates.
+
+  Text files (.txt, .csv, .log and others) are read with numpy; .npy holds the array itself.
+
+  Raises:
+    ValueError: the file holds neither layout, or an index is out of range.
+  """
+  path = pathlib.Path(path)
+  try:
+    if path.suffix == ".npy":
+      array = np.load(path, allow_pickle=False)
+    else:
+      array = np.loadtxt(path, delimiter="," if path.suffix == ".csv" else None, ndmin=1)
+  except (OSError, ValueError) as e:
+    raise ValueError(f"{path}: could not read keypoints ({e}); expected {SPEC_HELP}.") from e
+  if array.ndim == 1 or (array.ndim == 2 and array.shape[1] == 1):
+    indices = array.reshape(-1)
+    if indices.size and not np.all(indices == np.round(indices)):
+      raise ValueError(f"{path}: one column of non-integers; keypoint indices must be integers.")
+    indices = indices.astype(np.int64)
+    bad = indices[(indices < 0) | (indices >= len(points))]
+    if bad.size:
+      raise ValueError(f"{path}: keypoint index {bad[0]} is out of range for a cloud of "
+                       f"{len(points)} points.")
+    return np.asarray(points)[indices]
+  if array.ndim == 2 and array.shape[1] == 3:
+    return array.astype(np.float64)
+  raise ValueError(f"{path}: found an array of shape {array.shape}; expected {SPEC_HELP}.")
