@@ -24,8 +24,9 @@ def shared_dir() -> pathlib.Path:
   if not (path / "golden").is_dir():
     if os.environ.get("CI"):
       pytest.fail(f"CI run without the shared fixtures at {path}: parity tests must run in CI.")
-    pytest.skip(f"../shared not found at {path} (a user's checkout has no goldens/weights/data); "
-                "set SPINNET_JAX_SHARED to run these tests.")
+    pytest.skip(f"the reference fixtures (goldens, official weights, real fragments) are not at "
+                f"{path}: they come with the development checkout only; set SPINNET_JAX_SHARED "
+                "to their folder to run these tests.")
   return path
 
 
@@ -64,3 +65,16 @@ def keys():
   base = jax.random.key(20210601)
   counter = iter(range(1_000_000))
   return lambda: jax.random.fold_in(base, next(counter))
+
+
+def pytest_terminal_summary(terminalreporter):
+  """Skips grouped by reason, one line each (pytest's -rs repeats a reason for every test)."""
+  reasons = {}
+  for report in terminalreporter.stats.get("skipped", []):
+    reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+    reason = reason.removeprefix("Skipped: ")
+    reasons[reason] = reasons.get(reason, 0) + 1
+  if reasons:
+    terminalreporter.section("skipped tests, by reason")
+    for reason, count in reasons.items():
+      terminalreporter.line(f"{count} skipped: {reason}")
