@@ -116,3 +116,19 @@ def test_bad_keypoints_and_descriptor(tmp_path):
                                   cwd=tmp_path), "voxel:SIZE:COUNT")
   _assert_user_error(_evaluate_py("--descriptor", "spinnet,shot", cwd=tmp_path),
                      "choose among spinnet, fpfh")
+
+
+def test_quiet_startup_drops_only_the_two_noise_lines():
+  code = ("import logging; logging.basicConfig(); from spinnet_jax import cli; "
+          "cli.quiet_startup_noise(); "
+          "logging.getLogger('matplotlib.font_manager').warning("
+          "'Matplotlib is building the font cache; this may take a moment.'); "
+          "bridge = logging.getLogger('jax._src.xla_bridge'); "
+          "bridge.info(\"Unable to initialize backend 'tpu': no libtpu\"); "
+          "bridge.warning(\"Unable to initialize backend 'cuda': driver too old\"); "
+          "bridge.warning('An NVIDIA GPU may be present on this machine')")
+  result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300, check=True)
+  assert "font cache" not in result.stderr and "'tpu'" not in result.stderr
+  # A GPU that fails to start, or one JAX cannot use, is still reported.
+  assert "'cuda': driver too old" in result.stderr and "NVIDIA GPU" in result.stderr
