@@ -1,0 +1,181 @@
+"""What a run of the evaluation protocols shows: the side-by-side table, its legend, JSON, plots.
+
+`format_table` prints one or more `spinnet_jax.evaluation.evaluate` results on the same pairs
+side by side (per scene, the mean, and the std over scenes where there are enough of them), says
+whether the descriptors were computed or read from the cache, explains each column with this
+run's thresholds, and, for the default synthetic benchmark, the range a correct installation gets.
+`write_json` stores a result; `plot_curves` draws the paper's Figure 4 (FMR over tau_1 and tau_2)
+with matplotlib's object API (no pyplot state, no backend switch).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+from typing import Optional
+
+import numpy as np
+
+_COLUMNS = (("FMR", "FMR %"), ("IR", "IR %"), ("RR", "RR %"), ("RTE_cm", "RTE cm"),
+            ("RRE_deg", "RRE deg"))
+_PERCENT = {"FMR", "IR", "RR"}
+# A standard deviation over fewer scenes says nothing a reader can use.
+MIN_SCENES_FOR_STD = 3
+# What a correct installation gets on the default synthetic benchmark (`python evaluate.py`: two
+# rooms, 250 keypoints, 50,000 RANSAC iterations), measured with evaluate.py at these seeds;
+# printed under the table so that a first run can be judged. {descriptor: {column: (low, high)}}
+# with FMR, IR and RR in percent.
+SYNTHETIC_EXPECTED_SEEDS = (0, 1)
+SYNTHETIC_EXPECTED: dict[str, dict[str, tuple[float, float]]] = {}
+
+
+def _label(results: dict) -> str:
+  p = results["protocol"]
+  return p.get("descriptor_label") or p["descriptor"]
+
+
+def format_table(results) -> str:
+  """The per-scene table of the paper (FMR, IR, RR in percent), descriptors side by side.
+
+  Args:
+    results: one `evaluate` result, or a list of them on the same pairs (one per descriptor).
+
+  Returns:
+    The table, a line on where the descriptors came from (computed or the cache), and a legend
+    of the columns with their thresholds.
+  """
+  runs = [results] if isinstance(results, dict) else list(results)
+  columns = [[c for c in _COLUMNS if c[0] in r["mean"]] for r in runs]
+  scenes = list(runs[0]["scenes"])
+  width = max([len(s) for s in scenes] + [10])
+  groups = ["  ".join(f"{title:>8}" for _, title in cols) for cols in columns]
+  head = f"{'scene':<{width}}  {'pairs':>5}    " + "    ".join(groups)
+  labels = f"{'':<{width}}  {'':>5}    " + "    ".join(
+      f"{_label(r)[:len(g)]:<{len(g)}}" for r, g in zip(runs, groups))
+  lines = [labels.rstrip(), head, "-" * len(head)]
+
+  def fmt(summary, key):
+    value = summary.get(key)
+    if value is None:
+      return f"{'-':>8}"
+    return f"{100 * value:8.1f}" if key in _PERCENT else f"{value:8.2f}"
+
+  def row(name, pairs, pick):
+    return f"{name:<{width}}  {pairs:>5}    " + "    ".join(
+        "  ".join(fmt(pick(r), key) for key, _ in cols) for r, cols in zip(runs, columns))
+
+  for scene in scenes:
+    lines.append(row(scene, runs[0]["scenes"][scene]["pairs"], lambda r, s=scene: r["scenes"][s]))
+  lines.append("-" * len(head))
+  total = sum(s["pairs"] for s in runs[0]["scenes"].values())
+  lines.append(row("mean", total, lambda r: r["mean"]))
+  if len(scenes) >= MIN_SCENES_FOR_STD:
+    lines.append(row("std", "", lambda r: r["std"]))
+  lines.extend(_provenance(runs))
+  lines.extend(legend(runs[0]["protocol"]))
+  expected = _expected_lines(runs)
+  lines.extend(expected)
+  return "\n".join(lines)
+
+
+def _provenance(runs: list[dict]) -> list[str]:
+  """Where each descriptor's numbers came from: computed now (with the time) or the cache."""
+  out = []
+  for r in runs:
+    t = r.get("timing", {})
+    cached, total = t.get("cached_fragments", 0), t.get("fragments", 0)
+    if total and cached == total:
+      how = (f"all {total} fragments from the descriptor cache (--nocache recomputes); "
+             f"{t['describe_s']:.1f} s was reading, not describing")
+    elif cached:
+      how = (f"{cached} of {total} fragments from the descriptor cache, the rest described; "
+             f"{t['describe_s']:.1f} s in all")
+    else:
+      how = f"{total} fragments described in {t.get('describe_s', 0):.1f} s"
+    out.append(f"{_label(r)}: {how}")
+  return out
+
+
+def legend(protocol: dict) -> list[str]:
+  """What the columns mean, with the thresholds of this run."""
+  lines = [
+      f"FMR: feature matching recall, the share of pairs whose IR exceeds tau_2 = "
+      f"{protocol['tau_2']:g} (higher is better).",
+      f"IR: inlier ratio, the share of mutual matches within tau_1 = {protocol['tau_1']:g} m of "
+      f"each other under the true transform ({protocol['num_keypoints']} keypoints per fragment)."]
+  if protocol.get("register") and protocol.get("success_criterion") == "rmse":
+    lines.append(f"RR: registration recall, the share of pairs RANSAC registers with an RMSE "
+                 f"under {protocol['rmse_threshold']:g} m (gt.info).")
+  elif protocol.get("register"):
+    lines.append(f"RR: registration recall, the share of pairs with RTE < "
+                 f"{protocol['max_rte']:g} m and RRE < {protocol['max_rre']:g} deg.")
+  if protocol.get("register"):
+    lines.append("RTE / RRE: translation (cm) and rotation (deg) error of the registered pairs "
+                 "(lower is better).")
+  return lines
+
+
+def _expected_lines(runs: list[dict]) -> list[str]:
+  """The measured range of the default synthetic run, where this run is one (not a partial one)."""
+  p = runs[0]["protocol"]
+  default = (p.get("dataset") == "synthetic" and p.get("num_keypoints") == 250 and
+             p.get("register") and p.get("ransac_iterations") == 50_000 and
+             len(p.get("scenes", ())) == 2 and
+             "--keypoints" not in p.get("keypoint_source", "random:250"))
+  if not default:
+    return []
+  seeds = " and ".join(map(str, SYNTHETIC_EXPECTED_SEEDS))
+  out = []
+  for r in runs:
+    ranges = SYNTHETIC_EXPECTED.get(r["protocol"]["descriptor"].split(":")[0])
+    if ranges:
+      figures = ", ".join(f"{k} {lo:.0f}-{hi:.0f}{' %' if k in _PERCENT else ''}"
+                          for k, (lo, hi) in ranges.items())
+      out.append(f"Expected for {_label(r)} here (measured at seeds {seeds}): {figures}.")
+  return out
+
+
+def write_json(results: dict, path) -> pathlib.Path:
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  path.write_text(json.dumps(results, indent=1, default=_json_default))
+  return path
+
+
+def _json_default(value):
+  if isinstance(value, (np.floating, np.integer, np.bool_)):
+    return value.item()
+  if isinstance(value, np.ndarray):
+    return value.tolist()
+  return str(value)
+
+
+def plot_curves(results_list: list[dict], directory, labels: Optional[list[str]] = None) -> list:
+  """FMR over tau_1 and over tau_2 (the paper's Figure 4) as PNGs; one line per result."""
+  from matplotlib.figure import Figure  # pylint: disable=g-import-not-at-top  (no pyplot state)
+  directory = pathlib.Path(directory)
+  directory.mkdir(parents=True, exist_ok=True)
+  labels = labels or [r["protocol"].get("descriptor_label", r["protocol"]["descriptor"])
+                      for r in results_list]
+  written = []
+  for axis, fixed, fixed_name in (("tau_1", "tau_2", "inlier ratio threshold"),
+                                  ("tau_2", "tau_1", "inlier distance threshold")):
+    fig = Figure(figsize=(5, 4))
+    ax = fig.add_subplot()
+    for results, label in zip(results_list, labels):
+      curves = results["overall"]["curves"]
+      ax.plot(curves[axis], curves[f"fmr_over_{axis}"], marker="o", markersize=3, label=label)
+    p = results_list[0]["protocol"]
+    ax.set_xlabel("inlier distance threshold tau_1 (m)" if axis == "tau_1"
+                  else "inlier ratio threshold tau_2")
+    ax.set_ylabel("feature matching recall")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(f"{p['dataset']}: FMR over {axis} ({fixed_name} {fixed} = {p[fixed]})",
+                 fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower left")
+    path = directory / f"fmr_over_{axis}.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    written.append(path)
+  return written
