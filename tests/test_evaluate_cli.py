@@ -93,7 +93,8 @@ def test_unreadable_fragment_and_verbose_traceback(tmp_path):
   np.savez(scene / "cloud_bin_1.npz", points=np.zeros((10, 3), np.float32))
   gt = tmp_path / "data" / "fragments" / "my-scene-evaluation"
   gt.mkdir()
-  (gt / "gt.log").write_text("0 1 2\n" + "\n".join(" ".join(r) for r in np.eye(4).astype(str)))
+  # gt.log's "1 0" pair: fragment 0 (the unreadable one) is the source, read first.
+  (gt / "gt.log").write_text("1 0 2\n" + "\n".join(" ".join(r) for r in np.eye(4).astype(str)))
   args = ("--dataset", "3dmatch", "--data_dir", tmp_path / "data", "--descriptor", "fpfh",
           "--nocache")
   _assert_user_error(_evaluate_py(*args, cwd=tmp_path), "cloud_bin_0.ply", "could not be read")
@@ -113,7 +114,7 @@ def test_missing_weights_offline(tmp_path):
 
 def test_bad_keypoints_and_descriptor(tmp_path):
   _assert_user_error(_evaluate_py("--keypoints", "voxel:5000", "--descriptor", "fpfh",
-                                  cwd=tmp_path), "voxel:SIZE:COUNT")
+                                  cwd=tmp_path), "voxel:VOXEL_SIZE:COUNT")
   _assert_user_error(_evaluate_py("--descriptor", "spinnet,shot", cwd=tmp_path),
                      "choose among spinnet, fpfh")
 
