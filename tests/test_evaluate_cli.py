@@ -133,3 +133,13 @@ def test_quiet_startup_drops_only_the_two_noise_lines():
   assert "font cache" not in result.stderr and "'tpu'" not in result.stderr
   # A GPU that fails to start, or one JAX cannot use, is still reported.
   assert "'cuda': driver too old" in result.stderr and "NVIDIA GPU" in result.stderr
+
+
+def test_train_py_user_error_is_one_line(tmp_path):
+  # The full 3DMatch config without its data folder: one line that names the flag to set.
+  result = subprocess.run([sys.executable, str(REPO / "train.py"), "--config",
+                           str(REPO / "configs" / "3dmatch.py"), "--workdir", tmp_path / "run"],
+                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
+  assert result.returncode == 2, result.stderr[-3000:]
+  assert "Traceback" not in result.stderr and "Unable to initialize backend" not in result.stderr
+  assert "train.py: error:" in result.stderr and "--config.data.root" in result.stderr
