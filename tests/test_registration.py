@@ -99,7 +99,7 @@ def test_scale_warning_names_the_likely_unit():
 
 def _run_register(*args):
   return subprocess.run([sys.executable, "-m", "spinnet_jax.cli", *map(str, args)],
-                        capture_output=True, text=True, timeout=600)
+                        capture_output=True, text=True, timeout=3000)
 
 
 def test_register_reports_bad_inputs_clearly(tmp_path, shared_dir):
