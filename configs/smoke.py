@@ -18,6 +18,15 @@ Expected (measured on the 2-core CPU; `python benchmarks/smoke_heldout.py --out 
 checkpoint (step 200) reaches a validation hardest-pair accuracy of 0.50, and FMR 0.375 on its 8
 pairs (500 keypoints) against 0.125 for the random initialisation. 9 minutes measured while an
 evaluation shared the two cores (about 4 with the cores to itself).
+
+Without ../shared (a user's checkout) it trains on the embedded synthetic rooms 7000-7003 (16
+fragments, 19 pairs) and validates on room 1007000 (5 pairs); `python evaluate.py` scores rooms 0
+and 1, so `python evaluate.py --model runs/smoke` is held out. Measured with
+SPINNET_JAX_SHARED=/nonexistent: the training loss (20-step windows) falls from 1.340 at step 1
+to 1.235 at step 200 and the hardest-pair accuracy rises from 0.19 to about 0.6 (0.60-0.68 over
+the last three windows); validation loss 1.272 (step 50) -> 1.186 (step 200, the best
+checkpoint), validation accuracy 0.70 -> 0.75. It took 80 minutes on a 2-core machine that four
+other jobs kept at load average 15-24; expect the 4-10 minutes above with the cores to yourself.
 """
 
 import os
