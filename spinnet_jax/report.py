@@ -129,8 +129,8 @@ def _expected_lines(runs: list[dict]) -> list[str]:
   for r in runs:
     ranges = SYNTHETIC_EXPECTED.get(r["protocol"]["descriptor"].split(":")[0])
     if ranges:
-      figures = ", ".join(f"{k} {lo:.0f}-{hi:.0f}{' %' if k in _PERCENT else ''}"
-                          for k, (lo, hi) in ranges.items())
+      figures = ", ".join(f"{k} {lo:.0f}{'' if lo == hi else f'-{hi:.0f}'}"
+                          f"{' %' if k in _PERCENT else ''}" for k, (lo, hi) in ranges.items())
       out.append(f"Expected for {_label(r)} here (measured at seeds {seeds}): {figures}.")
   return out
 

@@ -1,0 +1,53 @@
+"""The side-by-side table: labels, the cache note, the std row rule and the expected figures."""
+
+from __future__ import annotations
+
+import pytest
+
+from spinnet_jax import report
+
+
+def _result(name, label, fmr, scenes=("room_0_0", "room_0_1"), cached=0, **protocol):
+  summary = {"pairs": 3, "FMR": fmr, "IR": 0.2, "RR": 0.5}
+  return {
+      "protocol": {"dataset": "synthetic", "num_keypoints": 250, "register": True,
+                   "ransac_iterations": 50_000, "scenes": list(scenes), "tau_1": 0.1,
+                   "tau_2": 0.05, "rmse_threshold": 0.2, "success_criterion": "rmse",
+                   "keypoint_source": "random draw", "descriptor": f"{name}:key|abc123",
+                   "descriptor_label": label, **protocol},
+      "scenes": {s: dict(summary) for s in scenes}, "mean": {"FMR": fmr, "IR": 0.2, "RR": 0.5},
+      "std": {"FMR": 0.0, "IR": 0.0, "RR": 0.0},
+      "timing": {"describe_s": 1.5, "cached_fragments": cached, "fragments": 6}}
+
+
+def test_side_by_side_with_cache_note_and_legend(monkeypatch):
+  monkeypatch.setattr(report, "SYNTHETIC_EXPECTED", {"spinnet": {"FMR": (90.0, 100.0)}})
+  table = report.format_table([_result("spinnet", "SpinNet (3dmatch)", 1.0, cached=6),
+                               _result("fpfh", "FPFH (r = 0.3 m)", 0.25)])
+  lines = table.splitlines()
+  assert "SpinNet (3dmatch)" in lines[0] and "FPFH (r = 0.3 m)" in lines[0]
+  assert lines[1].count("FMR %") == 2
+  assert lines[3].split()[:4] == ["room_0_0", "3", "100.0", "20.0"]
+  assert lines[3].split()[5] == "25.0"  # FPFH's FMR beside SpinNet's
+  assert "abc123" not in table  # the cache key stays in the JSON
+  assert "SpinNet (3dmatch): all 6 fragments from the descriptor cache" in table
+  assert "FPFH (r = 0.3 m): 6 fragments described in 1.5 s" in table
+  assert not any(line.startswith("std") for line in lines)  # two scenes
+  assert "Expected for SpinNet (3dmatch) here" in table and "FMR 90-100 %" in table
+  assert "Expected for FPFH" not in table  # no measured range for it
+
+
+@pytest.mark.parametrize("change", [{"num_keypoints": 40}, {"scenes": ["room_0_0"]},
+                                    {"keypoint_source": "--keypoints fps:250 per fragment"},
+                                    {"dataset": "3dmatch"}])
+def test_expected_figures_only_for_the_full_default_run(monkeypatch, change):
+  monkeypatch.setattr(report, "SYNTHETIC_EXPECTED", {"spinnet": {"FMR": (90.0, 100.0)}})
+  result = _result("spinnet", "SpinNet", 1.0, **change)
+  if "scenes" in change:
+    result["scenes"] = {"room_0_0": result["scenes"]["room_0_0"]}
+  assert "Expected" not in report.format_table(result)
+
+
+def test_std_row_from_three_scenes():
+  table = report.format_table(_result("spinnet", "SpinNet", 1.0, scenes=("a", "b", "c")))
+  assert any(line.startswith("std") for line in table.splitlines())
