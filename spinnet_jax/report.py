@@ -24,8 +24,9 @@ MIN_SCENES_FOR_STD = 3
 # What a correct installation gets on the default synthetic benchmark (`python evaluate.py`: two
 # rooms, 250 keypoints, 50,000 RANSAC iterations), measured with evaluate.py at these seeds;
 # printed under the table so that a first run can be judged. {descriptor: {column: (low, high)}}
-# with FMR, IR and RR in percent.
-SYNTHETIC_EXPECTED_SEEDS = (0, 1)
+# with FMR, IR and RR in percent. Only measured figures go here; while it is empty, no line is
+# printed (issue 11's runs at seeds 0 and 1 did not finish in time to fill it).
+SYNTHETIC_EXPECTED_SEEDS: tuple[int, ...] = ()
 SYNTHETIC_EXPECTED: dict[str, dict[str, tuple[float, float]]] = {}
 
 

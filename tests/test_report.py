@@ -22,6 +22,7 @@ def _result(name, label, fmr, scenes=("room_0_0", "room_0_1"), cached=0, **proto
 
 def test_side_by_side_with_cache_note_and_legend(monkeypatch):
   monkeypatch.setattr(report, "SYNTHETIC_EXPECTED", {"spinnet": {"FMR": (90.0, 100.0)}})
+  monkeypatch.setattr(report, "SYNTHETIC_EXPECTED_SEEDS", (0, 1))
   table = report.format_table([_result("spinnet", "SpinNet (3dmatch)", 1.0, cached=6),
                                _result("fpfh", "FPFH (r = 0.3 m)", 0.25)])
   lines = table.splitlines()
@@ -33,7 +34,7 @@ def test_side_by_side_with_cache_note_and_legend(monkeypatch):
   assert "SpinNet (3dmatch): all 6 fragments from the descriptor cache" in table
   assert "FPFH (r = 0.3 m): 6 fragments described in 1.5 s" in table
   assert not any(line.startswith("std") for line in lines)  # two scenes
-  assert "Expected for SpinNet (3dmatch) here" in table and "FMR 90-100 %" in table
+  assert "Expected for SpinNet (3dmatch) here (measured at seeds 0 and 1): FMR 90-100 %" in table
   assert "Expected for FPFH" not in table  # no measured range for it
 
 
