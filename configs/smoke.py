@@ -18,6 +18,16 @@ Expected (measured on the 2-core CPU; `python benchmarks/smoke_heldout.py --out 
 checkpoint (step 200) reaches a validation hardest-pair accuracy of 0.50, and FMR 0.375 on its 8
 pairs (500 keypoints) against 0.125 for the random initialisation. 9 minutes measured while an
 evaluation shared the two cores (about 4 with the cores to itself).
+
+Without ../shared (a user's checkout) it trains on the embedded synthetic rooms 7000-7003 (16
+fragments, 19 pairs) and validates on room 1007000 (5 pairs); `python evaluate.py` scores rooms 0
+and 1, so `python evaluate.py --model runs/smoke` is held out. Measured with
+SPINNET_JAX_SHARED=/nonexistent: the training loss (20-step windows) falls from 1.340 at step 1
+to 1.235 at step 200 and the hardest-pair accuracy rises from 0.19 to about 0.6 (0.60-0.68 over
+the last three windows); validation loss 1.272 (step 50) -> 1.186 (step 200, the best
+checkpoint), validation accuracy 0.70 -> 0.75. It took 80 minutes on a 2-core machine that four
+other jobs kept at load average 15-24 (the steps are the same size as with the real fragments,
+so the 4-9 minutes above should hold on idle cores; not measured on idle cores here).
 """
 
 import os
@@ -29,6 +39,7 @@ from spinnet_jax.training import configs as base
 _REPO = pathlib.Path(__file__).resolve().parent.parent
 _FRAGMENTS = "data/3dmatch/fragments_2p5cm"
 _VAL_SCENE = "sun3d-hotel_umd-maryland_hotel1"
+SYNTHETIC_SEED = 7
 
 
 def _shared_fragments() -> pathlib.Path:
@@ -50,7 +61,11 @@ def get_config():
     config.data.train_scenes = tuple(s for s in scenes if s != _VAL_SCENE)
     config.data.val_scenes = (_VAL_SCENE,)
   else:
+    # The embedded rooms of seed s are rooms s*1000 + i, and `evaluate.py`'s default benchmark is
+    # rooms 0 and 1 (seed 0): this seed trains on rooms 7000-7003 and validates on 1007000, which
+    # no default evaluation uses, so `python evaluate.py --model runs/smoke` is held out.
     config.data.dataset = "synthetic"
+    config.seed = SYNTHETIC_SEED
   config.batch_size = 16
   # Two anchors from each of 8 pairs: anchors of one pair are often near-duplicates (one wall),
   # which makes poor negatives for a batch this small.

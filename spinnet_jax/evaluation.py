@@ -8,14 +8,14 @@ inlier ratio and feature matching recall at (tau_1, tau_2), registration by RANS
 and the KITTI errors are averaged) are the `Protocol`'s, `default` or `published`
 (`spinnet_jax.protocols`). The result is one JSON-able dict holding the protocol, per-pair
 numbers, per-scene summaries with mean and std over scenes, and FMR curves over tau_1 and tau_2;
-`format_table` and `plot_curves` turn it into the paper's table and Figure 4.
+`format_table` and `plot_curves` (in `spinnet_jax.report`) turn it into the paper's table and
+Figure 4.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import logging
 import pathlib
 import sys
@@ -29,6 +29,8 @@ from spinnet_jax.datasets import RegistrationDataset, fragment_seed
 # Re-exported: the cache lives in its own module (integrity checks), evaluate() uses it.
 from spinnet_jax.evaluation_cache import DescriptorCache
 from spinnet_jax.protocols import DIFFERENCES, PROTOCOLS, Protocol, make_protocol  # noqa: F401
+# The table, JSON and plots of a result live in `report`; re-exported here, where users look.
+from spinnet_jax.report import format_table, legend, plot_curves, write_json  # pylint: disable=unused-import
 
 TAU_1_GRID = tuple(np.round(np.arange(0.01, 0.2001, 0.01), 3))
 TAU_2_GRID = tuple(np.round(np.arange(0.0, 0.2001, 0.01), 3))
@@ -238,85 +240,29 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
   }
 
 
-def format_table(results: dict) -> str:
-  """The per-scene table of the paper (FMR, IR, RR in percent), with mean and std over scenes."""
-  columns = [k for k in ("FMR", "IR", "RR", "RTE_cm", "RRE_deg") if k in results["mean"]]
-  percent = {"FMR", "IR", "RR"}
-  width = max([len(s) for s in results["scenes"]] + [10])
-  head = f"{'scene':<{width}}  {'pairs':>5}  " + "  ".join(
-      f"{(c + ' %') if c in percent else c:>8}" for c in columns)
-  lines = [head, "-" * len(head)]
-
-  def fmt(summary, c):
-    value = summary.get(c)
-    if value is None:
-      return f"{'-':>8}"
-    return f"{100 * value:8.1f}" if c in percent else f"{value:8.2f}"
-
-  for scene, summary in results["scenes"].items():
-    lines.append(f"{scene:<{width}}  {summary['pairs']:>5}  " +
-                 "  ".join(fmt(summary, c) for c in columns))
-  lines.append("-" * len(head))
-  total = sum(s["pairs"] for s in results["scenes"].values())
-  lines.append(f"{'mean':<{width}}  {total:>5}  " +
-               "  ".join(fmt(results["mean"], c) for c in columns))
-  lines.append(f"{'std':<{width}}  {'':>5}  " + "  ".join(fmt(results["std"], c) for c in columns))
-  p = results["protocol"]
-  lines.append(f"(protocol {p.get('name', 'custom')}, tau_1 = {p['tau_1']} m, tau_2 = "
-               f"{p['tau_2']}, {p['num_keypoints']} keypoints, {p['descriptor']})")
-  return "\n".join(lines)
-
-
-def write_json(results: dict, path) -> pathlib.Path:
-  path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  path.write_text(json.dumps(results, indent=1, default=_json_default))
-  return path
-
-
-def _json_default(value):
-  if isinstance(value, (np.floating, np.integer, np.bool_)):
-    return value.item()
-  if isinstance(value, np.ndarray):
-    return value.tolist()
-  return str(value)
-
-
-def plot_curves(results_list: list[dict], directory, labels: Optional[list[str]] = None) -> list:
-  """FMR over tau_1 and over tau_2 (the paper's Figure 4) as PNGs; one line per result."""
-  import matplotlib  # pylint: disable=g-import-not-at-top
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
-  directory = pathlib.Path(directory)
-  directory.mkdir(parents=True, exist_ok=True)
-  labels = labels or [r["protocol"].get("descriptor_label", r["protocol"]["descriptor"])
-                      for r in results_list]
-  written = []
-  for axis, fixed, fixed_name in (("tau_1", "tau_2", "inlier ratio threshold"),
-                                  ("tau_2", "tau_1", "inlier distance threshold")):
-    fig, ax = plt.subplots(figsize=(5, 4))
-    for results, label in zip(results_list, labels):
-      curves = results["overall"]["curves"]
-      ax.plot(curves[axis], curves[f"fmr_over_{axis}"], marker="o", markersize=3, label=label)
-    p = results_list[0]["protocol"]
-    ax.set_xlabel("inlier distance threshold tau_1 (m)" if axis == "tau_1"
-                  else "inlier ratio threshold tau_2")
-    ax.set_ylabel("feature matching recall")
-    ax.set_ylim(0, 1.02)
-    ax.set_title(f"{p['dataset']}: FMR over {axis} ({fixed_name} {fixed} = {p[fixed]})",
-                 fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower left")
-    path = directory / f"fmr_over_{axis}.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    written.append(path)
-  return written
-
-
 DATASETS = ("3dmatch", "3dmatch_rotated", "3dlomatch", "eth", "kitti", "synthetic",
             "synthetic_lidar")
+# `--data_dir` layout and origin of each data set (evaluate.py --help, and the missing-folder error).
+DATA_LAYOUTS = {
+    "3dmatch": "fragments/<scene>/cloud_bin_<i>.ply (or .npz/.pth/.npy), "
+               "fragments/<scene>-evaluation/gt.log and gt.info, optionally "
+               "intermediate-files-real/<scene>/cloud_bin_<i>.keypts.bin (the keypoint files). "
+               "From: the 3DMatch geometric registration benchmark test set (Zeng et al. 2017) "
+               "as SpinNet's README distributes it.",
+    "3dlomatch": "as 3dmatch, with fragments/<scene>-evaluation-3DLoMatch/ (or "
+                 "benchmarks/3DLoMatch/<scene>/) holding gt.log and gt.info. From: the Predator "
+                 "(Huang et al. 2021) low-overlap benchmark files.",
+    "3dmatch_rotated": "as 3dmatch; every fragment is rotated by a seeded random rotation.",
+    "eth": "<scene>/Hokuyo_<i>.ply, <scene>/gt.log, <scene>/01_Keypoints/Hokuyo_<i>_Keypoints.txt "
+           "for gazebo_summer, gazebo_winter, wood_autmn, wood_summer. From: the ETH test set "
+           "of 3DSmoothNet (Gojcic et al. 2019).",
+    "kitti": "sequences/<seq>/velodyne/<frame>.bin, sequences/<seq>/calib.txt, poses/<seq>.txt "
+             "(test sequences 08-10). From: the KITTI odometry benchmark (Velodyne scans and "
+             "ground-truth poses).",
+    "synthetic": "no folder: seeded rooms ray-cast in memory (exact ground truth).",
+    "synthetic_lidar": "no folder: seeded street and forest scenes scanned by a simulated 64-beam "
+                       "spinning LiDAR, stored in sweep order (exact ground truth).",
+}
 
 
 def make_dataset(name: str, data_dir=None, *, seed: int = 0, scenes=None,
@@ -334,7 +280,8 @@ def make_dataset(name: str, data_dir=None, *, seed: int = 0, scenes=None,
     return synthetic_lidar.SyntheticLidar(
         synthetic_config or synthetic_lidar.SyntheticLidarConfig(), seed=seed)
   if data_dir is None:
-    raise ValueError(f"--dataset {name} needs --data_dir (the folder holding the data set).")
+    raise ValueError(f"--dataset {name} needs --data_dir, the folder holding the data set. Its "
+                     f"layout: {DATA_LAYOUTS[name]}")
   if name in ("3dmatch", "3dmatch_rotated", "3dlomatch"):
     from spinnet_jax.datasets import threedmatch  # pylint: disable=g-import-not-at-top
     base = threedmatch.ThreeDMatch(data_dir, scenes=scenes, seed=seed,
