@@ -49,20 +49,6 @@ logger = logging.getLogger(__name__)
 PathLike = str | os.PathLike
 
 
-class _OrbaxBelow(logging.Filter):
-  """Drops orbax's absl log records below `level` (it logs every file operation at INFO)."""
-
-  def __init__(self, level: int):
-    super().__init__()
-    self.level = level
-
-  def filter(self, record: logging.LogRecord) -> bool:
-    return record.levelno >= self.level or f"{os.sep}orbax{os.sep}" not in record.pathname
-
-
-logging.getLogger("absl").addFilter(_OrbaxBelow(logging.WARNING))
-
-
 def network_variables(network: nnx.Module) -> dict[str, Any]:
   """The network's state as plain nested dicts: {'params': ..., 'batch_stats': ...}."""
   return {"params": nnx.to_pure_dict(nnx.state(network, nnx.Param)),

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import pathlib
 import sys
 import traceback
@@ -35,11 +36,13 @@ _UNIT_FACTORS = ((1000.0, "millimetres", "divide the coordinates by 1000"),
 
 
 def quiet_startup_noise() -> None:
-  """Drops two start-up lines a user mistakes for errors; for entry points only (process-wide).
+  """Drops start-up and file-operation lines a user mistakes for errors; for entry points only.
 
   JAX logs "Unable to initialize backend 'tpu'" when it probes the TPU plugin on a machine without
   one, and matplotlib logs that it is building its font cache on first use. Only those exact
-  messages are filtered, so a GPU (or a failing GPU plugin, which raises) is never hidden.
+  messages are filtered, so a GPU (or a failing GPU plugin, which raises) is never hidden. Orbax
+  logs every file operation at INFO through absl's logger; its records below WARNING are dropped.
+  These filters are process-wide, which is why the library never installs them itself.
   """
 
   def tpu_probe(record: logging.LogRecord) -> bool:
@@ -48,8 +51,12 @@ def quiet_startup_noise() -> None:
   def font_cache(record: logging.LogRecord) -> bool:
     return "building the font cache" not in record.getMessage()
 
+  def orbax_below_warning(record: logging.LogRecord) -> bool:
+    return record.levelno >= logging.WARNING or f"{os.sep}orbax{os.sep}" not in record.pathname
+
   logging.getLogger("jax._src.xla_bridge").addFilter(tpu_probe)
   logging.getLogger("matplotlib.font_manager").addFilter(font_cache)
+  logging.getLogger("absl").addFilter(orbax_below_warning)
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
@@ -224,6 +231,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                                                                       ".pcd"):
       raise ValueError(f"--save_aligned {args.save_aligned}: use a .ply or .pcd file.")
     import spinnet_jax  # pylint: disable=g-import-not-at-top  (JAX only once inputs are good)
+    spinnet_jax.enable_persistent_cache()
     model = spinnet_jax.load_pretrained(args.model or args.preset or "3dmatch",
                                         preset=args.preset)
     for cloud, name in ((source, f"source {args.source}"), (target, f"target {args.target}")):

@@ -32,6 +32,8 @@ from spinnet_jax.protocols import DIFFERENCES, PROTOCOLS, Protocol, make_protoco
 # The table, JSON and plots of a result live in `report`; re-exported here, where users look.
 from spinnet_jax.report import format_table, legend, plot_curves, write_json  # pylint: disable=unused-import
 
+logger = logging.getLogger(__name__)
+
 TAU_1_GRID = tuple(np.round(np.arange(0.01, 0.2001, 0.01), 3))
 TAU_2_GRID = tuple(np.round(np.arange(0.0, 0.2001, 0.01), 3))
 
@@ -116,7 +118,7 @@ def describe_fragments(dataset: RegistrationDataset, backend: DescriptorBackend,
       raise RuntimeError(f"{backend.name} returned {descriptors.shape[0]} descriptors for "
                          f"{keypoints.shape[0]} keypoints of {key}.")
     out[key] = (keypoints, descriptors)
-    logging.info("[%d/%d] %s/%s: %d points, %d keypoints, %s in %.1f s", n, len(fragments), *key,
+    logger.info("[%d/%d] %s/%s: %d points, %d keypoints, %s in %.1f s", n, len(fragments), *key,
                  len(points), len(keypoints), "cached" if cache.hits > hits else "described",
                  time.perf_counter() - start)
   return out
@@ -210,7 +212,7 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
              cache_dir: Optional[pathlib.Path] = None) -> dict:
   """Runs the protocol; returns {"protocol", "scenes", "mean", "std", "overall", "pairs"}."""
   for line in protocol.lines(dataset, backend):
-    logging.info("%s", line)
+    logger.info("%s", line)
   start = time.perf_counter()
   cache = DescriptorCache(cache_dir)
   described = describe_fragments(dataset, backend, protocol, cache)

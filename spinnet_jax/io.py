@@ -20,6 +20,8 @@ from typing import Union
 
 import numpy as np
 
+logger = logging.getLogger(__name__)
+
 PathLike = Union[str, os.PathLike]
 
 _OPEN3D_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts")
@@ -127,7 +129,7 @@ def _checked_points(points: np.ndarray, path: pathlib.Path) -> np.ndarray:
     raise PointCloudError(f"{path} holds an empty point cloud (0 points).")
   finite = np.isfinite(points).all(axis=1)
   if not finite.all():
-    logging.warning("%s: dropping %d of %d points with non-finite coordinates.", path,
+    logger.warning("%s: dropping %d of %d points with non-finite coordinates.", path,
                     int((~finite).sum()), points.shape[0])
     points = points[finite]
     if points.shape[0] == 0:

@@ -17,6 +17,8 @@ import open3d as o3d
 
 from spinnet_jax import metrics
 
+logger = logging.getLogger(__name__)
+
 _reg = o3d.pipelines.registration
 
 
@@ -69,7 +71,7 @@ def ransac_on_correspondences(source_keypoints: np.ndarray, target_keypoints: np
   """
   matches = np.asarray(matches, dtype=np.int32).reshape(-1, 2)
   if len(matches) < max(3, ransac_n):
-    logging.warning("RANSAC needs at least %d matches, got %d: returning the identity.",
+    logger.warning("RANSAC needs at least %d matches, got %d: returning the identity.",
                     max(3, ransac_n), len(matches))
     return RegistrationResult(np.eye(4), 0.0, 0.0, len(matches))
   if seed is not None:
@@ -126,7 +128,7 @@ def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarra
                      f"{source_descriptors.shape} for {len(source_keypoints)} and "
                      f"{target_descriptors.shape} for {len(target_keypoints)} keypoints.")
   if min(len(source_keypoints), len(target_keypoints)) < ransac_n:
-    logging.warning("Feature-matching RANSAC needs at least %d keypoints per side, got %d and "
+    logger.warning("Feature-matching RANSAC needs at least %d keypoints per side, got %d and "
                     "%d: returning the identity.", ransac_n, len(source_keypoints),
                     len(target_keypoints))
     return RegistrationResult(np.eye(4), 0.0, 0.0, 0)

@@ -10,6 +10,7 @@ import json
 import logging
 import os
 import pathlib
+import re
 import subprocess
 import sys
 import textwrap
@@ -172,3 +173,23 @@ def test_persistent_cache_is_only_switched_on_when_asked(tmp_path, monkeypatch):
   directory = spinnet_jax.enable_persistent_cache()
   assert directory == tmp_path / "xla_cache" and directory.is_dir()
   assert updates["jax_compilation_cache_dir"] == str(directory)
+
+
+def test_library_modules_leave_process_state_alone():
+  """A source scan: only the entry-point module (cli.py) may install filters or set logging up."""
+  forbidden = [(re.compile(r"(?<![.\w])logging\.(info|warning|error|debug|exception|basicConfig)\("),
+                "root-logger call (use logging.getLogger(__name__))"),
+               (re.compile(r"\.addFilter\(|\.addHandler\("), "process-wide log filter or handler"),
+               (re.compile(r"matplotlib\.use\(|import matplotlib\.pyplot"), "matplotlib backend state"),
+               (re.compile(r"os\.environ\[[^]]+\]\s*=|os\.environ\.(update|setdefault)\(|putenv\("),
+                "environment edit")]
+  package = pathlib.Path(spinnet_jax.__file__).parent
+  found = []
+  for path in sorted(package.rglob("*.py")):
+    if path.name == "cli.py":
+      continue
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+      for pattern, what in forbidden:
+        if pattern.search(line):
+          found.append(f"{path.relative_to(package)}:{number}: {what}: {line.strip()}")
+  assert not found, "\n".join(found)

@@ -18,6 +18,8 @@ import numpy as np
 
 from spinnet_jax.keypoints import KeypointSpec, sample_keypoints
 
+logger = logging.getLogger(__name__)
+
 FragmentKey = tuple[str, str]  # (scene, fragment name)
 
 
@@ -135,7 +137,7 @@ def subsample_keypoints(keypoints: np.ndarray, num_keypoints: int, seed: int) ->
   """A seeded random subset of a benchmark's keypoint list (SpinNet's 250..2500 settings)."""
   if num_keypoints >= keypoints.shape[0]:
     if num_keypoints > keypoints.shape[0]:
-      logging.info("Asked for %d keypoints, the keypoint file has %d: using all of them.",
+      logger.info("Asked for %d keypoints, the keypoint file has %d: using all of them.",
                    num_keypoints, keypoints.shape[0])
     return keypoints
   return sample_keypoints(keypoints, num_keypoints, seed=seed)

@@ -24,6 +24,8 @@ from spinnet_jax.datasets import (DatasetLayoutError, FragmentPair, Registration
                                   fragment_seed, sample_keypoints, subsample_keypoints)
 from spinnet_jax.datasets.threedmatch import read_gt_log
 
+logger = logging.getLogger(__name__)
+
 SCENES = ("gazebo_summer", "gazebo_winter", "wood_autmn", "wood_summer")
 
 
@@ -57,7 +59,7 @@ class ETH(RegistrationDataset):
     super().__init__(pairs, seed=seed)
     without = sorted({s for s, n in self.fragments if self._keypoint_file(s, n) is None})
     if without:
-      logging.info("ETH: no keypoint files in %s; sampling --num_keypoints random points.",
+      logger.info("ETH: no keypoint files in %s; sampling --num_keypoints random points.",
                    ", ".join(without))
     self.keypoint_source = ("01_Keypoints/Hokuyo_<i>_Keypoints.txt index files, seeded subset"
                             if not without else

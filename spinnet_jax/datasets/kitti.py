@@ -21,6 +21,8 @@ import numpy as np
 from spinnet_jax import io
 from spinnet_jax.datasets import DatasetLayoutError, FragmentPair, RegistrationDataset
 
+logger = logging.getLogger(__name__)
+
 TEST_SEQUENCES = (8, 9, 10)
 MIN_DISTANCE = 10.0
 SEARCH_WINDOW = 100
@@ -150,7 +152,7 @@ class KITTIOdometry(RegistrationDataset):
     self.ground_truth = (f"ICP-refined from {icp_dir} for {num_icp} of {len(pairs)} pairs"
                          if num_icp else "KITTI poses (no icp/ cache found)")
     if not num_icp:
-      logging.warning("KITTI: no icp/ cache under %s; ground truth comes from the raw poses, "
+      logger.warning("KITTI: no icp/ cache under %s; ground truth comes from the raw poses, "
                       "which are only good to a few decimetres.", self.root)
 
   def load_points(self, key):

@@ -21,6 +21,8 @@ import open3d as o3d
 from spinnet_jax import metrics
 from spinnet_jax.datasets import FragmentPair, RegistrationDataset
 
+logger = logging.getLogger(__name__)
+
 VOXEL_SIZE = 0.025  # metres: the 3DMatch (Predator) fragment density
 OVERLAP_DISTANCE = 0.0375  # metres: 1.5 voxels, the overlap test MANIFEST.md uses
 
@@ -226,7 +228,7 @@ class SyntheticIndoor(RegistrationDataset):
                                       information=metrics.information_matrix(
                                           source_points[near])))
     super().__init__(pairs, seed=seed)
-    logging.info("Synthetic benchmark: %d rooms, %d fragments (%d points on average), %d pairs "
+    logger.info("Synthetic benchmark: %d rooms, %d fragments (%d points on average), %d pairs "
                  "with overlap >= %.2f.", config.num_scenes, len(self._points),
                  int(np.mean([len(p) for p in self._points.values()])), len(pairs),
                  config.min_overlap)

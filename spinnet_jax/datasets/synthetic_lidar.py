@@ -28,6 +28,8 @@ import open3d as o3d
 
 from spinnet_jax.datasets import FragmentPair, RegistrationDataset
 
+logger = logging.getLogger(__name__)
+
 SENSOR_HEIGHT = 1.73  # metres above the ground: the KITTI car's Velodyne
 OBSERVED = 0.04  # metres: a scan observed a shared surface sample if it has a point this close
 SAMPLES_PER_SCENE = 40_000
@@ -263,7 +265,7 @@ class SyntheticLidar(RegistrationDataset):
                               f"point within {OBSERVED * 100:g} cm)")
     else:
       self.keypoint_source = "random draw of --num_keypoints points per scan (seeded)"
-    logging.info("Synthetic LiDAR benchmark: %d scenes, %d scans (%d points on average), %d pairs "
+    logger.info("Synthetic LiDAR benchmark: %d scenes, %d scans (%d points on average), %d pairs "
                  "at least %g m apart.", config.num_scenes, len(self._points),
                  int(np.mean([len(p) for p in self._points.values()])), len(pairs), MIN_SPACING)
 

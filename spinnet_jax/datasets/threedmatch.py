@@ -28,6 +28,8 @@ from spinnet_jax import io
 from spinnet_jax.datasets import (DatasetLayoutError, FragmentPair, RegistrationDataset,
                                   fragment_seed, sample_keypoints, subsample_keypoints)
 
+logger = logging.getLogger(__name__)
+
 SCENES = (
     "7-scenes-redkitchen",
     "sun3d-home_at-home_at_scan1_2013_jan_1",
@@ -210,7 +212,7 @@ class ThreeDMatch(RegistrationDataset):
     with_files = [s for s in scenes if self._has_keypoint_files(s)]
     without = [s for s in scenes if s not in with_files]
     if without:
-      logging.info("No keypoint files for %d scene(s) (%s): sampling --num_keypoints random "
+      logger.info("No keypoint files for %d scene(s) (%s): sampling --num_keypoints random "
                    "points per fragment with the seed.", len(without), ", ".join(without))
     self.keypoint_source = (
         "benchmark keypoint files (intermediate-files-real/*.keypts.bin or 01_Keypoints), "

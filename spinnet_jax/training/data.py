@@ -39,6 +39,8 @@ from spinnet_jax.datasets import DatasetLayoutError, FragmentPair, RegistrationD
 from spinnet_jax.datasets.threedmatch import read_fragment_pose, scene_fragments
 from spinnet_jax.training import pool as pool_lib
 
+logger = logging.getLogger(__name__)
+
 _OVERLAP_CACHE_VERSION = 1
 # Clouds are padded to a multiple of this many rows (far outside every ball) so that the jitted
 # patch builder compiles once per size class, not once per fragment.
@@ -134,7 +136,7 @@ class ThreeDMatchFragments(RegistrationDataset):
     for a, b in tqdm.tqdm(candidates, desc=f"overlap {scene}", disable=None, leave=False):
       distances = np.asarray(clouds[a].compute_point_cloud_distance(clouds[b]))
       overlaps[(a, b)] = float(np.mean(distances < self.overlap_radius))
-    logging.info("%s: %d fragments, %d of %d pairs above %.0f%% overlap (cached in %s).", scene,
+    logger.info("%s: %d fragments, %d of %d pairs above %.0f%% overlap (cached in %s).", scene,
                  len(names), sum(v > self.min_overlap for v in overlaps.values()),
                  len(names) * (len(names) - 1) // 2, 100 * self.min_overlap, cache)
     _atomic_write_json(cache, {"version": _OVERLAP_CACHE_VERSION, "scene": scene,

@@ -35,6 +35,8 @@ from spinnet_jax.training import data as data_lib
 from spinnet_jax.training import losses, optim
 from spinnet_jax.training import resume as resume_lib
 
+logger = logging.getLogger(__name__)
+
 State = dict[str, Any]
 METRICS_FILE = "metrics.jsonl"
 
@@ -101,7 +103,7 @@ def initial_network(config: ml_collections.ConfigDict) -> network_lib.SpinNet:
     import spinnet_jax  # pylint: disable=g-import-not-at-top
     model = spinnet_jax.load_pretrained(config.init_from)
     checkpoints.load_network_variables(network, checkpoints.network_variables(model.network))
-    logging.info("Fine-tuning from %s.", model.source)
+    logger.info("Fine-tuning from %s.", model.source)
   return network
 
 
@@ -178,7 +180,7 @@ class Trainer:
       # The network has no dropout, so "train mode with frozen BatchNorm" is the eval graph:
       # running averages normalise, and the step returns them unchanged.
       train_graphdef = eval_graphdef
-      logging.info("BatchNorm statistics are frozen (config.freeze_batch_stats).")
+      logger.info("BatchNorm statistics are frozen (config.freeze_batch_stats).")
     variables = checkpoints.network_variables(network)
     self.schedule = optim.learning_rate_schedule(config.optim, steps_per_epoch)
     optimizer = optim.make_optimizer(config.optim, steps_per_epoch)
@@ -255,11 +257,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
   # The published trainer does not shuffle its validation patches.
   val_batches = make_batches(val_set, config.seed + config.eval.seed_offset, False)
   duration = training_duration(config, train_batches.steps_per_epoch)
-  logging.info("Training pairs: %d (%d steps per epoch), validation pairs: %d; %d steps in all "
+  logger.info("Training pairs: %d (%d steps per epoch), validation pairs: %d; %d steps in all "
                "on %d device(s), global batch %d.", len(train_set.pairs),
                duration.steps_per_epoch, len(val_set.pairs), duration.total_steps,
                jax.device_count(), config.batch_size)
-  logging.info("Learning rate: %s", optim.describe_schedule(
+  logger.info("Learning rate: %s", optim.describe_schedule(
       config.optim, -(-duration.total_steps // duration.steps_per_epoch)))
   trainer = Trainer(config, duration.steps_per_epoch)
   rows = trainer.local_rows()
@@ -281,11 +283,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
     raise
   if start:
     trainer.state = dict(restored["network_vars"], **restored["train_state"])
-    logging.warning("Resuming from step %d of %d in %s (data position %s).", start,
+    logger.warning("Resuming from step %d of %d in %s (data position %s).", start,
                     duration.total_steps, manager.directory, restored["data_position"])
   resume_lib.trim_metrics(metrics_path, start)
   if start >= duration.total_steps:
-    logging.warning("The run in %s is already complete (%d steps).", workdir, start)
+    logger.warning("The run in %s is already complete (%d steps).", workdir, start)
   source = f"trained with {config.name} config in {workdir.absolute()}"
 
   def save(step: int, val_metrics: dict) -> None:
@@ -319,7 +321,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
     with metrics_path.open("a") as log_file:
       for step, batch in prefetch:
         if step == start:
-          logging.info("Compiling the train step (first step of this run)...")
+          logger.info("Compiling the train step (first step of this run)...")
         trainer.state, metrics = trainer.train_step(trainer.state, trainer.device_batch(batch))
         flush()
         done = step + 1  # optimiser steps taken: the number logs and checkpoints use
@@ -333,7 +335,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
             pace = f"compiled and ran in {time.time() - tick:.0f} s; ETA from the next log line"
           else:
             pace = f"{rate:.2f} steps/s, ETA {(duration.total_steps - done) / max(rate, 1e-9):.0f}s"
-          logging.info("step %d/%d loss %.4f acc %.3f lr %.2e grad %.3f | %s", done,
+          logger.info("step %d/%d loss %.4f acc %.3f lr %.2e grad %.3f | %s", done,
                        duration.total_steps, means["loss"], means["accuracy"],
                        means["learning_rate"], means["grad_norm"], pace)
           log_file.write(json.dumps(dict(step=done, **means, steps_per_second=rate)) + "\n")
@@ -345,7 +347,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
           val_metrics = trainer.evaluate(val_data)
           save(done, val_metrics)
           last_saved = done
-          logging.info("step %d: validation loss %.4f, hardest-pair accuracy %.3f; saved.", done,
+          logger.info("step %d: validation loss %.4f, hardest-pair accuracy %.3f; saved.", done,
                        val_metrics["val_loss"], val_metrics["val_accuracy"])
           log_file.write(json.dumps(dict(step=done, **val_metrics)) + "\n")
           log_file.flush()
