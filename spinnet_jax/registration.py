@@ -79,14 +79,9 @@ def ransac_on_correspondences(source_keypoints: np.ndarray, target_keypoints: np
   result = _reg.registration_ransac_based_on_correspondence(
       source=_cloud(source_keypoints), target=_cloud(target_keypoints),
       corres=o3d.utility.Vector2iVector(matches),
-      max_correspondence_distance=float(distance_threshold),
-      estimation_method=_reg.TransformationEstimationPointToPoint(with_scaling=False),
-      ransac_n=int(ransac_n),
-      checkers=_checkers(distance_threshold, edge_length_similarity) if checkers else [],
-      criteria=_reg.RANSACConvergenceCriteria(max_iteration=int(max_iterations),
-                                              confidence=float(confidence)))
-  return RegistrationResult(np.asarray(result.transformation).copy(), float(result.fitness),
-                            float(result.inlier_rmse), len(matches))
+      **_ransac_settings(distance_threshold, ransac_n, max_iterations, confidence,
+                         edge_length_similarity, checkers))
+  return _result(result, len(matches))
 
 
 def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarray,
@@ -142,20 +137,28 @@ def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarra
   result = _reg.registration_ransac_based_on_feature_matching(
       source=_cloud(source_keypoints), target=_cloud(target_keypoints),
       source_feature=features[0], target_feature=features[1], mutual_filter=False,
-      max_correspondence_distance=float(distance_threshold),
-      estimation_method=_reg.TransformationEstimationPointToPoint(with_scaling=False),
-      ransac_n=int(ransac_n),
-      checkers=_checkers(distance_threshold, edge_length_similarity) if checkers else [],
-      criteria=_reg.RANSACConvergenceCriteria(max_iteration=int(max_iterations),
-                                              confidence=float(confidence)))
+      **_ransac_settings(distance_threshold, ransac_n, max_iterations, confidence,
+                         edge_length_similarity, checkers))
+  return _result(result, len(source_keypoints))
+
+
+def _ransac_settings(distance_threshold: float, ransac_n: int, max_iterations: int,
+                     confidence: float, edge_length_similarity: float, checkers: bool) -> dict:
+  """The keyword arguments open3d's two RANSAC entry points share (rigid, no scaling)."""
+  checker_list = [_reg.CorrespondenceCheckerBasedOnEdgeLength(
+                      similarity_threshold=float(edge_length_similarity)),
+                  _reg.CorrespondenceCheckerBasedOnDistance(
+                      distance_threshold=float(distance_threshold))] if checkers else []
+  return dict(max_correspondence_distance=float(distance_threshold),
+              estimation_method=_reg.TransformationEstimationPointToPoint(with_scaling=False),
+              ransac_n=int(ransac_n), checkers=checker_list,
+              criteria=_reg.RANSACConvergenceCriteria(max_iteration=int(max_iterations),
+                                                      confidence=float(confidence)))
+
+
+def _result(result, num_correspondences: int) -> RegistrationResult:
   return RegistrationResult(np.asarray(result.transformation).copy(), float(result.fitness),
-                            float(result.inlier_rmse), len(source_keypoints))
-
-
-def _checkers(distance_threshold: float, edge_length_similarity: float) -> list:
-  return [_reg.CorrespondenceCheckerBasedOnEdgeLength(
-              similarity_threshold=float(edge_length_similarity)),
-          _reg.CorrespondenceCheckerBasedOnDistance(distance_threshold=float(distance_threshold))]
+                            float(result.inlier_rmse), num_correspondences)
 
 
 def refine_with_icp(source_points: np.ndarray, target_points: np.ndarray,
