@@ -24,10 +24,13 @@ MIN_SCENES_FOR_STD = 3
 # What a correct installation gets on the default synthetic benchmark (`python evaluate.py`: two
 # rooms, 250 keypoints, 50,000 RANSAC iterations), measured with evaluate.py at these seeds;
 # printed under the table so that a first run can be judged. {descriptor: {column: (low, high)}}
-# with FMR, IR and RR in percent. Only measured figures go here; while it is empty, no line is
-# printed (issue 11's runs at seeds 0 and 1 did not finish in time to fill it).
-SYNTHETIC_EXPECTED_SEEDS: tuple[int, ...] = ()
-SYNTHETIC_EXPECTED: dict[str, dict[str, tuple[float, float]]] = {}
+# with FMR, IR and RR in percent. Only measured figures go here: seed 0 gave exactly these in two
+# separate runs (2026-12-15 on the development checkout, 2026-12-16 from a fresh clone and venv).
+SYNTHETIC_EXPECTED_SEEDS: tuple[int, ...] = (0,)
+SYNTHETIC_EXPECTED: dict[str, dict[str, tuple[float, float]]] = {
+    "spinnet": {"FMR": (100.0, 100.0), "IR": (13.7, 13.7), "RR": (100.0, 100.0)},
+    "fpfh": {"FMR": (0.0, 0.0), "IR": (2.4, 2.4), "RR": (0.0, 0.0)},
+}
 
 
 def _label(results: dict) -> str:
@@ -130,7 +133,7 @@ def _expected_lines(runs: list[dict]) -> list[str]:
   for r in runs:
     ranges = SYNTHETIC_EXPECTED.get(r["protocol"]["descriptor"].split(":")[0])
     if ranges:
-      figures = ", ".join(f"{k} {lo:.0f}{'' if lo == hi else f'-{hi:.0f}'}"
+      figures = ", ".join(f"{k} {lo:g}{'' if lo == hi else f'-{hi:g}'}"
                           f"{' %' if k in _PERCENT else ''}" for k, (lo, hi) in ranges.items())
       out.append(f"Expected for {_label(r)} here (measured at seeds {seeds}): {figures}.")
   return out
