@@ -50,9 +50,10 @@ class SpinNetModel:
 
   def __init__(self, network: network_lib.SpinNet, preset: presets_lib.Preset, source: str):
     graphdef, params = nnx.split(network)
-    # A new container over the same (immutable) arrays: later in-place changes to `network`
-    # (training, `nnx.update`) do not reach this model.
-    params = jax.tree.map(lambda x: x, params)
+    # New containers over immutable jax arrays: later in-place changes to `network` (training,
+    # `nnx.update`) do not reach this model. Converted weights arrive as numpy arrays, which
+    # `variable[...] = x` would overwrite in place, so every leaf becomes a jax.Array here.
+    params = jax.tree.map(jnp.asarray, params)
     for name, value in (("graphdef", graphdef), ("params", params), ("preset", preset),
                         ("source", source)):
       object.__setattr__(self, name, value)
@@ -67,7 +68,9 @@ class SpinNetModel:
   @property
   def network(self) -> network_lib.SpinNet:
     """A fresh Flax module holding the weights (changing it does not change the model)."""
-    return nnx.merge(self.graphdef, self.params)
+    # nnx.merge reuses the State's Variable objects, so the module gets its own containers:
+    # without them, `network.point_norm.var[...] = ...` would rewrite the cached model's weights.
+    return nnx.merge(self.graphdef, jax.tree.map(lambda x: x, self.params))
 
   def with_preset(self, preset: str | presets_lib.Preset) -> "SpinNetModel":
     """The same weights used with another geometry (the network is fully convolutional)."""

@@ -110,7 +110,7 @@ def test_models_are_immutable_and_cached_ones_are_not_shared_state(weights_home)
   model = spinnet_jax.load_pretrained("3dmatch")
   with pytest.raises(AttributeError, match="immutable"):
     model.preset = spinnet_jax.get_preset("kitti")
-  before = jax.tree.map(np.asarray, model.params)
+  before = jax.tree.map(lambda x: np.array(x, copy=True), model.params)
   network = model.network
   network.train()
   network.point_norm.var[...] = network.point_norm.var[...] * 0.0
