@@ -8,7 +8,9 @@ along azimuth only; elevation is zero-padded (it is not periodic) and the radial
 
 For speed on CPU each 3x3x3 convolution is evaluated as one 2D convolution over (elevation,
 azimuth) with the three radial slices stacked into channels: XLA:CPU runs that 3-6x faster than its
-native 3D convolution (PERF_NOTES.md). The arithmetic is the same cross-correlation. In inference
+native 3D convolution (PERF_NOTES.md). The arithmetic is the same cross-correlation. The zero
+padding along elevation is done by the convolution itself, with one spare output row that keeps
+XLA:CPU's slower YNNPACK fusion away from it under XLA's default options (`_convolve`). In inference
 mode (`eval()`) every BatchNorm is folded into the layer before it (about 5 % faster, rounding-level
 differences); in training mode they normalise with batch statistics as usual.
 
@@ -44,27 +46,45 @@ def check_precision(precision: str) -> str:
   return precision
 
 
-def _convolve(x: jax.Array, kernel: jax.Array, dilation: int, precision: str) -> jax.Array:
-  """Valid NHWC x HWIO cross-correlation in the requested precision, float32 result."""
+def _convolve(x: jax.Array, kernel: jax.Array, dilation: int, pad: int,
+              precision: str) -> jax.Array:
+  """Cross-correlation of NHWC `x` (azimuth already wrapped) with zero padding `pad` on H.
+
+  The zero padding along elevation happens inside the convolution, with one extra row below
+  that is sliced off again. That row is the point: XLA:CPU hands a 2D NHWC convolution to its
+  YNNPACK fusion (on by default in jaxlib 0.10) unless the output is larger than the input,
+  and YNNPACK ran these convolutions 3-5x slower than XLA's own (Eigen) convolution. With the
+  extra row the network runs at Eigen speed under XLA's default options too, so it stays fast
+  inside a user's own `jax.jit` (benchmarks/api_speed.py; tests/test_library_manners.py checks
+  the compiled program). The extra row costs 1/40 of the work and is never read.
+  """
   if precision == "bfloat16":
     x, kernel, config = x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16), None
   else:
     # HIGHEST: full float32 on every backend. JAX's default on GPU is TF32 (10-bit mantissa),
     # which would break parity with the published model; on CPU it changes nothing.
     config = jax.lax.Precision.HIGHEST
-  return jax.lax.conv_general_dilated(x, kernel, (1, 1), "VALID",
-                                      rhs_dilation=(dilation, dilation),
-                                      dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                                      precision=config, preferred_element_type=jnp.float32)
+  y = jax.lax.conv_general_dilated(x, kernel, (1, 1), ((pad, pad + 1), (0, 0)),
+                                   rhs_dilation=(dilation, dilation),
+                                   dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                   precision=config, preferred_element_type=jnp.float32)
+  return y[:, :-1]
 
 
-def cylindrical_pad(x: jax.Array, pad: int, elevation_axis: int, azimuth_axis: int) -> jax.Array:
-  """Pads `pad` cells: zeros along elevation, wrap-around along azimuth, nothing elsewhere."""
+def wrap_azimuth(x: jax.Array, pad: int, azimuth_axis: int) -> jax.Array:
+  """Pads `pad` cells of wrap-around along azimuth (the only periodic axis)."""
   if pad == 0:
     return x
   widths = [(0, 0)] * x.ndim
   widths[azimuth_axis] = (pad, pad)
-  x = jnp.pad(x, widths, mode="wrap")
+  return jnp.pad(x, widths, mode="wrap")
+
+
+def cylindrical_pad(x: jax.Array, pad: int, elevation_axis: int, azimuth_axis: int) -> jax.Array:
+  """Pads `pad` cells: zeros along elevation, wrap-around along azimuth, nothing elsewhere."""
+  x = wrap_azimuth(x, pad, azimuth_axis)
+  if pad == 0:
+    return x
   widths = [(0, 0)] * x.ndim
   widths[elevation_axis] = (pad, pad)
   return jnp.pad(x, widths)
@@ -98,15 +118,15 @@ class CylindricalConv3d(nnx.Module):
                bias_shift: jax.Array | None = None, precision: str = "float32") -> jax.Array:
     """Convolves; `kernel_scale`/`bias_shift` apply a per-channel affine map to the output."""
     batch, shells, rings, sectors, channels = x.shape
-    x = cylindrical_pad(x, 1, elevation_axis=2, azimuth_axis=3)
+    x = wrap_azimuth(x, 1, azimuth_axis=3)
     out_shells = shells - 2
-    # Stack the radial neighbours into channels: (B * (J - 2), K + 2, L + 2, 3 * C_in), ordered
+    # Stack the radial neighbours into channels: (B * (J - 2), K, L + 2, 3 * C_in), ordered
     # (radial offset, channel) to match the kernel reshaped below.
     stacked = jnp.concatenate([x[:, d:d + out_shells] for d in range(3)], axis=-1)
-    stacked = stacked.reshape(batch * out_shells, rings + 2, sectors + 2, 3 * channels)
+    stacked = stacked.reshape(batch * out_shells, rings, sectors + 2, 3 * channels)
     kernel, bias = _scaled(self.kernel[...], self.bias[...], kernel_scale, bias_shift)
     kernel = jnp.transpose(kernel, (1, 2, 0, 3, 4)).reshape(3, 3, 3 * channels, kernel.shape[-1])
-    y = _convolve(stacked, kernel, 1, precision) + bias
+    y = _convolve(stacked, kernel, 1, 1, precision) + bias
     return y.reshape(batch, out_shells, rings, sectors, -1)
 
 
@@ -135,9 +155,9 @@ class CylindricalConv2d(nnx.Module):
                bias_shift: jax.Array | None = None, precision: str = "float32") -> jax.Array:
     """Convolves; `kernel_scale`/`bias_shift` apply a per-channel affine map to the output."""
     pad = (self.kernel_size - 1) * self.dilation // 2
-    x = cylindrical_pad(x, pad, elevation_axis=1, azimuth_axis=2)
+    x = wrap_azimuth(x, pad, azimuth_axis=2)
     kernel, bias = _scaled(self.kernel[...], self.bias[...], kernel_scale, bias_shift)
-    return _convolve(x, kernel, self.dilation, precision) + bias
+    return _convolve(x, kernel, self.dilation, pad, precision) + bias
 
 
 def _batch_norm(features: int, affine: bool, rngs: nnx.Rngs) -> nnx.BatchNorm:

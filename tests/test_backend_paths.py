@@ -18,6 +18,7 @@ import pytest
 from flax import nnx
 
 from helpers import random_model, small_preset, surface_cloud
+from spinnet_jax import network as network_lib
 from spinnet_jax import spatial_transformer as st
 from spinnet_jax.presets import get_preset
 
@@ -117,3 +118,29 @@ def test_unknown_precision_is_refused():
   model = random_model(small_preset())
   with pytest.raises(ValueError, match="precision must be one of"):
     model.network(jnp.zeros((1,) + model.preset.volume_shape), precision="float16")
+
+
+def _ynn_fused_bodies(hlo: str) -> list[str]:
+  """The bodies of the computations XLA:CPU handed to YNNPACK fusions in an optimised module."""
+  names = re.findall(r"calls=%([\w.\-]+)[^\n]*__ynn_fusion", hlo)
+  bodies = []
+  for name in names:
+    match = re.search(rf"^%{re.escape(name)} [^\n]*\{{\n(.*?)^\}}", hlo, re.S | re.M)
+    assert match, f"fused computation {name} not found in the module"
+    bodies.append(match.group(1))
+  return bodies
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="YNNPACK fusions are XLA:CPU's")
+def test_network_convolutions_stay_out_of_ynnpack_under_default_options():
+  # A user's own jax.jit compiles our network with XLA's default options, where YNNPACK fusions
+  # are on and ran these convolutions 3-5x slower than XLA's own (network.py `_convolve`).
+  network = network_lib.SpinNet(rngs=nnx.Rngs(0))
+  network.eval()
+  graphdef, state = nnx.split(network)
+  planes = [jax.ShapeDtypeStruct((1, 9, 40, 80, 30), jnp.float32)] * 3
+  hlo = jax.jit(lambda s, x, y, z: nnx.merge(graphdef, s).from_coordinates(x, y, z)).lower(
+      state, *planes).compile().as_text()
+  assert len(re.findall(r"\bconvolution\(", hlo)) == 11, "expected the 11 convolutions"
+  fused = [body for body in _ynn_fused_bodies(hlo) if re.search(r"\bconvolution\(", body)]
+  assert not fused, f"{len(fused)} convolutions were handed to YNNPACK"
