@@ -157,11 +157,9 @@ _TRAIN_STEP_HLO = """
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "GSPMD all-gathers the global batch onto every device for the spatial transformer's lax.map "
-    "(measured in the compiled HLO). A shard_map over the batch removes the gather, but moved "
-    "test_training's 1-vs-2-device parameters by 1.9e-3 (its bound is 5e-5): not merged yet."))
 def test_training_splits_the_spatial_transformer_across_devices():
+  # GSPMD all-gathered the sharded batch into the transformer's lax.map (every device computed
+  # the whole global batch); training/loop.py's shard_map keeps each device on its rows.
   report = _run(_TRAIN_STEP_HLO, XLA_FLAGS="--xla_force_host_platform_device_count=2")
   assert report["global_rows"] == 0 and report["local_rows"] > 0, report
 

@@ -255,7 +255,11 @@ _TWO_DEVICES = textwrap.dedent("""
     from test_training import TINY_PRESET, tiny_config
     from spinnet_jax.training import loop
     assert jax.device_count() == 2, jax.devices()
-    config = tiny_config({root!r}, {cache!r})
+    # Adam's first update is lr * g / (|g| + eps). With eps = 1 (and lr = 1, no weight decay) it
+    # is a smooth function of the gradient, so comparing updates compares gradients. With the
+    # default eps 1e-8 it blows the reduction-order noise of near-zero gradients up to +-lr.
+    config = tiny_config({root!r}, {cache!r}, **{{"optim.eps": 1.0, "optim.learning_rate": 1.0,
+                                                 "optim.weight_decay": 0.0}})
     rng = np.random.default_rng(0)
     offsets = lambda: (rng.normal(size=(4, 64, 3)) * 0.12).astype(np.float32)
     batch = dict(anchor_offsets=offsets(), positive_offsets=offsets(),
@@ -266,17 +270,20 @@ _TWO_DEVICES = textwrap.dedent("""
     results = []
     for devices in (jax.devices()[:1], jax.devices()):
       trainer = loop.Trainer(config, steps_per_epoch=10, devices=devices)
+      before = jax.device_get(trainer.state["params"])
       state, metrics = trainer.train_step(trainer.state, trainer.device_batch(batch))
-      results.append((jax.device_get(state["params"]), jax.device_get(state["batch_stats"]),
-                      float(metrics["loss"])))
+      update = jax.tree.map(lambda a, b: np.asarray(a) - np.asarray(b),
+                            jax.device_get(state["params"]), before)
+      results.append((update, jax.device_get(state["batch_stats"]), float(metrics["loss"])))
     import json
     from jax.tree_util import keystr
-    diffs = dict()
-    for i, name in ((0, "params"), (1, "batch_stats")):
+    diffs, sizes = dict(), dict()
+    for i, name in ((0, "update"), (1, "batch_stats")):
       one, two = jax.tree_util.tree_flatten_with_path(results[0][i])[0], jax.tree.leaves(results[1][i])
       for (path, a), b in zip(one, two):
         diffs[name + keystr(path)] = float(np.max(np.abs(a - b)))
-    print("RESULT" + json.dumps(dict(diffs=diffs, loss=[results[0][2], results[1][2]])))
+        sizes[name + keystr(path)] = float(np.max(np.abs(a)))
+    print("RESULT" + json.dumps(dict(diffs=diffs, sizes=sizes, loss=[results[0][2], results[1][2]])))
 """)
 
 
@@ -291,20 +298,21 @@ def test_one_step_on_two_devices_matches_one_device(dataset_root, tmp_path):
   line = [l for l in result.stdout.splitlines() if l.startswith("RESULT")][0]
   report = json.loads(line[len("RESULT"):])
   assert abs(report["loss"][0] - report["loss"][1]) < 1e-6, report["loss"]
+  diffs, sizes = report["diffs"], report["sizes"]
   # A convolution bias followed by BatchNorm has a true gradient of exactly zero (the
-  # normalisation removes it); its float noise differs with the reduction order across devices
-  # and Adam's first step scales any non-zero gradient to +-lr. Those biases may differ by up to
-  # 2 lr. Every other parameter and running statistic agrees to 5e-5 (5 % of lr): Adam's first
-  # update is lr * g / (|g| + eps), so an element whose gradient is a few eps (1e-8) carries the
-  # reduction-order noise of g at up to ~2 % of lr (measured: 1.7e-5 at |g| ~ 6e-8, all other
-  # elements <= 1.2e-6).
-  before_norm = lambda key: (key.startswith("params") and key.endswith("bias']")
+  # normalisation removes it): its update is float noise, which differs with the reduction order.
+  # It must stay noise, far below the real updates.
+  before_norm = lambda key: (key.startswith("update") and key.endswith("bias']")
                              and "norm" not in key and "['conv2d'][6]" not in key)
-  noise = {k: v for k, v in report["diffs"].items() if before_norm(k)}
-  exact = {k: v for k, v in report["diffs"].items() if not before_norm(k)}
+  noise = {k: v for k, v in diffs.items() if before_norm(k)}
   assert len(noise) == 1 + 4 + 6, sorted(noise)  # point layer, 3D convs, first six 2D convs
-  assert max(exact.values()) < 5e-5, exact
-  assert max(noise.values()) <= 2 * 1e-3 + 1e-6, noise
+  largest = max(sizes[k] for k in diffs if k.startswith("update") and not before_norm(k))
+  assert max(noise.values()) < 1e-3 * largest, (noise, largest)
+  # Every other update (the gradient, scaled) agrees to 1e-4 of its own size, and so does every
+  # running statistic: a device that saw the wrong rows or missed the other's negatives would
+  # change them at the percent level.
+  exact = {k: v / sizes[k] for k, v in diffs.items() if not before_norm(k) and sizes[k] > 0}
+  assert max(exact.values()) < 1e-4, sorted(exact.items(), key=lambda kv: -kv[1])[:5]
 
 
 def test_kitti_layout_batches_rotate_about_z_only(tmp_path):

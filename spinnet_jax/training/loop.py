@@ -107,22 +107,38 @@ def initial_network(config: ml_collections.ConfigDict) -> network_lib.SpinNet:
   return network
 
 
-def _volumes(batch, preset):
-  anchors = spatial_transformer.cylindrical_volume_from_offsets(
-      batch["anchor_offsets"], batch["anchor_keypoints"], preset)
-  positives = spatial_transformer.cylindrical_volume_from_offsets(
-      batch["positive_offsets"], batch["positive_keypoints"], preset)
-  return anchors, positives
+def _volumes(batch, preset, mesh: jax.sharding.Mesh | None = None):
+  """Anchor and positive volumes; with a `mesh`, each device builds those of its own rows.
+
+  The spatial transformer is a per-patch `lax.map` without parameters. Left to GSPMD, the
+  sharded batch entering that loop was all-gathered and every device transformed the whole
+  global batch (seen in the compiled HLO); `shard_map` keeps each device on its slice.
+  """
+  def build(b):
+    anchors = spatial_transformer.cylindrical_volume_from_offsets(
+        b["anchor_offsets"], b["anchor_keypoints"], preset)
+    positives = spatial_transformer.cylindrical_volume_from_offsets(
+        b["positive_offsets"], b["positive_keypoints"], preset)
+    return anchors, positives
+
+  if mesh is None or mesh.size == 1:
+    return build(batch)
+  rows = PartitionSpec("data")
+  return jax.shard_map(build, mesh=mesh, in_specs=(rows,), out_specs=(rows, rows))(batch)
 
 
 def make_train_step(graphdef, preset: presets.Preset, optimizer: optax.GradientTransformation,
-                    schedule: Callable, loss_config) -> Callable[[State, dict], tuple[State, dict]]:
-  """The pure train step `(state, batch) -> (state, metrics)`; `graphdef` in train mode."""
+                    schedule: Callable, loss_config, mesh: jax.sharding.Mesh | None = None
+                    ) -> Callable[[State, dict], tuple[State, dict]]:
+  """The pure train step `(state, batch) -> (state, metrics)`; `graphdef` in train mode.
+
+  `mesh`: the one-axis ('data') mesh the batch is sharded over, if any (see `_volumes`).
+  """
   margins = dict(positive_margin=loss_config.positive_margin,
                  negative_margin=loss_config.negative_margin)
 
   def train_step(state: State, batch: dict) -> tuple[State, dict]:
-    anchor_volumes, positive_volumes = _volumes(batch, preset)
+    anchor_volumes, positive_volumes = _volumes(batch, preset, mesh)
 
     def loss_fn(params):
       network = nnx.merge(graphdef, params, state["batch_stats"])
@@ -143,11 +159,12 @@ def make_train_step(graphdef, preset: presets.Preset, optimizer: optax.GradientT
   return train_step
 
 
-def make_eval_step(graphdef, preset: presets.Preset, loss_config) -> Callable:
+def make_eval_step(graphdef, preset: presets.Preset, loss_config,
+                   mesh: jax.sharding.Mesh | None = None) -> Callable:
   """`(params, batch_stats, batch) -> metrics` with BatchNorm on its running averages."""
 
   def eval_step(params, batch_stats, batch):
-    anchor_volumes, positive_volumes = _volumes(batch, preset)
+    anchor_volumes, positive_volumes = _volumes(batch, preset, mesh)
     network = nnx.merge(graphdef, params, batch_stats)
     loss, metrics = losses.hardest_contrastive_loss(
         network(anchor_volumes), network(positive_volumes),
@@ -191,10 +208,11 @@ class Trainer:
     self.state = jax.device_put(jax.tree.map(lambda x: jnp.array(x, copy=True), state),
                                 self.replicated)
     self.train_step = jax.jit(
-        make_train_step(train_graphdef, self.preset, optimizer, self.schedule, config.loss),
+        make_train_step(train_graphdef, self.preset, optimizer, self.schedule, config.loss,
+                        self.mesh),
         in_shardings=(self.replicated, self.sharded),
         out_shardings=(self.replicated, self.replicated), donate_argnums=(0,))
-    self.eval_step = jax.jit(make_eval_step(eval_graphdef, self.preset, config.loss),
+    self.eval_step = jax.jit(make_eval_step(eval_graphdef, self.preset, config.loss, self.mesh),
                              in_shardings=(self.replicated, self.replicated, self.sharded),
                              out_shardings=self.replicated)
 
