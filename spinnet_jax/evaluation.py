@@ -182,11 +182,13 @@ def _summary(rows: list[dict], residuals: list[np.ndarray], protocol: Protocol) 
   matched = [r for r in rows if r["matched"]]
   out = {"pairs": len(rows),
          "FMR": metrics.feature_matching_recall(ratios, protocol.tau_2),
-         "IR": metrics.mean_inlier_ratio(ratios, protocol.tau_2, protocol.ir_pairs),
          "matches": float(np.mean([r["num_matches"] for r in rows])),
          # The scripts' "average num inliers": over the matched pairs.
          "inliers_matched": (float(np.mean([r["num_inliers"] for r in matched])) if matched
                              else float("nan"))}
+  inlier_ratio = metrics.mean_inlier_ratio(ratios, protocol.tau_2, protocol.ir_pairs)
+  if inlier_ratio == inlier_ratio:  # NaN: the published average has no matched pair to average
+    out["IR"] = inlier_ratio
   scored = [r for r in rows if r.get("eligible")]
   if scored:
     out["RR"] = float(np.mean([r["registered"] for r in scored]))
@@ -226,15 +228,20 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
   for scene in dataset.scenes:
     idx = [i for i, r in enumerate(rows) if r["scene"] == scene]
     scenes[scene] = _summary([rows[i] for i in idx], [residuals[i] for i in idx], protocol)
-  numeric = [k for k in ("FMR", "IR", "RR", "RTE_cm", "RRE_deg")
-             if all(k in s for s in scenes.values())]
+  # A figure a scene cannot have (IR under the published rule without a matched pair, errors
+  # without a registered pair) is left out of that scene; the means are over the scenes that have
+  # it, and "mean_scenes" says how many those are.
+  having = {k: [s[k] for s in scenes.values() if k in s]
+            for k in ("FMR", "IR", "RR", "RTE_cm", "RRE_deg")}
+  having = {k: v for k, v in having.items() if v}
   return {
       "protocol": {**dataclasses.asdict(protocol), **dataset.describe_protocol(),
                    "descriptor": backend.identity,
                    "descriptor_label": backend.label or backend.name},
       "scenes": scenes,
-      "mean": {k: float(np.mean([s[k] for s in scenes.values()])) for k in numeric},
-      "std": {k: float(np.std([s[k] for s in scenes.values()])) for k in numeric},
+      "mean": {k: float(np.mean(v)) for k, v in having.items()},
+      "std": {k: float(np.std(v)) for k, v in having.items()},
+      "mean_scenes": {k: len(v) for k, v in having.items()},
       "overall": _summary(rows, residuals, protocol),
       "pairs": rows,
       "timing": {"describe_s": describe_seconds, "total_s": time.perf_counter() - start,

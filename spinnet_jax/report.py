@@ -75,11 +75,25 @@ def format_table(results) -> str:
   lines.append(row("mean", total, lambda r: r["mean"]))
   if len(scenes) >= MIN_SCENES_FOR_STD:
     lines.append(row("std", "", lambda r: r["std"]))
+  lines.extend(_partial_means(runs, len(scenes)))
   lines.extend(_provenance(runs))
   lines.extend(legend(runs[0]["protocol"]))
   expected = _expected_lines(runs)
   lines.extend(expected)
   return "\n".join(lines)
+
+
+def _partial_means(runs: list[dict], num_scenes: int) -> list[str]:
+  """A line for every mean taken over fewer scenes than the table has ('-' marks the others)."""
+  lines = []
+  for r in runs:
+    for key, count in r.get("mean_scenes", {}).items():
+      if count < num_scenes:
+        why = ("no pair with IR > tau_2 to average, the published rule" if key == "IR" else
+               "no pair that counts for it")
+        lines.append(f"{_label(r)}: {key} mean over the {count} of {num_scenes} scenes that have "
+                     f"one ('-': {why}).")
+  return lines
 
 
 def _provenance(runs: list[dict]) -> list[str]:

@@ -161,3 +161,14 @@ def test_published_keypoint_subsets_share_one_index_set_per_pair():
   per_fragment = dataclasses.replace(protocol, shared_subsets=False)
   row = evaluation.evaluate(dataset, _identity_backend(), per_fragment)["pairs"][0]
   assert row["num_matches"] == 4  # the first 4 rows of each "file"
+
+
+def test_published_ir_of_a_scene_without_matched_pairs_is_absent_not_nan():
+  rows = [dict(inlier_ratio=r, matched=False, num_matches=10, num_inliers=0) for r in (0.0, 0.01)]
+  residuals = [np.full(10, 1.0), np.full(10, 1.0)]
+  published = protocols.make_protocol("published", _Named("3dmatch", "rmse"))
+  summary = evaluation._summary(rows, residuals, published)  # pylint: disable=protected-access
+  assert "IR" not in summary and summary["FMR"] == 0.0
+  default = evaluation._summary(rows, residuals,  # pylint: disable=protected-access
+                                protocols.make_protocol("default", _Named("3dmatch", "rmse")))
+  assert default["IR"] == pytest.approx(0.005)

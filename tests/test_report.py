@@ -52,3 +52,13 @@ def test_expected_figures_only_for_the_full_default_run(monkeypatch, change):
 def test_std_row_from_three_scenes():
   table = report.format_table(_result("spinnet", "SpinNet", 1.0, scenes=("a", "b", "c")))
   assert any(line.startswith("std") for line in table.splitlines())
+
+
+def test_a_scene_without_an_ir_shows_a_dash_and_the_mean_says_over_which_scenes():
+  result = _result("fpfh", "FPFH", 0.25, scenes=("a", "b", "c"))
+  del result["scenes"]["c"]["IR"]  # no matched pair there under the published rule
+  result["mean_scenes"] = {"FMR": 3, "IR": 2, "RR": 3}
+  table = report.format_table(result)
+  row_c = next(line for line in table.splitlines() if line.startswith("c "))
+  assert row_c.split()[3] == "-" and "nan" not in table.lower()
+  assert "FPFH: IR mean over the 2 of 3 scenes that have one" in table
