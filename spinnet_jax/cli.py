@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import os
 import pathlib
 import sys
@@ -25,14 +24,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from spinnet_jax import io, metrics
-
-# Scenes a preset is made for span about this many support radii (a 3DMatch room ~ 5 m for
-# 0.3 m, a KITTI scan ~ 100 m for 2 m); unit hints pick the factor that lands closest to it.
-_TYPICAL_EXTENT_IN_RADII = 25.0
-_UNIT_FACTORS = ((1000.0, "millimetres", "divide the coordinates by 1000"),
-                 (100.0, "centimetres", "divide the coordinates by 100"),
-                 (0.001, "kilometres", "multiply the coordinates by 1000"))
+from spinnet_jax import input_checks, io, metrics
 
 
 def quiet_startup_noise() -> None:
@@ -75,32 +67,14 @@ def report_user_error(prog: str, error: BaseException, verbose: bool) -> None:
     print(f"{prog}: rerun with --verbose for the traceback.", file=sys.stderr)
 
 
-def unit_hint(extent: float, support_radius: float) -> Optional[str]:
-  """The unit a cloud of this extent is likely in, as advice, when it does not fit the radius."""
-  ratio = extent / support_radius
-  if 2 <= ratio <= 300:
-    return None
-  best = min(_UNIT_FACTORS, key=lambda f: abs(math.log(max(ratio / f[0], 1e-30) /
-                                                        _TYPICAL_EXTENT_IN_RADII)))
-  if (ratio > 300) != (best[0] > 1):
-    return None
-  return f"this looks like {best[1]}: {best[2]}"
-
-
 def scale_warning(points: np.ndarray, support_radius: float, name: str = "cloud") -> Optional[str]:
-  """A sentence when the cloud's size does not fit a descriptor radius in metres, else None."""
-  extent = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
-  hint = unit_hint(extent, support_radius)
-  if extent > 300 * support_radius:
-    return (f"The {name} spans {extent:.4g} units, {extent / support_radius:.0f} support radii "
-            f"({support_radius:g} m); {hint or 'the scale may not fit'}, or choose a preset for "
-            "larger scenes (--preset kitti).")
-  if extent < 2 * support_radius:
-    return (f"The {name} spans only {extent:.4g} units, under two support radii "
-            f"({support_radius:g} m): each descriptor would see the whole cloud; "
-            f"{hint or 'if the units are not metres, rescale'}, or for small objects use a preset "
-            "with a smaller radius.")
-  return None
+  """A sentence when the cloud's size does not fit a descriptor radius, else None.
+
+  The same hint `describe` gives (`input_checks.scale_hint`), but for every cloud up front,
+  before any keypoint is described.
+  """
+  return input_checks.scale_hint(input_checks.cloud_extent(points), support_radius,
+                                 name) or None
 
 
 def plot_before_after(source: np.ndarray, target: np.ndarray, transform: np.ndarray,

@@ -19,10 +19,16 @@ from spinnet_jax.presets import Preset
 logger = logging.getLogger(__name__)
 
 # A scene a preset is made for spans roughly this many support radii (a 3DMatch fragment of ~3 m
-# at R = 0.3 m); unit hints pick the factor that lands there. The boundary between centimetres and
-# millimetres is then a span of 3160 radii: 950 units for 3dmatch (a 5 m room in cm spans ~770).
+# at R = 0.3 m); unit hints pick the factor that lands nearest it on a log scale. The boundary
+# between centimetres and millimetres is then a span of 3,160 radii: 950 units at R = 0.3 (a 5 m
+# room in cm spans ~770, a 1.4 m scan in mm 1,400). Depth cameras write millimetres far more often
+# than anything writes centimetres, hence the small value; it misreads a 100 m KITTI scan in
+# centimetres (5,000 radii at R = 2) as millimetres.
 _TYPICAL_SPAN_IN_RADII = 10.0
-# Units a metre preset may be given by mistake: factor to metres, name.
+# A cloud spanning more radii than this, or fewer than two (one patch diameter), gets a hint.
+_LARGE_SPAN_IN_RADII = 300.0
+_SMALL_SPAN_IN_RADII = 2.0
+# Units a metre preset may be given by mistake on a too-large cloud: factor to metres, name.
 _TOO_LARGE_UNITS = ((100.0, "centimetres"), (1000.0, "millimetres"))
 
 
@@ -83,23 +89,31 @@ def as_points(x, what: str, *, allow_empty: bool = False) -> np.ndarray:
   return arr
 
 
-def _likely_unit(span_in_radii: float) -> tuple[float, str]:
-  """The unit whose conversion to metres brings the span nearest a typical scene (log scale)."""
-  return min(_TOO_LARGE_UNITS, key=lambda unit: abs(
-      math.log(span_in_radii / unit[0] / _TYPICAL_SPAN_IN_RADII)))
+def cloud_extent(points: np.ndarray) -> float:
+  """The diagonal of the cloud's bounding box, in its own units."""
+  return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
 
 
-def unit_hint(extent: float, preset: Preset) -> str:
-  """A sentence naming the likely unit mistake for a cloud spanning `extent`, or ''."""
-  radius = preset.support_radius
-  if extent > 1000 * radius:
-    factor, unit = _likely_unit(extent / radius)
-    return (f" The cloud spans {extent:.4g} units; with radius {radius} this looks like {unit}: "
-            f"divide the coordinates by {factor:g}.")
-  if extent < 0.25 * 2 * radius:
-    return (f" The cloud spans only {extent:.4g} units, much smaller than the patch diameter "
-            f"{2 * radius:g}, so every patch holds the whole cloud. If it is in kilometres, "
-            "multiply the coordinates by 1000; otherwise use a preset with a smaller radius.")
+def scale_hint(extent: float, support_radius: float, what: str = "cloud") -> str:
+  """A sentence when a cloud spanning `extent` does not fit `support_radius`, else ''.
+
+  It names the likely unit mistake and how to fix it: centimetres or millimetres for a cloud
+  spanning more than 300 radii (whichever brings it nearest a typical scene), kilometres for one
+  under two radii (a patch diameter), and the other preset that may fit instead. `describe`
+  appends it to its unit errors and warnings, `spinnet-register` warns with it up front.
+  """
+  span = extent / support_radius
+  if span > _LARGE_SPAN_IN_RADII:
+    factor, unit = min(_TOO_LARGE_UNITS, key=lambda unit: abs(
+        math.log(span / unit[0] / _TYPICAL_SPAN_IN_RADII)))
+    return (f"The {what} spans {extent:.4g} units, {span:.0f} support radii "
+            f"({support_radius:g} m); this looks like {unit}: divide the coordinates by "
+            f"{factor:g}, or choose a preset for larger scenes (such as kitti).")
+  if span < _SMALL_SPAN_IN_RADII:
+    return (f"The {what} spans only {extent:.4g} units, under two support radii "
+            f"({support_radius:g} m): every patch holds the whole cloud. If it is in kilometres: "
+            "multiply the coordinates by 1000; for small objects use a preset with a smaller "
+            "radius.")
   return ""
 
 
@@ -111,18 +125,19 @@ def check_scale(points: np.ndarray, counts: np.ndarray, preset: Preset) -> None:
     counts: (K,) neighbours within the support radius of every keypoint of the call.
     preset: the geometry the descriptors are computed with.
   """
-  extent = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
-  hint = unit_hint(extent, preset)
+  extent = cloud_extent(points)
+  hint = scale_hint(extent, preset.support_radius)
   lonely = counts <= 1
   if lonely.all():
     raise ValueError(
         f"No keypoint has a neighbour within the support radius {preset.support_radius} of preset "
-        f"{preset.name!r}.{hint or ' Check the units of the cloud and that the keypoints lie on it.'}")
-  if hint and extent < 2 * preset.support_radius:
-    logger.warning("Descriptors of this cloud carry little information for preset %r.%s",
+        f"{preset.name!r}. "
+        f"{hint or 'Check the units of the cloud and that the keypoints lie on it.'}")
+  if hint and extent < _SMALL_SPAN_IN_RADII * preset.support_radius:
+    logger.warning("Descriptors of this cloud carry little information for preset %r. %s",
                    preset.name, hint)
   elif hint and float(np.median(counts)) < 0.05 * preset.points_per_patch:
-    logger.warning("Median neighbour count %.0f is low for preset %r.%s",
+    logger.warning("Median neighbour count %.0f is low for preset %r. %s",
                    float(np.median(counts)), preset.name, hint)
   if lonely.any():
     logger.warning("%d of %d keypoints have no neighbour within %.3g (rows %s...); their patches "

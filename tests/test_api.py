@@ -198,7 +198,7 @@ def test_unit_hints_name_the_likely_unit(model, caplog):
     spinnet_jax.describe(room * 1000, room[:3] * 1000, model=model)
   with caplog.at_level(logging.WARNING):
     out = spinnet_jax.describe(room / 1000, room[:3] / 1000, model=model)
-  assert "much smaller than the patch diameter" in caplog.text and "kilometres" in caplog.text
+  assert "under two support radii" in caplog.text and "kilometres" in caplog.text
   assert np.isfinite(out).all()
 
 
