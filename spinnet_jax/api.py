@@ -4,7 +4,9 @@
 float64, runs in memory-bounded chunks with a progress bar and splits each chunk across the local
 devices; given tracers (inside the user's `jax.jit` or `jax.vmap`) it runs the pure float32 path.
 `describe_patches` takes ready patches; `make_describe_fn` returns a pure function, with a form
-that takes the weights as an argument, for the user's own JAX code.
+that takes the weights as an argument, for the user's own JAX code. Every entry takes the
+network's `precision`: "float32" (the default, parity with the published model) or "bfloat16"
+(opt-in, faster), each with its own compiled program.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 from spinnet_jax import compilation
 from spinnet_jax import input_checks
 from spinnet_jax import model as model_lib
+from spinnet_jax import network as network_lib
 from spinnet_jax import patches as patches_lib
 from spinnet_jax import spatial_transformer
 from spinnet_jax.presets import Preset, get_preset
@@ -94,7 +97,8 @@ def cloud_rows(num_points: int) -> int:
 
 
 def _run_network(model: model_lib.SpinNetModel, offsets_of: Callable[[int, int], np.ndarray],
-                 keypoints: np.ndarray, batch_size: int, progress) -> np.ndarray:
+                 keypoints: np.ndarray, batch_size: int, progress,
+                 precision: compilation.Precision) -> np.ndarray:
   """Raw descriptors of `keypoints.shape[0]` centred patches, in batches of one compiled shape.
 
   `offsets_of(start, stop)` gives the (stop - start, n, 3) float32 offsets of those patches, so
@@ -110,8 +114,8 @@ def _run_network(model: model_lib.SpinNetModel, offsets_of: Callable[[int, int],
       pad = batch - (stop - start)
       chunk_offsets = np.concatenate([chunk_offsets, np.repeat(chunk_offsets[:1], pad, 0)])
       chunk_keypoints = np.concatenate([chunk_keypoints, np.repeat(chunk_keypoints[:1], pad, 0)])
-    out[start:stop] = np.asarray(model.describe_offsets(chunk_offsets, chunk_keypoints))[
-        :stop - start]
+    out[start:stop] = np.asarray(model.describe_offsets(chunk_offsets, chunk_keypoints,
+                                                        precision=precision))[:stop - start]
     progress.update(stop - start)
   return out
 
@@ -161,14 +165,14 @@ def _neighbours(cloud32: jax.Array, order: np.ndarray, local: np.ndarray, preset
 def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, *,
              model: ModelLike = "3dmatch", seed: int = 0, key: jax.Array | None = None,
              batch_size: int | None = None, normalize: bool = True,
-             sensor: np.ndarray | jax.Array | tuple[float, float, float] = (0.0, 0.0, 0.0)
-             ) -> np.ndarray | jax.Array:
+             sensor: np.ndarray | jax.Array | tuple[float, float, float] = (0.0, 0.0, 0.0),
+             precision: compilation.Precision = "float32") -> np.ndarray | jax.Array:
   """SpinNet descriptors of keypoints on a point cloud.
 
   Builds one patch per keypoint (SPEC.md section 1, reproducible from `seed` or `key`), maps it
   to a cylindrical volume and runs the network, in memory-bounded chunks split across
   `jax.local_devices()`. Inside `jax.jit` or `jax.vmap` (traced arguments) it runs the pure path
-  instead: float32 arithmetic throughout, no value checks, progress bar or warnings.
+  instead: float32 coordinates throughout, no value checks, progress bar or warnings.
 
   Args:
     points: (N, 3) cloud in the sensor frame (the reference axis is oriented towards the sensor),
@@ -186,10 +190,17 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
     sensor: (3,) sensor position in the cloud's frame. The reference axis of each patch is
       oriented towards it; the published model assumes the sensor at the origin (the default).
       Moving the cloud, keypoints and sensor together leaves the descriptors unchanged.
+    precision: the network's arithmetic. "float32" (default) is the parity mode: full float32
+      convolutions on every backend. "bfloat16" is opt-in: each convolution's inputs and weights
+      are rounded to bfloat16 and accumulated in float32, faster on CPUs and GPUs, with
+      descriptors within cosine ~0.9999 of float32 (README "Speed"). The neighbour search and
+      the spatial transformer stay float32 either way. Each precision has its own compiled
+      program.
 
   Returns:
     (K, 32) float32 descriptors: numpy for numpy input, a jax.Array for jax input.
   """
+  network_lib.check_precision(precision)
   input_checks.check_shape(points, "points")
   input_checks.check_shape(keypoints, "keypoints", rows="K")
   if key is not None:
@@ -201,7 +212,7 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
   if _is_traced(points, keypoints, key, sensor):
     return pure_describe(loaded.graphdef, loaded.params, loaded.preset, points, keypoints,
                          jax.random.key(seed) if key is None else key, sensor=sensor,
-                         batch_size=batch_size, normalize=normalize)
+                         batch_size=batch_size, normalize=normalize, precision=precision)
   return_jax = _is_jax(points) or _is_jax(keypoints)
   input_checks.warn_low_precision(points, keypoints)
   cloud = input_checks.as_points(points, "points")
@@ -236,7 +247,7 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
   try:
     # The network sees keypoints only through the axis orientation: relative to the sensor.
     raw = _run_network(loaded, offsets_of, (queries64 - sensor64).astype(np.float32), batch_size,
-                       progress)
+                       progress, precision)
   finally:
     progress.close()
   out = _finish(raw, normalize, "keypoints")
@@ -244,8 +255,8 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
 
 
 def describe_patches(patches: np.ndarray | jax.Array, *, model: ModelLike = "3dmatch",
-                     normalize: bool = True, batch_size: int | None = None
-                     ) -> np.ndarray | jax.Array:
+                     normalize: bool = True, batch_size: int | None = None,
+                     precision: compilation.Precision = "float32") -> np.ndarray | jax.Array:
   """SpinNet descriptors of ready patches whose LAST row is the keypoint.
 
   Args:
@@ -254,10 +265,13 @@ def describe_patches(patches: np.ndarray | jax.Array, *, model: ModelLike = "3dm
     model: a preset name, a checkpoint path, or a loaded `SpinNetModel`.
     normalize: L2-normalise the descriptors.
     batch_size: patches per network call; each call is split across `jax.local_devices()`.
+    precision: the network's arithmetic, "float32" (default, parity with the published model)
+      or "bfloat16" (opt-in, faster); see `describe`.
 
   Returns:
     (B, 32) float32 descriptors, numpy for numpy input, jax.Array for jax input.
   """
+  network_lib.check_precision(precision)
   return_jax = _is_jax(patches)
   arr = np.asarray(patches)
   if arr.ndim != 3 or arr.shape[-1] != 3 or arr.shape[1] < 2:
@@ -278,7 +292,7 @@ def describe_patches(patches: np.ndarray | jax.Array, *, model: ModelLike = "3dm
   progress = _progress(arr.shape[0], f"SpinNet ({loaded.preset.name})")
   try:
     raw = _run_network(loaded, lambda start, stop: offsets[start:stop], keypoints,
-                       batch_size or _default_batch_size(), progress)
+                       batch_size or _default_batch_size(), progress, precision)
   finally:
     progress.close()
   out = _finish(raw, normalize, "patches")
@@ -295,13 +309,16 @@ def cylindrical_volume(patches, preset: str | Preset = "3dmatch") -> jax.Array:
 
 def pure_describe(graphdef, params, preset: Preset, points: jax.Array, keypoints: jax.Array,
                   key: jax.Array, *, sensor=None, batch_size: int = DEFAULT_CPU_BATCH,
-                  normalize: bool = True) -> jax.Array:
-  """Descriptors (K, 32) of keypoints on a cloud, pure JAX (float32 arithmetic throughout).
+                  normalize: bool = True, precision: compilation.Precision = "float32"
+                  ) -> jax.Array:
+  """Descriptors (K, 32) of keypoints on a cloud, pure JAX (float32 coordinates throughout).
 
   The computation behind `make_describe_fn` and `describe` on traced input: the patches are
   built from `key`, and the network runs on `batch_size` patches at a time with `lax.map`, as the
-  eager path's compiled program does, to bound memory.
+  eager path's compiled program does, to bound memory. `precision` (static) is the network's
+  arithmetic, as in `describe`.
   """
+  network_lib.check_precision(precision)
   input_checks.check_shape(points, "points")
   input_checks.check_shape(keypoints, "keypoints", rows="K")
   input_checks.check_key(key)
@@ -320,7 +337,7 @@ def pure_describe(graphdef, params, preset: Preset, points: jax.Array, keypoints
     keypoints = jnp.concatenate([keypoints, jnp.repeat(keypoints[:1], pad, 0)])
 
   def one_batch(args):
-    return model_lib.batch_coordinates_descriptors(graphdef, params, *args, preset)
+    return model_lib.batch_coordinates_descriptors(graphdef, params, *args, preset, precision)
 
   raw = jax.lax.map(one_batch, (offsets.reshape(-1, batch, *offsets.shape[1:]),
                                 keypoints.reshape(-1, batch, 3)))
@@ -334,39 +351,61 @@ class DescribeFn:
   Calling it uses the model's weights as constants of the user's program; `apply(params, ...)`
   takes them as an argument instead (pass `fn.params`, or other weights of the same network),
   so that a jitted caller gets them as a device buffer rather than baked into the executable.
+  Both take an optional `precision` ("float32" or "bfloat16", a static Python string) that
+  overrides the function's own for that call.
 
   Attributes:
     params: the model's weights (an `nnx.State` pytree).
     preset: the patch geometry.
+    precision: the network's arithmetic when a call names none.
   """
 
-  def __init__(self, model: model_lib.SpinNetModel, normalize: bool, batch_size: int):
+  def __init__(self, model: model_lib.SpinNetModel, normalize: bool, batch_size: int,
+               precision: compilation.Precision = "float32"):
     self.params = model.params
     self.preset = model.preset
+    self.precision = network_lib.check_precision(precision)
     self._graphdef = model.graphdef
     self._normalize = normalize
     self._batch_size = batch_size
 
-  def apply(self, params, points: jax.Array, keypoints: jax.Array, key: jax.Array) -> jax.Array:
+  def apply(self, params, points: jax.Array, keypoints: jax.Array, key: jax.Array, *,
+            precision: compilation.Precision | None = None) -> jax.Array:
     """Descriptors with `params` as the network's weights."""
     return pure_describe(self._graphdef, params, self.preset, points, keypoints, key,
-                         batch_size=self._batch_size, normalize=self._normalize)
+                         batch_size=self._batch_size, normalize=self._normalize,
+                         precision=self.precision if precision is None else precision)
 
-  def __call__(self, points: jax.Array, keypoints: jax.Array, key: jax.Array) -> jax.Array:
-    return self.apply(self.params, points, keypoints, key)
+  def __call__(self, points: jax.Array, keypoints: jax.Array, key: jax.Array, *,
+               precision: compilation.Precision | None = None) -> jax.Array:
+    return self.apply(self.params, points, keypoints, key, precision=precision)
 
 
 def make_describe_fn(model: ModelLike = "3dmatch", *, normalize: bool = True,
-                     batch_size: int | None = None) -> DescribeFn:
+                     batch_size: int | None = None,
+                     precision: compilation.Precision = "float32") -> DescribeFn:
   """A pure function `(points (N, 3), keypoints (K, 3), key) -> (K, 32)` descriptors.
 
-  Usable under `jax.jit` and `jax.vmap`. Arithmetic is float32 throughout (centre large-offset
+  Usable under `jax.jit` and `jax.vmap`. Coordinates are float32 throughout (centre large-offset
   clouds yourself first), the patch order is drawn from `key` for random-sampling presets, and
   patches are processed `batch_size` at a time with `lax.map` to bound memory. Its `apply(params,
   points, keypoints, key)` takes the weights as an argument. Under your own `jax.jit` the
-  program compiles with your XLA options, not spinnet_jax's.
+  program compiles with your XLA options, not spinnet_jax's (on CPU, bfloat16 is fastest with
+  XLA's default options).
+
+  Args:
+    model: a preset name, a checkpoint path, or a loaded `SpinNetModel`.
+    normalize: return L2-normalised descriptors.
+    batch_size: patches per `lax.map` step (default 8 on CPU, 64 on accelerators).
+    precision: the network's arithmetic, "float32" (default, parity with the published model)
+      or "bfloat16" (opt-in, faster); see `describe`.
+
+  Returns:
+    A `DescribeFn`.
   """
+  network_lib.check_precision(precision)
   if batch_size is not None:
     input_checks.check_batch_size(batch_size)
   return DescribeFn(model_lib.load_pretrained(model), normalize,
-                    batch_size or _default_batch_size())
+                    batch_size or _default_batch_size(), precision)
+

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +11,8 @@ import numpy as np
 import pytest
 
 import spinnet_jax
+from spinnet_jax import compilation
+from spinnet_jax import model as model_lib
 from helpers import random_model, random_rotation, small_preset, surface_cloud
 
 PRESET = small_preset("3dmatch", points_per_patch=256)
@@ -217,3 +220,70 @@ def test_padding_rows_never_count_as_neighbours(where):
   assert int(counts[0]) == 0 and (np.asarray(indices) == patches.KEYPOINT_ROW).all()
   scanned, num = patches.pad_cloud(jnp.asarray(points), 64)
   assert scanned.shape == (64, 3) and int(num) == 40
+
+
+def _nearest_patches(cloud: np.ndarray, num: int, size: int) -> np.ndarray:
+  """(num, size, 3) patches of the cloud's nearest points, the keypoint as the last row."""
+  patches = []
+  for keypoint in cloud[:num]:
+    nearest = np.argsort(np.linalg.norm(cloud - keypoint, axis=1))[1:size]
+    patches.append(np.concatenate([cloud[nearest], keypoint[None]]))
+  return np.stack(patches)
+
+
+def _bf16_products(text: str) -> list[str]:
+  products = re.findall(r"stablehlo\.(?:convolution|dot_general)[^\n]*", text)
+  return [p for p in products if "bf16" in p]
+
+
+def test_bfloat16_reaches_the_network_with_a_program_of_its_own(model, cloud):
+  patches = _nearest_patches(cloud, 4, PRESET.points_per_patch)
+  full = spinnet_jax.describe_patches(patches, model=model)
+  half = spinnet_jax.describe_patches(patches, model=model, precision="bfloat16")
+  assert np.sum(full * half, axis=1).min() > 0.99 and not np.array_equal(full, half)
+  program = model_lib.network_program(model.graphdef, PRESET, "bfloat16")
+  assert program is not model_lib.network_program(model.graphdef, PRESET)
+  assert program.options == compilation.compiler_options(precision="bfloat16")
+  # describe's four patches have the same shapes: the bfloat16 program compiled once serves both.
+  described = spinnet_jax.describe(cloud, cloud[:4], model=model, precision="bfloat16")
+  assert program.traces == 1 and np.isfinite(described).all()
+  # The compiled programs (cached by the calls above, so no new compilation): XLA:CPU may carry
+  # out bfloat16 products in float32, but the rounding of their inputs to bfloat16 stays.
+  args = (model.params, np.zeros((4, PRESET.points_per_patch, 3), np.float32),
+          np.ones((4, 3), np.float32))
+  assert "bf16" in program.compile(*args).as_text()
+
+
+def test_float32_stays_the_default(model, cloud):
+  np.testing.assert_array_equal(spinnet_jax.describe(cloud, cloud[:3], model=model),
+                                spinnet_jax.describe(cloud, cloud[:3], model=model,
+                                                     precision="float32"))
+  assert spinnet_jax.make_describe_fn(model).precision == "float32"
+
+
+def test_make_describe_fn_traces_the_precision_it_is_given(model, cloud):
+  points = jnp.asarray(cloud[:400], jnp.float32)
+  key = jax.random.key(0)
+  half = spinnet_jax.make_describe_fn(model, precision="bfloat16", batch_size=2)
+  full = spinnet_jax.make_describe_fn(model, batch_size=2)
+  # The module's name (the function's) aside, the lowered programs are compared whole.
+  lower = lambda fn: re.sub(r"module @\S+", "module", jax.jit(fn).lower(
+      points, points[:2], key).as_text())
+  assert _bf16_products(lower(half))
+  assert _bf16_products(lower(lambda p, k, r: half.apply(half.params, p, k, r)))
+  override = lower(lambda p, k, r: half(p, k, r, precision="float32"))
+  assert override == lower(full) != lower(half), "a call's precision overrides the function's"
+
+
+@pytest.mark.parametrize("call", [
+    lambda m, c: spinnet_jax.describe(c, c[:2], model=m, precision="float16"),
+    lambda m, c: spinnet_jax.describe_patches(c[None, :8], model=m, precision="bf16"),
+    lambda m, c: spinnet_jax.make_describe_fn(m, precision="half"),
+    lambda m, c: spinnet_jax.make_describe_fn(m)(jnp.asarray(c, jnp.float32), c[:2],
+                                                 jax.random.key(0), precision="float64"),
+    lambda m, c: jax.jit(lambda p, k: spinnet_jax.describe(p, k, model=m, precision="fp32"))(
+        jnp.asarray(c, jnp.float32), c[:2]),
+], ids=["describe", "describe_patches", "make_describe_fn", "DescribeFn", "traced"])
+def test_unknown_precision_is_a_clear_error_at_every_entry(model, cloud, call):
+  with pytest.raises(ValueError, match=r"precision must be one of \('float32', 'bfloat16'\)"):
+    call(model, cloud)

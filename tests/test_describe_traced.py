@@ -91,6 +91,7 @@ def test_small_calls_run_at_a_small_bucket(model, cloud, monkeypatch):
   shapes = []
   original = model_lib.SpinNetModel.describe_offsets
   monkeypatch.setattr(model_lib.SpinNetModel, "describe_offsets",
-                      lambda self, o, k: shapes.append(o.shape) or original(self, o, k))
+                      lambda self, o, k, **kw: shapes.append(o.shape) or original(self, o, k,
+                                                                                   **kw))
   spinnet_jax.describe(cloud, cloud[:24], model=model, batch_size=300)
   assert shapes == [(32, 256, 3)]
