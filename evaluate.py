@@ -4,6 +4,7 @@ r"""Evaluates SpinNet and FPFH descriptors side by side under the published prot
   python evaluate.py --dataset 3dmatch --data_dir data/3DMatch --num_keypoints 5000 \
       --output results.json --plots plots/
   python evaluate.py --dataset synthetic --descriptor fpfh --keypoints fps:500
+  python evaluate.py --precision bfloat16   # SpinNet's faster, opt-in arithmetic
 
 Both descriptors see the same pairs and keypoints. The protocol (thresholds, keypoints, pairs,
 matching) is printed first; the results JSON (one per descriptor), the table and the FMR curves go
@@ -25,6 +26,7 @@ from absl import app, flags, logging
 
 import spinnet_jax
 from spinnet_jax import cli, evaluation, protocols
+from spinnet_jax.network import PRECISIONS
 
 FLAGS = flags.FLAGS
 flags.DEFINE_enum("dataset", "synthetic", list(evaluation.DATASETS),
@@ -62,6 +64,11 @@ flags.DEFINE_string("cache_dir", None, "Descriptor cache (default $SPINNET_JAX_H
                     "descriptor_cache, i.e. ~/.cache/spinnet_jax/descriptor_cache).")
 flags.DEFINE_bool("cache", True, "Cache descriptors per fragment (--nocache recomputes).")
 flags.DEFINE_integer("batch_size", None, "Patches per describe batch (default: the core's).")
+# A string checked in run(), not an enum: a bad value is then a one-line user error (exit 2) like
+# every other, where absl's enum parsing would exit 1 with its own message.
+flags.DEFINE_string("precision", "float32", "<float32|bfloat16>: SpinNet's network arithmetic, "
+                    + cli.PRECISION_HELP + ". The results JSON ('precision'), the table and the "
+                    "descriptor cache keep the two apart.")
 flags.DEFINE_bool("verbose", False, "Show the traceback of an error.")
 
 _DESCRIPTORS = ("spinnet", "fpfh")
@@ -82,7 +89,8 @@ def _backends(dataset):
   backends, preset = [], None
   if "spinnet" in FLAGS.descriptor:
     spinnet = evaluation.spinnet_backend(FLAGS.model or dataset.default_preset,
-                                         preset=FLAGS.preset, batch_size=FLAGS.batch_size)
+                                         preset=FLAGS.preset, batch_size=FLAGS.batch_size,
+                                         precision=FLAGS.precision)
     preset = spinnet.preset
   preset = preset or get_preset(FLAGS.preset or dataset.default_preset)
   for name in dict.fromkeys(FLAGS.descriptor):
@@ -127,7 +135,14 @@ def _outputs(dataset_name: str):
           FLAGS.plots and pathlib.Path(FLAGS.plots))
 
 
+def _check_precision() -> None:
+  if FLAGS.precision not in PRECISIONS:
+    raise ValueError(f"--precision {FLAGS.precision}: choose {' or '.join(PRECISIONS)} (float32, "
+                     "the default, is the parity mode; bfloat16 the faster opt-in).")
+
+
 def run() -> pathlib.Path:
+  _check_precision()  # before any data is read
   dataset = evaluation.make_dataset(FLAGS.dataset, FLAGS.data_dir, seed=FLAGS.seed,
                                     scenes=FLAGS.scenes)
   if FLAGS.max_pairs is not None:
@@ -140,6 +155,9 @@ def run() -> pathlib.Path:
       ransac_iterations=FLAGS.ransac_iterations)
   print(f"Protocol in force: {FLAGS.protocol}" + (" (the official scripts' rules)"
                                                   if FLAGS.protocol == "published" else ""))
+  if "spinnet" in FLAGS.descriptor:
+    mode = "the parity mode" if FLAGS.precision == "float32" else "opt-in, not the parity mode"
+    print(f"SpinNet precision: {FLAGS.precision} ({mode})")
   cache_dir = None
   if FLAGS.cache:
     home = os.environ.get("SPINNET_JAX_HOME", os.path.expanduser("~/.cache/spinnet_jax"))

@@ -3,7 +3,7 @@
   spinnet-register source.ply target.ply [--preset 3dmatch] [--model PATH] [--out T.txt]
                    [--plot before_after.png] [--save_aligned aligned.ply]
                    [--keypoints random:1000] [--sensor x,y,z] [--no-icp]
-                   [--ground_truth T_gt.txt] [--verbose]
+                   [--precision float32|bfloat16] [--ground_truth T_gt.txt] [--verbose]
 
 Reads .ply/.pcd/.npz/.npy/.pth/KITTI .bin, warns when the clouds' scale does not fit the preset,
 prints the 4x4 transform taking the source into the target frame, its fitness and inlier RMSE,
@@ -25,6 +25,12 @@ from typing import Optional, Sequence
 import numpy as np
 
 from spinnet_jax import input_checks, io, metrics
+from spinnet_jax.network import PRECISIONS
+
+# How the entry points' --precision is documented (spinnet-register here, evaluate.py).
+PRECISION_HELP = ("float32 (default; parity with the published model) or bfloat16 (opt-in: "
+                  "faster on CPU and GPU, descriptors within cosine ~0.9999 of float32's; README "
+                  "\"Speed\" has the measured cost)")
 
 
 def quiet_startup_noise() -> None:
@@ -173,6 +179,8 @@ def _parser() -> argparse.ArgumentParser:
   parser.add_argument("--target_sensor", type=_position, default=None, metavar="X,Y,Z",
                       help="sensor position in the target's frame (default: --sensor)")
   parser.add_argument("--seed", type=int, default=0)
+  parser.add_argument("--precision", choices=PRECISIONS, default="float32",
+                      help="the network's arithmetic: " + PRECISION_HELP)
   parser.add_argument("--no-icp", dest="icp", action="store_false", help="skip ICP refinement")
   parser.add_argument("--ground_truth", default=None,
                       help="optional 4x4 ground truth (text): also print RRE and RTE")
@@ -213,7 +221,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
       if warning:
         logging.warning("%s", warning)
     result = registration.register(source, target, model=model, keypoints=keypoints,
-                                   sensor=sensor, seed=args.seed, icp=args.icp)
+                                   sensor=sensor, seed=args.seed, icp=args.icp,
+                                   precision=args.precision)
   except registration.RegistrationError as e:
     report_user_error("spinnet-register", e, args.verbose)
     return 1

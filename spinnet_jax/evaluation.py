@@ -40,31 +40,43 @@ TAU_2_GRID = tuple(np.round(np.arange(0.0, 0.2001, 0.01), 3))
 
 @dataclasses.dataclass(frozen=True)
 class DescriptorBackend:
-  """A named descriptor function `(points, keypoints, seed) -> (K, D)`; `identity` keys the cache."""
+  """A named descriptor function `(points, keypoints, seed) -> (K, D)`; `identity` keys the cache.
+
+  `precision` is the network arithmetic of a learned descriptor (None where there is no such
+  choice, as for FPFH); it is part of `identity`, so descriptors of two precisions never share a
+  cache entry.
+  """
 
   identity: str
   describe: Callable[[np.ndarray, np.ndarray, int], np.ndarray]
   name: str = "spinnet"
   preset: Optional[object] = None
   label: str = ""
+  precision: Optional[str] = None
 
 
 def spinnet_backend(model="3dmatch", *, batch_size: Optional[int] = None,
-                    preset=None) -> DescriptorBackend:
+                    preset=None, precision: str = "float32") -> DescriptorBackend:
   """SpinNet descriptors from a preset name, a weights/checkpoint path or a loaded model.
 
-  The model is loaded once here, so fragments do not reload it.
+  The model is loaded once here, so fragments do not reload it. `precision` is the network's
+  arithmetic ("float32", the parity default, or "bfloat16"; see `spinnet_jax.describe`).
   """
   import spinnet_jax  # pylint: disable=g-import-not-at-top  (the core imports JAX)
+  from spinnet_jax import network  # pylint: disable=g-import-not-at-top
+  network.check_precision(precision)
   loaded = spinnet_jax.load_pretrained(model, preset=preset)
-  identity = f"spinnet:{loaded.source}|{loaded.preset.name}|{_weights_digest(loaded)}"
+  identity = (f"spinnet:{loaded.source}|{loaded.preset.name}|{_weights_digest(loaded)}|"
+              f"{precision}")
 
   def describe(points, keypoints, seed):
     return np.asarray(spinnet_jax.describe(points, keypoints, model=loaded, seed=seed,
-                                           batch_size=batch_size))
+                                           batch_size=batch_size, precision=precision))
 
+  # The float32 label stays the one results and tables have always shown.
+  label = f"SpinNet ({loaded.preset.name}{'' if precision == 'float32' else ', ' + precision})"
   return DescriptorBackend(identity=identity, describe=describe, name="spinnet",
-                           preset=loaded.preset, label=f"SpinNet ({loaded.preset.name})")
+                           preset=loaded.preset, label=label, precision=precision)
 
 
 def fpfh_backend(support_radius: float) -> DescriptorBackend:
@@ -231,7 +243,8 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
   return {
       "protocol": {**dataclasses.asdict(protocol), **dataset.describe_protocol(),
                    "descriptor": backend.identity,
-                   "descriptor_label": backend.label or backend.name},
+                   "descriptor_label": backend.label or backend.name,
+                   **({} if backend.precision is None else {"precision": backend.precision})},
       "scenes": scenes,
       "mean": {k: float(np.mean([s[k] for s in scenes.values()])) for k in numeric},
       "std": {k: float(np.std([s[k] for s in scenes.values()])) for k in numeric},

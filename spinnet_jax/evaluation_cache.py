@@ -1,8 +1,9 @@
 """The evaluation's on-disk descriptor cache: one verified .npz per fragment, safe to share.
 
 An entry is keyed by everything that decides its descriptors: the backend's identity (weights,
-preset), the package version, a fingerprint of the source of the modules that compute them,
-the points, the keypoints and the seed, so a fix to the code never reuses stale descriptors.
+preset, network precision), the package version, a fingerprint of the source of the modules that
+compute them, the points, the keypoints and the seed, so a fix to the code never reuses stale
+descriptors.
 Each entry stores the descriptors' shape and SHA-256; a read checks them and that every value is
 finite, and anything else (a damaged zip, a zero-byte file, NaN or overwritten values, another
 shape) is recomputed with a warning rather than fed to the metrics. Writes go to a uniquely named
@@ -30,7 +31,8 @@ _PACKAGE = pathlib.Path(__file__).resolve().parent
 # The modules whose code decides a backend's descriptors; any other backend name fingerprints
 # the whole package (safe, if it invalidates more often).
 _CODE_FOR_BACKEND = {
-    "spinnet": ("api.py", "model.py", "network.py", "patches.py", "presets.py",
+    # compilation.py: the XLA options of each precision change how the arithmetic is rounded.
+    "spinnet": ("api.py", "compilation.py", "model.py", "network.py", "patches.py", "presets.py",
                 "spatial_transformer.py", "torch_checkpoint.py"),
     "fpfh": ("registration.py",),
 }
@@ -69,7 +71,10 @@ class DescriptorCache:
     self.recomputed = 0
 
   def key(self, backend, points, keypoints, seed: int) -> str:
+    # The precision is in the identity already; named again so that a backend built by hand
+    # with the same identity and another precision still gets entries of its own.
     h = hashlib.sha1(backend.identity.encode())
+    h.update(f"|precision={getattr(backend, 'precision', None)}".encode())
     h.update(f"|{_FORMAT}|{package_version()}|{code_fingerprint(backend.name)}|".encode())
     for array in (points, keypoints):
       h.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())

@@ -318,7 +318,8 @@ def _register_sensors(sensor) -> tuple[np.ndarray, np.ndarray]:
 
 def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoints="random:1000",
              sensor=None, seed: int = 0, icp: bool = True, preset=None,
-             ransac_iterations: int = 50_000, batch_size: Optional[int] = None) -> Registration:
+             ransac_iterations: int = 50_000, batch_size: Optional[int] = None,
+             precision: str = "float32") -> Registration:
   """Aligns `source` onto `target` with SpinNet descriptors, RANSAC and (optionally) ICP.
 
   Args:
@@ -335,6 +336,8 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
     preset: geometry override; default the model's own preset.
     ransac_iterations: RANSAC iteration budget.
     batch_size: patches per describe call (default: the device's).
+    precision: the network's arithmetic, "float32" (default, parity with the published model)
+      or "bfloat16" (opt-in, faster; see `spinnet_jax.describe`).
 
   Returns:
     A `Registration` with the transform and its fit figures.
@@ -345,6 +348,8 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
   """
   import spinnet_jax  # pylint: disable=g-import-not-at-top  (the core imports JAX)
   from spinnet_jax import keypoints as keypoints_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import network  # pylint: disable=g-import-not-at-top
+  network.check_precision(precision)  # before the keypoints are drawn, not after
   loaded = spinnet_jax.load_pretrained(model, preset=preset)
   radius = loaded.preset.support_radius
   voxel = radius / 12  # 2.5 cm for the 3DMatch radius: the density the weights were trained at
@@ -352,7 +357,7 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
   kp_source, kp_target = _register_keypoints(keypoints, source, target, seed)
   sensor_source, sensor_target = _register_sensors(sensor)
   descriptors = [np.asarray(spinnet_jax.describe(cloud, kp, model=loaded, seed=s, sensor=at,
-                                                 batch_size=batch_size))
+                                                 batch_size=batch_size, precision=precision))
                  for cloud, kp, s, at in ((source, kp_source, seed, sensor_source),
                                           (target, kp_target, seed + 1, sensor_target))]
   matches = metrics.mutual_nearest_neighbours(*descriptors)

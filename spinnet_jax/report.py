@@ -96,7 +96,8 @@ def _provenance(runs: list[dict]) -> list[str]:
              f"{t['describe_s']:.1f} s in all")
     else:
       how = f"{total} fragments described in {t.get('describe_s', 0):.1f} s"
-    out.append(f"{_label(r)}: {how}")
+    precision = r["protocol"].get("precision")
+    out.append(f"{_label(r)}: {how}" + (f" ({precision} network)" if precision else ""))
   return out
 
 
@@ -132,7 +133,8 @@ def _expected_lines(runs: list[dict]) -> list[str]:
   out = []
   for r in runs:
     ranges = SYNTHETIC_EXPECTED.get(r["protocol"]["descriptor"].split(":")[0])
-    if ranges:
+    # The ranges were measured in float32; another precision has not been measured here.
+    if ranges and r["protocol"].get("precision", "float32") == "float32":
       figures = ", ".join(f"{k} {lo:g}{'' if lo == hi else f'-{hi:g}'}"
                           f"{' %' if k in _PERCENT else ''}" for k, (lo, hi) in ranges.items())
       out.append(f"Expected for {_label(r)} here (measured at seeds {seeds}): {figures}.")

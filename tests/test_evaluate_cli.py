@@ -72,6 +72,9 @@ def test_help_lists_layouts_and_exits_0(tmp_path):
   assert "Hokuyo_<i>.ply" in text and "cloud_bin_<i>.ply" in text and "velodyne" in text
   # The docstring's shell continuations survive as written.
   assert "--num_keypoints 5000 \\\n" in text
+  words = " ".join(text.split())  # absl wraps the flag help at its own width
+  assert "--precision: <float32|bfloat16>" in words and "bfloat16 (opt-in: faster" in words
+  assert "cosine ~0.9999" in words
 
 
 def test_dataset_without_data_dir(tmp_path):
@@ -117,6 +120,11 @@ def test_bad_keypoints_and_descriptor(tmp_path):
                                   cwd=tmp_path), "voxel:VOXEL_SIZE:COUNT")
   _assert_user_error(_evaluate_py("--descriptor", "spinnet,shot", cwd=tmp_path),
                      "choose among spinnet, fpfh")
+
+
+def test_unknown_precision(tmp_path):
+  _assert_user_error(_evaluate_py("--precision", "float16", "--descriptor", "fpfh", cwd=tmp_path),
+                     "--precision float16", "float32 or bfloat16")
 
 
 def test_quiet_startup_drops_only_the_two_noise_lines():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -198,3 +199,16 @@ def test_evaluate_py_spinnet_on_synthetic_end_to_end(tmp_path, weights_home):
   assert rerun.returncode == 0, rerun.stderr[-3000:]
   timing = json.loads((tmp_path / "s.json").read_text())["timing"]
   assert timing["cached_fragments"] == timing["fragments"]
+
+
+def test_the_results_say_which_precision_described_them():
+  protocol = evaluation.Protocol(num_keypoints=10, register=False)
+  plain = evaluation.evaluate(HandDataset(), _hand_backend([]), protocol)
+  assert "precision" not in plain["protocol"]  # a descriptor without that choice
+  backend = dataclasses.replace(_hand_backend([]), identity="hand|bfloat16",
+                                label="hand (bfloat16)", precision="bfloat16")
+  results = evaluation.evaluate(HandDataset(), backend, protocol)
+  assert results["protocol"]["precision"] == "bfloat16"
+  assert "(bfloat16 network)" in evaluation.format_table(results)
+  # The per-pair rows a comparison of two precisions needs are in every result.
+  assert {"scene", "source", "target", "inlier_ratio", "matched"} <= set(results["pairs"][0])

@@ -130,3 +130,30 @@ def test_concurrent_writers_of_one_entry(setup):
   read = cache._read(path, len(args[1]))  # pylint: disable=protected-access
   np.testing.assert_array_equal(read, first)
   assert sorted(p.name for p in path.parent.iterdir()) == [path.name]  # no temporary left
+
+
+def test_float32_and_bfloat16_descriptors_never_share_an_entry(tmp_path, monkeypatch):
+  import types  # pylint: disable=g-import-not-at-top
+  import spinnet_jax  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import evaluation  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
+  # The identity's parts other than the precision come from the model; a stand-in spares the
+  # test building a network (tens of seconds of initialisation on a busy CPU).
+  stand_in = types.SimpleNamespace(source="weights.pkl", preset=get_preset("3dmatch"))
+  monkeypatch.setattr(spinnet_jax, "load_pretrained", lambda model, preset=None: stand_in)
+  monkeypatch.setattr(evaluation, "_weights_digest", lambda loaded: "d1g35t")
+  full, half = (evaluation.spinnet_backend("3dmatch", precision=p)
+                for p in ("float32", "bfloat16"))
+  assert full.identity == "spinnet:weights.pkl|3dmatch|d1g35t|float32"
+  assert half.identity == "spinnet:weights.pkl|3dmatch|d1g35t|bfloat16"
+  assert full.label == "SpinNet (3dmatch)"  # what float32 results have always shown
+  assert half.label == "SpinNet (3dmatch, bfloat16)"
+  cache = evaluation_cache.DescriptorCache(tmp_path)
+  args = (np.zeros((5, 3)), np.zeros((2, 3)), 0)
+  assert cache.key(full, *args) != cache.key(half, *args)
+  # A backend built by hand that keeps the identity but changes the precision is kept apart too.
+  relabelled = DescriptorBackend(identity=full.identity, describe=full.describe,
+                                 precision="bfloat16")
+  assert cache.key(relabelled, *args) != cache.key(full, *args)
+  with pytest.raises(ValueError, match="precision must be one of"):
+    evaluation.spinnet_backend("3dmatch", precision="float16")

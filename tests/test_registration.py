@@ -102,6 +102,17 @@ def _run_register(*args):
                         capture_output=True, text=True, timeout=3000)
 
 
+def test_register_takes_a_precision_and_refuses_unknown_ones(tmp_path):
+  assert "--precision {float32,bfloat16}" in cli._parser().format_help()
+  result = _run_register(tmp_path / "a.ply", tmp_path / "b.ply", "--precision", "float16")
+  errors = [line for line in result.stderr.splitlines()
+            if line.startswith("spinnet-register: error:")]
+  assert result.returncode == 2 and len(errors) == 1, result.stderr[-2000:]
+  assert "--precision" in errors[0] and "bfloat16" in errors[0] and "Traceback" not in result.stderr
+  with pytest.raises(ValueError, match="precision must be one of"):
+    registration.register(np.zeros((10, 3)), np.zeros((10, 3)), precision="half")
+
+
 def test_register_reports_bad_inputs_clearly(tmp_path, shared_dir):
   good = shared_dir / REDKITCHEN / "cloud_bin_0.npz"
   result = _run_register(tmp_path / "missing.ply", good)
