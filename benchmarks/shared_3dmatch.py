@@ -6,10 +6,12 @@ gt.log/gt.info restricted to the staged fragments; 34 of them form the pairs) an
 --out. Keypoints are sampled (--num_keypoints, seeded), as the staged fragments have no keypoint
 files; the output says so. Each run is evaluated under every protocol of --protocols (default,
 published); the later protocols reuse the first one's cached descriptors, so they cost matching
-and RANSAC only.
+and RANSAC only. A descriptor may name the network's precision, `spinnet@bfloat16`: its results
+get their own names (spinnet_bf16_3dmatch_500.json) and, where the float32 run of the same data
+set is in the same call, the two are compared pair by pair at the end (benchmarks/precision_fmr.py).
 
 Run:  python benchmarks/shared_3dmatch.py --out /tmp/shared_3dmatch \\
-          [--runs spinnet:3dmatch,fpfh:3dmatch,spinnet:3dmatch_rotated] [--num_keypoints 500] \\
+          [--runs spinnet:3dmatch,spinnet@bfloat16:3dmatch,fpfh:3dmatch] [--num_keypoints 500] \\
           [--protocols default,published] [--scenes 7-scenes-redkitchen,...]
 About 17,000 patches per SpinNet run at 500 keypoints: 20-35 minutes on 2 CPU cores.
 """
@@ -23,13 +25,36 @@ import sys
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DATA = ROOT.parent / "shared" / "data" / "3dmatch"
+# Result-name suffix of each precision; float32 keeps the names runs have always had.
+_PRECISION_TAGS = {"float32": "", "bfloat16": "_bf16"}
+
+
+def parse_run(run: str) -> tuple[str, str | None, str]:
+  """'spinnet@bfloat16:3dmatch' -> ('spinnet', 'bfloat16', '3dmatch'); no '@': precision None."""
+  try:
+    descriptor, dataset = run.split(":")
+  except ValueError:
+    raise SystemExit(f"--runs {run!r}: expected descriptor[@precision]:dataset") from None
+  descriptor, _, precision = descriptor.partition("@")
+  if precision and (descriptor != "spinnet" or precision not in _PRECISION_TAGS):
+    raise SystemExit(f"--runs {run!r}: only spinnet takes a precision, one of "
+                     f"{', '.join(_PRECISION_TAGS)}")
+  return descriptor, precision or None, dataset
+
+
+def result_name(descriptor: str, precision: str | None, dataset: str, num_keypoints: int,
+                protocol: str) -> str:
+  """The results' file stem: spinnet_bf16_3dmatch_500, fpfh_3dmatch_500_published, ..."""
+  return (f"{descriptor}{_PRECISION_TAGS[precision or 'float32']}_{dataset}_{num_keypoints}"
+          + ("" if protocol == "default" else f"_{protocol}"))
 
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--out", type=pathlib.Path, required=True)
   parser.add_argument("--runs", default="spinnet:3dmatch,fpfh:3dmatch,spinnet:3dmatch_rotated",
-                      help="descriptor:dataset pairs, comma separated")
+                      help="descriptor[@precision]:dataset, comma separated (spinnet@bfloat16: "
+                           "the network in bfloat16)")
   parser.add_argument("--num_keypoints", type=int, default=500)
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--protocols", default="default",
@@ -45,22 +70,39 @@ def main() -> None:
                                             args.out / "layout")
   print(f"Keypoints: {args.num_keypoints} per fragment, sampled at random (seed {args.seed}): "
         "the staged fragments have no keypoint files.", flush=True)
-  for run in args.runs.split(","):
-    descriptor, dataset = run.split(":")
+  runs = [parse_run(run) for run in args.runs.split(",")]
+  for descriptor, precision, dataset in runs:
     for protocol in args.protocols.split(","):
-      name = f"{descriptor}_{dataset}_{args.num_keypoints}" + (
-          "" if protocol == "default" else f"_{protocol}")
+      name = result_name(descriptor, precision, dataset, args.num_keypoints, protocol)
       command = [sys.executable, str(ROOT / "evaluate.py"), "--dataset", dataset, "--data_dir",
                  str(layout), "--descriptor", descriptor, "--num_keypoints",
                  str(args.num_keypoints), "--seed", str(args.seed), "--protocol", protocol,
                  "--output", str(args.out / f"{name}.json"), "--plots",
                  str(args.out / f"plots_{name}")]
+      if precision is not None:
+        command += ["--precision", precision]
       if args.cache_dir is not None:
         command += ["--cache_dir", str(args.cache_dir)]
       if args.scenes:
         command += ["--scenes", args.scenes]
       print("+", " ".join(command), flush=True)
       subprocess.run(command, check=True)
+  _compare_precisions(runs, args)
+
+
+def _compare_precisions(runs, args) -> None:
+  """float32 against bfloat16 pair by pair, for each data set and protocol that has both."""
+  from precision_fmr import compare_files  # pylint: disable=g-import-not-at-top
+  spinnet = {(dataset, precision or "float32") for descriptor, precision, dataset in runs
+             if descriptor == "spinnet"}
+  for dataset in sorted({d for d, _ in spinnet}):
+    if not {(dataset, "float32"), (dataset, "bfloat16")} <= spinnet:
+      continue
+    for protocol in args.protocols.split(","):
+      paths = [args.out / (result_name("spinnet", p, dataset, args.num_keypoints, protocol)
+                           + ".json") for p in ("float32", "bfloat16")]
+      print(f"\nfloat32 against bfloat16, {dataset}, protocol {protocol}:", flush=True)
+      print(compare_files(*paths), flush=True)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,9 @@ side by side (per scene, the mean, and the std over scenes where there are enoug
 whether the descriptors were computed or read from the cache, explains each column with this
 run's thresholds, and, for the default synthetic benchmark, the range a correct installation gets.
 `write_json` stores a result; `plot_curves` draws the paper's Figure 4 (FMR over tau_1 and tau_2)
-with matplotlib's object API (no pyplot state, no backend switch).
+with matplotlib's object API (no pyplot state, no backend switch). `compare_pairs` and
+`format_comparison` set two results on the same pairs against each other pair by pair (what a
+change of precision or weights costs: FMR/IR/RR, inlier-ratio differences, changed verdicts).
 """
 
 from __future__ import annotations
@@ -185,3 +187,88 @@ def plot_curves(results_list: list[dict], directory, labels: Optional[list[str]]
     fig.savefig(path, dpi=120)
     written.append(path)
   return written
+
+
+# Protocol entries that may differ between two results compared pair by pair: what is compared.
+_COMPARED = {"descriptor", "descriptor_label", "precision"}
+
+
+def _pair_name(row: dict) -> str:
+  return f"{row['scene']}/{row['source']}-{row['target']}"
+
+
+def compare_pairs(a: dict, b: dict) -> dict:
+  """Two `evaluate` results on the same pairs, set against each other pair by pair.
+
+  Args:
+    a: the reference result (e.g. the float32 run).
+    b: the result under test (e.g. the bfloat16 run).
+
+  Returns:
+    {"labels", "metrics": {name: (a, b)} for FMR, IR, RR over all pairs and their means over
+    scenes, "ir_differences": (b - a) per pair, "pair_names", "fmr_changed" and "rr_changed":
+    the pairs whose verdict differs (name, a's and b's inlier ratio and verdict),
+    "protocol_differences": protocol entries other than the descriptor that differ}.
+
+  Raises:
+    ValueError: the two results are not on the same pairs.
+  """
+  rows_a, rows_b = a["pairs"], b["pairs"]
+  names_a, names_b = [_pair_name(r) for r in rows_a], [_pair_name(r) for r in rows_b]
+  if names_a != names_b:
+    only = sorted(set(names_a) ^ set(names_b))
+    raise ValueError(f"The results are not on the same pairs ({len(names_a)} and "
+                     f"{len(names_b)} pairs; first differences: {only[:3] or 'the order'}); "
+                     "compare runs of one data set, --max_pairs and --scenes.")
+  labels = (_label(a), _label(b))
+  metrics = {}
+  for where in ("overall", "mean"):
+    for name in ("FMR", "IR", "RR"):
+      if name in a[where] and name in b[where]:
+        metrics[f"{name} ({'all pairs' if where == 'overall' else 'mean of scenes'})"] = (
+            a[where][name], b[where][name])
+  changed = {}
+  for verdict in ("matched", "registered"):
+    changed[verdict] = [
+        {"pair": name, "ir": (ra["inlier_ratio"], rb["inlier_ratio"]),
+         verdict: (ra[verdict], rb[verdict])}
+        for name, ra, rb in zip(names_a, rows_a, rows_b)
+        if verdict in ra and verdict in rb and ra[verdict] != rb[verdict]]
+  protocol_a, protocol_b = a["protocol"], b["protocol"]
+  differences = sorted(k for k in set(protocol_a) | set(protocol_b)
+                       if k not in _COMPARED and protocol_a.get(k) != protocol_b.get(k))
+  return {"labels": labels, "metrics": metrics, "pair_names": names_a,
+          "ir_differences": [rb["inlier_ratio"] - ra["inlier_ratio"]
+                             for ra, rb in zip(rows_a, rows_b)],
+          "fmr_changed": changed["matched"], "rr_changed": changed["registered"],
+          "protocol_differences": differences}
+
+
+def format_comparison(comparison: dict, top: int = 5) -> str:
+  """`compare_pairs`' figures as text: metrics side by side, IR differences, changed verdicts."""
+  label_a, label_b = comparison["labels"]
+  width = max(len(label_a), len(label_b), 10)
+  lines = [f"{'':<26}  {label_a:>{width}}  {label_b:>{width}}  {'difference':>10}"]
+  for name, (x, y) in comparison["metrics"].items():
+    lines.append(f"{name + ' %':<26}  {100 * x:>{width}.2f}  {100 * y:>{width}.2f}  "
+                 f"{100 * (y - x):>+10.2f}")
+  diffs = np.asarray(comparison["ir_differences"], np.float64)
+  pairs = len(diffs)
+  if pairs:
+    worst = np.argsort(-np.abs(diffs))[:top]
+    lines.append(f"Inlier ratio in points, second minus first, over {pairs} pairs: mean "
+                 f"{100 * diffs.mean():+.3f}, mean |difference| {100 * np.abs(diffs).mean():.3f}, "
+                 f"largest {100 * np.abs(diffs).max():.3f} ({comparison['pair_names'][worst[0]]}); "
+                 f"unchanged on {int(np.sum(diffs == 0))} of {pairs} pairs.")
+    lines.append("Largest differences: " + ", ".join(
+        f"{comparison['pair_names'][i]} {100 * diffs[i]:+.2f}" for i in worst))
+  for key, what in (("fmr_changed", "FMR verdict (IR > tau_2)"),
+                    ("rr_changed", "registration verdict")):
+    changed = comparison[key]
+    lines.append(f"Pairs whose {what} changed: {len(changed)} of {pairs}" + (
+        ": " + ", ".join(f"{c['pair']} (IR {100 * c['ir'][0]:.2f} -> {100 * c['ir'][1]:.2f} %)"
+                         for c in changed) if changed else "."))
+  if comparison["protocol_differences"]:
+    lines.append("Warning: the protocols also differ in " +
+                 ", ".join(comparison["protocol_differences"]) + "; the comparison mixes causes.")
+  return "\n".join(lines)

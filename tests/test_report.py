@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from spinnet_jax import report
@@ -52,3 +53,54 @@ def test_expected_figures_only_for_the_full_default_run(monkeypatch, change):
 def test_std_row_from_three_scenes():
   table = report.format_table(_result("spinnet", "SpinNet", 1.0, scenes=("a", "b", "c")))
   assert any(line.startswith("std") for line in table.splitlines())
+
+
+def _run(ratios, registered, precision=None, **protocol):
+  """A result of three pairs with these inlier ratios (FMR at tau_2 = 0.05) and RR verdicts."""
+  pairs = [{"scene": "s", "source": str(i), "target": str(i + 1), "inlier_ratio": r,
+            "matched": r > 0.05, "registered": g, "eligible": True}
+           for i, (r, g) in enumerate(zip(ratios, registered))]
+  summary = {"FMR": sum(p["matched"] for p in pairs) / 3, "IR": sum(ratios) / 3,
+             "RR": sum(registered) / 3}
+  result = _result("spinnet", f"SpinNet{'' if precision is None else ', ' + precision}",
+                   summary["FMR"], **protocol)
+  if precision is not None:
+    result["protocol"]["precision"] = precision
+  result.update(pairs=pairs, overall=summary, mean=dict(summary))
+  return result
+
+
+def test_two_runs_compare_pair_by_pair():
+  full = _run([0.20, 0.06, 0.01], [True, True, False], "float32")
+  half = _run([0.21, 0.04, 0.01], [True, False, False], "bfloat16")
+  comparison = report.compare_pairs(full, half)
+  np.testing.assert_allclose(comparison["ir_differences"], [0.01, -0.02, 0.0], atol=1e-12)
+  assert [c["pair"] for c in comparison["fmr_changed"]] == ["s/1-2"]
+  assert comparison["fmr_changed"][0]["matched"] == (True, False)
+  assert [c["pair"] for c in comparison["rr_changed"]] == ["s/1-2"]
+  assert comparison["metrics"]["FMR (all pairs)"] == pytest.approx((2 / 3, 1 / 3))
+  assert comparison["protocol_differences"] == []  # descriptor and precision are what differs
+  text = report.format_comparison(comparison)
+  assert "FMR (all pairs) %" in text and "-33.33" in text
+  assert "Pairs whose FMR verdict (IR > tau_2) changed: 1 of 3: s/1-2 (IR 6.00 -> 4.00 %)" in text
+  assert "largest 2.000 (s/1-2)" in text and "unchanged on 1 of 3 pairs" in text
+  other = report.compare_pairs(full, _run([0.2, 0.06, 0.01], [True] * 3, num_keypoints=40))
+  assert other["protocol_differences"] == ["num_keypoints"]
+  assert "the protocols also differ in num_keypoints" in report.format_comparison(other)
+
+
+def test_runs_on_other_pairs_are_not_compared():
+  shorter = _run([0.2, 0.06, 0.01], [True] * 3)
+  shorter["pairs"] = shorter["pairs"][:2]
+  with pytest.raises(ValueError, match="not on the same pairs"):
+    report.compare_pairs(_run([0.2, 0.06, 0.01], [True] * 3), shorter)
+
+
+def test_table_names_the_precision_and_keeps_float32_ranges_to_float32(monkeypatch):
+  monkeypatch.setattr(report, "SYNTHETIC_EXPECTED", {"spinnet": {"FMR": (90.0, 100.0)}})
+  half = _result("spinnet", "SpinNet (3dmatch, bfloat16)", 1.0, precision="bfloat16")
+  table = report.format_table(half)
+  assert "6 fragments described in 1.5 s (bfloat16 network)" in table
+  assert "Expected" not in table, "the ranges were measured in float32"
+  assert "Expected" in report.format_table(_result("spinnet", "SpinNet", 1.0,
+                                                   precision="float32"))
