@@ -1,16 +1,59 @@
-"""Shared fixtures: the one way tests reach ../shared (goldens, weights, data) and PRNG keys."""
+"""Shared fixtures: the one way tests reach ../shared (goldens, weights, data) and PRNG keys.
+
+The session also gets a SPINNET_JAX_HOME of its own (a temporary folder; the user's
+~/.cache/spinnet_jax is never read or written) holding a persistent XLA compilation cache that
+this process and every child it starts share: evaluate.py, spinnet-register and train.py switch
+the cache on there themselves, and `python -c` children and this process read it from
+JAX_COMPILATION_CACHE_DIR. A program that takes seconds to compile (the network, SpinNet's random
+initialisers: ~40 of them, each seconds long, in every process that builds a SpinNet) is then
+compiled once per test session instead of once per process.
+"""
 
 from __future__ import annotations
 
 import os
 import pathlib
 import shutil
+import tempfile
 
 import jax
 import numpy as np
 import pytest
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
+# The entry points' threshold (compilation.enable_persistent_cache): only programs worth a file.
+_MIN_COMPILE_SECS = "0.5"
+_SESSION_ENV = ("SPINNET_JAX_HOME", "JAX_COMPILATION_CACHE_DIR",
+                "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
+_saved_env: dict = {}
+_session_home: list = []
+
+
+def pytest_configure(config):
+  """Points SPINNET_JAX_HOME and the compilation cache at a fresh folder before any compile.
+
+  JAX decides once per process, at its first compile, whether a cache is used; collection already
+  compiles, so this cannot wait for a fixture.
+  """
+  del config
+  home = pathlib.Path(tempfile.mkdtemp(prefix="spinnet_jax_test_home_"))
+  _session_home.append(home)
+  _saved_env.update({name: os.environ.get(name) for name in _SESSION_ENV})
+  os.environ.update(SPINNET_JAX_HOME=str(home), JAX_COMPILATION_CACHE_DIR=str(home / "xla_cache"),
+                    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=_MIN_COMPILE_SECS)
+  jax.config.update("jax_compilation_cache_dir", str(home / "xla_cache"))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", float(_MIN_COMPILE_SECS))
+
+
+def pytest_unconfigure(config):
+  del config
+  for name, value in _saved_env.items():
+    if value is None:
+      os.environ.pop(name, None)
+    else:
+      os.environ[name] = value
+  for home in _session_home:
+    shutil.rmtree(home, ignore_errors=True)
 
 
 def _shared_dir() -> pathlib.Path:
@@ -31,18 +74,17 @@ def shared_dir() -> pathlib.Path:
 
 
 @pytest.fixture(scope="session")
-def weights_home(shared_dir, tmp_path_factory) -> pathlib.Path:
-  """A SPINNET_JAX_HOME cache holding copies of the official checkpoints (no network)."""
-  home = tmp_path_factory.mktemp("spinnet_jax_home")
+def weights_home(shared_dir) -> pathlib.Path:
+  """The session's SPINNET_JAX_HOME, now holding copies of the official checkpoints (no network).
+
+  Children started with this home (the default: they inherit the environment) share the session's
+  compilation cache.
+  """
+  home = _session_home[-1]
   for name in ("3DMatch_best.pkl", "KITTI_best.pkl"):
-    shutil.copy(shared_dir / "weights" / name, home / name)
-  old = os.environ.get("SPINNET_JAX_HOME")
-  os.environ["SPINNET_JAX_HOME"] = str(home)
-  yield home
-  if old is None:
-    os.environ.pop("SPINNET_JAX_HOME", None)
-  else:
-    os.environ["SPINNET_JAX_HOME"] = old
+    if not (home / name).exists():
+      shutil.copy(shared_dir / "weights" / name, home / name)
+  return home
 
 
 @pytest.fixture(scope="session")
