@@ -25,6 +25,8 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
 _MIN_COMPILE_SECS = "0.5"
 _SESSION_ENV = ("SPINNET_JAX_HOME", "JAX_COMPILATION_CACHE_DIR",
                 "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
+# Names the session's home to pytest-xdist workers (where xdist is used).
+_HOME_MARK = "SPINNET_JAX_TEST_SESSION_HOME"
 _saved_env: dict = {}
 _session_home: list = []
 
@@ -36,9 +38,18 @@ def pytest_configure(config):
   compiles, so this cannot wait for a fixture.
   """
   del config
+  if os.environ.get("PYTEST_XDIST_WORKER") and os.environ.get(_HOME_MARK):
+    # A pytest-xdist worker: use the controller's home (and cache), inherited with its
+    # environment, so that the workers share compiled programs too.
+    home = pathlib.Path(os.environ[_HOME_MARK])
+    jax.config.update("jax_compilation_cache_dir", str(home / "xla_cache"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(_MIN_COMPILE_SECS))
+    _session_home.append(home)
+    return
   home = pathlib.Path(tempfile.mkdtemp(prefix="spinnet_jax_test_home_"))
   _session_home.append(home)
-  _saved_env.update({name: os.environ.get(name) for name in _SESSION_ENV})
+  _saved_env.update({name: os.environ.get(name) for name in _SESSION_ENV + (_HOME_MARK,)})
+  os.environ[_HOME_MARK] = str(home)
   os.environ.update(SPINNET_JAX_HOME=str(home), JAX_COMPILATION_CACHE_DIR=str(home / "xla_cache"),
                     JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=_MIN_COMPILE_SECS)
   jax.config.update("jax_compilation_cache_dir", str(home / "xla_cache"))
@@ -47,6 +58,8 @@ def pytest_configure(config):
 
 def pytest_unconfigure(config):
   del config
+  if not _saved_env:  # a worker: the controller cleans up
+    return
   for name, value in _saved_env.items():
     if value is None:
       os.environ.pop(name, None)
@@ -83,7 +96,11 @@ def weights_home(shared_dir) -> pathlib.Path:
   home = _session_home[-1]
   for name in ("3DMatch_best.pkl", "KITTI_best.pkl"):
     if not (home / name).exists():
-      shutil.copy(shared_dir / "weights" / name, home / name)
+      # Copied under a name of this process's own, then renamed: a parallel worker sees either
+      # no file or the whole one.
+      copying = home / f".{name}.{os.getpid()}.copying"
+      shutil.copy(shared_dir / "weights" / name, copying)
+      os.replace(copying, home / name)
   return home
 
 
