@@ -212,8 +212,8 @@ def restore_network(path: PathLike):
   directory = resolve_model_directory(path)
   fix = _load_fix(directory)
   verify_checksums(directory, items=(MODEL_ITEM, METADATA_ITEM), fix=fix)
-  network = network_lib.SpinNet(rngs=nnx.Rngs(0))
-  target = jax.tree.map(np.asarray, network_variables(network))
+  network = network_lib.unfilled_spinnet()
+  target = jax.tree.map(lambda v: np.zeros(v.shape, v.dtype), network_variables(network))
   with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as checkpointer:
     try:
       restored = checkpointer.restore(directory, ocp.args.Composite(**{

@@ -163,7 +163,7 @@ def _preset_for_checkpoint_file(path: pathlib.Path) -> presets_lib.Preset:
 
 def network_from_state_dict(state_dict: dict) -> network_lib.SpinNet:
   """A SpinNet in inference mode holding the tensors of an official PyTorch state dict."""
-  network = network_lib.SpinNet(rngs=nnx.Rngs(0))
+  network = network_lib.unfilled_spinnet()
   state = nnx.state(network)
   nnx.replace_by_pure_dict(state, network_lib.torch_state_dict_to_variables(state_dict))
   nnx.update(network, state)

@@ -270,6 +270,17 @@ class SpinNet(nnx.Module):
     return jnp.max(features, axis=(1, 2))
 
 
+def unfilled_spinnet() -> SpinNet:
+  """A SpinNet whose variables are shapes only, for loading weights into.
+
+  `SpinNet(rngs=...)` runs about 40 random initialisers, each compiled on first use: 10-90 s of
+  start-up on 2 CPU cores for values that loading weights overwrites at once. `nnx.eval_shape`
+  builds the same structure without running them; every variable must then be filled (by
+  `nnx.update` with a complete state) before the network is used.
+  """
+  return nnx.eval_shape(lambda: SpinNet(rngs=nnx.Rngs(0)))
+
+
 def _folded_norm(norm: nnx.BatchNorm) -> tuple[jax.Array, jax.Array]:
   """(scale, shift) with norm(h) == h * scale + shift when `norm` uses its running averages."""
   scale = jax.lax.rsqrt(norm.var[...] + norm.epsilon)
