@@ -4,7 +4,7 @@ r"""Evaluates SpinNet and FPFH descriptors side by side under the published prot
   python evaluate.py --dataset 3dmatch --data_dir data/3DMatch --num_keypoints 5000 \
       --output results.json --plots plots/
   python evaluate.py --dataset synthetic --descriptor fpfh --keypoints fps:500
-  python evaluate.py --precision bfloat16   # SpinNet's faster, opt-in arithmetic
+  python evaluate.py --precision bfloat16   # opt-in bfloat16 network (for GPUs)
 
 Both descriptors see the same pairs and keypoints. The protocol (thresholds, keypoints, pairs,
 matching) is printed first; the results JSON (one per descriptor), the table and the FMR curves go

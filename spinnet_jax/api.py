@@ -6,7 +6,7 @@ devices; given tracers (inside the user's `jax.jit` or `jax.vmap`) it runs the p
 `describe_patches` takes ready patches; `make_describe_fn` returns a pure function, with a form
 that takes the weights as an argument, for the user's own JAX code. Every entry takes the
 network's `precision`: "float32" (the default, parity with the published model) or "bfloat16"
-(opt-in, faster), each with its own compiled program.
+(opt-in, for GPUs), each with its own compiled program.
 """
 
 from __future__ import annotations
@@ -192,8 +192,9 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
       Moving the cloud, keypoints and sensor together leaves the descriptors unchanged.
     precision: the network's arithmetic. "float32" (default) is the parity mode: full float32
       convolutions on every backend. "bfloat16" is opt-in: each convolution's inputs and weights
-      are rounded to bfloat16 and accumulated in float32, faster on CPUs and GPUs, with
-      descriptors within cosine ~0.9999 of float32 (README "Speed"). The neighbour search and
+      are rounded to bfloat16 and accumulated in float32, meant for GPUs' tensor cores (not
+      faster on CPU, where XLA computes bfloat16 convolutions in float32), with descriptors
+      within cosine ~0.9999 of float32 (README "Speed"). The neighbour search and
       the spatial transformer stay float32 either way. Each precision has its own compiled
       program.
 
@@ -266,7 +267,7 @@ def describe_patches(patches: np.ndarray | jax.Array, *, model: ModelLike = "3dm
     normalize: L2-normalise the descriptors.
     batch_size: patches per network call; each call is split across `jax.local_devices()`.
     precision: the network's arithmetic, "float32" (default, parity with the published model)
-      or "bfloat16" (opt-in, faster); see `describe`.
+      or "bfloat16" (opt-in, for GPUs); see `describe`.
 
   Returns:
     (B, 32) float32 descriptors, numpy for numpy input, jax.Array for jax input.
@@ -390,15 +391,15 @@ def make_describe_fn(model: ModelLike = "3dmatch", *, normalize: bool = True,
   clouds yourself first), the patch order is drawn from `key` for random-sampling presets, and
   patches are processed `batch_size` at a time with `lax.map` to bound memory. Its `apply(params,
   points, keypoints, key)` takes the weights as an argument. Under your own `jax.jit` the
-  program compiles with your XLA options, not spinnet_jax's (on CPU, bfloat16 is fastest with
-  XLA's default options).
+  program compiles with your XLA options, not spinnet_jax's; the network is as fast with XLA's
+  defaults on CPU (README "Speed").
 
   Args:
     model: a preset name, a checkpoint path, or a loaded `SpinNetModel`.
     normalize: return L2-normalised descriptors.
     batch_size: patches per `lax.map` step (default 8 on CPU, 64 on accelerators).
     precision: the network's arithmetic, "float32" (default, parity with the published model)
-      or "bfloat16" (opt-in, faster); see `describe`.
+      or "bfloat16" (opt-in, for GPUs); see `describe`.
 
   Returns:
     A `DescribeFn`.

@@ -28,9 +28,9 @@ from spinnet_jax import input_checks, io, metrics
 from spinnet_jax.network import PRECISIONS
 
 # How the entry points' --precision is documented (spinnet-register here, evaluate.py).
-PRECISION_HELP = ("float32 (default; parity with the published model) or bfloat16 (opt-in: "
-                  "faster on CPU and GPU, descriptors within cosine ~0.9999 of float32's; README "
-                  "\"Speed\" has the measured cost)")
+PRECISION_HELP = ("float32 (default; parity with the published model) or bfloat16 (opt-in, "
+                  "for GPUs' tensor cores; not faster on CPU; descriptors within cosine ~0.9999 "
+                  "of float32's; README \"Speed\" has the measured cost)")
 
 
 def quiet_startup_noise() -> None:

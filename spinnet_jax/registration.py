@@ -337,7 +337,7 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
     ransac_iterations: RANSAC iteration budget.
     batch_size: patches per describe call (default: the device's).
     precision: the network's arithmetic, "float32" (default, parity with the published model)
-      or "bfloat16" (opt-in, faster; see `spinnet_jax.describe`).
+      or "bfloat16" (opt-in, for GPUs; see `spinnet_jax.describe`).
 
   Returns:
     A `Registration` with the transform and its fit figures.

@@ -73,7 +73,7 @@ def test_help_lists_layouts_and_exits_0(tmp_path):
   # The docstring's shell continuations survive as written.
   assert "--num_keypoints 5000 \\\n" in text
   words = " ".join(text.split())  # absl wraps the flag help at its own width
-  assert "--precision: <float32|bfloat16>" in words and "bfloat16 (opt-in: faster" in words
+  assert "--precision: <float32|bfloat16>" in words and "bfloat16 (opt-in, for GPUs" in words
   assert "cosine ~0.9999" in words
 
 
