@@ -331,8 +331,9 @@ def voxel_query_pruned(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, j
       (rows,) = jnp.nonzero(candidate, size=size, fill_value=n)  # ascending: order is kept
       words = pack_hits(block_centres, points[rows], preset.voxel_radius)
       hits, hit_counts = first_hits_few_words(words, preset.points_per_voxel)
-      slot = jnp.arange(preset.points_per_voxel)[None, :]
-      return jnp.where(slot < hit_counts[:, None], rows[hits], 0), hit_counts
+      # The hits index the candidate list; they are mapped back to patch rows after the loop
+      # (`rows[hits]` here, inside the loop body, cost 5x more per element on XLA:CPU).
+      return hits, hit_counts, jnp.pad(rows, (0, buckets[-1] - size), constant_values=n)
     return run
 
   def block(args):
@@ -344,7 +345,11 @@ def voxel_query_pruned(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, j
     return _switch_keeping_pruning(bucket, tuple(scan(size) for size in buckets), candidate,
                                    block_centres, padded)
 
-  indices, counts = jax.lax.map(block, (centres, radius, low, high))
+  hits, counts, rows = jax.lax.map(block, (centres, radius, low, high))
+  indices = jnp.take_along_axis(rows[:, None, :], hits.reshape(hits.shape[0], -1)[:, None, :],
+                                axis=2, mode="promise_in_bounds").reshape(hits.shape)
+  slot = jnp.arange(preset.points_per_voxel)
+  indices = jnp.where(slot < counts[..., None], indices, 0)
   return indices.reshape(-1, preset.points_per_voxel), counts.reshape(-1)
 
 
@@ -393,9 +398,7 @@ def spun_coordinates(aligned: jax.Array, indices: jax.Array, counts: jax.Array,
     # Quirk kept for weight parity: the published kernel leaves index 0 in every slot of an empty
     # voxel and masks all but slot 0, so an empty voxel carries the offset of patch row 0.
     filled = filled | ((counts[..., None] == 0) & (slot == 0))
-  take = jax.vmap(lambda points, rows: points[rows]) if aligned.ndim == 3 else (
-      lambda points, rows: points[rows])
-  local = [jnp.where(filled, take(aligned[..., axis], indices) - centres[:, axis, None], 0.0)
+  local = [jnp.where(filled, _take_rows(aligned[..., axis], indices) - centres[:, axis, None], 0.0)
            for axis in range(3)]
   # Sector l is turned by -2 pi l / L about +Z: (x, y) -> (c x - s y, s x + c y).
   spins = _sector_spins(preset)
@@ -404,6 +407,20 @@ def spun_coordinates(aligned: jax.Array, indices: jax.Array, counts: jax.Array,
   sin = jnp.asarray(np.tile(spins[:, 1, 0], voxels_per_sector))[:, None]
   x, y, z = local
   return cos * x - sin * y, sin * x + cos * y, z
+
+
+def _take_rows(values: jax.Array, rows: jax.Array) -> jax.Array:
+  """values[..., rows] per batch member: (n,) or (B, n) values, (..., V, k) or (B, V, k) rows.
+
+  One flat gather with XLA's own bounds handling (`promise_in_bounds`: XLA clamps) instead of
+  a vmapped gather with jnp's default masking: the rows come from `voxel_query` and are always in
+  range, and on XLA:CPU the flat form ran 1.6x faster (7 against 11 ms per patch on one core).
+  """
+  if values.ndim == 1:
+    return values.at[rows].get(mode="promise_in_bounds")
+  batch, n = values.shape
+  offsets = (jnp.arange(batch, dtype=rows.dtype) * n).reshape((batch,) + (1,) * (rows.ndim - 1))
+  return values.reshape(-1).at[rows + offsets].get(mode="promise_in_bounds")
 
 
 def spun_voxels(aligned: jax.Array, preset: Preset) -> jax.Array:
