@@ -1,13 +1,16 @@
 """Layouts for the network's cylindrical convolutions under XLA:CPU, per layer, defaults vs YNNPACK off.
 
 Each of the 11 convolutions of the 3dmatch network (batch 8; the 3x3x3 ones as 2D convolutions with
-the radial slices in channels, as `network.py` runs them) is computed five ways: `conv`
-(`lax.conv_general_dilated`), `shift` (one dot per tap on a shifted slice of the input, summed),
-`im2col` (the taps concatenated into channels, one dot), `outshift` (one dot to all taps' outputs,
-then a shifted sum of the outputs), and `outshift` with bfloat16 inputs (where XLA:CPU's AMX dots
-would pay). Each is compiled with XLA's default options and with YNNPACK fusions off, checked
-against `conv`, and timed interleaved, best of `--repeats`. Prints GFLOP/s per layer and the total
-time per variant, with the load average.
+the radial slices in channels, as `network.py` runs them) is computed five ways from the same
+unpadded input: `conv` (exactly what the network runs: `network.wrap_azimuth`, then
+`network._convolve`, the convolution that zero-pads elevation itself with one spare output row that
+is sliced off), and four layouts on the fully padded input (azimuth wrapped, elevation zero-padded)
+followed by valid taps: `shift` (one dot per tap on a shifted slice of the input, summed), `im2col`
+(the taps concatenated into channels, one dot), `outshift` (one dot to all taps' outputs, then a
+shifted sum of the outputs), and `outshift` with bfloat16 inputs (where XLA:CPU's AMX dots would
+pay). Each is compiled with XLA's default options and with YNNPACK fusions off, checked against
+`conv`, and timed interleaved, best of `--repeats`. Prints GFLOP/s per layer and the total time per
+variant, with the load average.
 
 Run:  python benchmarks/conv_layouts.py [--repeats 5]
 """
@@ -33,19 +36,21 @@ LAYERS = (("3d-1", BATCH * 7, 48, 32, 3, 1), ("3d-2", BATCH * 5, 96, 32, 3, 1),
 
 
 def _variants():
-  import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.network import cylindrical_pad  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import network  # pylint: disable=g-import-not-at-top
 
-  def padded(x, w, d):
-    k = w.shape[0]
-    p = (k - 1) * d // 2
-    return cylindrical_pad(x, p, 1, 2), k, x.shape[1], x.shape[2]
+  convolve = network._convolve  # pylint: disable=protected-access
 
   def conv(x, w, d):
-    x, *_ = padded(x, w, d)
-    return jax.lax.conv_general_dilated(x, w, (1, 1), "VALID", rhs_dilation=(d, d),
-                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    pad = (w.shape[0] - 1) * d // 2
+    return convolve(network.wrap_azimuth(x, pad, 2), w, d, pad, "float32")
+
+  def padded(x, w, d):
+    """The fully padded input of the layouts below (azimuth wrapped, elevation zero-padded)."""
+    k = w.shape[0]
+    p = (k - 1) * d // 2
+    x_padded = jnp.pad(network.wrap_azimuth(x, p, 2), ((0, 0), (p, p), (0, 0), (0, 0)))
+    return x_padded, k, x.shape[1], x.shape[2]
 
   def taps(x, k, d, h, v):
     return [x[:, i * d:i * d + h, j * d:j * d + v, :] for i in range(k) for j in range(k)]
