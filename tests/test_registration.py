@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
+import pathlib
+import re
 import subprocess
 import sys
 
@@ -100,6 +103,16 @@ def test_scale_warning_names_the_likely_unit():
 def _run_register(*args):
   return subprocess.run([sys.executable, "-m", "spinnet_jax.cli", *map(str, args)],
                         capture_output=True, text=True, timeout=3000)
+
+
+def test_benchmarks_run_modules_that_exist():
+  # benchmarks/faults.py once ran `-m spinnet_jax.register` after the command moved to cli.py
+  # (spinnet_jax.register is now a function): the import error was graded as a silent fault.
+  benchmarks = pathlib.Path(__file__).resolve().parent.parent / "benchmarks"
+  modules = {m for path in benchmarks.glob("*.py")
+             for m in re.findall(r'"-m",\s*"([\w.]+)"', path.read_text())}
+  assert "spinnet_jax.cli" in modules
+  assert [m for m in sorted(modules) if importlib.util.find_spec(m) is None] == []
 
 
 def test_register_takes_a_precision_and_refuses_unknown_ones(tmp_path):
