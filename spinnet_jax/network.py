@@ -80,16 +80,6 @@ def wrap_azimuth(x: jax.Array, pad: int, azimuth_axis: int) -> jax.Array:
   return jnp.pad(x, widths, mode="wrap")
 
 
-def cylindrical_pad(x: jax.Array, pad: int, elevation_axis: int, azimuth_axis: int) -> jax.Array:
-  """Pads `pad` cells: zeros along elevation, wrap-around along azimuth, nothing elsewhere."""
-  x = wrap_azimuth(x, pad, azimuth_axis)
-  if pad == 0:
-    return x
-  widths = [(0, 0)] * x.ndim
-  widths[elevation_axis] = (pad, pad)
-  return jnp.pad(x, widths)
-
-
 def _scaled(kernel: jax.Array, bias: jax.Array, scale: jax.Array | None,
             shift: jax.Array | None) -> tuple[jax.Array, jax.Array]:
   """Kernel and bias of `conv(x) * scale + shift` (scale per output channel, the last axis)."""
@@ -134,7 +124,8 @@ class CylindricalConv2d(nnx.Module):
   """Dilated k x k convolution over (elevation, azimuth) that keeps the K x L size.
 
   Pads (k - 1) * dilation / 2 cells on each side (zeros along elevation, wrap-around along
-  azimuth) before a valid convolution, as the published model does before every layer.
+  azimuth), as the published model does before every layer: the wrap-around before the
+  convolution, the zeros inside it (`_convolve`).
   """
 
   def __init__(self, in_features: int, out_features: int, kernel_size: int, dilation: int, *,
