@@ -9,7 +9,8 @@ program alone has run (before the other variants are compiled). Every jitted fun
 compiled twice in the same process, with XLA's default options and with YNNPACK fusions off
 (`compiler_options={"xla_cpu_experimental_ynn_fusion_type": ""}`), and the two are timed
 interleaved, best of `--repeats`, because the machine may be shared. Then the float32 matmul rate
-of the same run and the load average.
+of the same run, the load average and the CPU model with its vector/matrix extensions (AVX-512,
+AMX: figures from different CPUs are not comparable).
 
 Run:  python benchmarks/describe.py [--repeats 5] [--batch_sizes 1,8,32] [--precisions ...]
 Uses the golden 3DMatch patches from ../shared when present, else random patches.
@@ -131,6 +132,27 @@ def matmul_gflops(size: int = 4096, repeats: int = 5) -> float:
   return 2 * size**3 / t / 1e9
 
 
+def cpu_description() -> str:
+  """The CPU model and the vector/matrix extensions that decide XLA:CPU's speed here.
+
+  Figures from different machines are not comparable: AMX (bfloat16 matrix tiles, Intel
+  Sapphire Rapids and later) is what makes bfloat16 dots fast on CPU, and AVX-512 doubles the
+  float32 vector width of AVX2. Reads /proc/cpuinfo (Linux); elsewhere says it does not know.
+  """
+  try:
+    text = pathlib.Path("/proc/cpuinfo").read_text()
+  except OSError:
+    return "CPU: unknown (no /proc/cpuinfo)"
+  fields = dict(line.split(":", 1) for line in text.splitlines() if ":" in line)
+  fields = {k.strip(): v.strip() for k, v in fields.items()}
+  flags = set(fields.get("flags", "").split())
+  wanted = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+  present = [f for f in wanted if f in flags]
+  absent = [f for f in wanted if f not in flags]
+  return (f"CPU: {fields.get('model name', 'unknown')}; has {', '.join(present) or 'none'}; "
+          f"lacks {', '.join(absent) or 'none'}")
+
+
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--batch_sizes", default="1,8,32")
@@ -153,6 +175,7 @@ def main() -> None:
                            check=True, env=env)
       rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
       loads.append(os.getloadavg()[0])
+  print(cpu_description())
   print(f"backend: {rows[0]['backend']}   XLA_FLAGS={rows[0]['xla_flags']!r}   "
         f"load average (1 min) during the run: {min(loads):.1f}-{max(loads):.1f} on "
         f"{os.cpu_count()} CPUs")
