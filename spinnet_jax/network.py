@@ -80,6 +80,32 @@ def wrap_azimuth(x: jax.Array, pad: int, azimuth_axis: int) -> jax.Array:
   return jnp.pad(x, widths, mode="wrap")
 
 
+def wrap_azimuth_in_place(x: jax.Array, azimuth_axis: int) -> jax.Array:
+  """`wrap_azimuth(x, 1, azimuth_axis)` written as updates of one buffer, not as a concatenation.
+
+  For the point layer's output: XLA fuses the producer of a concatenation into it, and the fused
+  point layer then ran in scalar code (the network took 367 instead of 341 ms per batch of 8 on
+  2 cores). Written into a buffer, the point layer stays one vectorised loop over its own shape.
+  """
+  shape = list(x.shape)
+  shape[azimuth_axis] += 2
+  start = [0] * x.ndim
+  start[azimuth_axis] = 1
+  return _fill_wrap(jax.lax.dynamic_update_slice(jnp.zeros(shape, x.dtype), x, start),
+                    azimuth_axis)
+
+
+def _fill_wrap(out: jax.Array, azimuth_axis: int) -> jax.Array:
+  """Copies sector L into cell 0 and sector 1 into cell L + 1 of a buffer of L + 2 cells."""
+  sectors = out.shape[azimuth_axis] - 2
+  first = jax.lax.slice_in_dim(out, 1, 2, axis=azimuth_axis)
+  last = jax.lax.slice_in_dim(out, sectors, sectors + 1, axis=azimuth_axis)
+  start = [0] * out.ndim
+  out = jax.lax.dynamic_update_slice(out, last, start)
+  start[azimuth_axis] = sectors + 1
+  return jax.lax.dynamic_update_slice(out, first, start)
+
+
 def _scaled(kernel: jax.Array, bias: jax.Array, scale: jax.Array | None,
             shift: jax.Array | None) -> tuple[jax.Array, jax.Array]:
   """Kernel and bias of `conv(x) * scale + shift` (scale per output channel, the last axis)."""
@@ -105,10 +131,17 @@ class CylindricalConv3d(nnx.Module):
                                              maxval=bound))
 
   def __call__(self, x: jax.Array, kernel_scale: jax.Array | None = None,
-               bias_shift: jax.Array | None = None, precision: str = "float32") -> jax.Array:
-    """Convolves; `kernel_scale`/`bias_shift` apply a per-channel affine map to the output."""
+               bias_shift: jax.Array | None = None, precision: str = "float32",
+               wrapped: bool = False) -> jax.Array:
+    """Convolves; `kernel_scale`/`bias_shift` apply a per-channel affine map to the output.
+
+    `wrapped=True` says `x` already carries one cell of azimuth wrap-around on each side
+    (L + 2 sectors); the output has L sectors either way.
+    """
+    if not wrapped:
+      x = wrap_azimuth(x, 1, azimuth_axis=3)
     batch, shells, rings, sectors, channels = x.shape
-    x = wrap_azimuth(x, 1, azimuth_axis=3)
+    sectors -= 2
     out_shells = shells - 2
     # Stack the radial neighbours into channels: (B * (J - 2), K, L + 2, 3 * C_in), ordered
     # (radial offset, channel) to match the kernel reshaped below.
@@ -203,20 +236,28 @@ class SpinNet(nnx.Module):
       # so it commutes with the max and runs once per voxel instead of once per point.
       scale, shift = _folded_norm(self.point_norm)
       w, bias = w * scale, bias * scale + shift
-    # Three broadcast multiply-adds rather than a 3-wide dot: XLA fuses them with the max
-    # (PERF_NOTES.md), so the (.., k_v, 16) embedding is never stored.
-    h = (x[..., None] * w[0] + y[..., None] * w[1]) + z[..., None] * w[2]
     if folded:
-      return jax.nn.relu(jnp.max(h, axis=-2) + bias)
+      # The max over the k_v points as a chain of elementwise maxima, one point at a time: XLA:CPU
+      # emits that as one vectorised loop over (voxel, feature), where `jnp.max(h, axis=-2)` became
+      # a reduction it ran in scalar code (39 against 12.5 ms per batch of 8, 3dmatch, 2 cores).
+      # Its consumer must not be a concatenation (`radial_features`, `wrap_azimuth_in_place`).
+      # Three broadcast multiply-adds rather than a 3-wide dot, so the (.., k_v, 16) embedding is
+      # never stored (PERF_NOTES.md).
+      best = None
+      for i in range(x.shape[-1]):
+        h = (x[..., i, None] * w[0] + y[..., i, None] * w[1]) + z[..., i, None] * w[2]
+        best = h if best is None else jnp.maximum(best, h)
+      return jax.nn.relu(best + bias)
+    h = (x[..., None] * w[0] + y[..., None] * w[1]) + z[..., None] * w[2]
     return jnp.max(jax.nn.relu(self.point_norm(h + bias)), axis=-2)
 
   def radial_features(self, features: jax.Array, precision: str = "float32") -> jax.Array:
     """The four 3D convolutions: (B, 9, K, L, 16) -> (B, K, L, 64)."""
     if features.shape[1] != 9:
       raise ValueError(f"SpinNet needs 9 radial shells, got a volume with {features.shape[1]}.")
-    x = features
-    for conv, norm in zip(self.conv3d, self.norm3d):
-      x = jax.nn.relu(_conv_norm(conv, norm, x, precision))
+    x = wrap_azimuth_in_place(features, 3)
+    for i, (conv, norm) in enumerate(zip(self.conv3d, self.norm3d)):
+      x = jax.nn.relu(_conv_norm(conv, norm, x, precision, wrapped=i == 0))
     return x[:, 0]
 
   def feature_map(self, x: jax.Array, precision: str = "float32") -> jax.Array:
@@ -284,12 +325,12 @@ def _folded_norm(norm: nnx.BatchNorm) -> tuple[jax.Array, jax.Array]:
 
 
 def _conv_norm(conv: "CylindricalConv3d | CylindricalConv2d", norm: nnx.BatchNorm,
-               x: jax.Array, precision: str) -> jax.Array:
+               x: jax.Array, precision: str, **kwargs) -> jax.Array:
   """norm(conv(x)); in inference mode the BatchNorm is folded into the kernel and bias."""
   if not norm.use_running_average:
-    return norm(conv(x, precision=precision))
+    return norm(conv(x, precision=precision, **kwargs))
   scale, shift = _folded_norm(norm)
-  return conv(x, kernel_scale=scale, bias_shift=shift, precision=precision)
+  return conv(x, kernel_scale=scale, bias_shift=shift, precision=precision, **kwargs)
 
 
 def torch_state_dict_to_variables(state_dict: dict[str, np.ndarray]) -> dict:
