@@ -22,6 +22,10 @@ import numpy as np
 from spinnet_jax.presets import Preset
 
 _WORD_BITS = 32
+# From this many words per row on, `first_hits_few_words` locates each slot's word by counting and
+# gathers it (single core, 3dmatch, 8 golden patches: the voxel query 13.3 -> 12.7 ms per patch,
+# and 4.2 -> 2.8 s to compile, as the unrolled select loop no longer runs over up to 64 words).
+_GATHER_WORDS = 8
 # Full float32 for the few small products here: JAX's default on GPU is TF32, which would move
 # points across voxel boundaries. On CPU it changes nothing.
 _FULL = jax.lax.Precision.HIGHEST
@@ -189,20 +193,38 @@ def first_hits(words: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
   return jnp.where(slot < counts[:, None], indices, 0), counts
 
 
-def first_hits_few_words(words: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
-  """`first_hits` for rows of a few words (up to ~64): a scan over the words, no gathers.
+def first_hits_few_words(words: jax.Array, k: int, slot_major: bool = False
+                         ) -> tuple[jax.Array, jax.Array]:
+  """`first_hits` for rows of a few words (up to ~64), with at most two gathers per slot.
 
-  Slot s of a row lies in the word whose exclusive and inclusive prefix counts bracket s; one
-  pass over the words finds it for every slot at once with selects, which XLA:CPU vectorises,
-  where the binary search of `first_hits` needs a gather per step (2-3x slower at this size).
+  Slot s of a row lies in the word whose exclusive and inclusive prefix counts bracket s. For
+  rows of fewer than `_GATHER_WORDS` words one pass over the words finds it for every slot at
+  once with selects, which XLA:CPU vectorises; for longer rows each slot counts the words before
+  its own and gathers that word. The binary search of `first_hits` needs a gather per step
+  (2-3x slower at this size).
   Same results as `first_hits`, except that slots past a row's count are unspecified (callers
-  mask them with the returned counts).
+  mask them with the returned counts). `slot_major=True` returns the indices as (k, q), the
+  layout they are computed in: transposing inside the computation made XLA:CPU fuse the bit
+  selection into the transpose and run it in scalar code.
   """
   num_rows, num_words = words.shape
   words_t = words.T  # (w, q): the rows run along the vectorised axis
   per_word = jax.lax.population_count(words_t).astype(jnp.int32)
-  inclusive = jnp.cumsum(per_word, axis=0)
+  # Not jnp.cumsum: XLA:CPU runs that as a reduce-window of quadratic cost in scalar code (0.4 ms
+  # per call at 32 words); the log-depth scan is a few vectorised adds.
+  inclusive = jax.lax.associative_scan(jnp.add, per_word, axis=0)
   exclusive = inclusive - per_word
+  if num_words >= _GATHER_WORDS:
+    # Many words: count the words before each slot's (one compare and add per word and slot)
+    # and fetch its word and prefix with two gathers, instead of three selects per word and slot.
+    slot = jnp.arange(k, dtype=jnp.int32)[None, :, None]
+    word = jnp.sum((inclusive[:, None, :] <= slot).astype(jnp.int32), axis=0)
+    word = jnp.minimum(word, num_words - 1)
+    bits = jnp.take_along_axis(words_t, word, axis=0, mode="promise_in_bounds")
+    before = jnp.take_along_axis(exclusive, word, axis=0, mode="promise_in_bounds")
+    position = _select_bit(bits, slot[0] - before)
+    indices = word * _WORD_BITS + position
+    return (indices if slot_major else indices.T), inclusive[-1]
   slot = jnp.arange(k, dtype=jnp.int32)[:, None]
   word = jnp.zeros((k, num_rows), jnp.int32)
   bits = jnp.zeros((k, num_rows), jnp.uint32)
@@ -213,7 +235,8 @@ def first_hits_few_words(words: jax.Array, k: int) -> tuple[jax.Array, jax.Array
     bits = jnp.where(here, words_t[w][None], bits)
     before = jnp.where(here, exclusive[w][None], before)
   position = _select_bit(bits, slot - before)
-  return (word * _WORD_BITS + position).T, inclusive[-1]
+  indices = word * _WORD_BITS + position
+  return (indices if slot_major else indices.T), inclusive[-1]
 
 
 def _select_bit(bits: jax.Array, rank: jax.Array) -> jax.Array:
@@ -275,7 +298,8 @@ def _query_groups(preset: Preset) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
   return centres, as32(radius), as32(low), as32(high)
 
 
-def voxel_query(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Array]:
+def voxel_query(aligned: jax.Array, preset: Preset, index_dtype=jnp.int32
+                ) -> tuple[jax.Array, jax.Array]:
   """Ball query of every voxel centre over one aligned patch, in the backend's best formulation.
 
   On CPU the pruned per-block query (`voxel_query_pruned`); elsewhere (GPU, TPU) the dense one
@@ -283,16 +307,23 @@ def voxel_query(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Arra
   indices and counts (exact ball membership, first k_v hits in row order). The choice is made when
   the program is lowered for its device (`lax.platform_dependent`), not from the default backend.
 
+  Args:
+    aligned: (n, 3) aligned patch.
+    preset: the grid geometry.
+    index_dtype: integer type of the returned indices; int16 (n < 32768) halves the memory the
+      voxel gathers read.
+
   Returns:
-    indices: (V, k_v) int32 first hits in row order (0 in unused slots).
+    indices: (V, k_v) first hits in row order (0 in unused slots), `index_dtype`.
     counts: (V,) int32 number of points strictly inside each voxel ball (not capped).
   """
   return jax.lax.platform_dependent(
-      aligned, cpu=functools.partial(voxel_query_pruned, preset=preset),
-      default=functools.partial(voxel_query_dense, preset=preset))
+      aligned, cpu=functools.partial(voxel_query_pruned, preset=preset, index_dtype=index_dtype),
+      default=functools.partial(voxel_query_dense, preset=preset, index_dtype=index_dtype))
 
 
-def voxel_query_dense(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Array]:
+def voxel_query_dense(aligned: jax.Array, preset: Preset, index_dtype=jnp.int32
+                      ) -> tuple[jax.Array, jax.Array]:
   """`voxel_query` as one brute-force scan: every voxel ball tests every point of the patch."""
   n = aligned.shape[0]
   padded = jnp.concatenate([aligned, jnp.full(((-n) % _WORD_BITS, 3), np.float32(1e30),
@@ -300,10 +331,11 @@ def voxel_query_dense(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, ja
   words = pack_hits(jnp.asarray(voxel_centres(preset)), padded, preset.voxel_radius)
   indices, counts = first_hits_few_words(words, preset.points_per_voxel)
   slot = jnp.arange(preset.points_per_voxel)[None, :]
-  return jnp.where(slot < counts[:, None], indices, 0), counts
+  return jnp.where(slot < counts[:, None], indices, 0).astype(index_dtype), counts
 
 
-def voxel_query_pruned(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, jax.Array]:
+def voxel_query_pruned(aligned: jax.Array, preset: Preset, index_dtype=jnp.int32
+                       ) -> tuple[jax.Array, jax.Array]:
   """`voxel_query` that tests, per block of rings of one shell, only the points that can hit it.
 
   Exact (the same hits as a brute-force scan of all points), but each block only tests the points
@@ -330,9 +362,10 @@ def voxel_query_pruned(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, j
     def run(candidate, block_centres, points):
       (rows,) = jnp.nonzero(candidate, size=size, fill_value=n)  # ascending: order is kept
       words = pack_hits(block_centres, points[rows], preset.voxel_radius)
-      hits, hit_counts = first_hits_few_words(words, preset.points_per_voxel)
-      # The hits index the candidate list; they are mapped back to patch rows after the loop
-      # (`rows[hits]` here, inside the loop body, cost 5x more per element on XLA:CPU).
+      hits, hit_counts = first_hits_few_words(words, preset.points_per_voxel, slot_major=True)
+      # The hits (k_v, voxels) index the candidate list; they are mapped back to patch rows and
+      # transposed after the loop (`rows[hits]` here, inside the loop body, cost 5x more per
+      # element on XLA:CPU).
       return hits, hit_counts, jnp.pad(rows, (0, buckets[-1] - size), constant_values=n)
     return run
 
@@ -346,10 +379,12 @@ def voxel_query_pruned(aligned: jax.Array, preset: Preset) -> tuple[jax.Array, j
                                    block_centres, padded)
 
   hits, counts, rows = jax.lax.map(block, (centres, radius, low, high))
-  indices = jnp.take_along_axis(rows[:, None, :], hits.reshape(hits.shape[0], -1)[:, None, :],
-                                axis=2, mode="promise_in_bounds").reshape(hits.shape)
+  indices = jnp.take_along_axis(rows.astype(index_dtype)[:, None, :],
+                                hits.reshape(hits.shape[0], -1)[:, None, :], axis=2,
+                                mode="promise_in_bounds").reshape(hits.shape)
+  indices = jnp.swapaxes(indices, 1, 2)  # (blocks, voxels, k_v)
   slot = jnp.arange(preset.points_per_voxel)
-  indices = jnp.where(slot < counts[..., None], indices, 0)
+  indices = jnp.where(slot < counts[..., None], indices, jnp.zeros((), index_dtype))
   return indices.reshape(-1, preset.points_per_voxel), counts.reshape(-1)
 
 
@@ -419,8 +454,8 @@ def _take_rows(values: jax.Array, rows: jax.Array) -> jax.Array:
   if values.ndim == 1:
     return values.at[rows].get(mode="promise_in_bounds")
   batch, n = values.shape
-  offsets = (jnp.arange(batch, dtype=rows.dtype) * n).reshape((batch,) + (1,) * (rows.ndim - 1))
-  return values.reshape(-1).at[rows + offsets].get(mode="promise_in_bounds")
+  offsets = (jnp.arange(batch, dtype=jnp.int32) * n).reshape((batch,) + (1,) * (rows.ndim - 1))
+  return values.reshape(-1).at[rows.astype(jnp.int32) + offsets].get(mode="promise_in_bounds")
 
 
 def spun_voxels(aligned: jax.Array, preset: Preset) -> jax.Array:
@@ -451,14 +486,20 @@ def voxel_lookup(offsets: jax.Array, keypoints: jax.Array, preset: Preset
     preset: the grid geometry (static).
 
   Returns:
-    aligned (B, n, 3), indices (B, V, k_v) and counts (B, V), as `voxel_query` gives them.
+    aligned (B, n, 3), indices (B, V, k_v) and counts (B, V), as `voxel_query` gives them
+    (indices int16 when n < 32768, else int32).
   """
   offsets = jnp.asarray(offsets, jnp.float32)
   keypoints = jnp.asarray(keypoints, jnp.float32)
 
+  # Row indices in int16 where they fit: the per-patch loop writes them and three gathers read
+  # them, so half the bytes made the transformer faster (single core: gathers 7.3 -> 6.3 ms per
+  # patch).
+  index_dtype = jnp.int16 if offsets.shape[1] <= np.iinfo(np.int16).max else jnp.int32
+
   def one(args):
     aligned = aligned_patch(*args, preset.use_reference_axis)
-    return (aligned,) + voxel_query(aligned, preset)
+    return (aligned,) + voxel_query(aligned, preset, index_dtype)
 
   # On CPU a loop rather than vmap over the batch keeps one patch's bit masks alive at a time and
   # stops XLA from duplicating the ordered selection into its consumers (see PERF_NOTES.md); the

@@ -74,6 +74,45 @@ def test_dense_query_equals_pruned_on_golden_patches(golden):
   np.testing.assert_array_equal(dense[0], pruned[0])
 
 
+@pytest.mark.parametrize("num_words", [1, 3, st._GATHER_WORDS - 1, st._GATHER_WORDS, 20, 64])
+def test_first_hits_few_words_both_formulations_match_a_reference(num_words):
+  # Rows of fewer than _GATHER_WORDS words take the select scan, longer ones the count-and-gather
+  # form; both must give the first k set bits in index order, in either layout.
+  rng = np.random.default_rng(num_words)
+  density = rng.uniform(0.0, 0.6, size=(200, 1))
+  bits = rng.random((200, num_words * 32)) < density
+  bits[:5] = False  # empty rows
+  words = np.zeros((200, num_words), np.uint32)
+  for b in range(32):
+    words |= bits[:, b::32].astype(np.uint32) << np.uint32(b)
+  k = 30
+  hits, counts = jax.jit(lambda w: st.first_hits_few_words(w, k))(jnp.asarray(words))
+  hits_t, counts_t = jax.jit(lambda w: st.first_hits_few_words(w, k, slot_major=True))(
+      jnp.asarray(words))
+  np.testing.assert_array_equal(np.asarray(hits_t).T, hits)
+  np.testing.assert_array_equal(counts_t, counts)
+  order = np.arange(bits.shape[1])
+  for row in range(200):
+    expected = order[bits[row]]
+    assert counts[row] == len(expected)
+    used = min(k, len(expected))
+    np.testing.assert_array_equal(np.asarray(hits[row, :used]), expected[:used])
+
+
+def test_voxel_lookup_int16_indices_equal_the_int32_query():
+  preset = small_preset()
+  aligned = _aligned_patches(preset, 2)
+  keypoints = jnp.ones((2, 3), jnp.float32)
+  _, indices, counts = jax.jit(lambda o, k: st.voxel_lookup(o, k, preset))(aligned, keypoints)
+  assert indices.dtype == jnp.int16
+  aligned_again = jax.vmap(lambda o, k: st.aligned_patch(o, k, preset.use_reference_axis))(
+      aligned, keypoints)
+  wide = jax.jit(jax.vmap(lambda a: st.voxel_query(a, preset)))(aligned_again)
+  assert wide[0].dtype == jnp.int32
+  np.testing.assert_array_equal(indices, wide[0])
+  np.testing.assert_array_equal(counts, wide[1])
+
+
 def _lowered_text(model, precision):
   graphdef, state = nnx.split(model.network)
   preset = model.preset
