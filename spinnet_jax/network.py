@@ -280,8 +280,9 @@ class SpinNet(nnx.Module):
                        precision: str = "float32") -> jax.Array:
     """Raw descriptors (B, 32) of volumes given as planar x, y, z arrays (B, J, K, L, k_v).
 
-    The same as calling the network on `stack([x, y, z], -1)`; inside one jit it lets XLA fuse
-    the voxel gathers (`spatial_transformer.voxel_coordinates`) into the point layer.
+    The same as calling the network on `stack([x, y, z], -1)`, without building that volume:
+    the planar arrays of `spatial_transformer.voxel_coordinates` go straight into the point layer,
+    which reads each coordinate once per feature from contiguous rows.
 
     Args:
       x, y, z: the volumes' coordinates, float32.
