@@ -80,30 +80,25 @@ def wrap_azimuth(x: jax.Array, pad: int, azimuth_axis: int) -> jax.Array:
   return jnp.pad(x, widths, mode="wrap")
 
 
-def wrap_azimuth_in_place(x: jax.Array, azimuth_axis: int) -> jax.Array:
+def _wrapped_buffer(x: jax.Array, azimuth_axis: int) -> jax.Array:
   """`wrap_azimuth(x, 1, azimuth_axis)` written as updates of one buffer, not as a concatenation.
 
   For the point layer's output: XLA fuses the producer of a concatenation into it, and the fused
   point layer then ran in scalar code (the network took 367 instead of 341 ms per batch of 8 on
   2 cores). Written into a buffer, the point layer stays one vectorised loop over its own shape.
   """
+  sectors = x.shape[azimuth_axis]
   shape = list(x.shape)
   shape[azimuth_axis] += 2
   start = [0] * x.ndim
   start[azimuth_axis] = 1
-  return _fill_wrap(jax.lax.dynamic_update_slice(jnp.zeros(shape, x.dtype), x, start),
-                    azimuth_axis)
-
-
-def _fill_wrap(out: jax.Array, azimuth_axis: int) -> jax.Array:
-  """Copies sector L into cell 0 and sector 1 into cell L + 1 of a buffer of L + 2 cells."""
-  sectors = out.shape[azimuth_axis] - 2
+  out = jax.lax.dynamic_update_slice(jnp.zeros(shape, x.dtype), x, start)
   first = jax.lax.slice_in_dim(out, 1, 2, axis=azimuth_axis)
   last = jax.lax.slice_in_dim(out, sectors, sectors + 1, axis=azimuth_axis)
-  start = [0] * out.ndim
-  out = jax.lax.dynamic_update_slice(out, last, start)
+  start[azimuth_axis] = 0
+  out = jax.lax.dynamic_update_slice(out, last, start)  # cell 0 <- sector L - 1
   start[azimuth_axis] = sectors + 1
-  return jax.lax.dynamic_update_slice(out, first, start)
+  return jax.lax.dynamic_update_slice(out, first, start)  # cell L + 1 <- sector 0
 
 
 def _scaled(kernel: jax.Array, bias: jax.Array, scale: jax.Array | None,
@@ -240,7 +235,7 @@ class SpinNet(nnx.Module):
       # The max over the k_v points as a chain of elementwise maxima, one point at a time: XLA:CPU
       # emits that as one vectorised loop over (voxel, feature), where `jnp.max(h, axis=-2)` became
       # a reduction it ran in scalar code (39 against 12.5 ms per batch of 8, 3dmatch, 2 cores).
-      # Its consumer must not be a concatenation (`radial_features`, `wrap_azimuth_in_place`).
+      # Its consumer must not be a concatenation (`radial_features`, `_wrapped_buffer`).
       # Three broadcast multiply-adds rather than a 3-wide dot, so the (.., k_v, 16) embedding is
       # never stored (PERF_NOTES.md).
       best = None
@@ -255,7 +250,7 @@ class SpinNet(nnx.Module):
     """The four 3D convolutions: (B, 9, K, L, 16) -> (B, K, L, 64)."""
     if features.shape[1] != 9:
       raise ValueError(f"SpinNet needs 9 radial shells, got a volume with {features.shape[1]}.")
-    x = wrap_azimuth_in_place(features, 3)
+    x = _wrapped_buffer(features, 3)
     for i, (conv, norm) in enumerate(zip(self.conv3d, self.norm3d)):
       x = jax.nn.relu(_conv_norm(conv, norm, x, precision, wrapped=i == 0))
     return x[:, 0]

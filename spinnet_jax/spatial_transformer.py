@@ -204,8 +204,8 @@ def first_hits_few_words(words: jax.Array, k: int, slot_major: bool = False
   (2-3x slower at this size).
   Same results as `first_hits`, except that slots past a row's count are unspecified (callers
   mask them with the returned counts). `slot_major=True` returns the indices as (k, q), the
-  layout they are computed in: transposing inside the computation made XLA:CPU fuse the bit
-  selection into the transpose and run it in scalar code.
+  layout they are computed in, so that a caller looping over many blocks of rows can transpose
+  them once after the loop.
   """
   num_rows, num_words = words.shape
   words_t = words.T  # (w, q): the rows run along the vectorised axis
