@@ -214,28 +214,24 @@ def first_hits_few_words(words: jax.Array, k: int, slot_major: bool = False
   # per call at 32 words); the log-depth scan is a few vectorised adds.
   inclusive = jax.lax.associative_scan(jnp.add, per_word, axis=0)
   exclusive = inclusive - per_word
+  slot = jnp.arange(k, dtype=jnp.int32)[:, None]
   if num_words >= _GATHER_WORDS:
     # Many words: count the words before each slot's (one compare and add per word and slot)
     # and fetch its word and prefix with two gathers, instead of three selects per word and slot.
-    slot = jnp.arange(k, dtype=jnp.int32)[None, :, None]
-    word = jnp.sum((inclusive[:, None, :] <= slot).astype(jnp.int32), axis=0)
+    word = jnp.sum((inclusive[:, None, :] <= slot[None]).astype(jnp.int32), axis=0)
     word = jnp.minimum(word, num_words - 1)
     bits = jnp.take_along_axis(words_t, word, axis=0, mode="promise_in_bounds")
     before = jnp.take_along_axis(exclusive, word, axis=0, mode="promise_in_bounds")
-    position = _select_bit(bits, slot[0] - before)
-    indices = word * _WORD_BITS + position
-    return (indices if slot_major else indices.T), inclusive[-1]
-  slot = jnp.arange(k, dtype=jnp.int32)[:, None]
-  word = jnp.zeros((k, num_rows), jnp.int32)
-  bits = jnp.zeros((k, num_rows), jnp.uint32)
-  before = jnp.zeros((k, num_rows), jnp.int32)
-  for w in range(num_words):
-    here = (exclusive[w][None] <= slot) & (slot < inclusive[w][None])
-    word = jnp.where(here, w, word)
-    bits = jnp.where(here, words_t[w][None], bits)
-    before = jnp.where(here, exclusive[w][None], before)
-  position = _select_bit(bits, slot - before)
-  indices = word * _WORD_BITS + position
+  else:
+    word = jnp.zeros((k, num_rows), jnp.int32)
+    bits = jnp.zeros((k, num_rows), jnp.uint32)
+    before = jnp.zeros((k, num_rows), jnp.int32)
+    for w in range(num_words):
+      here = (exclusive[w][None] <= slot) & (slot < inclusive[w][None])
+      word = jnp.where(here, w, word)
+      bits = jnp.where(here, words_t[w][None], bits)
+      before = jnp.where(here, exclusive[w][None], before)
+  indices = word * _WORD_BITS + _select_bit(bits, slot - before)
   return (indices if slot_major else indices.T), inclusive[-1]
 
 
