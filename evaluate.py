@@ -47,11 +47,14 @@ flags.DEFINE_integer("seed", 0, "Seeds keypoints, patches, rotations, RANSAC and
 flags.DEFINE_float("tau_1", 0.10, "Inlier distance threshold (m).")
 flags.DEFINE_float("tau_2", 0.05, "Inlier ratio threshold of feature matching recall.")
 flags.DEFINE_enum("protocol", "default", list(evaluation.PROTOCOLS),
-                  "Evaluation rules: 'published' follows the official SpinNet scripts exactly; "
-                  "'default' differs in: " + protocols.DIFFERENCES_HELP)
+                  "Evaluation rules: 'published' follows the official SpinNet scripts rule by "
+                  "rule, with open3d 0.10/0.11's RANSAC loops reimplemented; what still differs "
+                  "from the scripts: " + protocols.DIFFERENCES_HELP + ". 'default' departs from "
+                  "'published' in: " + protocols.DEFAULT_DIFFERENCES_HELP)
 flags.DEFINE_bool("register", True, "Also run RANSAC and report registration recall.")
-flags.DEFINE_integer("ransac_iterations", None, "RANSAC iterations per pair (default: the "
-                     "protocol's; 50,000 for 'default').")
+flags.DEFINE_integer("ransac_iterations", None, "RANSAC samples per pair at most (default: the "
+                     "protocol's, 50,000; 'published' also stops after 1,000 hypotheses that "
+                     "pass its checkers, the scripts' RANSACConvergenceCriteria(50000, 1000)).")
 flags.DEFINE_list("scenes", None, "Only these scenes (KITTI: sequences).")
 flags.DEFINE_integer("max_pairs", None, "Only the first N pairs (a partial run).")
 flags.DEFINE_string("run_dir", None, "Run folder for JSON, table and plots (default "
@@ -107,8 +110,9 @@ def _keypoints(dataset):
     return dataset, FLAGS.num_keypoints or default
   if "{" in FLAGS.keypoints:
     spec = keypoints.KeypointSpec("file", path=FLAGS.keypoints)
+    # Without --num_keypoints every keypoint of each file is used (None).
     return (datasets.ResampledDataset(dataset, spec, template=FLAGS.keypoints),
-            FLAGS.num_keypoints or 0)
+            FLAGS.num_keypoints)
   spec = keypoints.parse_spec(FLAGS.keypoints)
   if spec.method == "file":
     raise ValueError(f"--keypoints {FLAGS.keypoints}: evaluate.py needs a file per fragment; "

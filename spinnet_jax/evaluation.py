@@ -24,7 +24,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from spinnet_jax import metrics, registration
+from spinnet_jax import metrics, ransac, registration
 from spinnet_jax.datasets import RegistrationDataset, fragment_seed
 # Re-exported: the cache lives in its own module (integrity checks), evaluate() uses it.
 from spinnet_jax.evaluation_cache import DescriptorCache
@@ -112,17 +112,20 @@ def describe_fragments(dataset: RegistrationDataset, backend: DescriptorBackend,
   """{fragment key: (keypoints, descriptors)} for every fragment the pairs use."""
   out = {}
   fragments = dataset.fragments
+  # None: every keypoint of the files (a data set that samples needs a count: 5000 then).
+  count = protocol.num_keypoints
   for n, key in enumerate(_progress(fragments, desc=f"describing ({backend.name})"), start=1):
     start = time.perf_counter()
     points = dataset.load_points(key)
-    if protocol.keypoints_with_replacement and not dataset.has_keypoint_file(key):
-      keypoints = dataset.keypoints(key, points, protocol.num_keypoints, replace=True)
-    elif protocol.shared_subsets and dataset.has_keypoint_file(key):
+    has_file = dataset.has_keypoint_file(key)
+    if protocol.keypoints_with_replacement and not has_file:
+      keypoints = dataset.keypoints(key, points, count or 5000, replace=True)
+    elif (protocol.shared_subsets or count is None) and has_file:
       # Shared per-pair subsets (published 3DMatch) are drawn at matching time: describe every
       # keypoint of the file here.
       keypoints = dataset.keypoints(key, points, 2**31 - 1)
     else:
-      keypoints = dataset.keypoints(key, points, protocol.num_keypoints)
+      keypoints = dataset.keypoints(key, points, count or 5000)
     hits = cache.hits
     descriptors = cache.get_or_compute(backend, points, keypoints,
                                        fragment_seed(protocol.seed, key))
@@ -137,47 +140,60 @@ def describe_fragments(dataset: RegistrationDataset, backend: DescriptorBackend,
 
 
 def _pair_keypoints(pair, described: dict, protocol: Protocol):
-  """Both fragments' keypoints and descriptors; the published per-pair subset where it applies.
+  """The registration's source and target keypoints and descriptors, and the true transform.
 
-  The 3DMatch script draws one index set of --num_keypoints rows from the source's keypoint file
-  and applies it to both fragments, anew for each pair.
+  Under `swap_pairs` (the scripts' direction) the source is the pair's target fragment, i of
+  gt.log's "i j", and the truth the inverse of the pair's. The 3DMatch script draws one index set
+  of --num_keypoints rows from the source's keypoint file and applies it to both fragments, anew
+  for each pair.
   """
-  (src_kp, src_desc), (tgt_kp, tgt_desc) = described[pair.source_key], described[pair.target_key]
-  if protocol.shared_subsets and len(src_kp) > protocol.num_keypoints:
+  source_key, target_key, truth = pair.source_key, pair.target_key, pair.transform
+  if protocol.swap_pairs:
+    source_key, target_key, truth = target_key, source_key, np.linalg.inv(pair.transform)
+  (src_kp, src_desc), (tgt_kp, tgt_desc) = described[source_key], described[target_key]
+  if protocol.shared_subsets and protocol.num_keypoints is not None and \
+      len(src_kp) > protocol.num_keypoints:
     if len(tgt_kp) < len(src_kp):
       raise ValueError(f"{pair.name}: a shared keypoint subset needs the target to have as many "
                        f"keypoints as the source ({len(tgt_kp)} < {len(src_kp)}).")
-    rng = np.random.default_rng([protocol.seed, fragment_seed(protocol.seed, pair.source_key),
-                                 fragment_seed(protocol.seed, pair.target_key)])
+    rng = np.random.default_rng([protocol.seed, fragment_seed(protocol.seed, source_key),
+                                 fragment_seed(protocol.seed, target_key)])
     take = rng.choice(len(src_kp), protocol.num_keypoints, replace=False)
     src_kp, src_desc, tgt_kp, tgt_desc = src_kp[take], src_desc[take], tgt_kp[take], tgt_desc[take]
-  return src_kp, src_desc, tgt_kp, tgt_desc
+  return src_kp, src_desc, tgt_kp, tgt_desc, truth, source_key
+
+
+def pair_ransac_seed(protocol: Protocol, pair) -> int:
+  """The seed of one pair's RANSAC: the protocol's seed and the pair, not the pair order."""
+  return fragment_seed(protocol.seed, (pair.scene, f"{pair.source}->{pair.target}"))
 
 
 def evaluate_pair(pair, described: dict, protocol: Protocol,
                   criterion: str) -> tuple[dict, np.ndarray]:
   """Every per-pair number of the protocol, plus the match residuals (for the curves)."""
-  src_kp, src_desc, tgt_kp, tgt_desc = _pair_keypoints(pair, described, protocol)
+  src_kp, src_desc, tgt_kp, tgt_desc, truth, moved = _pair_keypoints(pair, described, protocol)
   matches = metrics.mutual_nearest_neighbours(src_desc, tgt_desc)
-  residuals = metrics.match_residuals(src_kp, tgt_kp, matches, pair.transform)
+  residuals = metrics.match_residuals(src_kp, tgt_kp, matches, truth)
   row = {"scene": pair.scene, "source": pair.source, "target": pair.target,
          "overlap": pair.overlap, "num_matches": int(len(matches)),
          "num_inliers": int(np.sum(residuals < protocol.tau_1)),
          "inlier_ratio": metrics.inlier_ratio(residuals, protocol.tau_1)}
   row["matched"] = bool(row["inlier_ratio"] > protocol.tau_2)
   if protocol.register and criterion in ("rmse", "rte_rre"):
-    settings = dict(distance_threshold=protocol.ransac_distance, ransac_n=protocol.ransac_n,
-                    checkers=protocol.ransac_checkers, max_iterations=protocol.ransac_iterations,
-                    confidence=protocol.ransac_confidence, seed=protocol.seed)
-    if protocol.ransac_matches == "features":
-      result = registration.ransac_on_features(src_kp, tgt_kp, src_desc, tgt_desc, **settings)
-    else:
-      result = registration.ransac_on_correspondences(src_kp, tgt_kp, matches, **settings)
-    estimate = result.transform
+    start = time.perf_counter()
+    corres = (matches if protocol.ransac_matches == "mutual" else
+              ransac.nearest_descriptor_correspondences(src_desc, tgt_desc))
+    result = ransac.ransac(src_kp, tgt_kp, corres, distance=protocol.ransac_distance,
+                           rules=protocol.ransac_rules(), ransac_n=protocol.ransac_n,
+                           seed=pair_ransac_seed(protocol, pair))
+    # Scored in the pair's direction (x_target = T x_source), whichever fragment RANSAC moved.
+    estimate = result.transform if not protocol.swap_pairs else np.linalg.inv(result.transform)
     row.update(estimated_transform=estimate.round(8).ravel().tolist(),
                rte=metrics.translation_error(estimate, pair.transform),
                rre=metrics.rotation_error_deg(estimate, pair.transform),
-               ransac_fitness=result.fitness)
+               ransac_fitness=result.fitness, ransac_source=moved[1],
+               ransac_samples=result.num_samples, ransac_validated=result.num_validated,
+               ransac_s=time.perf_counter() - start)
     if criterion == "rmse" and pair.information is not None:
       frame = pair.information_frame
       rmse = metrics.registration_rmse(estimate @ frame, pair.transform @ frame, pair.information)
@@ -199,7 +215,8 @@ def _summary(rows: list[dict], residuals: list[np.ndarray], protocol: Protocol) 
          "inliers_matched": (float(np.mean([r["num_inliers"] for r in matched])) if matched
                              else float("nan"))}
   inlier_ratio = metrics.mean_inlier_ratio(ratios, protocol.tau_2, protocol.ir_pairs)
-  if inlier_ratio == inlier_ratio:  # NaN: the published average has no matched pair to average
+  # NaN: the published average has no matched pair to average; the script prints nan.
+  if inlier_ratio == inlier_ratio or protocol.script_means:
     out["IR"] = inlier_ratio
   scored = [r for r in rows if r.get("eligible")]
   if scored:
@@ -231,8 +248,13 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
   cache = DescriptorCache(cache_dir)
   described = describe_fragments(dataset, backend, protocol, cache)
   describe_seconds = time.perf_counter() - start
+  pairs, ground_truth = dataset.pairs, None
+  if protocol.refine_ground_truth and dataset.success_criterion == "rte_rre":
+    from spinnet_jax import ground_truth as ground_truth_lib  # pylint: disable=g-import-not-at-top
+    pairs, ground_truth = ground_truth_lib.refine_pairs(
+        dataset, None if cache_dir is None else pathlib.Path(cache_dir) / "icp_ground_truth")
   rows, residuals = [], []
-  for pair in _progress(dataset.pairs, desc="matching"):
+  for pair in _progress(pairs, desc="matching"):
     row, res = evaluate_pair(pair, described, protocol, dataset.success_criterion)
     rows.append(row)
     residuals.append(res)
@@ -241,23 +263,36 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
     idx = [i for i, r in enumerate(rows) if r["scene"] == scene]
     scenes[scene] = _summary([rows[i] for i in idx], [residuals[i] for i in idx], protocol)
   # A figure a scene cannot have (IR under the published rule without a matched pair, errors
-  # without a registered pair) is left out of that scene; the means are over the scenes that have
-  # it, and "mean_scenes" says how many those are.
-  having = {k: [s[k] for s in scenes.values() if k in s]
-            for k in ("FMR", "IR", "RR", "RTE_cm", "RRE_deg")}
+  # without a registered pair) is left out of that scene, or is NaN under `script_means`; the
+  # means are over the scenes that have it ("mean_scenes" says how many), except that under
+  # `script_means` a NaN scene makes the mean NaN, as the scripts' sum / count prints it.
+  keys = ("FMR", "IR", "RR", "RTE_cm", "RRE_deg")
+  having = {k: [s[k] for s in scenes.values() if k in s and s[k] == s[k]] for k in keys}
   having = {k: v for k, v in having.items() if v}
+  mean = {k: float(np.mean(v)) for k, v in having.items()}
+  std = {k: float(np.std(v)) for k, v in having.items()}
+  nan_scenes = {k: [name for name, s in scenes.items() if k in s and s[k] != s[k]]
+                for k in keys}
+  script_nan = {k: v for k, v in nan_scenes.items() if v and protocol.script_means}
+  for k in script_nan:
+    mean[k] = std[k] = float("nan")
   return {
       "protocol": {**dataclasses.asdict(protocol), **dataset.describe_protocol(),
+                   **({} if ground_truth is None else {"ground_truth": ground_truth}),
                    "descriptor": backend.identity,
                    "descriptor_label": backend.label or backend.name,
                    **({} if backend.precision is None else {"precision": backend.precision})},
       "scenes": scenes,
-      "mean": {k: float(np.mean(v)) for k, v in having.items()},
-      "std": {k: float(np.std(v)) for k, v in having.items()},
+      "mean": mean,
+      "std": std,
       "mean_scenes": {k: len(v) for k, v in having.items()},
+      # What the table shows beside a NaN mean: the mean over the scenes that have the figure.
+      "mean_of_scenes_with_a_value": {k: float(np.mean(having[k])) for k in script_nan
+                                      if k in having},
       "overall": _summary(rows, residuals, protocol),
       "pairs": rows,
       "timing": {"describe_s": describe_seconds, "total_s": time.perf_counter() - start,
+                 "ransac_s": float(sum(r.get("ransac_s", 0.0) for r in rows)),
                  "cached_fragments": cache.hits, "fragments": len(described)},
   }
 

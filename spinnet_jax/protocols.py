@@ -1,20 +1,17 @@
 """Evaluation protocols by name: the project's `default` and the official scripts' `published`.
 
-A `Protocol` holds every rule that decides a benchmark's numbers (keypoints, matching, inlier and
-recall thresholds, how the inlier ratio and the KITTI errors are averaged, the RANSAC that gives
-registration recall), is printed before a run and stored in its JSON. `make_protocol(name,
-dataset, preset)` builds either protocol for a data set. `published` follows the official SpinNet
-scripts (QingyongHu/SpinNet: `ThreeDMatch/Test/evaluate.py` with `3dmatch/evaluate.m`,
-`generalization/ThreeDMatch-to-ETH/evaluate.py`, `KITTI/Test/test_kitti.py`) rule by rule;
-`DIFFERENCES` lists where `default` departs from it and why, and is what `--help` and the README
-show. The scripts call `RANSACConvergenceCriteria(50000, 1000)` with the open3d of their time
-(0.10/0.11), whose second argument was `max_validation`: the loop stopped after 50,000 samples or
-1,000 validated hypotheses (samples that pass the checkers), whichever came first. Today's open3d
-reads that argument as a confidence and clamps it to 1.0 (no early stop) and has no validation
-cap, so the mapping is: without checkers (3DMatch) every sample is validated, so 1,000 validations
-are exactly `max_iteration=1000, confidence=1.0`; with checkers (ETH, KITTI) the cap has no
-equivalent and we run `max_iteration=50000, confidence=1.0`, which is what the validation cap
-allowed whenever fewer than 1 in 50 samples passed the checkers.
+A `Protocol` holds every rule that decides a benchmark's numbers (keypoints, pair direction,
+matching, inlier and recall thresholds, how the inlier ratio and the KITTI errors are averaged,
+the RANSAC that gives registration recall, the KITTI ground truth), is printed before a run and
+stored in its JSON. `make_protocol(name, dataset, preset)` builds either protocol for a data set.
+`published` follows the official SpinNet scripts (QingyongHu/SpinNet: `ThreeDMatch/Test/
+evaluate.py` with `3dmatch/evaluate.m`, `generalization/ThreeDMatch-to-ETH/evaluate.py`,
+`KITTI/Test/test_kitti.py`) rule by rule, with the RANSAC loops of the open3d they ran on
+(0.10/0.11, where `RANSACConvergenceCriteria(50000, 1000)` meant 50,000 samples at most and a cap
+of 1,000 hypotheses that pass the checkers), implemented in `spinnet_jax.ransac` so that the
+installed open3d does not change them. `DIFFERENCES` lists every difference that remains between
+`published` and the scripts, with why; `DEFAULT_DIFFERENCES` where `default` departs from
+`published`, and why. `--help` and the README show both.
 """
 
 from __future__ import annotations
@@ -22,30 +19,70 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional
 
-from spinnet_jax import metrics
+from spinnet_jax import metrics, ransac
 
 PROTOCOLS = ("default", "published")
 
-# Where `default` departs from the official scripts, and why (shown by --help and the README).
+# Where `published` still differs from the official scripts, and why.
 DIFFERENCES = (
+    ("RANSAC sampling", "the loops of open3d 0.10/0.11 are reimplemented (spinnet_jax.ransac: "
+     "same sampling with replacement, checkers, validation cap, scoring and tie rule), but the "
+     "samples come from a seeded jax.random key, not C++ std::rand() seeded by the clock, so one "
+     "run cannot match a run of the script sample for sample (the script itself is not "
+     "reproducible); the loop is serial where open3d's feature-matching loop ran OpenMP threads "
+     "that kept one best each, so among equally good hypotheses the first drawn wins; its "
+     "arithmetic is float32, open3d's float64, which can move a residual lying within about "
+     "1e-6 m of the threshold across it."),
+    ("keypoints", "the scripts read the benchmarks' keypoint files and draw their 3DMatch subset "
+     "with numpy's global generator; here files are used where the data folder has them and the "
+     "subsets, and the KITTI draw of 5000 points with replacement, come from a seeded "
+     "generator (same distributions, other draws); data without keypoint files (the staged "
+     "3DMatch fragments) use seeded random points, which the protocol line says."),
+    ("descriptors", "SpinNet is this JAX port with the released weights (parity with the PyTorch "
+     "model: README, Fidelity), and its patches are drawn with our generator, not numpy's."),
+    ("3dmatch_rotated", "the official code has no rotated-3DMatch script: every fragment is "
+     "rotated about its origin by the project's seeded uniform SO(3) rotation "
+     "(spinnet_jax.datasets.random_rotation with fragment_seed(seed + 7919, fragment)); the "
+     "3DMatch script's rules apply to the rotated pairs."),
+    ("KITTI ground truth", "computed here when the data has no icp/ folder, with the script's "
+     "ICP (point-to-point, 0.10 m, 400 iterations, from the pose-derived transform, composed as "
+     "the script does, M @ T_icp) run by the installed open3d, whose ICP loop is the same as "
+     "0.10's; cached per pair."),
+    ("rotation error", "clipped arccos; the KITTI script's float32 arccos can return NaN for a "
+     "nearly exact rotation and then count that pair as a failure."),
+)
+DIFFERENCES_HELP = "; ".join(f"{what}: {text}" for what, text in DIFFERENCES)
+
+# Where `default` departs from `published`, and why.
+DEFAULT_DIFFERENCES = (
     ("inlier ratio", "published: averaged over the pairs whose IR exceeds tau_2 (the matched pairs "
-     "only); default: over all pairs, so failures count and descriptors that match fewer pairs "
+     "only), a scene without one is NaN and so is the mean over scenes, as the scripts print "
+     "it; default: over all pairs, so failures count and descriptors that match fewer pairs "
      "are not rewarded."),
-    ("RANSAC (3DMatch)", "published: 3-point samples on the mutual matches, no checkers, 1,000 "
-     "iterations; default: 50,000 iterations with edge-length (0.9) and distance checkers and "
-     "early stop at confidence 0.999, at distance R / 6 (0.05 m for 3dmatch), so registration "
-     "recall measures the descriptor rather than an under-sampled RANSAC."),
-    ("RANSAC (ETH, KITTI)", "published: open3d's feature-matching RANSAC on every keypoint's "
-     "nearest descriptor (not mutual), 3-point (ETH, 0.05 m) or 4-point (KITTI, 0.3 m) samples, "
-     "50,000 iterations; default: the same RANSAC on the mutual matches at R / 6 as for 3DMatch, "
-     "one rule for every data set."),
+    ("pair direction", "published: the source is fragment i of a gt.log line 'i j' (the "
+     "scripts' cloud_bin_s), registered onto j; default: j onto i, the direction gt.log's "
+     "matrix maps. Under an asymmetric RANSAC score the two differ."),
+    ("RANSAC (3DMatch)", "published: open3d 0.10/0.11's correspondence RANSAC, 3-point samples "
+     "on the mutual matches, no checkers, 1,000 samples, each scored by the share of the mutual "
+     "matches within 0.05 m; default: today's open3d loop (0.12+), 50,000 samples with "
+     "edge-length (0.9) and distance checkers, early exit at confidence 0.999, each scored by "
+     "the share of source keypoints with a target keypoint within R / 6 (0.05 m for 3dmatch), "
+     "so registration recall measures the descriptor rather than an under-sampled RANSAC."),
+    ("RANSAC (ETH, KITTI)", "published: open3d 0.10/0.11's feature-matching RANSAC on every "
+     "keypoint's nearest descriptor (not mutual), 3-point (ETH, 0.05 m) or 4-point (KITTI, "
+     "0.3 m) samples, checkers, stopping after 1,000 hypotheses that pass the checkers or "
+     "50,000 samples; default: the 3DMatch default RANSAC on the mutual matches at R / 6, one "
+     "rule for every data set."),
+    ("KITTI ground truth", "published: each pair's pose-derived transform refined by the "
+     "script's ICP (icp/ folder, or computed and cached); default: the same where an icp/ "
+     "folder exists, the raw poses otherwise (with a warning)."),
     ("KITTI errors", "published: mean RTE over the pairs with RTE < 2 m and mean RRE over the pairs "
      "with RRE < 5 deg, each criterion on its own; default: both over the successful pairs."),
     ("KITTI keypoints", "published: 5000 points drawn with replacement; default: distinct points."),
     ("keypoint subsets", "published (3DMatch): with keypoint files larger than --num_keypoints, one "
      "random index set per pair shared by both fragments; default: a seeded subset per fragment."),
 )
-DIFFERENCES_HELP = "; ".join(f"{what}: {text}" for what, text in DIFFERENCES)
+DEFAULT_DIFFERENCES_HELP = "; ".join(f"{what}: {text}" for what, text in DEFAULT_DIFFERENCES)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,63 +90,88 @@ class Protocol:
   """Everything that decides the numbers; printed before a run and stored in its JSON.
 
   Attributes:
-    name: "default" or "published" (see `DIFFERENCES`), or "custom".
-    num_keypoints: keypoints per fragment.
+    name: "default" or "published" (see `DEFAULT_DIFFERENCES`), or "custom".
+    num_keypoints: keypoints per fragment; None takes every keypoint of the keypoint files.
     seed: seeds keypoints, patches, subsets and RANSAC.
     tau_1: inlier distance (m).
     tau_2: inlier ratio a pair needs to count as matched.
     matching: how FMR's matches are found (both protocols: mutual nearest neighbours).
     ir_pairs: "all" or "matched" (only pairs with IR > tau_2, the published average).
+    script_means: record a scene figure the scene cannot have (published IR without a matched
+      pair) as NaN, and the mean over scenes as NaN then, as the scripts print them.
+    swap_pairs: register fragment i of a gt.log line "i j" onto j (the scripts' direction);
+      the data sets' pairs map j into i.
     register: run RANSAC and report registration recall.
-    ransac_matches: "mutual" (RANSAC on the mutual matches) or "features" (open3d's
-      feature-matching RANSAC on each source keypoint's nearest target descriptor).
+    ransac_matches: "mutual" (RANSAC on the mutual matches) or "features" (on each source
+      keypoint's nearest target descriptor, open3d's feature matching).
+    ransac_scoring: "correspondences" (share of the matches within the distance, open3d
+      0.10/0.11's correspondence RANSAC) or "nearest" (share of source keypoints with a target
+      keypoint within it).
     ransac_distance: RANSAC inlier distance (m).
     ransac_n: points per RANSAC sample.
     ransac_checkers: prune samples with the edge-length (0.9) and distance checkers.
-    ransac_iterations: RANSAC's max_iteration.
-    ransac_confidence: RANSAC's early-stop confidence (1.0: never stop early).
+    ransac_iterations: RANSAC's max_iteration (samples drawn at most).
+    ransac_validations: stop after this many samples passed the checkers (None: no cap).
+    ransac_confidence: RANSAC's early-exit confidence (1.0: never exit early).
     rmse_threshold: 3DMatch registration success (gt.info RMSE, m).
     max_rte: KITTI success: RTE below this (m).
     max_rre: KITTI success: RRE below this (degrees).
     kitti_errors: "successful" (mean RTE and RRE over successful pairs) or "per_criterion"
       (mean RTE over pairs with RTE < max_rte, RRE over pairs with RRE < max_rre, published).
+    refine_ground_truth: refine KITTI-style ground truth with the KITTI script's ICP where the
+      data set has no refined transform of its own (`spinnet_jax.ground_truth`).
     keypoints_with_replacement: draw sampled keypoints with replacement (KITTI script; data
       sets with keypoint files keep theirs).
     shared_subsets: subsample keypoint files per pair with one index set for both fragments.
   """
 
   name: str = "custom"
-  num_keypoints: int = 5000
+  num_keypoints: Optional[int] = 5000
   seed: int = 0
   tau_1: float = metrics.TAU_1
   tau_2: float = metrics.TAU_2
   matching: str = "mutual nearest neighbours in descriptor space"
   ir_pairs: str = "all"
+  script_means: bool = False
+  swap_pairs: bool = False
   register: bool = True
   ransac_matches: str = "mutual"
+  ransac_scoring: str = "nearest"
   ransac_distance: float = 0.05
   ransac_n: int = 3
   ransac_checkers: bool = True
   ransac_iterations: int = 50_000
+  ransac_validations: Optional[int] = None
   ransac_confidence: float = 0.999
   rmse_threshold: float = metrics.RMSE_THRESHOLD
   max_rte: float = metrics.KITTI_MAX_RTE
   max_rre: float = metrics.KITTI_MAX_RRE
   kitti_errors: str = "successful"
+  refine_ground_truth: bool = False
   keypoints_with_replacement: bool = False
   shared_subsets: bool = False
 
   def __post_init__(self):
     for field, allowed in (("ir_pairs", ("all", "matched")),
                            ("ransac_matches", ("mutual", "features")),
+                           ("ransac_scoring", ransac.SCORINGS),
                            ("kitti_errors", ("successful", "per_criterion"))):
       if getattr(self, field) not in allowed:
         raise ValueError(f"Protocol.{field} must be one of {allowed}, got "
                          f"{getattr(self, field)!r}.")
-    if self.num_keypoints < 1 or self.ransac_n < 3 or not 0 <= self.ransac_confidence <= 1:
-      raise ValueError(f"Protocol needs num_keypoints >= 1, ransac_n >= 3 and a confidence in "
-                       f"[0, 1]; got {self.num_keypoints}, {self.ransac_n}, "
-                       f"{self.ransac_confidence}.")
+    if (self.num_keypoints is not None and self.num_keypoints < 1) or self.ransac_n < 3 or \
+        not 0 <= self.ransac_confidence <= 1:
+      raise ValueError(f"Protocol needs num_keypoints >= 1 (or None: every keypoint of the "
+                       f"files), ransac_n >= 3 and a confidence in [0, 1]; got "
+                       f"{self.num_keypoints}, {self.ransac_n}, {self.ransac_confidence}.")
+    self.ransac_rules()  # checks the iteration and validation counts
+
+  def ransac_rules(self) -> ransac.RansacRules:
+    """The `spinnet_jax.ransac` loop this protocol runs."""
+    return ransac.RansacRules(scoring=self.ransac_scoring, checkers=self.ransac_checkers,
+                              max_iteration=self.ransac_iterations,
+                              max_validation=self.ransac_validations,
+                              confidence=self.ransac_confidence)
 
   def lines(self, dataset, backend) -> list[str]:
     """The protocol as printed before a run."""
@@ -117,35 +179,49 @@ class Protocol:
     sampled = not any(dataset.has_keypoint_file(key) for key in dataset.fragments[:1])
     draw = " with replacement" if self.keypoints_with_replacement and sampled else ""
     subsets = "; keypoint-file subsets shared per pair" if self.shared_subsets else ""
+    count = ("every keypoint of each file" if self.num_keypoints is None else
+             f"{self.num_keypoints} per fragment")
     out = [f"Protocol '{self.name}': {data['dataset']} ({data['num_pairs']} pairs, "
            f"{len(data['scenes'])} scenes)",
            f"  descriptor: {backend.identity}",
-           f"  keypoints: {self.num_keypoints} per fragment{draw}; source: "
-           f"{data['keypoint_source']}{subsets}",
-           f"  matching: {self.matching}",
+           f"  keypoints: {count}{draw}; source: {data['keypoint_source']}{subsets}",
+           f"  matching: {self.matching}"
+           + ("; fragment i of each gt.log line 'i j' registered onto j (the scripts' source)"
+              if self.swap_pairs else ""),
            f"  inlier: ||T p_src - p_tgt|| < tau_1 = {self.tau_1:.3f} m; FMR: IR > tau_2 = "
            f"{self.tau_2:.3f}; IR averaged over "
-           + ("all pairs" if self.ir_pairs == "all" else "the matched pairs (IR > tau_2)")]
+           + ("all pairs" if self.ir_pairs == "all" else "the matched pairs (IR > tau_2)")
+           + ("; a scene without one is NaN, and so is the mean" if self.script_means else "")]
+    if "rotation" in data:
+      out.append(f"  rotations: {data['rotation']}")
     if self.register and dataset.success_criterion in ("rmse", "rte_rre"):
       on = ("the mutual matches" if self.ransac_matches == "mutual" else
             "each keypoint's nearest descriptor (open3d feature matching)")
       checkers = "edge-length 0.9 and distance checkers" if self.ransac_checkers else "no checkers"
-      ransac = (f"  registration: RANSAC on {on}, {self.ransac_n}-point samples, "
-                f"{self.ransac_distance:.3f} m, {checkers}, {self.ransac_iterations} iterations, "
-                f"confidence {self.ransac_confidence:g}; ")
+      scored = ("the share of the matches within it" if self.ransac_scoring == "correspondences"
+                else "the share of source keypoints with a target keypoint within it")
+      cap = ("" if self.ransac_validations is None else
+             f" or {self.ransac_validations} that pass the checkers")
+      ransac_line = (f"  registration: RANSAC (spinnet_jax.ransac) on {on}, {self.ransac_n}-point "
+                     f"samples, {self.ransac_distance:.3f} m, scored by {scored}, {checkers}, "
+                     f"at most {self.ransac_iterations} samples{cap}, confidence "
+                     f"{self.ransac_confidence:g}; ")
       if dataset.success_criterion == "rmse":
-        out.append(ransac + f"success when the gt.info RMSE < {self.rmse_threshold:.2f} m")
+        out.append(ransac_line + f"success when the gt.info RMSE < {self.rmse_threshold:.2f} m")
       else:
         errors = ("each over the pairs under its own threshold" if
                   self.kitti_errors == "per_criterion" else "over the successful pairs")
-        out.append(ransac + f"success when RTE < {self.max_rte:g} m and RRE < {self.max_rre:g} "
-                   f"deg; mean RTE, RRE {errors}")
+        out.append(ransac_line + f"success when RTE < {self.max_rte:g} m and RRE < "
+                   f"{self.max_rre:g} deg; mean RTE, RRE {errors}")
+        if self.refine_ground_truth:
+          out.append("  ground truth: refined by the KITTI script's ICP (point-to-point, 0.10 m, "
+                     "400 iterations, M @ T_icp) where the data has no refined transform")
     out.append(f"  seed: {self.seed}")
     return out
 
 
-def make_protocol(name: str, dataset, preset=None, *, num_keypoints: int = 5000, seed: int = 0,
-                  tau_1: float = metrics.TAU_1, tau_2: float = metrics.TAU_2,
+def make_protocol(name: str, dataset, preset=None, *, num_keypoints: Optional[int] = 5000,
+                  seed: int = 0, tau_1: float = metrics.TAU_1, tau_2: float = metrics.TAU_2,
                   register: bool = True, ransac_iterations: Optional[int] = None) -> Protocol:
   """The named protocol for `dataset`.
 
@@ -154,12 +230,12 @@ def make_protocol(name: str, dataset, preset=None, *, num_keypoints: int = 5000,
     dataset: a `RegistrationDataset`; its `success_criterion` ("rmse" for 3DMatch-style data,
       "rte_rre" for KITTI-style) and name ("eth") pick the published script's rules.
     preset: the descriptor's geometry; the default protocol's RANSAC distance is its radius / 6.
-    num_keypoints: keypoints per fragment.
+    num_keypoints: keypoints per fragment (None: every keypoint of the keypoint files).
     seed: seeds keypoints, patches, subsets and RANSAC.
     tau_1: inlier distance (m).
     tau_2: inlier ratio threshold of FMR.
     register: run RANSAC.
-    ransac_iterations: overrides the protocol's own RANSAC iterations (None keeps them).
+    ransac_iterations: overrides the protocol's own RANSAC max_iteration (None keeps it).
 
   Returns:
     The Protocol.
@@ -168,22 +244,25 @@ def make_protocol(name: str, dataset, preset=None, *, num_keypoints: int = 5000,
     raise ValueError(f"Unknown protocol {name!r}; choose one of {', '.join(PROTOCOLS)}.")
   common = dict(name=name, num_keypoints=num_keypoints, seed=seed, tau_1=tau_1, tau_2=tau_2,
                 register=register)
+  # The scripts' RANSACConvergenceCriteria(50000, 1000) under open3d 0.10/0.11.
+  published = dict(ransac_iterations=50_000, ransac_validations=1000, ransac_confidence=1.0,
+                   ir_pairs="matched", script_means=True)
   if name == "default":
     radius = 0.30 if preset is None else preset.support_radius
     protocol = Protocol(ransac_distance=radius / 6, **common)
   elif dataset.success_criterion == "rte_rre":  # KITTI/Test/test_kitti.py
-    protocol = Protocol(ransac_matches="features", ransac_distance=0.3, ransac_n=4,
-                        ransac_checkers=True, ransac_iterations=50_000, ransac_confidence=1.0,
-                        kitti_errors="per_criterion", keypoints_with_replacement=True,
-                        ir_pairs="matched", **common)
+    protocol = Protocol(ransac_matches="features", ransac_scoring="nearest", ransac_distance=0.3,
+                        ransac_n=4, ransac_checkers=True, kitti_errors="per_criterion",
+                        keypoints_with_replacement=True, refine_ground_truth=True,
+                        **published, **common)
   elif dataset.name.startswith("eth"):  # generalization/ThreeDMatch-to-ETH/evaluate.py
-    protocol = Protocol(ransac_matches="features", ransac_distance=0.05, ransac_n=3,
-                        ransac_checkers=True, ransac_iterations=50_000, ransac_confidence=1.0,
-                        ir_pairs="matched", **common)  # the script uses every file keypoint
+    protocol = Protocol(ransac_matches="features", ransac_scoring="nearest",
+                        ransac_distance=0.05, ransac_n=3, ransac_checkers=True, swap_pairs=True,
+                        **published, **common)  # the script uses every file keypoint
   else:  # ThreeDMatch/Test/evaluate.py (3DMatch, 3DLoMatch, rotated; KITTI-to-3DMatch alike)
-    protocol = Protocol(ransac_matches="mutual", ransac_distance=0.05, ransac_n=3,
-                        ransac_checkers=False, ransac_iterations=1000, ransac_confidence=1.0,
-                        ir_pairs="matched", shared_subsets=True, **common)
+    protocol = Protocol(ransac_matches="mutual", ransac_scoring="correspondences",
+                        ransac_distance=0.05, ransac_n=3, ransac_checkers=False, swap_pairs=True,
+                        shared_subsets=True, **published, **common)
   if ransac_iterations is not None:
     protocol = dataclasses.replace(protocol, ransac_iterations=int(ransac_iterations))
   return protocol

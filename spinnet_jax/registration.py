@@ -1,9 +1,11 @@
 """Rigid registration from descriptor matches: RANSAC, ICP refinement, and the FPFH baseline.
 
-This is the one module that touches open3d's registration pipelines. Every open3d call passes
-its arguments by keyword, because the positional signatures changed between open3d releases
-(RANSACConvergenceCriteria lost `max_validation` for `confidence`, for one). Transforms follow the
-project convention: the result maps the source into the target frame, x_tgt = T x_src.
+RANSAC is the project's own (`spinnet_jax.ransac`, JAX), so results do not depend on the
+installed open3d's loop or its global random generator; ICP, alignment checks and FPFH are
+open3d's. This is the one module that touches open3d's registration pipelines; every open3d call
+passes its arguments by keyword, because the positional signatures changed between open3d
+releases. Transforms follow the project convention: the result maps the source into the target
+frame, x_tgt = T x_src.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 import open3d as o3d
 
 from spinnet_jax import metrics
+from spinnet_jax import ransac as ransac_lib
 
 logger = logging.getLogger(__name__)
 
@@ -48,54 +51,61 @@ def ransac_on_correspondences(source_keypoints: np.ndarray, target_keypoints: np
                               matches: np.ndarray, *, distance_threshold: float,
                               max_iterations: int = 50_000, confidence: float = 0.999,
                               edge_length_similarity: float = 0.9, ransac_n: int = 3,
-                              checkers: bool = True, seed: Optional[int] = 0
+                              checkers: bool = True, seed: int = 0,
+                              rules: Optional[ransac_lib.RansacRules] = None
                               ) -> RegistrationResult:
-  """Estimates the transform from putative matches with open3d's RANSAC.
+  """Estimates the transform from putative matches by RANSAC (`spinnet_jax.ransac`, in JAX).
+
+  The loop is today's open3d correspondence RANSAC (`ransac.CURRENT`: checkers after the fit,
+  scoring by the share of source keypoints with a target keypoint within the distance, early
+  exit at `confidence`) unless `rules` names another, e.g. `ransac.PUBLISHED_CORRESPONDENCE`.
 
   Args:
     source_keypoints: (Ks, 3).
     target_keypoints: (Kt, 3).
     matches: (M, 2) rows (source index, target index), e.g. mutual nearest neighbours.
     distance_threshold: inlier distance for RANSAC, in the clouds' units (0.05 m for 3DMatch).
-    max_iterations: RANSAC iterations (SPEC.md: up to 50,000).
-    confidence: stop early at this confidence (1.0 never stops early).
+    max_iterations: RANSAC samples at most (SPEC.md: up to 50,000).
+    confidence: exit early at this confidence (1.0 never exits early).
     edge_length_similarity: prune samples whose edge lengths disagree by more than this ratio.
     ransac_n: correspondences per sample.
-    checkers: prune samples with the edge-length and distance checkers (the published 3DMatch
-      script uses none).
-    seed: open3d's global random seed for reproducible runs (None leaves it alone).
+    checkers: prune samples with the edge-length and distance checkers.
+    seed: seeds this RANSAC's own samples (a jax.random key); nothing global is touched.
+    rules: the whole loop instead of the four settings above.
 
   Returns:
     A RegistrationResult; the identity with fitness 0 when there are fewer than `ransac_n`
     matches.
   """
-  matches = np.asarray(matches, dtype=np.int32).reshape(-1, 2)
+  matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
   if len(matches) < max(3, ransac_n):
     logger.warning("RANSAC needs at least %d matches, got %d: returning the identity.",
                     max(3, ransac_n), len(matches))
     return RegistrationResult(np.eye(4), 0.0, 0.0, len(matches))
-  if seed is not None:
-    o3d.utility.random.seed(int(seed))
-  result = _reg.registration_ransac_based_on_correspondence(
-      source=_cloud(source_keypoints), target=_cloud(target_keypoints),
-      corres=o3d.utility.Vector2iVector(matches),
-      **_ransac_settings(distance_threshold, ransac_n, max_iterations, confidence,
-                         edge_length_similarity, checkers))
-  return _result(result, len(matches))
+  if rules is None:
+    rules = ransac_lib.RansacRules(scoring="nearest", checkers=checkers,
+                                   edge_length=edge_length_similarity,
+                                   max_iteration=max_iterations, confidence=confidence)
+  result = ransac_lib.ransac(source_keypoints, target_keypoints, matches,
+                             distance=distance_threshold, rules=rules, ransac_n=ransac_n,
+                             seed=seed)
+  return RegistrationResult(result.transform, result.fitness, result.inlier_rmse, len(matches))
 
 
 def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarray,
                        source_descriptors: np.ndarray, target_descriptors: np.ndarray, *,
                        distance_threshold: float, ransac_n: int = 4,
-                       max_iterations: int = 50_000, confidence: float = 1.0,
+                       max_iterations: int = 50_000, max_validation: Optional[int] = 1000,
                        edge_length_similarity: float = 0.9, checkers: bool = True,
-                       seed: Optional[int] = 0) -> RegistrationResult:
-  """open3d's feature-matching RANSAC, as the published KITTI and ETH scripts register.
+                       seed: int = 0) -> RegistrationResult:
+  """Feature-matching RANSAC as open3d 0.10/0.11 ran it for the ETH and KITTI scripts.
 
   Every source keypoint is paired with its nearest target descriptor (no mutual filter), and
-  RANSAC samples `ransac_n` of those pairs. The defaults are the KITTI script's (4-point samples,
-  edge-length 0.9 and distance checkers, 50,000 iterations; see `spinnet_jax.protocols` for how
-  its `RANSACConvergenceCriteria(50000, 1000)` maps onto today's open3d).
+  RANSAC samples `ransac_n` of those pairs, stops after `max_validation` samples passed the
+  checkers (or `max_iterations` samples) and scores a hypothesis by the share of source keypoints
+  with a target keypoint within the distance (`spinnet_jax.ransac.PUBLISHED_FEATURES`). The
+  defaults are the KITTI script's: 4-point samples, edge-length 0.9 and distance checkers,
+  `RANSACConvergenceCriteria(50000, 1000)`.
 
   Args:
     source_keypoints: (Ks, 3).
@@ -104,11 +114,11 @@ def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarra
     target_descriptors: (Kt, D).
     distance_threshold: RANSAC inlier distance (0.3 m in the KITTI script, 0.05 m for ETH).
     ransac_n: correspondences per sample.
-    max_iterations: RANSAC iterations.
-    confidence: early-stop confidence (1.0 never stops early).
+    max_iterations: samples at most.
+    max_validation: samples passing the checkers after which the loop stops (None: no cap).
     edge_length_similarity: the edge-length checker's ratio.
     checkers: use the edge-length and distance checkers.
-    seed: open3d's global random seed (None leaves it alone).
+    seed: seeds this RANSAC's own samples.
 
   Returns:
     A RegistrationResult (num_correspondences: the source keypoints).
@@ -127,38 +137,14 @@ def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarra
                     "%d: returning the identity.", ransac_n, len(source_keypoints),
                     len(target_keypoints))
     return RegistrationResult(np.eye(4), 0.0, 0.0, 0)
-  if seed is not None:
-    o3d.utility.random.seed(int(seed))
-  features = []
-  for descriptors in (source_descriptors, target_descriptors):
-    feature = _reg.Feature()
-    feature.data = np.ascontiguousarray(descriptors.T)
-    features.append(feature)
-  result = _reg.registration_ransac_based_on_feature_matching(
-      source=_cloud(source_keypoints), target=_cloud(target_keypoints),
-      source_feature=features[0], target_feature=features[1], mutual_filter=False,
-      **_ransac_settings(distance_threshold, ransac_n, max_iterations, confidence,
-                         edge_length_similarity, checkers))
-  return _result(result, len(source_keypoints))
-
-
-def _ransac_settings(distance_threshold: float, ransac_n: int, max_iterations: int,
-                     confidence: float, edge_length_similarity: float, checkers: bool) -> dict:
-  """The keyword arguments open3d's two RANSAC entry points share (rigid, no scaling)."""
-  checker_list = [_reg.CorrespondenceCheckerBasedOnEdgeLength(
-                      similarity_threshold=float(edge_length_similarity)),
-                  _reg.CorrespondenceCheckerBasedOnDistance(
-                      distance_threshold=float(distance_threshold))] if checkers else []
-  return dict(max_correspondence_distance=float(distance_threshold),
-              estimation_method=_reg.TransformationEstimationPointToPoint(with_scaling=False),
-              ransac_n=int(ransac_n), checkers=checker_list,
-              criteria=_reg.RANSACConvergenceCriteria(max_iteration=int(max_iterations),
-                                                      confidence=float(confidence)))
-
-
-def _result(result, num_correspondences: int) -> RegistrationResult:
-  return RegistrationResult(np.asarray(result.transformation).copy(), float(result.fitness),
-                            float(result.inlier_rmse), num_correspondences)
+  corres = ransac_lib.nearest_descriptor_correspondences(source_descriptors, target_descriptors)
+  rules = ransac_lib.RansacRules(scoring="nearest", checkers=checkers,
+                                 edge_length=edge_length_similarity,
+                                 max_iteration=max_iterations, max_validation=max_validation)
+  result = ransac_on_correspondences(source_keypoints, target_keypoints, corres,
+                                     distance_threshold=distance_threshold, ransac_n=ransac_n,
+                                     seed=seed, rules=rules)
+  return dataclasses.replace(result, num_correspondences=len(source_keypoints))
 
 
 def refine_with_icp(source_points: np.ndarray, target_points: np.ndarray,
@@ -238,7 +224,7 @@ def fpfh_descriptors(points: np.ndarray, keypoints: np.ndarray, *, support_radiu
 def register_descriptors(source_keypoints: np.ndarray, target_keypoints: np.ndarray,
                          source_descriptors: np.ndarray, target_descriptors: np.ndarray, *,
                          distance_threshold: float, max_iterations: int = 50_000,
-                         seed: Optional[int] = 0) -> tuple[RegistrationResult, np.ndarray]:
+                         seed: int = 0) -> tuple[RegistrationResult, np.ndarray]:
   """Mutual nearest-neighbour matching followed by RANSAC; returns (result, matches)."""
   matches = metrics.mutual_nearest_neighbours(source_descriptors, target_descriptors)
   result = ransac_on_correspondences(source_keypoints, target_keypoints, matches,
@@ -331,7 +317,8 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
       pair of (K, 3) arrays.
     sensor: each cloud's sensor position in its own frame (None: the origin); one (x, y, z) for
       both, or a pair. Scans far from their frame's origin need it (see `describe`).
-    seed: seeds keypoints, patches and RANSAC.
+    seed: seeds keypoints, patches and this call's own RANSAC (a jax.random key; nothing
+      global is reseeded).
     icp: refine RANSAC's estimate with point-to-point ICP on the voxel-downsampled clouds.
     preset: geometry override; default the model's own preset.
     ransac_iterations: RANSAC iteration budget.

@@ -89,8 +89,14 @@ def _partial_means(runs: list[dict], num_scenes: int) -> list[str]:
   """A line for every mean taken over fewer scenes than the table has ('-' marks the others)."""
   lines = []
   for r in runs:
+    for key, value in r.get("mean_of_scenes_with_a_value", {}).items():
+      count = r.get("mean_scenes", {}).get(key, 0)
+      shown = f"{100 * value:.1f} %" if key in _PERCENT else f"{value:.2f}"
+      lines.append(f"{_label(r)}: {key} mean nan, as the script prints it (a scene has no pair "
+                   f"with IR > tau_2 to average); over the {count} of {num_scenes} scenes that "
+                   f"have one: {shown}.")
     for key, count in r.get("mean_scenes", {}).items():
-      if count < num_scenes:
+      if count < num_scenes and key not in r.get("mean_of_scenes_with_a_value", {}):
         why = ("no pair with IR > tau_2 to average, the published rule" if key == "IR" else
                "no pair that counts for it")
         lines.append(f"{_label(r)}: {key} mean over the {count} of {num_scenes} scenes that have "

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from spinnet_jax import evaluation, metrics, protocols, registration
+from spinnet_jax import evaluation, metrics, protocols, ransac, registration
 from spinnet_jax.datasets import FragmentPair, RegistrationDataset
 
 
@@ -28,20 +28,29 @@ class _Named(RegistrationDataset):
 def test_published_rules_per_data_set():
   threedmatch = protocols.make_protocol("published", _Named("3dmatch", "rmse"))
   assert (threedmatch.ransac_matches, threedmatch.ransac_n, threedmatch.ransac_checkers,
-          threedmatch.ransac_iterations, threedmatch.ransac_confidence,
-          threedmatch.ransac_distance) == ("mutual", 3, False, 1000, 1.0, 0.05)
+          threedmatch.ransac_iterations, threedmatch.ransac_validations,
+          threedmatch.ransac_confidence, threedmatch.ransac_distance,
+          threedmatch.ransac_scoring) == ("mutual", 3, False, 50_000, 1000, 1.0, 0.05,
+                                          "correspondences")
+  assert threedmatch.ransac_rules() == ransac.PUBLISHED_CORRESPONDENCE
   assert threedmatch.ir_pairs == "matched" and threedmatch.shared_subsets
+  assert threedmatch.swap_pairs and threedmatch.script_means
   kitti = protocols.make_protocol("published", _Named("kitti", "rte_rre"))
   assert (kitti.ransac_matches, kitti.ransac_n, kitti.ransac_checkers, kitti.ransac_iterations,
-          kitti.ransac_confidence, kitti.ransac_distance) == ("features", 4, True, 50_000, 1.0,
-                                                              0.3)
+          kitti.ransac_validations, kitti.ransac_confidence, kitti.ransac_distance) == (
+              "features", 4, True, 50_000, 1000, 1.0, 0.3)
+  assert kitti.ransac_rules() == ransac.PUBLISHED_FEATURES
   assert kitti.kitti_errors == "per_criterion" and kitti.keypoints_with_replacement
+  assert kitti.refine_ground_truth and not kitti.swap_pairs  # the script's source is t0
   eth = protocols.make_protocol("published", _Named("eth", "none"))
   assert (eth.ransac_matches, eth.ransac_n, eth.ransac_distance) == ("features", 3, 0.05)
+  assert eth.ransac_validations == 1000 and eth.swap_pairs
   default = protocols.make_protocol("default", _Named("kitti", "rte_rre"),
                                     dataclasses.make_dataclass("P", ["support_radius"])(2.0))
   assert (default.ransac_matches, default.ir_pairs, default.kitti_errors) == (
       "mutual", "all", "successful")
+  assert default.ransac_rules() == dataclasses.replace(ransac.CURRENT)
+  assert not (default.swap_pairs or default.refine_ground_truth or default.script_means)
   assert default.ransac_distance == pytest.approx(2.0 / 6)
   assert protocols.make_protocol("published", _Named("kitti", "rte_rre"),
                                  ransac_iterations=7).ransac_iterations == 7
@@ -49,8 +58,28 @@ def test_published_rules_per_data_set():
     protocols.make_protocol("paper", _Named("kitti", "rte_rre"))
   with pytest.raises(ValueError, match="ir_pairs"):
     protocols.Protocol(ir_pairs="some")
-  for topic in ("inlier ratio", "RANSAC", "KITTI errors", "KITTI keypoints"):
+  with pytest.raises(ValueError, match="num_keypoints"):
+    protocols.Protocol(num_keypoints=0)
+  assert protocols.Protocol(num_keypoints=None).num_keypoints is None  # every file keypoint
+  for topic in ("inlier ratio", "RANSAC", "KITTI errors", "KITTI keypoints", "pair direction",
+                "KITTI ground truth"):
+    assert topic in protocols.DEFAULT_DIFFERENCES_HELP
+  for topic in ("RANSAC sampling", "keypoints", "descriptors", "3dmatch_rotated"):
     assert topic in protocols.DIFFERENCES_HELP
+
+
+def test_no_claim_of_exactness_where_differences_remain():
+  """README, --help and the protocol docstrings may say "exactly" of `published` only if
+  DIFFERENCES were empty."""
+  import pathlib  # pylint: disable=g-import-not-at-top
+  assert protocols.DIFFERENCES  # so no text may claim it
+  root = pathlib.Path(__file__).resolve().parent.parent
+  for path in ("README.md", "evaluate.py", "spinnet_jax/protocols.py",
+               "spinnet_jax/evaluation.py", "spinnet_jax/ransac.py"):
+    text = (root / path).read_text()
+    for sentence in text.replace("\n", " ").split(". "):
+      if "published" in sentence and "exactly" in sentence:
+        raise AssertionError(f"{path} says 'exactly' of the published protocol: {sentence!r}")
 
 
 def test_inlier_ratio_published_averages_the_matched_pairs_only():
@@ -163,12 +192,51 @@ def test_published_keypoint_subsets_share_one_index_set_per_pair():
   assert row["num_matches"] == 4  # the first 4 rows of each "file"
 
 
-def test_published_ir_of_a_scene_without_matched_pairs_is_absent_not_nan():
+def test_published_ir_of_a_scene_without_matched_pairs_is_nan_as_the_script_prints_it():
   rows = [dict(inlier_ratio=r, matched=False, num_matches=10, num_inliers=0) for r in (0.0, 0.01)]
   residuals = [np.full(10, 1.0), np.full(10, 1.0)]
   published = protocols.make_protocol("published", _Named("3dmatch", "rmse"))
   summary = evaluation._summary(rows, residuals, published)  # pylint: disable=protected-access
-  assert "IR" not in summary and summary["FMR"] == 0.0
+  assert np.isnan(summary["IR"]) and summary["FMR"] == 0.0
   default = evaluation._summary(rows, residuals,  # pylint: disable=protected-access
                                 protocols.make_protocol("default", _Named("3dmatch", "rmse")))
   assert default["IR"] == pytest.approx(0.005)
+
+
+class _TwoScenes(RegistrationDataset):
+  """Scene "good" matches every keypoint; scene "bad" none (its target is shuffled)."""
+
+  name = "two_scenes"
+
+  def __init__(self):
+    rng = np.random.default_rng(3)
+    self.clouds = {}
+    pairs = []
+    for scene in ("bad", "good"):
+      source = rng.uniform(-1, 1, size=(12, 3))
+      self.clouds[(scene, "a")] = source
+      self.clouds[(scene, "b")] = source[::-1] if scene == "bad" else source.copy()
+      pairs.append(FragmentPair(scene, "a", "b", np.eye(4), information=np.eye(6)))
+    super().__init__(pairs)
+
+  def load_points(self, key):
+    return self.clouds[key]
+
+  def keypoints(self, key, points, num_keypoints, *, replace=False):
+    return points
+
+
+def test_published_json_mean_ir_is_nan_when_a_scene_has_no_matched_pair():
+  dataset = _TwoScenes()
+  published = dataclasses.replace(
+      protocols.make_protocol("published", _Named("3dmatch", "rmse"), num_keypoints=12),
+      register=False, shared_subsets=False)
+  result = evaluation.evaluate(dataset, _identity_backend(), published)
+  assert np.isnan(result["scenes"]["bad"]["IR"]) and result["scenes"]["good"]["IR"] == 1.0
+  assert np.isnan(result["mean"]["IR"])  # sum / count over the scenes, as the script divides
+  assert result["mean_of_scenes_with_a_value"]["IR"] == 1.0
+  table = evaluation.format_table(result)
+  assert "IR mean nan, as the script prints it" in table and "100.0 %" in table
+  default = dataclasses.replace(published, name="default", ir_pairs="all", script_means=False)
+  result = evaluation.evaluate(dataset, _identity_backend(), default)
+  assert result["mean"]["IR"] == pytest.approx(0.5 * (1.0 + result["scenes"]["bad"]["IR"]))

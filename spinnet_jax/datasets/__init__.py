@@ -38,6 +38,8 @@ class FragmentPair:
     overlap: overlap ratio when known.
     registration_eligible: whether the pair counts towards registration recall (the 3DMatch
       benchmark leaves out consecutive fragments, j = i + 1).
+    refined: `transform` is already ICP-refined (a KITTI icp/ file), so the published protocol
+      does not refine it again.
   """
 
   scene: str
@@ -48,6 +50,7 @@ class FragmentPair:
   information_frame: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(4))
   overlap: Optional[float] = None
   registration_eligible: bool = True
+  refined: bool = False
 
   @property
   def source_key(self) -> FragmentKey:
@@ -182,16 +185,19 @@ class RotatedDataset(RegistrationDataset):
   def has_keypoint_file(self, key):
     return self.base.has_keypoint_file(key)
 
-  def keypoints(self, key, points, num_keypoints):
+  def keypoints(self, key, points, num_keypoints, *, replace=False):
     # The base's keypoints on the unrotated cloud, moved with it: same surface points as 3dmatch.
     rotation = self.rotations[key][:3, :3]
-    base_keypoints = self.base.keypoints(key, points @ rotation, num_keypoints)
+    extra = {"replace": True} if replace else {}
+    base_keypoints = self.base.keypoints(key, points @ rotation, num_keypoints, **extra)
     return base_keypoints @ rotation.T
 
   def describe_protocol(self):
     protocol = self.base.describe_protocol()
-    protocol.update(dataset=self.name, rotation="seeded uniform SO(3) per fragment, about its "
-                    "origin; ground truth adjusted")
+    protocol.update(dataset=self.name, rotation="the project's own (the official code has no "
+                    "rotated-3DMatch script): per fragment, a uniform SO(3) rotation about its "
+                    "origin from a normalised Gaussian quaternion, seeded by fragment_seed(seed "
+                    "+ 7919, fragment); ground truth adjusted")
     return protocol
 
 
@@ -222,12 +228,26 @@ class ResampledDataset(RegistrationDataset):
   def load_points(self, key):
     return self.base.load_points(key)
 
-  def keypoints(self, key, points, num_keypoints):
-    del num_keypoints  # the spec's count
+  def keypoints(self, key, points, num_keypoints, *, replace=False):
+    """The spec's keypoints of one fragment.
+
+    A file template reads the fragment's file, and a `num_keypoints` smaller than the file takes
+    a seeded subset of it (as the benchmarks' own keypoint files). A sampling spec draws its own
+    count; `replace` (the published KITTI draw) applies to `random` specs, which then draw their
+    count with replacement, and is ignored by `voxel` and `fps`, whose points are distinct by
+    construction.
+    """
+    seed = fragment_seed(self.seed, key)
     if self.template:
       from spinnet_jax.keypoints import read_keypoint_file  # pylint: disable=g-import-not-at-top
-      return read_keypoint_file(self.template.format(scene=key[0], fragment=key[1]), points)
-    return self.spec.sample(points, seed=fragment_seed(self.seed, key))
+      keypoints = read_keypoint_file(self.template.format(scene=key[0], fragment=key[1]), points)
+      return subsample_keypoints(keypoints, num_keypoints, seed)
+    if replace and self.spec.method == "random":
+      return super().keypoints(key, points, self.spec.count, replace=True)
+    return self.spec.sample(points, seed=seed)
+
+  def has_keypoint_file(self, key):
+    return bool(self.template)
 
   def describe_protocol(self):
     protocol = self.base.describe_protocol()

@@ -7,7 +7,8 @@ protocol FCGF, D3Feat and SpinNet share: sequences 8-10; from each current frame
 before the first one (within the next 100) whose camera is more than 10 m away; the next search
 starts after it; pair (8, 15, 58) is dropped as known-bad. Ground truth comes from the poses, or
 from an `icp/<seq>_<t0>_<t1>.npy` cache of ICP-refined transforms where one is present (the poses
-alone are off by decimetres). Pair transforms map the first frame's scan into the second's.
+alone are off by decimetres); `--protocol published` computes the refinement where it is not
+(`spinnet_jax.ground_truth`). Pair transforms map the first frame's scan into the second's.
 """
 
 from __future__ import annotations
@@ -142,7 +143,7 @@ class KITTIOdometry(RegistrationDataset):
           transform = np.load(cached)
           num_icp += 1
         pairs.append(FragmentPair(scene=f"{seq:02d}", source=f"{t0:06d}", target=f"{t1:06d}",
-                                  transform=transform))
+                                  transform=transform, refined=cached.exists()))
     if max_pairs is not None:
       pairs = pairs[:max_pairs]
     if not pairs:
@@ -153,7 +154,8 @@ class KITTIOdometry(RegistrationDataset):
                          if num_icp else "KITTI poses (no icp/ cache found)")
     if not num_icp:
       logger.warning("KITTI: no icp/ cache under %s; ground truth comes from the raw poses, "
-                      "which are only good to a few decimetres.", self.root)
+                      "which are only good to a few decimetres (--protocol published refines "
+                      "them with the KITTI script's ICP).", self.root)
 
   def load_points(self, key):
     scene, frame = key

@@ -1,0 +1,332 @@
+"""RANSAC on putative correspondences in JAX: the published open3d loops and today's, seeded.
+
+One loop, `ransac`, run with the rules of a `RansacRules`, covers the three RANSACs the project
+uses:
+
+- `PUBLISHED_CORRESPONDENCE` is `registration_ransac_based_on_correspondence` of open3d 0.10/0.11
+  (`src/Open3D/Registration/Registration.cpp`), which the 3DMatch script calls with
+  `RANSACConvergenceCriteria(50000, 1000)`: no checkers, `min(max_iteration, max_validation)`
+  samples, each hypothesis scored by the fraction of the *given correspondences* within the
+  distance (squared distance strictly below its square), ties broken by the lower inlier RMSE.
+- `PUBLISHED_FEATURES` is `registration_ransac_based_on_feature_matching` of the same open3d
+  (ETH and KITTI scripts): every source keypoint's nearest target descriptor is its
+  correspondence, samples failing the edge-length (0.9) or distance checker are dropped, the
+  loop stops after `max_validation` hypotheses passed the checkers (or `max_iteration`
+  samples), and a hypothesis is scored by the fraction of *source keypoints* whose nearest target
+  keypoint lies within the distance (ties: lower RMSE).
+- `CURRENT` is open3d 0.12+'s correspondence RANSAC (what the installed open3d 0.20 runs): all
+  checkers after the fit, nearest-keypoint scoring as above, and the early exit after
+  ceil(log(1 - confidence) / log(1 - fitness^n)) samples once a hypothesis improves the best.
+
+Hypothesis h draws its `ransac_n` correspondences uniformly with replacement, with
+`jax.random.fold_in(key, h)`: the same key gives the same hypotheses whatever the chunk size, on
+any backend. The draws cannot match the C++ loops' `std::rand()` / open3d's generator bit for
+bit, so one run agrees with open3d in distribution, not sample for sample. Where open3d runs its
+loop on several OpenMP threads (each keeping its own best and, for `CURRENT`, its own exit
+count), this loop follows the serial order: the first of equally good hypotheses wins.
+
+Work is batched: proposals (sample, Kabsch fit, checkers) and scores run for thousands of
+hypotheses per jitted call, compiled once per shape (chunk size, correspondence count, keypoint
+counts); arithmetic is float32. This module does not import open3d.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SCORINGS = ("correspondences", "nearest")
+_CHUNK = 1024  # hypotheses per proposal call
+_SCORE_ELEMENTS = 1 << 23  # (hypotheses x source x target) distances per nearest-score step
+
+
+@dataclasses.dataclass(frozen=True)
+class RansacRules:
+  """What a RANSAC loop does; see the module docstring for the three named rule sets.
+
+  Attributes:
+    scoring: "correspondences" (fraction of the given correspondences within `distance`, open3d
+      0.10/0.11's correspondence RANSAC) or "nearest" (fraction of source keypoints whose
+      nearest target keypoint is within `distance`).
+    checkers: prune samples with the edge-length and distance checkers.
+    edge_length: the edge-length checker's similarity threshold.
+    max_iteration: samples drawn at most.
+    max_validation: stop after this many samples passed the checkers (None: no cap). Without
+      checkers every sample passes, so the loop draws min(max_iteration, max_validation).
+    confidence: early exit as open3d 0.12+ (1.0: never exit early).
+  """
+
+  scoring: str = "nearest"
+  checkers: bool = True
+  edge_length: float = 0.9
+  max_iteration: int = 50_000
+  max_validation: Optional[int] = None
+  confidence: float = 1.0
+
+  def __post_init__(self):
+    if self.scoring not in SCORINGS:
+      raise ValueError(f"RansacRules.scoring must be one of {SCORINGS}, got {self.scoring!r}.")
+    if self.max_iteration < 1 or (self.max_validation is not None and self.max_validation < 1):
+      raise ValueError(f"RansacRules needs max_iteration >= 1 and max_validation >= 1 or None; "
+                       f"got {self.max_iteration}, {self.max_validation}.")
+    if not 0.0 <= self.confidence <= 1.0:
+      raise ValueError(f"RansacRules.confidence must lie in [0, 1], got {self.confidence}.")
+
+
+# The scripts' RANSACConvergenceCriteria(50000, 1000) under open3d 0.10/0.11.
+PUBLISHED_CORRESPONDENCE = RansacRules(scoring="correspondences", checkers=False,
+                                       max_iteration=50_000, max_validation=1000)
+PUBLISHED_FEATURES = RansacRules(scoring="nearest", checkers=True, max_iteration=50_000,
+                                 max_validation=1000)
+CURRENT = RansacRules(scoring="nearest", checkers=True, max_iteration=50_000, confidence=0.999)
+
+
+@dataclasses.dataclass(frozen=True)
+class RansacResult:
+  """The chosen hypothesis.
+
+  Attributes:
+    transform: (4, 4) float64, source into target frame (identity when nothing scored > 0).
+    fitness: its score (see `RansacRules.scoring`).
+    inlier_rmse: RMS distance of its inliers.
+    hypothesis: index of the chosen sample (-1 for the identity).
+    num_samples: samples drawn.
+    num_validated: samples that passed the checkers and were scored.
+    num_correspondences: correspondences the loop was given.
+  """
+
+  transform: np.ndarray
+  fitness: float
+  inlier_rmse: float
+  hypothesis: int
+  num_samples: int
+  num_validated: int
+  num_correspondences: int
+
+
+def kabsch(source: jax.Array, target: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Least-squares rigid fit (Umeyama without scaling) of (..., n, 3) point sets.
+
+  Returns (R (..., 3, 3), t (..., 3)) with target ~ source @ R.T + t; the reflection case is
+  corrected as in Eigen's `umeyama`, which open3d's point-to-point estimation calls.
+  """
+  mu_s, mu_t = source.mean(axis=-2), target.mean(axis=-2)
+  covariance = jnp.einsum("...ni,...nj->...ij", target - mu_t[..., None, :],
+                          source - mu_s[..., None, :])
+  u, _, vt = jnp.linalg.svd(covariance)
+  sign = jnp.sign(jnp.linalg.det(u) * jnp.linalg.det(vt))
+  sign = jnp.where(sign == 0, 1.0, sign)
+  d = jnp.stack([jnp.ones_like(sign), jnp.ones_like(sign), sign], axis=-1)
+  rotation = jnp.einsum("...ij,...j,...jk->...ik", u, d, vt)
+  return rotation, mu_t - jnp.einsum("...ij,...j->...i", rotation, mu_s)
+
+
+def sample_correspondences(key: jax.Array, start: int, count: int, num_correspondences: int,
+                           ransac_n: int) -> jax.Array:
+  """(count, ransac_n) indices of hypotheses start..start+count-1, uniform with replacement."""
+  return _sample(key, jnp.int32(start), count, num_correspondences, ransac_n)
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4))
+def _sample(key, start, count, population, ransac_n):
+  ids = start + jnp.arange(count, dtype=jnp.int32)
+  return jax.vmap(lambda h: jax.random.randint(jax.random.fold_in(key, h), (ransac_n,), 0,
+                                               population, dtype=jnp.int32))(ids)
+
+
+@functools.partial(jax.jit, static_argnames=("checkers",))
+def _propose(source, target, samples, distance, edge_length, *, checkers: bool):
+  """Kabsch fits of (H, n) samples of (M, 3) correspondence rows, and which pass the checkers."""
+  s, t = source[samples], target[samples]  # (H, n, 3)
+  rotation, translation = kabsch(s, t)
+  if not checkers:
+    return rotation, translation, jnp.ones(samples.shape[0], bool)
+  d_s = jnp.linalg.norm(s[:, :, None] - s[:, None, :], axis=-1)
+  d_t = jnp.linalg.norm(t[:, :, None] - t[:, None, :], axis=-1)
+  upper = jnp.triu(jnp.ones(d_s.shape[1:], bool), k=1)
+  edges_ok = ~jnp.any(upper & ((d_s < d_t * edge_length) | (d_t < d_s * edge_length)), (1, 2))
+  moved = jnp.einsum("hij,hnj->hni", rotation, s) + translation[:, None]
+  distance_ok = jnp.all(jnp.linalg.norm(t - moved, axis=-1) <= distance, axis=1)
+  return rotation, translation, edges_ok & distance_ok
+
+
+@jax.jit
+def _score_correspondences(rotation, translation, source, target, distance):
+  """(fitness, rmse) per hypothesis: the given correspondences within `distance`."""
+  moved = jnp.einsum("hij,mj->hmi", rotation, source) + translation[:, None]
+  d2 = jnp.sum((moved - target) ** 2, axis=-1)
+  inlier = d2 < distance * distance
+  good = inlier.sum(axis=1)
+  error2 = jnp.where(inlier, d2, 0.0).sum(axis=1)
+  return good / source.shape[0], jnp.where(good > 0, jnp.sqrt(error2 / jnp.maximum(good, 1)), 0.)
+
+
+@functools.partial(jax.jit, static_argnames=("batch",))
+def _score_nearest(rotation, translation, keypoints_s, keypoints_t, distance, *, batch: int):
+  """(fitness, rmse) per hypothesis: source keypoints with a target keypoint within `distance`."""
+  centre = keypoints_t.mean(axis=0)
+  target = keypoints_t - centre  # centred: the expanded squared distance keeps its precision
+  target_sq = jnp.sum(target ** 2, axis=1)
+
+  def one(args):
+    r, t = args
+    moved = keypoints_s @ r.T + t - centre
+    d2 = jnp.sum(moved ** 2, axis=1)[:, None] + target_sq[None] - 2 * moved @ target.T
+    nearest = jnp.argmin(d2, axis=1)
+    exact = jnp.sum((moved - target[nearest]) ** 2, axis=1)  # recomputed, not expanded
+    inlier = exact < distance * distance
+    good = inlier.sum()
+    error2 = jnp.where(inlier, exact, 0.0).sum()
+    return good / keypoints_s.shape[0], jnp.where(good > 0, jnp.sqrt(error2 / jnp.maximum(good, 1)),
+                                                  0.)
+
+  return jax.lax.map(one, (rotation, translation), batch_size=batch)
+
+
+def _bucket(n: int) -> int:
+  """Padded size of a batch of n scored hypotheses: a power of two, so few shapes compile."""
+  return max(16, 1 << (max(n, 1) - 1).bit_length())
+
+
+def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, *,
+           distance: float, rules: RansacRules = CURRENT, ransac_n: int = 3,
+           key: Optional[jax.Array] = None, seed: int = 0,
+           source_keypoints: Optional[np.ndarray] = None,
+           target_keypoints: Optional[np.ndarray] = None,
+           samples: Optional[np.ndarray] = None) -> RansacResult:
+  """Rigid transform from putative correspondences by RANSAC under `rules`.
+
+  Args:
+    source: (Ks, 3) source keypoints.
+    target: (Kt, 3) target keypoints.
+    correspondences: (M, 2) rows (source index, target index).
+    distance: inlier distance (and the distance checker's), in the clouds' units.
+    rules: which loop (`PUBLISHED_CORRESPONDENCE`, `PUBLISHED_FEATURES`, `CURRENT` or custom).
+    ransac_n: correspondences per sample.
+    key: a `jax.random` key; default `jax.random.key(seed)`.
+    seed: used when `key` is None.
+    source_keypoints, target_keypoints: the clouds "nearest" scoring searches (default `source`
+      and `target`).
+    samples: (H, ransac_n) row indices into `correspondences` to use instead of drawing (the
+      loop then stops after H samples or its caps); for tests and oracles.
+
+  Returns:
+    A `RansacResult`; the identity with fitness 0 when there are fewer than `ransac_n`
+    correspondences (as open3d returns) or no hypothesis scores above 0.
+  """
+  source = np.asarray(source, np.float64).reshape(-1, 3)
+  target = np.asarray(target, np.float64).reshape(-1, 3)
+  corres = np.asarray(correspondences, np.int64).reshape(-1, 2)
+  if ransac_n < 3:
+    raise ValueError(f"ransac_n must be at least 3, got {ransac_n}.")
+  if len(corres) and (corres.min() < 0 or corres[:, 0].max() >= len(source)
+                      or corres[:, 1].max() >= len(target)):
+    raise ValueError(f"correspondences index past the keypoints ({len(source)} source, "
+                     f"{len(target)} target).")
+  identity = RansacResult(np.eye(4), 0.0, 0.0, -1, 0, 0, len(corres))
+  if len(corres) < ransac_n or distance <= 0:
+    return identity
+  key = jax.random.key(seed) if key is None else key
+  rows_s = jnp.asarray(source[corres[:, 0]], jnp.float32)
+  rows_t = jnp.asarray(target[corres[:, 1]], jnp.float32)
+  kp_s = jnp.asarray(source if source_keypoints is None else source_keypoints, jnp.float32)
+  kp_t = jnp.asarray(target if target_keypoints is None else target_keypoints, jnp.float32)
+  distance32 = jnp.float32(distance)
+  limit = rules.max_iteration if samples is None else min(rules.max_iteration, len(samples))
+  cap = rules.max_validation if rules.max_validation is not None else limit
+  best = dict(fitness=0.0, rmse=0.0, hypothesis=-1, rotation=None, translation=None)
+  exit_at, drawn, validated = limit, 0, 0
+  while drawn < min(limit, exit_at) and validated < cap:
+    count = min(_CHUNK, limit - drawn)
+    if samples is None:
+      chunk = _sample(key, jnp.int32(drawn), _CHUNK, len(corres), ransac_n)
+    else:
+      chunk = np.zeros((_CHUNK, ransac_n), np.int32)
+      chunk[:count] = np.asarray(samples[drawn:drawn + count], np.int32)
+      chunk = jnp.asarray(chunk)
+    rotation, translation, passed = _propose(rows_s, rows_t, chunk, distance32,
+                                             jnp.float32(rules.edge_length),
+                                             checkers=rules.checkers)
+    passed = np.asarray(passed)[:count]
+    order = np.flatnonzero(passed)[:cap - validated]  # the validation cap counts passing samples
+    if len(order):
+      fitness, rmse = _score(rotation, translation, order, rows_s, rows_t, kp_s, kp_t,
+                             distance32, rules.scoring)
+      exit_at = _walk(best, order + drawn, fitness, rmse, exit_at, rules, ransac_n, limit,
+                      rotation, translation, order)
+    validated += int(np.sum(order + drawn < exit_at))  # samples past an early exit are unused
+    if len(order) and validated >= cap:  # open3d stops at once; the rest of the chunk is unused
+      drawn += int(order[-1]) + 1
+    else:
+      drawn += count
+    # An early exit below the sample that set it still ran that sample.
+    drawn = min(drawn, max(exit_at, best["hypothesis"] + 1))
+  if best["hypothesis"] < 0:
+    return dataclasses.replace(identity, num_samples=drawn, num_validated=validated)
+  transform = np.eye(4)
+  transform[:3, :3], transform[:3, 3] = best["rotation"], best["translation"]
+  return RansacResult(transform, best["fitness"], best["rmse"], best["hypothesis"], drawn,
+                      validated, len(corres))
+
+
+def _score(rotation, translation, order, rows_s, rows_t, kp_s, kp_t, distance, scoring):
+  """Scores of the hypotheses `order` of a chunk, padded to a bucket so shapes repeat."""
+  size = _bucket(len(order))
+  take = jnp.asarray(np.pad(order, (0, size - len(order)), mode="edge"))
+  r, t = rotation[take], translation[take]
+  if scoring == "correspondences":
+    fitness, rmse = _score_correspondences(r, t, rows_s, rows_t, distance)
+  else:
+    batch = max(1, min(size, _SCORE_ELEMENTS // max(1, kp_s.shape[0] * kp_t.shape[0])))
+    fitness, rmse = _score_nearest(r, t, kp_s, kp_t, distance, batch=batch)
+  return (np.asarray(fitness, np.float64)[:len(order)], np.asarray(rmse, np.float64)[:len(order)])
+
+
+def _walk(best: dict, hypotheses, fitness, rmse, exit_at: int, rules: RansacRules, ransac_n: int,
+          limit: int, rotation, translation, order) -> int:
+  """Updates `best` in sample order with open3d's rule; returns the (early) exit sample count."""
+  # Only a hypothesis at least as fit as every one before it can become the best.
+  running = np.maximum.accumulate(np.concatenate([[best["fitness"]], fitness]))[:-1]
+  for i in np.flatnonzero(fitness >= running):
+    if hypotheses[i] >= exit_at:
+      break
+    f, r = float(fitness[i]), float(rmse[i])
+    if f > best["fitness"] or (f == best["fitness"] and r < best["rmse"]):
+      best.update(fitness=f, rmse=r, hypothesis=int(hypotheses[i]),
+                  rotation=np.asarray(rotation[int(order[i])], np.float64),
+                  translation=np.asarray(translation[int(order[i])], np.float64))
+      if rules.confidence < 1.0:
+        exit_at = min(exit_at, _exit_count(f, rules.confidence, ransac_n, limit))
+  return exit_at
+
+
+def _exit_count(fitness: float, confidence: float, ransac_n: int, limit: int) -> int:
+  """open3d 0.12+'s early exit: samples after which `confidence` of an all-inlier draw holds."""
+  p = fitness ** ransac_n
+  if p >= 1.0:
+    return 0 if confidence > 0 else limit
+  if p <= 0.0:
+    return limit
+  bound = math.log(1.0 - confidence) / math.log(1.0 - p)
+  return int(math.ceil(bound)) if bound < limit else limit
+
+
+def nearest_descriptor_correspondences(source_descriptors: np.ndarray,
+                                       target_descriptors: np.ndarray) -> np.ndarray:
+  """(Ks, 2) rows (i, nearest target descriptor of i): the feature-matching RANSAC's input."""
+  s = jnp.asarray(source_descriptors, jnp.float32)
+  t = jnp.asarray(target_descriptors, jnp.float32)
+  nearest = np.asarray(_nearest_rows(s, t))
+  return np.stack([np.arange(len(nearest)), nearest], axis=1)
+
+
+@jax.jit
+def _nearest_rows(s, t):
+  d2 = jnp.sum(s ** 2, 1)[:, None] + jnp.sum(t ** 2, 1)[None] - 2 * s @ t.T
+  return jnp.argmin(d2, axis=1)

@@ -1,0 +1,182 @@
+"""The JAX RANSAC against a NumPy oracle of open3d's loops, and the old scoring against today's."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from spinnet_jax import ransac
+from spinnet_jax.datasets import random_rotation
+
+
+def _umeyama(s, t):
+  mu_s, mu_t = s.mean(0), t.mean(0)
+  u, _, vt = np.linalg.svd((t - mu_t).T @ (s - mu_s))
+  d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u) * np.linalg.det(vt)) or 1.0])
+  r = u @ d @ vt
+  return r, mu_t - r @ mu_s
+
+
+def oracle(source, target, corres, samples, distance, rules, ransac_n=3):
+  """open3d's loop, serially, in float64, on the given samples: (hypothesis, fitness, drawn)."""
+  best_f, best_r, best_h, validated, exit_at = 0.0, 0.0, -1, 0, len(samples)
+  limit = min(rules.max_iteration, len(samples))
+  exit_at = limit
+  cap = rules.max_validation or limit
+  drawn = 0
+  for h in range(limit):
+    if h >= exit_at or validated >= cap:
+      break
+    drawn = h + 1
+    rows = corres[samples[h]]
+    s, t = source[rows[:, 0]], target[rows[:, 1]]
+    if rules.checkers:
+      ds = np.linalg.norm(s[:, None] - s[None], axis=-1)
+      dt = np.linalg.norm(t[:, None] - t[None], axis=-1)
+      iu = np.triu_indices(ransac_n, 1)
+      if np.any((ds[iu] < dt[iu] * rules.edge_length) | (dt[iu] < ds[iu] * rules.edge_length)):
+        continue
+    r, tr = _umeyama(s, t)
+    if rules.checkers and np.any(np.linalg.norm(t - (s @ r.T + tr), axis=1) > distance):
+      continue
+    validated += 1
+    if rules.scoring == "correspondences":
+      d2 = np.sum((source[corres[:, 0]] @ r.T + tr - target[corres[:, 1]]) ** 2, axis=1)
+      total = len(corres)
+    else:
+      moved = source @ r.T + tr
+      d2 = np.min(np.sum((moved[:, None] - target[None]) ** 2, axis=-1), axis=1)
+      total = len(source)
+    inlier = d2 < distance ** 2
+    f = inlier.sum() / total
+    rm = math.sqrt(d2[inlier].sum() / inlier.sum()) if inlier.any() else 0.0
+    if f > best_f or (f == best_f and rm < best_r):
+      best_f, best_r, best_h = f, rm, h
+      if rules.confidence < 1:
+        p = f ** ransac_n
+        bound = (math.log(1 - rules.confidence) / math.log(1 - p)) if p < 1 else 0
+        if bound < limit:
+          exit_at = min(exit_at, math.ceil(bound))
+  return best_h, best_f, drawn
+
+
+def _scene(seed=0, n=120, outliers=0.6):
+  rng = np.random.default_rng(seed)
+  source = rng.uniform(-1, 1, (n, 3)) * [2.0, 1.5, 1.0]
+  truth = np.eye(4)
+  truth[:3, :3], truth[:3, 3] = random_rotation(seed + 1), (0.3, -0.2, 0.5)
+  target = source @ truth[:3, :3].T + truth[:3, 3] + rng.normal(0, 0.005, (n, 3))
+  corres = np.stack([np.arange(n), np.arange(n)], 1)
+  wrong = rng.random(n) < outliers
+  corres[wrong, 1] = rng.integers(0, n, wrong.sum())
+  return source, target, corres, truth
+
+
+@pytest.mark.parametrize("rules", [
+    ransac.PUBLISHED_CORRESPONDENCE,
+    ransac.RansacRules(scoring="nearest", checkers=True, max_iteration=3000, max_validation=40),
+    ransac.RansacRules(scoring="nearest", checkers=True, max_iteration=3000, confidence=0.99),
+], ids=["published_correspondence", "published_features", "current"])
+def test_matches_the_numpy_oracle_on_the_same_samples(rules):
+  source, target, corres, _ = _scene()
+  samples = np.random.default_rng(5).integers(0, len(corres), (3000, 3))
+  got = ransac.ransac(source, target, corres, distance=0.05, rules=rules, samples=samples)
+  hypothesis, fitness, drawn = oracle(source, target, corres, samples, 0.05, rules)
+  assert got.hypothesis == hypothesis
+  assert got.fitness == pytest.approx(fitness, abs=1e-6)
+  assert got.num_samples == drawn
+  if rules.max_validation:
+    assert got.num_validated == min(rules.max_validation, got.num_validated)
+
+
+def test_validation_cap_counts_only_samples_that_pass_the_checkers():
+  source, target, corres, _ = _scene(outliers=0.8)
+  rules = ransac.RansacRules(checkers=True, max_iteration=20_000, max_validation=25)
+  result = ransac.ransac(source, target, corres, distance=0.05, rules=rules, seed=3)
+  assert result.num_validated == 25
+  assert result.num_samples > 25  # most samples of an 80 % outlier set fail the checkers
+
+
+def test_recovers_the_transform_and_is_reproducible():
+  source, target, corres, truth = _scene()
+  for rules in (ransac.PUBLISHED_CORRESPONDENCE, ransac.PUBLISHED_FEATURES, ransac.CURRENT):
+    result = ransac.ransac(source, target, corres, distance=0.05, rules=rules, seed=0)
+    assert np.abs(result.transform - truth).max() < 0.02
+    again = ransac.ransac(source, target, corres, distance=0.05, rules=rules, seed=0)
+    np.testing.assert_array_equal(result.transform, again.transform)
+  other = ransac.ransac(source, target, corres, distance=0.05, seed=1,
+                        rules=ransac.PUBLISHED_CORRESPONDENCE)
+  assert other.hypothesis != result.hypothesis or other.num_samples != result.num_samples or \
+      not np.array_equal(other.transform, result.transform)
+
+
+def test_samples_do_not_depend_on_the_chunk():
+  import jax  # pylint: disable=g-import-not-at-top
+  key = jax.random.key(7)
+  whole = np.asarray(ransac.sample_correspondences(key, 0, 64, 50, 3))
+  tail = np.asarray(ransac.sample_correspondences(key, 32, 32, 50, 3))
+  np.testing.assert_array_equal(whole[32:], tail)
+  assert whole.min() >= 0 and whole.max() < 50
+
+
+def _two_consensus_case():
+  """Group A (20 correspondences) agrees on T_A; group B (10) on T_B, which 200 further source
+  keypoints (in no correspondence) also follow: correspondence scoring prefers T_A (20/30),
+  nearest-keypoint scoring T_B (210/230)."""
+  rng = np.random.default_rng(0)
+  a, b, extra = rng.uniform(-1, 1, (20, 3)), rng.uniform(-1, 1, (10, 3)), rng.uniform(-1, 1,
+                                                                                       (200, 3))
+  c, s = math.cos(1.0), math.sin(1.0)
+  rotation_b = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+  shift_b = np.array([3.0, 0, 0])
+  source = np.concatenate([a, b, extra])
+  target = np.concatenate([a, b @ rotation_b.T + shift_b, extra @ rotation_b.T + shift_b])
+  corres = np.stack([np.arange(30), np.arange(30)], 1)
+  return source, target, corres, rotation_b
+
+
+def test_published_scoring_picks_the_old_hypothesis_where_todays_picks_another():
+  source, target, corres, rotation_b = _two_consensus_case()
+  rules_current = ransac.RansacRules(scoring="nearest", checkers=False, max_iteration=1000)
+  old = ransac.ransac(source, target, corres, distance=0.05, seed=0,
+                      rules=ransac.PUBLISHED_CORRESPONDENCE)
+  new = ransac.ransac(source, target, corres, distance=0.05, seed=0, rules=rules_current)
+  np.testing.assert_allclose(old.transform, np.eye(4), atol=1e-4)  # T_A
+  assert old.fitness == pytest.approx(20 / 30)
+  np.testing.assert_allclose(new.transform[:3, :3], rotation_b, atol=1e-4)  # T_B
+  assert new.fitness == pytest.approx(210 / 230)
+
+
+def test_the_installed_open3d_scores_as_todays_rule():
+  """The reason the published path cannot call open3d: its RANSAC picks T_B here."""
+  o3d = pytest.importorskip("open3d")
+  reg = o3d.pipelines.registration
+  source, target, corres, rotation_b = _two_consensus_case()
+  cloud = lambda p: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))  # noqa: E731
+  result = reg.registration_ransac_based_on_correspondence(
+      source=cloud(source), target=cloud(target), corres=o3d.utility.Vector2iVector(corres),
+      max_correspondence_distance=0.05,
+      estimation_method=reg.TransformationEstimationPointToPoint(with_scaling=False), ransac_n=3,
+      checkers=[], criteria=reg.RANSACConvergenceCriteria(max_iteration=1000, confidence=1.0))
+  np.testing.assert_allclose(np.asarray(result.transformation)[:3, :3], rotation_b, atol=1e-4)
+
+
+def test_too_few_correspondences_give_the_identity_and_bad_rows_an_error():
+  source, target, corres, _ = _scene()
+  result = ransac.ransac(source, target, corres[:2], distance=0.05)
+  np.testing.assert_array_equal(result.transform, np.eye(4))
+  assert result.fitness == 0 and result.hypothesis == -1
+  with pytest.raises(ValueError, match="index past"):
+    ransac.ransac(source, target, corres + len(source), distance=0.05)
+  with pytest.raises(ValueError, match="scoring"):
+    ransac.RansacRules(scoring="best")
+
+
+def test_nearest_descriptor_correspondences():
+  rng = np.random.default_rng(0)
+  target = rng.normal(size=(30, 8))
+  perm = rng.permutation(30)
+  rows = ransac.nearest_descriptor_correspondences(target[perm] + 1e-3, target)
+  np.testing.assert_array_equal(rows, np.stack([np.arange(30), perm], 1))
