@@ -43,6 +43,7 @@ import numpy as np
 
 SCORINGS = ("correspondences", "nearest")
 _CHUNK = 1024  # hypotheses per proposal call
+_SLICE = 128  # hypotheses per scoring call
 _SCORE_ELEMENTS = 1 << 23  # (hypotheses x source x target) distances per nearest-score step
 
 
@@ -170,19 +171,17 @@ def _score_correspondences(rotation, translation, source, target, distance):
 @functools.partial(jax.jit, static_argnames=("batch",))
 def _score_nearest(rotation, translation, keypoints_s, keypoints_t, distance, *, batch: int):
   """(fitness, rmse) per hypothesis: source keypoints with a target keypoint within `distance`."""
-  centre = keypoints_t.mean(axis=0)
-  target = keypoints_t - centre  # centred: the expanded squared distance keeps its precision
-  target_sq = jnp.sum(target ** 2, axis=1)
 
   def one(args):
     r, t = args
-    moved = keypoints_s @ r.T + t - centre
-    d2 = jnp.sum(moved ** 2, axis=1)[:, None] + target_sq[None] - 2 * moved @ target.T
-    nearest = jnp.argmin(d2, axis=1)
-    exact = jnp.sum((moved - target[nearest]) ** 2, axis=1)  # recomputed, not expanded
-    inlier = exact < distance * distance
+    moved = keypoints_s @ r.T + t
+    # Differences per coordinate, not |a|^2 + |b|^2 - 2ab: exact, and XLA fuses the sum into
+    # the min without storing the (Ks, Kt) distances.
+    d2 = sum((moved[:, None, k] - keypoints_t[None, :, k]) ** 2 for k in range(3))
+    nearest = jnp.min(d2, axis=1)
+    inlier = nearest < distance * distance
     good = inlier.sum()
-    error2 = jnp.where(inlier, exact, 0.0).sum()
+    error2 = jnp.where(inlier, nearest, 0.0).sum()
     return good / keypoints_s.shape[0], jnp.where(good > 0, jnp.sqrt(error2 / jnp.maximum(good, 1)),
                                                   0.)
 
@@ -255,11 +254,20 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
                                              checkers=rules.checkers)
     passed = np.asarray(passed)[:count]
     order = np.flatnonzero(passed)[:cap - validated]  # the validation cap counts passing samples
-    if len(order):
-      fitness, rmse = _score(rotation, translation, order, rows_s, rows_t, kp_s, kp_t,
+    # Scored a slice at a time, so that an early exit does not pay for the rest of the chunk.
+    lo = 0
+    while lo < len(order):
+      # With an early exit, slices of 16, 16, 32, 64, then _SLICE: an exit after a few samples
+      # scores few of them. Without one, the chunk at once.
+      size = len(order) if rules.confidence >= 1.0 else min(_SLICE, max(16, lo))
+      part = order[lo:lo + size]
+      lo += len(part)
+      if part[0] + drawn >= exit_at:
+        break
+      fitness, rmse = _score(rotation, translation, part, rows_s, rows_t, kp_s, kp_t,
                              distance32, rules.scoring)
-      exit_at = _walk(best, order + drawn, fitness, rmse, exit_at, rules, ransac_n, limit,
-                      rotation, translation, order)
+      exit_at = _walk(best, part + drawn, fitness, rmse, exit_at, rules, ransac_n, limit,
+                      rotation, translation, part)
     validated += int(np.sum(order + drawn < exit_at))  # samples past an early exit are unused
     if len(order) and validated >= cap:  # open3d stops at once; the rest of the chunk is unused
       drawn += int(order[-1]) + 1
