@@ -2,8 +2,10 @@
 
 An entry is keyed by everything that decides its descriptors: the backend's identity (weights,
 preset, network precision), the package version, a fingerprint of the source of the modules that
-compute them, the points, the keypoints and the seed, so a fix to the code never reuses stale
-descriptors.
+compute them, the jax and jaxlib versions, the backend (cpu, gpu, tpu) and device kind that ran
+them (XLA's arithmetic can change with either; FPFH adds the open3d version), the points, the
+keypoints and the seed, so neither a fix to the code nor an upgrade or a move to another device
+reuses stale descriptors.
 Each entry stores the descriptors' shape and SHA-256; a read checks them and that every value is
 finite, and anything else (a damaged zip, a zero-byte file, NaN or overwritten values, another
 shape) is recomputed with a warning rather than fed to the metrics. Writes go to a uniquely named
@@ -58,12 +60,36 @@ def code_fingerprint(backend_name: str) -> str:
   return digest.hexdigest()[:16]
 
 
+def _version(name: str) -> str:
+  try:
+    return importlib.metadata.version(name)
+  except importlib.metadata.PackageNotFoundError:
+    return "none"
+
+
+def runtime_identity(backend_name: str) -> str:
+  """What ran the descriptors: jax, jaxlib, the default backend and its device kind.
+
+  Read at each call (not cached), so a process that changes devices gets other keys.
+  """
+  import jax  # pylint: disable=g-import-not-at-top  (a cache of FPFH alone needs no jax import)
+  import jaxlib  # pylint: disable=g-import-not-at-top
+  devices = jax.devices()
+  kind = devices[0].device_kind if devices else "none"
+  parts = [f"jax={jax.__version__}", f"jaxlib={jaxlib.__version__}",
+           f"backend={jax.default_backend()}", f"device={kind}"]
+  if backend_name == "fpfh":
+    parts.append(f"open3d={_version('open3d')}")
+  return "|".join(parts)
+
+
 def _array_sha256(array: np.ndarray) -> str:
   return hashlib.sha256(np.ascontiguousarray(array).tobytes()).hexdigest()
 
 
 class DescriptorCache:
-  """One .npz per fragment under `root`, keyed by descriptor, code, points, keypoints and seed."""
+  """One .npz per fragment under `root`, keyed by descriptor, code, runtime, points, keypoints
+  and seed."""
 
   def __init__(self, root: Optional[pathlib.Path]):
     self.root = None if root is None else pathlib.Path(root)
@@ -76,6 +102,7 @@ class DescriptorCache:
     h = hashlib.sha1(backend.identity.encode())
     h.update(f"|precision={getattr(backend, 'precision', None)}".encode())
     h.update(f"|{_FORMAT}|{package_version()}|{code_fingerprint(backend.name)}|".encode())
+    h.update(f"{runtime_identity(backend.name)}|".encode())
     for array in (points, keypoints):
       h.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
     h.update(str(seed).encode())

@@ -157,3 +157,26 @@ def test_float32_and_bfloat16_descriptors_never_share_an_entry(tmp_path, monkeyp
   assert cache.key(relabelled, *args) != cache.key(full, *args)
   with pytest.raises(ValueError, match="precision must be one of"):
     evaluation.spinnet_backend("3dmatch", precision="float16")
+
+
+@pytest.mark.parametrize("change", ["jax_version", "jaxlib_version", "backend", "device_kind"])
+def test_another_jax_or_device_misses_the_cache(setup, monkeypatch, change):
+  """An upgrade or a move to another device recomputes instead of reusing the old entries."""
+  import jax  # pylint: disable=g-import-not-at-top
+  import jaxlib  # pylint: disable=g-import-not-at-top
+  cache, backend, describe, args, _, _ = setup
+  cache.get_or_compute(backend, *args)
+  assert describe.calls == 1  # the entry is used as it is
+  if change == "jax_version":
+    monkeypatch.setattr(jax, "__version__", "0.0.1")
+  elif change == "jaxlib_version":
+    monkeypatch.setattr(jaxlib, "__version__", "0.0.1")
+  elif change == "backend":
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+  else:
+    class _Device:
+      device_kind = "NVIDIA H100 80GB HBM3"
+    monkeypatch.setattr(jax, "devices", lambda *a: [_Device()])
+  cache.get_or_compute(backend, *args)
+  assert describe.calls == 2
+  assert change.split("_")[0] in evaluation_cache.runtime_identity("test")
