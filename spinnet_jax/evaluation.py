@@ -254,8 +254,15 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
     pairs, ground_truth = ground_truth_lib.refine_pairs(
         dataset, None if cache_dir is None else pathlib.Path(cache_dir) / "icp_ground_truth")
   rows, residuals = [], []
-  for pair in _progress(pairs, desc="matching"):
+  for pair, given in zip(_progress(pairs, desc="matching"), dataset.pairs):
     row, res = evaluate_pair(pair, described, protocol, dataset.success_criterion)
+    if ground_truth is not None and "estimated_transform" in row:
+      # The same estimate against the data set's own ground truth, before the ICP refinement.
+      estimate = np.reshape(row["estimated_transform"], (4, 4))
+      row.update(rte_given=metrics.translation_error(estimate, given.transform),
+                 rre_given=metrics.rotation_error_deg(estimate, given.transform),
+                 icp_shift_m=metrics.translation_error(pair.transform, given.transform),
+                 icp_shift_deg=metrics.rotation_error_deg(pair.transform, given.transform))
     rows.append(row)
     residuals.append(res)
   scenes = {}

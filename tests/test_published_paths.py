@@ -39,6 +39,8 @@ def test_published_synthetic_lidar_with_random_keypoints_runs(small_lidar, tmp_p
   result = evaluation.evaluate(dataset, backend, protocol, cache_dir=tmp_path)
   assert len(result["pairs"]) == 1 and "rte" in result["pairs"][0]
   assert "1 computed" in result["protocol"]["ground_truth"]
+  row = result["pairs"][0]
+  assert row["icp_shift_m"] < 0.2 and "rte_given" in row  # the exact synthetic truth, unrefined
   again = evaluation.evaluate(dataset, backend, protocol, cache_dir=tmp_path)
   assert "1 from the cache" in again["protocol"]["ground_truth"]
   assert again["pairs"][0]["estimated_transform"] == result["pairs"][0]["estimated_transform"]
