@@ -131,10 +131,10 @@ def kabsch(source: jax.Array, target: jax.Array) -> tuple[jax.Array, jax.Array]:
 def sample_correspondences(key: jax.Array, start: int, count: int, num_correspondences: int,
                            ransac_n: int) -> jax.Array:
   """(count, ransac_n) indices of hypotheses start..start+count-1, uniform with replacement."""
-  return _sample(key, jnp.int32(start), count, num_correspondences, ransac_n)
+  return _sample(key, jnp.int32(start), count, jnp.int32(num_correspondences), ransac_n)
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3, 4))
+@functools.partial(jax.jit, static_argnums=(2, 4))
 def _sample(key, start, count, population, ransac_n):
   ids = start + jnp.arange(count, dtype=jnp.int32)
   return jax.vmap(lambda h: jax.random.randint(jax.random.fold_in(key, h), (ransac_n,), 0,
@@ -158,19 +158,21 @@ def _propose(source, target, samples, distance, edge_length, *, checkers: bool):
 
 
 @jax.jit
-def _score_correspondences(rotation, translation, source, target, distance):
-  """(fitness, rmse) per hypothesis: the given correspondences within `distance`."""
+def _score_correspondences(rotation, translation, source, target, count, distance):
+  """(fitness, rmse) per hypothesis: the first `count` correspondences within `distance`."""
   moved = jnp.einsum("hij,mj->hmi", rotation, source) + translation[:, None]
   d2 = jnp.sum((moved - target) ** 2, axis=-1)
-  inlier = d2 < distance * distance
+  inlier = (d2 < distance * distance) & (jnp.arange(source.shape[0]) < count)  # padding is out
   good = inlier.sum(axis=1)
   error2 = jnp.where(inlier, d2, 0.0).sum(axis=1)
-  return good / source.shape[0], jnp.where(good > 0, jnp.sqrt(error2 / jnp.maximum(good, 1)), 0.)
+  return good / count, jnp.where(good > 0, jnp.sqrt(error2 / jnp.maximum(good, 1)), 0.)
 
 
 @functools.partial(jax.jit, static_argnames=("batch",))
-def _score_nearest(rotation, translation, keypoints_s, keypoints_t, distance, *, batch: int):
-  """(fitness, rmse) per hypothesis: source keypoints with a target keypoint within `distance`."""
+def _score_nearest(rotation, translation, keypoints_s, keypoints_t, count_s, distance, *,
+                   batch: int):
+  """(fitness, rmse) per hypothesis: of the first `count_s` source keypoints, those with a target
+  keypoint within `distance` (padded target rows lie far beyond any distance)."""
 
   def one(args):
     r, t = args
@@ -179,17 +181,16 @@ def _score_nearest(rotation, translation, keypoints_s, keypoints_t, distance, *,
     # the min without storing the (Ks, Kt) distances.
     d2 = sum((moved[:, None, k] - keypoints_t[None, :, k]) ** 2 for k in range(3))
     nearest = jnp.min(d2, axis=1)
-    inlier = nearest < distance * distance
+    inlier = (nearest < distance * distance) & (jnp.arange(keypoints_s.shape[0]) < count_s)
     good = inlier.sum()
     error2 = jnp.where(inlier, nearest, 0.0).sum()
-    return good / keypoints_s.shape[0], jnp.where(good > 0, jnp.sqrt(error2 / jnp.maximum(good, 1)),
-                                                  0.)
+    return good / count_s, jnp.where(good > 0, jnp.sqrt(error2 / jnp.maximum(good, 1)), 0.)
 
   return jax.lax.map(one, (rotation, translation), batch_size=batch)
 
 
 def _bucket(n: int) -> int:
-  """Padded size of a batch of n scored hypotheses: a power of two, so few shapes compile."""
+  """Padded size of n rows or scored hypotheses: a power of two, so few shapes compile."""
   return max(16, 1 << (max(n, 1) - 1).bit_length())
 
 
@@ -232,10 +233,15 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
   if len(corres) < ransac_n or distance <= 0:
     return identity
   key = jax.random.key(seed) if key is None else key
-  rows_s = jnp.asarray(source[corres[:, 0]], jnp.float32)
-  rows_t = jnp.asarray(target[corres[:, 1]], jnp.float32)
-  kp_s = jnp.asarray(source if source_keypoints is None else source_keypoints, jnp.float32)
-  kp_t = jnp.asarray(target if target_keypoints is None else target_keypoints, jnp.float32)
+  # Padded to power-of-two rows, so that pairs with other match and keypoint counts reuse the
+  # compiled programs: padded correspondences are never drawn nor counted, padded source
+  # keypoints not counted, padded target keypoints lie far beyond any inlier distance.
+  rows_s, rows_t = (_pad(a, 0.0) for a in (source[corres[:, 0]], target[corres[:, 1]]))
+  kp_s = np.asarray(source if source_keypoints is None else source_keypoints, np.float64)
+  kp_t = np.asarray(target if target_keypoints is None else target_keypoints, np.float64)
+  far = float(np.abs(kp_t).max(initial=0.0)) + 1e3 + 10 * distance
+  counts = (jnp.int32(len(corres)), jnp.int32(len(kp_s)))
+  kp_s, kp_t = _pad(kp_s, 0.0), _pad(kp_t, far)
   distance32 = jnp.float32(distance)
   limit = rules.max_iteration if samples is None else min(rules.max_iteration, len(samples))
   cap = rules.max_validation if rules.max_validation is not None else limit
@@ -244,7 +250,7 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
   while drawn < min(limit, exit_at) and validated < cap:
     count = min(_CHUNK, limit - drawn)
     if samples is None:
-      chunk = _sample(key, jnp.int32(drawn), _CHUNK, len(corres), ransac_n)
+      chunk = _sample(key, jnp.int32(drawn), _CHUNK, counts[0], ransac_n)
     else:
       chunk = np.zeros((_CHUNK, ransac_n), np.int32)
       chunk[:count] = np.asarray(samples[drawn:drawn + count], np.int32)
@@ -264,7 +270,7 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
       lo += len(part)
       if part[0] + drawn >= exit_at:
         break
-      fitness, rmse = _score(rotation, translation, part, rows_s, rows_t, kp_s, kp_t,
+      fitness, rmse = _score(rotation, translation, part, rows_s, rows_t, kp_s, kp_t, counts,
                              distance32, rules.scoring)
       exit_at = _walk(best, part + drawn, fitness, rmse, exit_at, rules, ransac_n, limit,
                       rotation, translation, part)
@@ -283,16 +289,24 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
                       validated, len(corres))
 
 
-def _score(rotation, translation, order, rows_s, rows_t, kp_s, kp_t, distance, scoring):
+def _pad(array: np.ndarray, value: float) -> jax.Array:
+  """(N, 3) rows padded with `value` to a power of two (at least 16), as float32."""
+  size = _bucket(len(array))
+  out = np.full((size, 3), value, np.float32)
+  out[:len(array)] = array
+  return jnp.asarray(out)
+
+
+def _score(rotation, translation, order, rows_s, rows_t, kp_s, kp_t, counts, distance, scoring):
   """Scores of the hypotheses `order` of a chunk, padded to a bucket so shapes repeat."""
   size = _bucket(len(order))
   take = jnp.asarray(np.pad(order, (0, size - len(order)), mode="edge"))
   r, t = rotation[take], translation[take]
   if scoring == "correspondences":
-    fitness, rmse = _score_correspondences(r, t, rows_s, rows_t, distance)
+    fitness, rmse = _score_correspondences(r, t, rows_s, rows_t, counts[0], distance)
   else:
     batch = max(1, min(size, _SCORE_ELEMENTS // max(1, kp_s.shape[0] * kp_t.shape[0])))
-    fitness, rmse = _score_nearest(r, t, kp_s, kp_t, distance, batch=batch)
+    fitness, rmse = _score_nearest(r, t, kp_s, kp_t, counts[1], distance, batch=batch)
   return (np.asarray(fitness, np.float64)[:len(order)], np.asarray(rmse, np.float64)[:len(order)])
 
 
