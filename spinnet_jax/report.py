@@ -95,6 +95,11 @@ def _partial_means(runs: list[dict], num_scenes: int) -> list[str]:
       lines.append(f"{_label(r)}: {key} mean nan, as the script prints it (a scene has no pair "
                    f"with IR > tau_2 to average); over the {count} of {num_scenes} scenes that "
                    f"have one: {shown}.")
+    nan = [k for k, v in r["mean"].items() if v != v and k not in
+           r.get("mean_of_scenes_with_a_value", {})]
+    for key in nan:
+      lines.append(f"{_label(r)}: {key} mean nan, as the script prints it (no scene has a pair "
+                   "with IR > tau_2 to average).")
     for key, count in r.get("mean_scenes", {}).items():
       if count < num_scenes and key not in r.get("mean_of_scenes_with_a_value", {}):
         why = ("no pair with IR > tau_2 to average, the published rule" if key == "IR" else
