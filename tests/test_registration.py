@@ -161,7 +161,7 @@ def test_register_function_aligns_a_real_3dmatch_pair(shared_dir, weights_home):
   source, target, truth = _redkitchen_pair(shared_dir)
   result = spinnet_jax.register(io.read_point_cloud(source), io.read_point_cloud(target),
                                 keypoints="random:250")
-  # Measured: RRE 0.44 deg, RTE 1.3 cm after ICP (RANSAC alone 1.1 deg, 3.4 cm), 95 matches.
+  # Measured: RRE 0.44 deg, RTE 1.3 cm after ICP (JAX RANSAC alone 1.3 deg, 3.6 cm), 95 matches.
   assert metrics.rotation_error_deg(result.transform, truth) < 3.0
   assert metrics.translation_error(result.transform, truth) < 0.05
   assert result.fitness > 0.5 and result.num_matches >= 3
