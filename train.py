@@ -3,8 +3,10 @@ r"""Trains SpinNet: `python train.py --config configs/smoke.py [--workdir runs/s
 All logic lives in `spinnet_jax.training.loop.train_and_evaluate`; this file only parses flags.
 Override any config field on the command line (`--config.batch_size=32`); a misspelt field is an
 error. Rerunning the same command resumes from the latest checkpoint in the workdir. For
-multi-host training call with --distributed on every host (it runs `jax.distributed.initialize()`,
-which reads the coordinator address and process ids from the cluster environment).
+multi-process training pass --coordinator_address HOST:PORT --num_processes N --process_id I to
+every process, or --distributed alone where JAX detects the cluster (SLURM, Open MPI, k8s); see
+docs/scaling.md. Each process feeds its rows of every global batch; the result equals one process
+with the same global batch.
 """
 
 from __future__ import annotations
@@ -21,7 +23,15 @@ _CONFIG = config_flags.DEFINE_config_file(
 _WORKDIR = flags.DEFINE_string("workdir", None,
                                "Run folder (checkpoints, metrics.jsonl); default runs/<config name>.")
 _DISTRIBUTED = flags.DEFINE_bool("distributed", False,
-                                 "Call jax.distributed.initialize() first (multi-host training).")
+                                 "Join a multi-process job found by JAX's cluster auto-detection "
+                                 "(SLURM, Open MPI, k8s).")
+_COORDINATOR = flags.DEFINE_string("coordinator_address", None,
+                                   "HOST:PORT of process 0's coordinator, the same on every "
+                                   "process (default $JAX_COORDINATOR_ADDRESS).")
+_NUM_PROCESSES = flags.DEFINE_integer("num_processes", None,
+                                      "Processes in the job (default $JAX_NUM_PROCESSES).")
+_PROCESS_ID = flags.DEFINE_integer("process_id", None,
+                                   "This process's index, 0..N-1 (default $JAX_PROCESS_ID).")
 flags.mark_flags_as_required(["config"])
 
 
@@ -42,11 +52,11 @@ def main(argv):
 def _train() -> int:
   import jax  # pylint: disable=g-import-not-at-top
   import spinnet_jax  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import checkpoints  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import checkpoints, distributed  # pylint: disable=g-import-not-at-top
   from spinnet_jax.training import loop  # pylint: disable=g-import-not-at-top
+  distributed.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value,
+                         auto=_DISTRIBUTED.value)
   spinnet_jax.enable_persistent_cache()
-  if _DISTRIBUTED.value:
-    jax.distributed.initialize()
   workdir = _WORKDIR.value or str(
       pathlib.Path("runs") / pathlib.Path(config_flags.get_config_filename(flags.FLAGS["config"])).stem)
   logging.info("Workdir %s; devices: %s. Preparing data, then compiling the train step (the "
@@ -64,7 +74,8 @@ def _train() -> int:
     lines.append(f"Best checkpoint (lowest validation loss): step {best}, "
                  f"{pathlib.Path(workdir) / checkpoints.CHECKPOINT_SUBDIR / str(best)}")
   lines.append(f"Evaluate it with: python evaluate.py --model {workdir}")
-  print("\n".join(lines))
+  if distributed.is_main_process():
+    print("\n".join(lines))
   return 0
 
 

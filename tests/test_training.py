@@ -85,14 +85,18 @@ def write_scene(root: pathlib.Path, scene: str, seed: int, centres) -> None:
       np.savetxt(f, pose, delimiter="\t")
 
 
-@pytest.fixture(scope="module")
-def dataset_root(tmp_path_factory) -> pathlib.Path:
-  root = tmp_path_factory.mktemp("fragments")
+def write_tiny_dataset(root: pathlib.Path) -> pathlib.Path:
+  """Two training scenes of four fragments and a validation scene of three (`tiny_config`'s)."""
   centres = [(0.9, 0.9), (1.3, 0.9), (1.3, 1.3), (0.9, 1.4)]
   write_scene(root, "scene_a", 1, centres)
   write_scene(root, "scene_b", 2, centres)
   write_scene(root, "scene_val", 3, centres[:3])
   return root
+
+
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory) -> pathlib.Path:
+  return write_tiny_dataset(tmp_path_factory.mktemp("fragments"))
 
 
 def tiny_config(root: pathlib.Path, cache: pathlib.Path, **overrides) -> ml_collections.ConfigDict:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import pathlib
 import time
 from typing import Any, Callable
@@ -303,7 +304,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
     trainer.state = dict(restored["network_vars"], **restored["train_state"])
     logger.warning("Resuming from step %d of %d in %s (data position %s).", start,
                     duration.total_steps, manager.directory, restored["data_position"])
-  resume_lib.trim_metrics(metrics_path, start)
+  if jax.process_index() == 0:
+    resume_lib.trim_metrics(metrics_path, start)
   if start >= duration.total_steps:
     logger.warning("The run in %s is already complete (%d steps).", workdir, start)
   source = f"trained with {config.name} config in {workdir.absolute()}"
@@ -336,7 +338,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
       pending = None
 
   try:
-    with metrics_path.open("a") as log_file:
+    # One metrics log per run: in a multi-process run process 0 writes it (every process holds
+    # the same replicated metrics), the others write nothing.
+    log_path = metrics_path if jax.process_index() == 0 else os.devnull
+    with open(log_path, "a") as log_file:
       for step, batch in prefetch:
         if step == start:
           logger.info("Compiling the train step (first step of this run)...")
