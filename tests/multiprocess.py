@@ -86,11 +86,15 @@ def logs(log_dir: pathlib.Path, tail: int = 3000) -> str:
   return "\n".join(f"--- {p.name}\n{p.read_text()[-tail:]}" for p in sorted(log_dir.glob("*.log")))
 
 
-def run_job(argv: Sequence[str], num_processes: int, log_dir: pathlib.Path,
-            timeout_s: float = 150, python_args: Sequence[str] = ()) -> list[int]:
-  """`python [python_args] argv... --coordinator_address ... --process_id I` on N processes."""
+def job(argv: Sequence[str], num_processes: int) -> list[list[str]]:
+  """`python argv... --coordinator_address 127.0.0.1:PORT --num_processes N --process_id I`."""
   address = f"127.0.0.1:{free_port()}"
-  commands = [[sys.executable, *python_args, *argv, "--coordinator_address", address,
-               "--num_processes", str(num_processes), "--process_id", str(i)]
-              for i in range(num_processes)]
-  return wait(start(commands, child_env(), log_dir), timeout_s)
+  return [[sys.executable, *argv, "--coordinator_address", address,
+           "--num_processes", str(num_processes), "--process_id", str(i)]
+          for i in range(num_processes)]
+
+
+def run_job(argv: Sequence[str], num_processes: int, log_dir: pathlib.Path,
+            timeout_s: float = 150, env: dict[str, str] | None = None) -> list[int]:
+  """Runs `job(argv, num_processes)` to its end (or kills it at `timeout_s`)."""
+  return wait(start(job(argv, num_processes), env or child_env(), log_dir), timeout_s)

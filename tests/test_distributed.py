@@ -71,9 +71,7 @@ def test_two_processes_train_as_one_process_of_two_devices_and_resume_after_a_ki
 
   # Two processes of one device each, killed (SIGKILL, both) once step 2 is saved.
   two = tmp_path / "two"
-  address = f"127.0.0.1:{mp.free_port()}"
-  job = [[sys.executable, *train, "--workdir", str(two), "--coordinator_address", address,
-          "--num_processes", "2", "--process_id", str(i)] for i in range(2)]
+  job = mp.job([*train, "--workdir", str(two)], 2)
   procs = mp.start(job, mp.child_env(), tmp_path / "log_killed")
   deadline = time.monotonic() + 150
   saved = two / checkpoints.CHECKPOINT_SUBDIR / "2" / "checksums.json"
@@ -110,3 +108,31 @@ def test_two_processes_train_as_one_process_of_two_devices_and_resume_after_a_ki
   assert sorted(set(steps_logged)) == list(range(1, 9)), steps_logged
   reference_log = (tmp_path / "one" / "metrics.jsonl").read_text().splitlines()
   assert len(steps_logged) == len(reference_log), (steps_logged, len(reference_log))
+
+
+def test_spinnet_describe_on_two_processes_writes_the_one_process_folder(tmp_path, weights_home):
+  from helpers import surface_cloud  # pylint: disable=g-import-not-at-top
+  import spinnet_jax  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import describe_many  # pylint: disable=g-import-not-at-top
+  rng = np.random.default_rng(3)
+  clouds = tmp_path / "clouds"
+  clouds.mkdir()
+  for i in range(3):
+    np.save(clouds / f"scan_{i}.npy", surface_cloud(rng, 3000 + 500 * i, 1.0))
+  args = ["-m", "spinnet_jax.describe_cli", str(clouds / "*.npy"), "--output_dir",
+          str(tmp_path / "two"), "--keypoints", "random:8", "--seed", "5"]
+  codes = mp.run_job(args, 2, tmp_path / "log", env=mp.child_env(
+      SPINNET_JAX_HOME=str(weights_home)))
+  log = mp.logs(tmp_path / "log")
+  assert codes == [0, 0], log
+  # Each process took its own share: 2 and 1 of the 3 clouds.
+  assert "process 0 of 2: 2 described" in log and "process 1 of 2: 1 described" in log, log
+  one = spinnet_jax.describe_files([clouds / "*.npy"], tmp_path / "one", keypoints="random:8",
+                                   seed=5)
+  assert len(one.written) == 3
+  for path in one.written:
+    a, b = (describe_many.read_descriptors(d / path.name) for d in (tmp_path / "one",
+                                                                    tmp_path / "two"))
+    assert a.keys() == b.keys()
+    for k in a:
+      np.testing.assert_array_equal(np.asarray(b[k]), np.asarray(a[k]), err_msg=k)

@@ -1,0 +1,100 @@
+"""`spinnet-describe`: SpinNet descriptors of many clouds into a folder, resumable, on N processes.
+
+  spinnet-describe INPUT... --output_dir DIR [--keypoints random:N|voxel:S:N|fps:N|TEMPLATE]
+                   [--model M] [--seed S] [--precision P] [--batch_size B]
+                   [--coordinator_address A --num_processes N --process_id I | --distributed]
+  spinnet-describe --dataset NAME --data_dir D --output_dir DIR [...]
+
+INPUT: cloud files (.ply/.pcd/.xyz/.npz/.npy/.pth/.bin), quoted globs ('scans/*.bin'), or list
+files (.txt/.lst, one path a line). Writes DIR/<cloud stem>.npz per cloud (keypoints,
+descriptors, model, preset, seed, precision, package version); a rerun skips clouds whose file
+verifies. On N processes each describes its share; docs/scaling.md has the commands. Exit
+status: 0 done, 2 bad input. Also `python -m spinnet_jax.describe_cli`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from typing import Optional, Sequence
+
+from spinnet_jax import cli, distributed
+from spinnet_jax.network import PRECISIONS
+
+PROG = "spinnet-describe"
+
+
+def _parser() -> argparse.ArgumentParser:
+  parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
+                                   epilog=__doc__.split("\n\n", 2)[2],
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("inputs", nargs="*", metavar="INPUT",
+                      help="cloud files, quoted globs or list files")
+  parser.add_argument("--output_dir", required=True, help="folder of the .npz results")
+  parser.add_argument("--dataset", default=None,
+                      help="describe a benchmark's fragments instead (the names evaluate.py "
+                           "takes: 3dmatch, 3dlomatch, eth, kitti, synthetic, ...)")
+  parser.add_argument("--data_dir", default=None, help="the --dataset's folder")
+  parser.add_argument("--keypoints", default="random:5000",
+                      help="random:COUNT, voxel:SIZE:COUNT, fps:COUNT, a keypoint file, or a "
+                           "template with {stem} (e.g. kp/{stem}.txt); default random:5000, "
+                           "about 5 minutes a cloud on a 2-core CPU")
+  parser.add_argument("--model", default="3dmatch",
+                      help="preset name, official .pkl or training run (default 3dmatch)")
+  parser.add_argument("--seed", type=int, default=0, help="keypoint draws and patch sampling")
+  parser.add_argument("--precision", choices=PRECISIONS, default="float32",
+                      help="the network's arithmetic: " + cli.PRECISION_HELP)
+  parser.add_argument("--batch_size", type=int, default=None,
+                      help="patches per network call (default: the device's)")
+  parser.add_argument("--verbose", action="store_true", help="show tracebacks and debug logs")
+  distributed.add_arguments(parser)
+  return parser
+
+
+def _inputs(args):
+  from spinnet_jax import describe_many  # pylint: disable=g-import-not-at-top
+  if args.dataset:
+    if args.inputs:
+      raise ValueError("give INPUT files or --dataset, not both.")
+    from spinnet_jax import evaluation  # pylint: disable=g-import-not-at-top
+    return describe_many.dataset_inputs(
+        evaluation.make_dataset(args.dataset, args.data_dir, seed=args.seed))
+  if not args.inputs:
+    raise ValueError("nothing to describe: give cloud files, globs or a list file, or "
+                     "--dataset NAME --data_dir D.")
+  return describe_many.file_inputs(args.inputs)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+  args = _parser().parse_args(argv)
+  cli.quiet_startup_noise()
+  logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                      format="%(levelname)s %(message)s")
+  if not args.verbose:
+    for name in ("jax", "absl", "orbax"):
+      logging.getLogger(name).setLevel(logging.WARNING)
+  try:
+    # Joins the job before JAX does anything else (JAX's rule for jax.distributed).
+    distributed.initialize_from_args(args)
+    import spinnet_jax  # pylint: disable=g-import-not-at-top
+    from spinnet_jax import describe_many  # pylint: disable=g-import-not-at-top
+    spinnet_jax.enable_persistent_cache()
+    inputs = _inputs(args)
+    result = describe_many.describe_files(
+        inputs, args.output_dir, keypoints=args.keypoints, model=args.model, seed=args.seed,
+        precision=args.precision, batch_size=args.batch_size)
+  except cli.user_errors() as e:
+    cli.report_user_error(PROG, e, args.verbose)
+    return 2
+  import jax  # pylint: disable=g-import-not-at-top
+  who = (f"process {jax.process_index()} of {jax.process_count()}: "
+         if jax.process_count() > 1 else "")
+  print(f"{who}{len(result.written)} described, {len(result.skipped)} already done "
+        f"(verified) of {result.share} clouds in {result.seconds:.1f} s; {result.total} in all "
+        f"-> {args.output_dir}/")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,257 @@
+"""Describing whole sets of clouds into a folder: one `<name>.npz` per cloud, resumable, sharded.
+
+`describe_files(inputs, output_dir, ...)` takes cloud files, globs, list files (a `.txt`/`.lst`
+of paths, one a line) or a data set's fragments (`dataset_inputs`). Each cloud gets
+`output_dir/<stem>.npz` with
+
+  keypoints (K, 3) float64, descriptors (K, 32) float32, and the metadata: source, model,
+  preset, keypoints (the spec), seed, precision, spinnet_jax_version, checksum
+
+written atomically (a temporary file, then a rename), so a killed run leaves whole files only.
+A cloud whose file is already there is skipped only when it verifies: every field present, the
+same model, preset, keypoint spec, seed, precision and source, shapes that agree, finite values
+and the recorded checksum of both arrays; anything else is described again. In a job of several
+processes (`spinnet_jax.distributed`) each process takes every N-th cloud of the sorted list, so
+the folder ends up with exactly the files one process would write, each computed the same way.
+Nothing here starts processes or changes the process: entry points do that.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import hashlib
+import logging
+import os
+import pathlib
+import sys
+import tempfile
+import time
+from typing import Callable, Iterable, Optional, Sequence
+
+import numpy as np
+
+from spinnet_jax import distributed, io
+from spinnet_jax import keypoints as keypoints_lib
+
+logger = logging.getLogger(__name__)
+
+LIST_SUFFIXES = (".txt", ".lst", ".list")
+_FIELDS = ("keypoints", "descriptors", "source", "model", "preset", "keypoint_spec", "seed",
+           "precision", "spinnet_jax_version", "checksum")
+
+
+@dataclasses.dataclass(frozen=True)
+class CloudInput:
+  """One cloud to describe: its output `name`, where it comes from, and how to read it."""
+  name: str
+  source: str
+  load: Callable[[], np.ndarray]
+
+
+@dataclasses.dataclass
+class DescribeFilesResult:
+  """What this process did: the files it wrote and the ones it found done (its share only)."""
+  written: list[pathlib.Path]
+  skipped: list[pathlib.Path]
+  share: int
+  total: int
+  seconds: float
+
+
+def _expand(text: str) -> list[pathlib.Path]:
+  if any(c in text for c in "*?["):
+    found = sorted(glob.glob(text, recursive=True))
+    if not found:
+      raise FileNotFoundError(f"{text}: the pattern matches no file.")
+    return [pathlib.Path(p) for p in found]
+  path = pathlib.Path(text)
+  if not path.exists():
+    raise FileNotFoundError(f"{text}: no such cloud file, glob or list file.")
+  if path.suffix.lower() in LIST_SUFFIXES:
+    lines = [line.strip() for line in path.read_text().splitlines()]
+    # Relative entries are relative to the list file, so a list travels with its data.
+    return [p for line in lines if line and not line.startswith("#")
+            for p in _expand(line if os.path.isabs(line) else str(path.parent / line))]
+  if path.is_dir():
+    raise IsADirectoryError(f"{text} is a folder: give its clouds as a glob, e.g. "
+                            f"'{path}/*.ply' (quoted), or a list file.")
+  return [path]
+
+
+def _unique_names(paths: Sequence[pathlib.Path]) -> list[str]:
+  """Each file's stem; where stems repeat (3DMatch's cloud_bin_0 in every scene), the
+  folder names above it are prefixed until the names differ (`scene-cloud_bin_0`)."""
+  names = [p.stem for p in paths]
+  depth = 0
+  while len(set(names)) < len(names):
+    depth += 1
+    if depth > max(len(p.parts) for p in paths):
+      raise ValueError("two inputs are the same file: " + ", ".join(
+          sorted({str(p) for p, n in zip(paths, names) if names.count(n) > 1})[:4]))
+    counts = {n: names.count(n) for n in names}
+    names = ["-".join(p.resolve().parts[-1 - depth:-1] + (p.stem,)) if counts[n] > 1 else n
+             for p, n in zip(paths, names)]
+  return names
+
+
+def file_inputs(inputs: Iterable[str | os.PathLike]) -> list[CloudInput]:
+  """CloudInputs of files, globs and list files (every format `spinnet_jax.io` reads)."""
+  paths = list(dict.fromkeys(p.resolve() for text in inputs for p in _expand(str(text))))
+  for path in paths:
+    if path.suffix.lower() not in io.SUPPORTED_SUFFIXES:
+      raise ValueError(f"{path}: not a point cloud format spinnet_jax reads "
+                       f"({', '.join(io.SUPPORTED_SUFFIXES)}); list files end in "
+                       f"{'/'.join(LIST_SUFFIXES)}.")
+  return [CloudInput(name, str(path), lambda path=path: io.read_point_cloud(path))
+          for name, path in zip(_unique_names(paths), paths)]
+
+
+def dataset_inputs(dataset) -> list[CloudInput]:
+  """CloudInputs of every fragment a `RegistrationDataset`'s pairs use (`scene-fragment`)."""
+  return [CloudInput(f"{scene}-{fragment}".replace(os.sep, "_"),
+                     f"{dataset.name}:{scene}/{fragment}",
+                     lambda key=(scene, fragment): dataset.load_points(key))
+          for scene, fragment in dataset.fragments]
+
+
+def _checksum(keypoints: np.ndarray, descriptors: np.ndarray) -> str:
+  h = hashlib.sha256()
+  for array in (keypoints, descriptors):
+    h.update(str(array.shape).encode() + str(array.dtype).encode())
+    h.update(np.ascontiguousarray(array).tobytes())
+  return h.hexdigest()
+
+
+def verify(path: pathlib.Path, expected: dict) -> Optional[str]:
+  """None when `path` is a whole, matching output; else why it must be described again."""
+  try:
+    with np.load(path, allow_pickle=False) as data:
+      missing = [f for f in _FIELDS if f not in data.files]
+      if missing:
+        return f"fields {missing} are missing"
+      stored = {k: data[k] for k in _FIELDS}
+  except Exception as e:  # pylint: disable=broad-except  (zip, pickle and OS errors alike)
+    return f"unreadable ({type(e).__name__}: {e})"
+  for name, value in expected.items():
+    if str(stored[name]) != str(value):
+      return f"{name} is {stored[name]!s}, this run's is {value!s}"
+  kp, desc = stored["keypoints"], stored["descriptors"]
+  if kp.ndim != 2 or kp.shape[1] != 3 or desc.shape != (kp.shape[0], 32):
+    return f"shapes keypoints {kp.shape}, descriptors {desc.shape} do not agree"
+  if not (np.isfinite(kp).all() and np.isfinite(desc).all()):
+    return "non-finite values"
+  if _checksum(kp, desc) != str(stored["checksum"]):
+    return "the arrays differ from their recorded checksum"
+  return None
+
+
+def _write(path: pathlib.Path, keypoints: np.ndarray, descriptors: np.ndarray,
+           metadata: dict) -> None:
+  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz.tmp")
+  try:
+    with os.fdopen(fd, "wb") as f:
+      np.savez(f, keypoints=keypoints, descriptors=descriptors,
+               checksum=_checksum(keypoints, descriptors),
+               **{k: np.asarray(str(v)) for k, v in metadata.items()})
+    os.replace(tmp, path)
+  except BaseException:
+    pathlib.Path(tmp).unlink(missing_ok=True)
+    raise
+
+
+def _keypoints_of(spec: str, cloud: CloudInput, points: np.ndarray, seed: int) -> np.ndarray:
+  if "{stem}" in spec or "{name}" in spec:
+    spec = spec.format(stem=pathlib.Path(cloud.source).stem, name=cloud.name)
+  return np.asarray(keypoints_lib.parse_spec(spec).sample(points, seed=seed), np.float64)
+
+
+def _progress(total: int, desc: str):
+  if sys.stderr.isatty() and total > 1:
+    from tqdm.auto import tqdm  # pylint: disable=g-import-not-at-top
+    return tqdm(total=total, desc=desc, unit="cloud")
+  return None
+
+
+def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir, *,
+                   keypoints: str = "random:5000", model="3dmatch", seed: int = 0,
+                   precision: str = "float32", batch_size: Optional[int] = None
+                   ) -> DescribeFilesResult:
+  """Describes every cloud of `inputs` into `output_dir/<name>.npz` (see the module docstring).
+
+  Args:
+    inputs: `CloudInput`s, or file paths, globs and list files (as `file_inputs` reads them).
+    output_dir: the folder of results (created); shared by every process of a job.
+    keypoints: `random:N`, `voxel:SIZE:N`, `fps:N` (seeded by `seed`), or a keypoint file, or a
+      template of one with `{stem}` (the cloud file's stem) or `{name}` (its output name).
+    model: what `spinnet_jax.load_pretrained` takes (a preset name, a .pkl, a run directory).
+    seed: keypoint draws and patch sampling; the same for every cloud, whichever process.
+    precision: "float32" (parity) or "bfloat16".
+    batch_size: patches per network call (default: the device's, see `spinnet_jax.describe`).
+
+  Returns:
+    This process's `DescribeFilesResult`.
+  """
+  from spinnet_jax import __version__, api  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.network import check_precision  # pylint: disable=g-import-not-at-top
+  check_precision(precision)
+  if "{" not in keypoints:
+    keypoints_lib.parse_spec(keypoints)  # a bad spec fails before any cloud is read
+  clouds = [c for c in inputs if isinstance(c, CloudInput)]
+  paths = [c for c in inputs if not isinstance(c, CloudInput)]
+  clouds = sorted(clouds + (file_inputs(paths) if paths else []), key=lambda c: c.name)
+  names = [c.name for c in clouds]
+  repeated = sorted({n for n in names if names.count(n) > 1})
+  if repeated:
+    raise ValueError(f"two inputs would write the same file: {', '.join(repeated[:4])}.")
+  loaded = model_lib.load_pretrained(model)
+  output_dir = pathlib.Path(output_dir)
+  output_dir.mkdir(parents=True, exist_ok=True)
+  share = distributed.process_share(clouds)
+  start = time.perf_counter()
+  result = DescribeFilesResult([], [], len(share), len(clouds), 0.0)
+  bar = _progress(len(share), f"describing (process {_process_label()})")
+  try:
+    for cloud in share:
+      path = output_dir / f"{cloud.name}.npz"
+      expected = dict(source=cloud.source, model=loaded.source, preset=loaded.preset.name,
+                      keypoint_spec=keypoints, seed=seed, precision=precision)
+      why = verify(path, expected) if path.exists() else "not described yet"
+      if why is None:
+        result.skipped.append(path)
+      else:
+        if path.exists():
+          logger.warning("%s: %s; describing it again.", path, why)
+        tick = time.perf_counter()
+        points = cloud.load()
+        kp = _keypoints_of(keypoints, cloud, points, seed)
+        desc = api.describe(points, kp, model=loaded, seed=seed, precision=precision,
+                            batch_size=batch_size)
+        _write(path, kp, desc, dict(expected, spinnet_jax_version=__version__))
+        result.written.append(path)
+        logger.info("%s: %d points, %d keypoints in %.1f s -> %s", cloud.source, len(points),
+                    len(kp), time.perf_counter() - tick, path)
+      if bar is not None:
+        bar.update(1)
+  finally:
+    if bar is not None:
+      bar.close()
+  result.seconds = time.perf_counter() - start
+  return result
+
+
+def _process_label() -> str:
+  import jax  # pylint: disable=g-import-not-at-top
+  return f"{jax.process_index() + 1}/{jax.process_count()}"
+
+
+def read_descriptors(path) -> dict:
+  """One output file as a dict (arrays, and metadata as str); raises if it does not verify."""
+  path = pathlib.Path(path)
+  with np.load(path, allow_pickle=False) as data:
+    out = {k: str(data[k]) if data[k].dtype.kind == "U" else data[k] for k in data.files}
+  if _checksum(out["keypoints"], out["descriptors"]) != out["checksum"]:
+    raise ValueError(f"{path}: the arrays differ from their recorded checksum (a damaged file; "
+                     "delete it and rerun spinnet-describe).")
+  return out

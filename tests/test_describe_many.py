@@ -1,0 +1,108 @@
+"""`spinnet_jax.describe_files` and `spinnet-describe` in one process: outputs, resume, errors.
+
+The 2-process run that must give the same folder is in test_distributed.py.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+import pytest
+
+import spinnet_jax
+from helpers import random_model, small_preset, surface_cloud
+from spinnet_jax import describe_cli, describe_many, io
+
+
+@pytest.fixture(scope="module")
+def model():
+  return random_model(small_preset(points_per_patch=128))
+
+
+@pytest.fixture
+def clouds(tmp_path) -> pathlib.Path:
+  rng = np.random.default_rng(0)
+  folder = tmp_path / "clouds"
+  (folder / "b").mkdir(parents=True)
+  np.save(folder / "scan_0.npy", surface_cloud(rng, 3000, 1.0))
+  np.savez(folder / "scan_1.npz", points=surface_cloud(rng, 2500, 1.0))
+  np.save(folder / "b" / "scan_0.npy", surface_cloud(rng, 2000, 1.0))  # the same stem
+  return folder
+
+
+def _describe(inputs, out, model, **kw):
+  return spinnet_jax.describe_files(inputs, out, keypoints="random:6", model=model, **kw)
+
+
+def test_one_file_per_cloud_equal_to_describe_and_a_rerun_skips(clouds, tmp_path, model):
+  out = tmp_path / "out"
+  result = _describe([str(clouds / "*.np*"), str(clouds / "b" / "scan_0.npy")], out, model)
+  names = sorted(p.name for p in out.glob("*.npz"))
+  # Stems that repeat get the folder above them; a unique one stays as it is.
+  assert names == ["b-scan_0.npz", "clouds-scan_0.npz", "scan_1.npz"], names
+  assert len(result.written) == 3 and not result.skipped and result.share == result.total == 3
+  stored = describe_many.read_descriptors(out / "scan_1.npz")
+  points = io.read_point_cloud(clouds / "scan_1.npz")
+  expected = spinnet_jax.describe(points, stored["keypoints"], model=model, seed=0)
+  np.testing.assert_array_equal(stored["descriptors"], expected)
+  assert stored["keypoints"].shape == (6, 3) and stored["preset"] == model.preset.name
+  assert {stored["seed"], stored["precision"], stored["keypoint_spec"]} == {"0", "float32",
+                                                                           "random:6"}
+  assert stored["spinnet_jax_version"] == spinnet_jax.__version__
+  assert stored["model"] == model.source and stored["source"].endswith("scan_1.npz")
+
+  again = _describe([str(clouds / "*.np*"), str(clouds / "b" / "scan_0.npy")], out, model)
+  assert not again.written and len(again.skipped) == 3
+
+
+@pytest.mark.parametrize("damage", ["truncate", "descriptors", "nan", "seed"])
+def test_a_damaged_or_different_output_is_described_again(clouds, tmp_path, model, damage,
+                                                          caplog):
+  out = tmp_path / "out"
+  _describe([clouds / "scan_1.npz"], out, model)
+  path = out / "scan_1.npz"
+  good = describe_many.read_descriptors(path)
+  if damage == "truncate":  # a file cut short (a copy that died, a full disk)
+    path.write_bytes(path.read_bytes()[:200])
+  elif damage in ("descriptors", "nan"):  # the arrays changed behind the checksum
+    fields = dict(good)
+    fields["descriptors"] = good["descriptors"] * (np.nan if damage == "nan" else 1.001)
+    np.savez(path, **fields)
+  seed = 1 if damage == "seed" else 0
+  result = _describe([clouds / "scan_1.npz"], out, model, seed=seed)
+  assert result.written == [path] and not result.skipped
+  assert "describing it again" in caplog.text
+  redone = describe_many.read_descriptors(path)
+  if damage != "seed":
+    np.testing.assert_array_equal(redone["descriptors"], good["descriptors"])
+  assert redone["seed"] == str(seed)
+
+
+def test_list_file_and_keypoint_template(clouds, tmp_path, model):
+  listing = tmp_path / "clouds.txt"
+  listing.write_text("# two of them\nclouds/scan_0.npy\n\nclouds/scan_1.npz\n")
+  kp_dir = tmp_path / "kp"
+  kp_dir.mkdir()
+  for stem in ("scan_0", "scan_1"):
+    np.savetxt(kp_dir / f"{stem}.txt", [0, 5, 7], fmt="%d")
+  spinnet_jax.describe_files([listing], tmp_path / "out", keypoints=str(kp_dir / "{stem}.txt"),
+                             model=model)
+  stored = describe_many.read_descriptors(tmp_path / "out" / "scan_0.npz")
+  np.testing.assert_array_equal(stored["keypoints"], np.load(clouds / "scan_0.npy")[[0, 5, 7]])
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["nothing/*.ply"], "matches no file"),
+    (["missing.ply"], "no such cloud file"),
+    (["{clouds}"], "is a folder"),
+    (["{clouds}/scan_0.npy", "--keypoints", "grid:5"], "neither a method nor an existing file"),
+    ([], "nothing to describe"),
+    (["{clouds}/scan_0.npy", "--coordinator_address", "127.0.0.1:1"], "--num_processes"),
+])
+def test_cli_user_errors_exit_2_with_one_line(clouds, tmp_path, capsys, argv, message):
+  argv = [a.format(clouds=clouds) for a in argv] + ["--output_dir", str(tmp_path / "o")]
+  assert describe_cli.main(argv) == 2
+  err = capsys.readouterr().err
+  assert "Traceback" not in err and message in err, err
+  assert not (tmp_path / "o").exists() or not list((tmp_path / "o").iterdir())
