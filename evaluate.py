@@ -25,7 +25,7 @@ import sys
 from absl import app, flags, logging
 
 import spinnet_jax
-from spinnet_jax import cli, evaluation, protocols
+from spinnet_jax import cli, distributed, evaluation, protocols
 from spinnet_jax.network import PRECISIONS
 
 FLAGS = flags.FLAGS
@@ -70,6 +70,7 @@ flags.DEFINE_string("precision", "float32", "<float32|bfloat16>: SpinNet's netwo
                     + cli.PRECISION_HELP + ". The results JSON ('precision'), the table and the "
                     "descriptor cache keep the two apart.")
 flags.DEFINE_bool("verbose", False, "Show the traceback of an error.")
+_JOIN_JOB = distributed.define_absl_flags()  # several processes: docs/scaling.md
 
 _DESCRIPTORS = ("spinnet", "fpfh")
 
@@ -162,6 +163,15 @@ def run() -> pathlib.Path:
   if FLAGS.cache:
     home = os.environ.get("SPINNET_JAX_HOME", os.path.expanduser("~/.cache/spinnet_jax"))
     cache_dir = pathlib.Path(FLAGS.cache_dir or os.path.join(home, "descriptor_cache"))
+  if distributed.process_count() > 1:
+    # Each process describes its share into the shared cache; process 0 then evaluates, every
+    # fragment a cache hit, and writes the results alone.
+    for backend in backends:
+      evaluation.describe_share(dataset, backend, protocol, cache_dir)
+    distributed.barrier("spinnet_jax_evaluate_descriptors")
+    if not distributed.is_main_process():
+      print("Described this process's share of the fragments; process 0 writes the results.")
+      return None
   results = [evaluation.evaluate(dataset, backend, protocol, cache_dir=cache_dir)
              for backend in backends]
   table = evaluation.format_table(results)
@@ -191,8 +201,9 @@ def main(argv):
   if not FLAGS.verbose:
     # absl's INFO lines (the protocol, progress) stay; library warnings stay too.
     std_logging.getLogger("jax").setLevel(std_logging.WARNING)
-  spinnet_jax.enable_persistent_cache()
   try:
+    _JOIN_JOB()  # before anything runs on JAX
+    spinnet_jax.enable_persistent_cache()
     run()
   except cli.user_errors() as e:
     cli.report_user_error("evaluate.py", e, FLAGS.verbose)

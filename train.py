@@ -22,16 +22,13 @@ _CONFIG = config_flags.DEFINE_config_file(
     "config", None, "Training config file (configs/*.py).", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None,
                                "Run folder (checkpoints, metrics.jsonl); default runs/<config name>.")
-_DISTRIBUTED = flags.DEFINE_bool("distributed", False,
-                                 "Join a multi-process job found by JAX's cluster auto-detection "
-                                 "(SLURM, Open MPI, k8s).")
-_COORDINATOR = flags.DEFINE_string("coordinator_address", None,
-                                   "HOST:PORT of process 0's coordinator, the same on every "
-                                   "process (default $JAX_COORDINATOR_ADDRESS).")
-_NUM_PROCESSES = flags.DEFINE_integer("num_processes", None,
-                                      "Processes in the job (default $JAX_NUM_PROCESSES).")
-_PROCESS_ID = flags.DEFINE_integer("process_id", None,
-                                   "This process's index, 0..N-1 (default $JAX_PROCESS_ID).")
+
+def _define_distributed_flags():
+  from spinnet_jax import distributed  # pylint: disable=g-import-not-at-top
+  return distributed.define_absl_flags()
+
+
+_JOIN_JOB = _define_distributed_flags()
 flags.mark_flags_as_required(["config"])
 
 
@@ -54,8 +51,7 @@ def _train() -> int:
   import spinnet_jax  # pylint: disable=g-import-not-at-top
   from spinnet_jax import checkpoints, distributed  # pylint: disable=g-import-not-at-top
   from spinnet_jax.training import loop  # pylint: disable=g-import-not-at-top
-  distributed.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value,
-                         auto=_DISTRIBUTED.value)
+  _JOIN_JOB()
   spinnet_jax.enable_persistent_cache()
   workdir = _WORKDIR.value or str(
       pathlib.Path("runs") / pathlib.Path(config_flags.get_config_filename(flags.FLAGS["config"])).stem)

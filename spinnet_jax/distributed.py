@@ -30,6 +30,9 @@ _ENV = {"coordinator_address": "JAX_COORDINATOR_ADDRESS", "num_processes": "JAX_
         "process_id": "JAX_PROCESS_ID"}
 
 
+_SHUTDOWN_TIMEOUT_S = 12 * 3600
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   """The multi-process flags of an argparse entry point (absl ones: see train.py)."""
   group = parser.add_argument_group(
@@ -44,6 +47,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   group.add_argument("--distributed", action="store_true",
                      help="leave the three above to JAX's cluster auto-detection (SLURM srun, "
                           "Open MPI mpirun, Kubernetes)")
+
+
+def define_absl_flags():
+  """Defines the same four flags for an absl entry point; returns its `initialize` call."""
+  from absl import flags  # pylint: disable=g-import-not-at-top
+  address = flags.DEFINE_string("coordinator_address", None,
+                                "HOST:PORT of process 0's coordinator, the same on every process "
+                                "(default $JAX_COORDINATOR_ADDRESS); docs/scaling.md.")
+  count = flags.DEFINE_integer("num_processes", None,
+                               "Processes in the job (default $JAX_NUM_PROCESSES).")
+  index = flags.DEFINE_integer("process_id", None,
+                               "This process's index, 0..N-1 (default $JAX_PROCESS_ID).")
+  auto = flags.DEFINE_bool("distributed", False,
+                           "Join a multi-process job found by JAX's cluster auto-detection "
+                           "(SLURM srun, Open MPI mpirun, Kubernetes).")
+  return lambda: initialize(address.value, count.value, index.value, auto=auto.value)
 
 
 def _from_env(name: str, value):
@@ -95,9 +114,13 @@ def initialize(coordinator_address: Optional[str] = None, num_processes: Optiona
   # CPU devices of different processes reach each other through gloo over TCP; the setting is
   # process-wide, which is why only an entry point may call this function.
   jax.config.update("jax_cpu_collectives_implementation", "gloo")
+  # At exit every process waits for the others (JAX's shutdown barrier): in evaluate.py the
+  # processes other than 0 wait there while process 0 matches, which can take hours; a process
+  # that dies is still noticed within JAX's heartbeat timeout.
   jax.distributed.initialize(coordinator_address=coordinator_address,
                              num_processes=num_processes, process_id=process_id,
-                             initialization_timeout=timeout_s)
+                             initialization_timeout=timeout_s,
+                             shutdown_timeout_seconds=_SHUTDOWN_TIMEOUT_S)
   return True
 
 
@@ -117,15 +140,30 @@ def process_share(items: Sequence[T]) -> list[T]:
   return list(items[jax.process_index()::jax.process_count()])
 
 
+def process_count() -> int:
+  import jax  # pylint: disable=g-import-not-at-top
+  return jax.process_count()
+
+
 def is_main_process() -> bool:
   """True in process 0 (and in a one-process run): the one that writes shared summaries."""
   import jax  # pylint: disable=g-import-not-at-top
   return jax.process_index() == 0
 
 
-def barrier(name: str) -> None:
-  """Waits until every process got here (nothing in one process)."""
+def barrier(name: str, timeout_s: float = _SHUTDOWN_TIMEOUT_S) -> None:
+  """Waits until every process got here (nothing in one process).
+
+  A barrier of JAX's coordination service, not a collective: processes may arrive hours apart
+  (one described a larger share), where a gloo collective gives up after 30 s. The service's
+  client has no public name in jax 0.10; JAX's own array serialization reaches it the same way.
+  """
   import jax  # pylint: disable=g-import-not-at-top
-  if jax.process_count() > 1:
-    from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
-    multihost_utils.sync_global_devices(name)
+  if jax.process_count() == 1:
+    return
+  from jax._src import distributed as jax_distributed  # pylint: disable=g-import-not-at-top
+  client = jax_distributed.global_state.client
+  if client is None:
+    raise RuntimeError("several JAX processes but no distributed client: start them with "
+                       "spinnet_jax.distributed.initialize.")
+  client.wait_at_barrier(name, timeout_in_ms=int(timeout_s * 1000))

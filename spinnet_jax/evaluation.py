@@ -108,10 +108,10 @@ def _progress(iterable, **kwargs):
 
 
 def describe_fragments(dataset: RegistrationDataset, backend: DescriptorBackend,
-                       protocol: Protocol, cache: DescriptorCache) -> dict:
-  """{fragment key: (keypoints, descriptors)} for every fragment the pairs use."""
+                       protocol: Protocol, cache: DescriptorCache, fragments=None) -> dict:
+  """{fragment key: (keypoints, descriptors)} for every fragment the pairs use (or `fragments`)."""
   out = {}
-  fragments = dataset.fragments
+  fragments = dataset.fragments if fragments is None else fragments
   for n, key in enumerate(_progress(fragments, desc=f"describing ({backend.name})"), start=1):
     start = time.perf_counter()
     points = dataset.load_points(key)
@@ -220,6 +220,23 @@ def _summary(rows: list[dict], residuals: list[np.ndarray], protocol: Protocol) 
       "tau_2": list(TAU_2_GRID),
       "fmr_over_tau_2": metrics.fmr_curve_over_tau2(residuals, TAU_2_GRID, protocol.tau_1).tolist()}
   return out
+
+
+def describe_share(dataset: RegistrationDataset, backend: DescriptorBackend, protocol: Protocol,
+                   cache_dir: Optional[pathlib.Path]) -> int:
+  """Describes this process's share of the fragments into the shared cache; returns its size.
+
+  In a job of several processes (`spinnet_jax.distributed`) each process calls this, then they
+  wait for each other, and process 0 alone runs `evaluate`, whose every fragment is then a cache
+  hit: the same descriptors, keypoints and seeds as one process computes.
+  """
+  if cache_dir is None:
+    raise ValueError("several processes hand their descriptors to process 0 through the "
+                     "descriptor cache: drop --nocache (or give --cache_dir on a shared disk).")
+  from spinnet_jax import distributed  # pylint: disable=g-import-not-at-top
+  share = distributed.process_share(dataset.fragments)
+  describe_fragments(dataset, backend, protocol, DescriptorCache(cache_dir), fragments=share)
+  return len(share)
 
 
 def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol: Protocol, *,

@@ -21,6 +21,11 @@ from spinnet_jax import checkpoints, distributed
 
 pytestmark = pytest.mark.slow
 
+# A job still running after this long is taken as hung and killed. The jobs here take well under
+# it; on this 2-core machine at load average 10-15 (other jobs beside the suite) the slowest took
+# about 3 minutes.
+_HUNG_S = 420
+
 _TRAIN_CONFIG = """
 from test_training import tiny_config
 def get_config():
@@ -73,7 +78,7 @@ def test_two_processes_train_as_one_process_of_two_devices_and_resume_after_a_ki
   two = tmp_path / "two"
   job = mp.job([*train, "--workdir", str(two)], 2)
   procs = mp.start(job, mp.child_env(), tmp_path / "log_killed")
-  deadline = time.monotonic() + 150
+  deadline = time.monotonic() + _HUNG_S
   saved = two / checkpoints.CHECKPOINT_SUBDIR / "2" / "checksums.json"
   while not saved.exists() and time.monotonic() < deadline and all(
       p.poll() is None for p in procs):
@@ -84,10 +89,10 @@ def test_two_processes_train_as_one_process_of_two_devices_and_resume_after_a_ki
                  if p.name.isdigit())
   assert steps[-1] < 8, f"the job finished before the kill ({steps}): nothing to resume"
 
-  assert mp.wait(reference, 150) == [0], mp.logs(tmp_path / "log_one")
+  assert mp.wait(reference, _HUNG_S) == [0], mp.logs(tmp_path / "log_one")
 
   # The same command again resumes on both processes and finishes the run.
-  codes = mp.wait(mp.start(job, mp.child_env(), tmp_path / "log_resumed"), 150)
+  codes = mp.wait(mp.start(job, mp.child_env(), tmp_path / "log_resumed"), _HUNG_S)
   log = mp.logs(tmp_path / "log_resumed", tail=100_000)
   assert codes == [0, 0], log
   assert log.count("Resuming from step") == 2, log  # each process restored, from Orbax
@@ -121,7 +126,7 @@ def test_spinnet_describe_on_two_processes_writes_the_one_process_folder(tmp_pat
     np.save(clouds / f"scan_{i}.npy", surface_cloud(rng, 3000 + 500 * i, 1.0))
   args = ["-m", "spinnet_jax.describe_cli", str(clouds / "*.npy"), "--output_dir",
           str(tmp_path / "two"), "--keypoints", "random:8", "--seed", "5"]
-  codes = mp.run_job(args, 2, tmp_path / "log", env=mp.child_env(
+  codes = mp.run_job(args, 2, tmp_path / "log", timeout_s=_HUNG_S, env=mp.child_env(
       SPINNET_JAX_HOME=str(weights_home)))
   log = mp.logs(tmp_path / "log")
   assert codes == [0, 0], log
@@ -136,3 +141,30 @@ def test_spinnet_describe_on_two_processes_writes_the_one_process_folder(tmp_pat
     assert a.keys() == b.keys()
     for k in a:
       np.testing.assert_array_equal(np.asarray(b[k]), np.asarray(a[k]), err_msg=k)
+
+
+def _without_timing(path: pathlib.Path) -> dict:
+  result = json.loads(path.read_text())
+  result.pop("timing")
+  return result
+
+
+def test_evaluate_on_two_processes_gives_the_one_process_json(tmp_path, weights_home):
+  args = [str(mp.REPO / "evaluate.py"), "--num_keypoints", "100", "--max_pairs", "3",
+          "--ransac_iterations", "2000"]
+  env = mp.child_env(SPINNET_JAX_HOME=str(weights_home))
+  # Process 1 describes its share and waits; process 0 describes its own, then matches with
+  # every fragment a hit in the shared cache. The one-process reference runs beside them.
+  two = mp.start(mp.job([*args, "--cache_dir", str(tmp_path / "cache_two"), "--output",
+                         str(tmp_path / "two" / "results.json")], 2), env, tmp_path / "log_two")
+  one = mp.start([[sys.executable, *args, "--cache_dir", str(tmp_path / "cache_one"),
+                   "--output", str(tmp_path / "one" / "results.json")]], env, tmp_path / "log_one")
+  assert mp.wait(two, _HUNG_S) == [0, 0], mp.logs(tmp_path / "log_two")
+  assert mp.wait(one, _HUNG_S) == [0], mp.logs(tmp_path / "log_one")
+  for name in ("results.json", "results_fpfh.json"):
+    two_result = json.loads((tmp_path / "two" / name).read_text())
+    assert two_result["timing"]["cached_fragments"] == 3  # all described before process 0 ran
+    assert _without_timing(tmp_path / "two" / name) == _without_timing(tmp_path / "one" / name)
+  assert not (tmp_path / "two" / "results.json").with_name("table.txt").exists()
+  # Both processes wrote into the one cache: one entry per fragment and descriptor.
+  assert len(list((tmp_path / "cache_two").rglob("*.npz"))) == 2 * 3
