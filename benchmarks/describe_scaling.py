@@ -98,15 +98,18 @@ def _counts(text: str) -> tuple[int, int]:
 
 
 def _same(a: pathlib.Path, b: pathlib.Path) -> str:
+  """'equal' (to the bit), or the largest descriptor difference; keypoints must be equal."""
   import numpy as np  # pylint: disable=g-import-not-at-top
   names = sorted(p.name for p in a.glob("*.npz"))
   if names != sorted(p.name for p in b.glob("*.npz")):
     return "different files"
+  worst = 0.0
   for name in names:
     with np.load(a / name) as x, np.load(b / name) as y:
-      if not all(np.array_equal(x[k], y[k]) for k in ("keypoints", "descriptors")):
-        return f"{name} differs"
-  return "equal"
+      if not np.array_equal(x["keypoints"], y["keypoints"]):
+        return f"{name}: other keypoints"
+      worst = max(worst, float(np.abs(x["descriptors"] - y["descriptors"]).max()))
+  return "equal" if worst == 0 else f"within {worst:.1e} (max |diff| of a descriptor value)"
 
 
 def main() -> None:
@@ -142,9 +145,10 @@ def main() -> None:
     print(f"{name:36} {r['seconds']:8.0f} {described:9d} {skipped:8d} {peaks:>16}  "
           f"{'killed' if r['killed'] else r['codes']}")
   one, two = rows[0][1]["seconds"], rows[1][1]["seconds"]
-  print(f"2 one-core processes vs 1 two-core process: {one / two:.2f}x; the 2-process folder is "
-        f"{_same(args.out / 'p1', args.out / 'p2')} to the 1-process one; after the rerun the "
-        f"resumed folder is {_same(args.out / 'p1', resumed)} to it.")
+  print(f"2 one-core processes vs 1 two-core process: {one / two:.2f}x.\n2-process folder vs "
+        f"1-process folder: {_same(args.out / 'p1', args.out / 'p2')} (XLA:CPU's results depend "
+        f"on its thread count: 1 core vs 2).\nKilled-and-rerun 2-process folder vs the "
+        f"uninterrupted 2-process one: {_same(args.out / 'p2', resumed)}.")
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from spinnet_jax import compilation
+from spinnet_jax import device_memory
 from spinnet_jax import input_checks
 from spinnet_jax import model as model_lib
 from spinnet_jax import network as network_lib
@@ -31,9 +32,9 @@ logger = logging.getLogger(__name__)
 
 ModelLike = Any  # a preset name, a checkpoint path, or a `SpinNetModel`
 # Peak memory per patch of the jitted pipeline is ~30 MB (3dmatch grid); this default keeps a
-# chunk within a few hundred MB on CPU. GPUs amortise better over larger chunks.
+# chunk within a few hundred MB on CPU. Accelerators get what their memory holds
+# (`device_memory.network_batch_size`).
 DEFAULT_CPU_BATCH = 8
-DEFAULT_ACCELERATOR_BATCH = 64
 # Keypoints whose neighbour search runs at once (bit masks of N/8 bytes each).
 _SEARCH_CHUNK = 256
 # Clouds are padded to a bucket of rows so that clouds of similar sizes share one compiled
@@ -41,8 +42,11 @@ _SEARCH_CHUNK = 256
 _CLOUD_BUCKET = 8192
 
 
-def _default_batch_size() -> int:
-  return DEFAULT_CPU_BATCH if jax.default_backend() == "cpu" else DEFAULT_ACCELERATOR_BATCH
+def _default_batch_size(model: model_lib.SpinNetModel, precision: str) -> int:
+  """8 on CPU; on accelerators what the device's memory holds (`device_memory`)."""
+  if jax.default_backend() == "cpu":
+    return DEFAULT_CPU_BATCH
+  return device_memory.network_batch_size(model, precision)
 
 
 def _is_jax(x) -> bool:
@@ -184,7 +188,8 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
     model: a preset name, a checkpoint path, or a loaded `SpinNetModel`.
     seed: seed of the random patch sampling, used when `key` is None.
     key: a PRNG key (`jax.random.key`) for the patch sampling, instead of `seed`.
-    batch_size: patches per network call (default 8 on CPU, 64 on accelerators); calls with
+    batch_size: patches per network call (default 8 on CPU; on accelerators as many as
+      the device's free memory holds, `spinnet_jax.device_memory`); calls with
       fewer patches run at the next power of two.
     normalize: return L2-normalised descriptors (what matching uses) rather than the raw output.
     sensor: (3,) sensor position in the cloud's frame. The reference axis of each patch is
@@ -209,7 +214,7 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
   if batch_size is not None:
     input_checks.check_batch_size(batch_size)
   loaded = model_lib.load_pretrained(model)
-  batch_size = batch_size or _default_batch_size()
+  batch_size = batch_size or _default_batch_size(loaded, precision)
   if _is_traced(points, keypoints, key, sensor):
     return pure_describe(loaded.graphdef, loaded.params, loaded.preset, points, keypoints,
                          jax.random.key(seed) if key is None else key, sensor=sensor,
@@ -293,7 +298,8 @@ def describe_patches(patches: np.ndarray | jax.Array, *, model: ModelLike = "3dm
   progress = _progress(arr.shape[0], f"SpinNet ({loaded.preset.name})")
   try:
     raw = _run_network(loaded, lambda start, stop: offsets[start:stop], keypoints,
-                       batch_size or _default_batch_size(), progress, precision)
+                       batch_size or _default_batch_size(loaded, precision), progress,
+                       precision)
   finally:
     progress.close()
   out = _finish(raw, normalize, "patches")
@@ -397,7 +403,8 @@ def make_describe_fn(model: ModelLike = "3dmatch", *, normalize: bool = True,
   Args:
     model: a preset name, a checkpoint path, or a loaded `SpinNetModel`.
     normalize: return L2-normalised descriptors.
-    batch_size: patches per `lax.map` step (default 8 on CPU, 64 on accelerators).
+    batch_size: patches per `lax.map` step (default 8 on CPU; on accelerators what the
+      device's memory holds, `spinnet_jax.device_memory`).
     precision: the network's arithmetic, "float32" (default, parity with the published model)
       or "bfloat16" (opt-in, for GPUs); see `describe`.
 
@@ -407,6 +414,7 @@ def make_describe_fn(model: ModelLike = "3dmatch", *, normalize: bool = True,
   network_lib.check_precision(precision)
   if batch_size is not None:
     input_checks.check_batch_size(batch_size)
-  return DescribeFn(model_lib.load_pretrained(model), normalize,
-                    batch_size or _default_batch_size(), precision)
+  loaded = model_lib.load_pretrained(model)
+  return DescribeFn(loaded, normalize, batch_size or _default_batch_size(loaded, precision),
+                    precision)
 

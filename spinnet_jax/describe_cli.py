@@ -2,7 +2,8 @@
 
   spinnet-describe INPUT... --output_dir DIR [--keypoints random:N|voxel:S:N|fps:N|TEMPLATE]
                    [--model M] [--seed S] [--precision P] [--batch_size B]
-                   [--coordinator_address A --num_processes N --process_id I | --distributed]
+                   [--coordinator_address A --num_processes N --process_id I | --distributed
+                    | --shard I/N]
   spinnet-describe --dataset NAME --data_dir D --output_dir DIR [...]
 
 INPUT: cloud files (.ply/.pcd/.xyz/.npz/.npy/.pth/.bin), quoted globs ('scans/*.bin'), or list
@@ -23,6 +24,16 @@ from spinnet_jax import cli, distributed
 from spinnet_jax.network import PRECISIONS
 
 PROG = "spinnet-describe"
+
+
+def _shard(text: str) -> tuple[int, int]:
+  try:
+    index, count = (int(v) for v in text.split("/"))
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"expected I/N (e.g. 0/4), got {text!r}") from None
+  if count < 1 or not 0 <= index < count:
+    raise argparse.ArgumentTypeError(f"{text}: I must be in 0..N-1")
+  return index, count
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -47,6 +58,9 @@ def _parser() -> argparse.ArgumentParser:
                       help="the network's arithmetic: " + cli.PRECISION_HELP)
   parser.add_argument("--batch_size", type=int, default=None,
                       help="patches per network call (default: the device's)")
+  parser.add_argument("--shard", type=_shard, default=None, metavar="I/N",
+                      help="only every N-th cloud from the I-th (0-based), without "
+                           "jax.distributed: for independent jobs such as a SLURM job array")
   parser.add_argument("--verbose", action="store_true", help="show tracebacks and debug logs")
   distributed.add_arguments(parser)
   return parser
@@ -83,7 +97,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     inputs = _inputs(args)
     result = describe_many.describe_files(
         inputs, args.output_dir, keypoints=args.keypoints, model=args.model, seed=args.seed,
-        precision=args.precision, batch_size=args.batch_size)
+        precision=args.precision, batch_size=args.batch_size, shard=args.shard)
   except cli.user_errors() as e:
     cli.report_user_error(PROG, e, args.verbose)
     return 2

@@ -175,8 +175,8 @@ def _progress(total: int, desc: str):
 
 def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir, *,
                    keypoints: str = "random:5000", model="3dmatch", seed: int = 0,
-                   precision: str = "float32", batch_size: Optional[int] = None
-                   ) -> DescribeFilesResult:
+                   precision: str = "float32", batch_size: Optional[int] = None,
+                   shard: Optional[tuple[int, int]] = None) -> DescribeFilesResult:
   """Describes every cloud of `inputs` into `output_dir/<name>.npz` (see the module docstring).
 
   Args:
@@ -188,6 +188,9 @@ def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir,
     seed: keypoint draws and patch sampling; the same for every cloud, whichever process.
     precision: "float32" (parity) or "bfloat16".
     batch_size: patches per network call (default: the device's, see `spinnet_jax.describe`).
+    shard: (index, count): describe only every count-th cloud from index, for independent jobs
+      that never talk to each other (a SLURM job array); default: this process's share of a
+      `jax.distributed` job (all clouds in a plain run).
 
   Returns:
     This process's `DescribeFilesResult`.
@@ -208,7 +211,13 @@ def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir,
   loaded = model_lib.load_pretrained(model)
   output_dir = pathlib.Path(output_dir)
   output_dir.mkdir(parents=True, exist_ok=True)
-  share = distributed.process_share(clouds)
+  if shard is None:
+    share = distributed.process_share(clouds)
+  else:
+    index, count = shard
+    if count < 1 or not 0 <= index < count:
+      raise ValueError(f"shard {index}/{count}: the index must be in 0..count-1.")
+    share = clouds[index::count]
   start = time.perf_counter()
   result = DescribeFilesResult([], [], len(share), len(clouds), 0.0)
   bar = _progress(len(share), f"describing (process {_process_label()})")

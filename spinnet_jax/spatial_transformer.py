@@ -22,6 +22,8 @@ import numpy as np
 from spinnet_jax.presets import Preset
 
 _WORD_BITS = 32
+# Voxels per step of the dense query's loop (bounds its temporaries; see voxel_query_dense).
+_DENSE_VOXEL_BLOCK = 2048
 # From this many words per row on, `first_hits_few_words` locates each slot's word by counting and
 # gathers it (single core, 3dmatch, 8 golden patches: the voxel query 13.3 -> 12.7 ms per patch,
 # and 4.2 -> 2.8 s to compile, as the unrolled select loop no longer runs over up to 64 words).
@@ -320,12 +322,31 @@ def voxel_query(aligned: jax.Array, preset: Preset, index_dtype=jnp.int32
 
 def voxel_query_dense(aligned: jax.Array, preset: Preset, index_dtype=jnp.int32
                       ) -> tuple[jax.Array, jax.Array]:
-  """`voxel_query` as one brute-force scan: every voxel ball tests every point of the patch."""
+  """`voxel_query` as a brute-force scan: every voxel ball tests every point of the patch.
+
+  The voxels go through in blocks of `_DENSE_VOXEL_BLOCK` (a loop): the slot search of a block
+  holds a (words, k_v, voxels) comparison that, for all 28,800 voxels of the 3dmatch grid at
+  once, took 239 MiB of temporaries per patch (XLA:CPU's memory_analysis, batch under vmap);
+  in blocks of 2048 it takes 20 MiB, with the same indices and counts (each voxel is independent).
+  """
   n = aligned.shape[0]
   padded = jnp.concatenate([aligned, jnp.full(((-n) % _WORD_BITS, 3), np.float32(1e30),
                                               aligned.dtype)])
-  words = pack_hits(jnp.asarray(voxel_centres(preset)), padded, preset.voxel_radius)
-  indices, counts = first_hits_few_words(words, preset.points_per_voxel)
+  centres = voxel_centres(preset)
+  num_voxels = centres.shape[0]
+  blocks = -(-num_voxels // _DENSE_VOXEL_BLOCK)
+  # Padding centres far away hit nothing; their rows are dropped below.
+  centres = np.concatenate([centres, np.full((blocks * _DENSE_VOXEL_BLOCK - num_voxels, 3),
+                                             1e30, np.float32)])
+
+  def block(block_centres):
+    words = pack_hits(block_centres, padded, preset.voxel_radius)
+    return first_hits_few_words(words, preset.points_per_voxel)
+
+  indices, counts = jax.lax.map(
+      block, jnp.asarray(centres.reshape(blocks, _DENSE_VOXEL_BLOCK, 3)))
+  indices = indices.reshape(-1, preset.points_per_voxel)[:num_voxels]
+  counts = counts.reshape(-1)[:num_voxels]
   slot = jnp.arange(preset.points_per_voxel)[None, :]
   return jnp.where(slot < counts[:, None], indices, 0).astype(index_dtype), counts
 

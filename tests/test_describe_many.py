@@ -106,3 +106,12 @@ def test_cli_user_errors_exit_2_with_one_line(clouds, tmp_path, capsys, argv, me
   err = capsys.readouterr().err
   assert "Traceback" not in err and message in err, err
   assert not (tmp_path / "o").exists() or not list((tmp_path / "o").iterdir())
+
+
+def test_shards_of_independent_jobs_cover_every_cloud_once(clouds, tmp_path, model):
+  inputs = [str(clouds / "*.np*")]
+  done = [_describe(inputs, tmp_path / "out", model, shard=(i, 2)) for i in range(2)]
+  assert [r.share for r in done] == [1, 1] and all(r.total == 2 for r in done)
+  assert sorted(p.name for r in done for p in r.written) == ["scan_0.npz", "scan_1.npz"]
+  with pytest.raises(ValueError, match="shard 2/2"):
+    _describe(inputs, tmp_path / "out", model, shard=(2, 2))
