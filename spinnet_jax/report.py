@@ -29,6 +29,14 @@ MIN_SCENES_FOR_STD = 3
 # with FMR, IR and RR in percent. Only measured figures go here: seed 0 gave exactly these in two
 # separate runs (2026-12-15 on the development checkout, 2026-12-16 from a fresh clone and venv).
 SYNTHETIC_EXPECTED_SEEDS: tuple[int, ...] = (0,)
+# Which descriptors those figures were measured with: the released 3DMatch weights (the digest of
+# their variables and preset, the third field of `spinnet_backend`'s identity) and FPFH at the
+# 3dmatch preset's radius. A trained or fine-tuned model has other weights and gets no
+# "Expected" line: its figures were never measured, and the released ones would mislead.
+SYNTHETIC_EXPECTED_DESCRIPTORS: dict[str, str] = {
+    "spinnet": "56e16bc4175aec0f",  # official 3DMatch_best.pkl, 3dmatch preset
+    "fpfh": "fpfh:r=0.3",
+}
 SYNTHETIC_EXPECTED: dict[str, dict[str, tuple[float, float]]] = {
     "spinnet": {"FMR": (100.0, 100.0), "IR": (13.7, 13.7), "RR": (100.0, 100.0)},
     "fpfh": {"FMR": (0.0, 0.0), "IR": (2.4, 2.4), "RR": (0.0, 0.0)},
@@ -145,16 +153,33 @@ def _expected_lines(runs: list[dict]) -> list[str]:
              "--keypoints" not in p.get("keypoint_source", "random:250"))
   if not default:
     return []
+  if p.get("seed", 0) not in SYNTHETIC_EXPECTED_SEEDS:
+    return []
   seeds = " and ".join(map(str, SYNTHETIC_EXPECTED_SEEDS))
   out = []
   for r in runs:
-    ranges = SYNTHETIC_EXPECTED.get(r["protocol"]["descriptor"].split(":")[0])
+    identity = r["protocol"]["descriptor"]
+    kind = identity.split(":")[0]
+    if not _measured_descriptor(kind, identity):
+      continue
+    ranges = SYNTHETIC_EXPECTED.get(kind)
     # The ranges were measured in float32; another precision has not been measured here.
     if ranges and r["protocol"].get("precision", "float32") == "float32":
       figures = ", ".join(f"{k} {lo:g}{'' if lo == hi else f'-{hi:g}'}"
                           f"{' %' if k in _PERCENT else ''}" for k, (lo, hi) in ranges.items())
       out.append(f"Expected for {_label(r)} here (measured at seeds {seeds}): {figures}.")
   return out
+
+
+def _measured_descriptor(kind: str, identity: str) -> bool:
+  """Whether `identity` is the descriptor the expected figures were measured with."""
+  measured = SYNTHETIC_EXPECTED_DESCRIPTORS.get(kind)
+  if measured is None:
+    return False
+  if kind == "spinnet":
+    fields = identity.split("|")
+    return len(fields) > 2 and fields[2] == measured
+  return identity == measured
 
 
 def write_json(results: dict, path) -> pathlib.Path:

@@ -8,13 +8,18 @@ import pytest
 from spinnet_jax import report
 
 
+# The identities evaluate.py gives the released 3DMatch weights and FPFH at 0.3 m.
+_RELEASED = "spinnet:official 3DMatch_best.pkl (3dmatch preset)|3dmatch|56e16bc4175aec0f|float32"
+_IDENTITY = {"spinnet": _RELEASED, "fpfh": "fpfh:r=0.3"}
+
+
 def _result(name, label, fmr, scenes=("room_0_0", "room_0_1"), cached=0, **protocol):
   summary = {"pairs": 3, "FMR": fmr, "IR": 0.2, "RR": 0.5}
   return {
       "protocol": {"dataset": "synthetic", "num_keypoints": 250, "register": True,
                    "ransac_iterations": 50_000, "scenes": list(scenes), "tau_1": 0.1,
                    "tau_2": 0.05, "rmse_threshold": 0.2, "success_criterion": "rmse",
-                   "keypoint_source": "random draw", "descriptor": f"{name}:key|abc123",
+                   "keypoint_source": "random draw", "descriptor": _IDENTITY[name], "seed": 0,
                    "descriptor_label": label, **protocol},
       "scenes": {s: dict(summary) for s in scenes}, "mean": {"FMR": fmr, "IR": 0.2, "RR": 0.5},
       "std": {"FMR": 0.0, "IR": 0.0, "RR": 0.0},
@@ -31,7 +36,7 @@ def test_side_by_side_with_cache_note_and_legend(monkeypatch):
   assert lines[1].count("FMR %") == 2
   assert lines[3].split()[:4] == ["room_0_0", "3", "100.0", "20.0"]
   assert lines[3].split()[5] == "25.0"  # FPFH's FMR beside SpinNet's
-  assert "abc123" not in table  # the cache key stays in the JSON
+  assert "56e16bc4175aec0f" not in table  # the cache key stays in the JSON
   assert "SpinNet (3dmatch): all 6 fragments from the descriptor cache" in table
   assert "FPFH (r = 0.3 m): 6 fragments described in 1.5 s" in table
   assert not any(line.startswith("std") for line in lines)  # two scenes
@@ -41,7 +46,10 @@ def test_side_by_side_with_cache_note_and_legend(monkeypatch):
 
 @pytest.mark.parametrize("change", [{"num_keypoints": 40}, {"scenes": ["room_0_0"]},
                                     {"keypoint_source": "--keypoints fps:250 per fragment"},
-                                    {"dataset": "3dmatch"}])
+                                    {"dataset": "3dmatch"}, {"seed": 3},
+                                    {"descriptor": "spinnet:runs/smoke|3dmatch|0123456789abcdef|"
+                                                   "float32"},
+                                    {"descriptor": "spinnet:3DMatch_best.pkl|3dmatch"}])
 def test_expected_figures_only_for_the_full_default_run(monkeypatch, change):
   monkeypatch.setattr(report, "SYNTHETIC_EXPECTED", {"spinnet": {"FMR": (90.0, 100.0)}})
   result = _result("spinnet", "SpinNet", 1.0, **change)
