@@ -1,7 +1,25 @@
-r"""Evaluates SpinNet and FPFH descriptors side by side under the published protocols.
+r"""evaluate.py: the entry point of `spinnet_jax.evaluation` (flags, run folder, exit status).
+
+What a user reads is USAGE below (`python evaluate.py --help`).
+"""
+
+import datetime
+import json
+import os
+import pathlib
+import sys
+
+from absl import app, flags
+
+import spinnet_jax
+from spinnet_jax import cli, evaluation, protocols
+from spinnet_jax.network import PRECISIONS
+
+FLAGS = flags.FLAGS
+USAGE = """Evaluates SpinNet and FPFH descriptors side by side under the published protocols.
 
   python evaluate.py                        # the embedded synthetic benchmark, a few minutes
-  python evaluate.py --dataset 3dmatch --data_dir data/3DMatch --num_keypoints 5000 \
+  python evaluate.py --dataset 3dmatch --data_dir data/3DMatch --num_keypoints 5000 \\
       --output results.json --plots plots/
   python evaluate.py --dataset synthetic --descriptor fpfh --keypoints fps:500
   python evaluate.py --precision bfloat16   # opt-in bfloat16 network (for GPUs)
@@ -10,25 +28,9 @@ Both descriptors see the same pairs and keypoints. The protocol (thresholds, key
 matching) is printed first; the results JSON (one per descriptor), the table and the FMR curves go
 into a run folder, results/<dataset>-<time>/ unless --run_dir, --output or --plots say otherwise.
 Descriptors are cached per fragment in $SPINNET_JAX_HOME/descriptor_cache (--nocache to
-recompute), so a rerun with other thresholds is matching only. A bad input ends with one error
-line and exit status 2 (--verbose adds the traceback). All logic lives in
-`spinnet_jax.evaluation`.
+recompute), so a rerun with other thresholds is matching only. A bad flag or input ends with one
+error line and exit status 2 (--verbose adds the traceback and absl's log format).
 """
-
-import datetime
-import json
-import logging as std_logging
-import os
-import pathlib
-import sys
-
-from absl import app, flags, logging
-
-import spinnet_jax
-from spinnet_jax import cli, evaluation, protocols
-from spinnet_jax.network import PRECISIONS
-
-FLAGS = flags.FLAGS
 flags.DEFINE_enum("dataset", "synthetic", list(evaluation.DATASETS),
                   "Benchmark to run; its --data_dir layout is listed below the flags.")
 flags.DEFINE_string("data_dir", None, "Folder of the data set (not needed for synthetic).")
@@ -38,7 +40,7 @@ flags.DEFINE_string("preset", None, "Geometry preset override (default: the mode
 flags.DEFINE_list("descriptor", ["spinnet", "fpfh"], "Descriptors to evaluate, comma-separated "
                   "(spinnet, fpfh).")
 flags.DEFINE_integer("num_keypoints", None, "Keypoints per fragment (default 5000; 250 for the "
-                     "synthetic benchmark so it runs in minutes on a CPU).")
+                     "synthetic benchmark so it runs in minutes on a CPU).", lower_bound=1)
 flags.DEFINE_string("keypoints", None, "How keypoints are chosen where the benchmark ships no "
                     "keypoint files (and instead of them when given): random:COUNT, "
                     "voxel:SIZE:COUNT, fps:COUNT, or a path template of files of indices or "
@@ -69,14 +71,17 @@ flags.DEFINE_integer("batch_size", None, "Patches per describe batch (default: t
 flags.DEFINE_string("precision", "float32", "<float32|bfloat16>: SpinNet's network arithmetic, "
                     + cli.PRECISION_HELP + ". The results JSON ('precision'), the table and the "
                     "descriptor cache keep the two apart.")
-flags.DEFINE_bool("verbose", False, "Show the traceback of an error.")
+flags.DEFINE_float("scale", None, "Multiply every cloud (and the ground-truth translations) by "
+                   "this factor first: 0.001 for data in millimetres (the presets are in metres).")
+flags.DEFINE_bool("verbose", False, "Show the traceback of an error, debug logs and absl's own "
+                  "log format.")
 
 _DESCRIPTORS = ("spinnet", "fpfh")
 
 
 def _help_text() -> str:
   layouts = "\n".join(f"  {name}: {text}" for name, text in evaluation.DATA_LAYOUTS.items())
-  return (f"{__doc__}\nData set layouts (--data_dir):\n{layouts}\n\nFlags:\n"
+  return (f"{USAGE}\nData set layouts (--data_dir):\n{layouts}\n\nFlags:\n"
           f"{FLAGS.main_module_help()}")
 
 
@@ -104,7 +109,7 @@ def _keypoints(dataset):
   from spinnet_jax import datasets, keypoints  # pylint: disable=g-import-not-at-top
   default = 250 if FLAGS.dataset.startswith("synthetic") else 5000
   if not FLAGS.keypoints:
-    return dataset, FLAGS.num_keypoints or default
+    return dataset, default if FLAGS.num_keypoints is None else FLAGS.num_keypoints
   if "{" in FLAGS.keypoints:
     spec = keypoints.KeypointSpec("file", path=FLAGS.keypoints)
     return (datasets.ResampledDataset(dataset, spec, template=FLAGS.keypoints),
@@ -147,6 +152,9 @@ def run() -> pathlib.Path:
                                     scenes=FLAGS.scenes)
   if FLAGS.max_pairs is not None:
     dataset.pairs = dataset.pairs[:FLAGS.max_pairs]
+  if FLAGS.scale is not None:
+    from spinnet_jax import datasets  # pylint: disable=g-import-not-at-top
+    dataset = datasets.ScaledDataset(dataset, FLAGS.scale)
   dataset, num_keypoints = _keypoints(dataset)
   backends, preset = _backends(dataset)
   protocol = protocols.make_protocol(
@@ -186,11 +194,12 @@ def run() -> pathlib.Path:
 
 
 def main(argv):
+  # The protocol and progress stay at INFO, as plain `time level message` lines.
+  cli.plain_log_lines(FLAGS.verbose)
   if len(argv) > 1:
-    raise app.UsageError(f"Unexpected arguments: {' '.join(argv[1:])}")
-  if not FLAGS.verbose:
-    # absl's INFO lines (the protocol, progress) stay; library warnings stay too.
-    std_logging.getLogger("jax").setLevel(std_logging.WARNING)
+    print(f"evaluate.py: error: unexpected arguments: {' '.join(argv[1:])} (see evaluate.py "
+          "--help)", file=sys.stderr)
+    return 2
   spinnet_jax.enable_persistent_cache()
   try:
     run()
@@ -206,7 +215,7 @@ def _entry():
     FLAGS(sys.argv[:1])  # parse nothing: only the flag definitions are needed for the help
     print(_help_text())
     sys.exit(0)  # absl's own --help exits 1
-  app.run(main)
+  app.run(main, flags_parser=cli.absl_flags_parser("evaluate.py"))
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ which reads the coordinator address and process ids from the cluster environment
 from __future__ import annotations
 
 import pathlib
+import sys
 
 from absl import app
 from absl import flags
@@ -25,13 +26,79 @@ _DISTRIBUTED = flags.DEFINE_bool("distributed", False,
 flags.mark_flags_as_required(["config"])
 
 
-_VERBOSE = flags.DEFINE_bool("verbose", False, "Show the traceback of an error.")
+_VERBOSE = flags.DEFINE_bool("verbose", False, "Show the traceback of an error, debug logs and "
+                              "absl's own log format.")
+
+# What `python train.py --help` opens with (the docstring above is for readers of this file).
+USAGE = """Trains SpinNet descriptors, or fine-tunes the released weights on your data.
+
+  python train.py --config configs/smoke.py          # synthetic rooms: minutes on a CPU
+  python train.py --config configs/3dmatch.py --config.data.root=/data/3DMatch/train
+  python train.py --config configs/3dmatch.py --config.data.root=... --config.init_from=3dmatch
+
+Checkpoints and metrics.jsonl go into the run folder (--workdir, default runs/<config name>/);
+rerunning the same command resumes from its latest checkpoint. When it finishes, it prints the
+command that evaluates the best checkpoint (python evaluate.py --model <workdir>). Any config
+field below can be overridden with --config.FIELD=VALUE. A bad flag, config field or input ends
+with one error line and exit status 2 (--verbose adds the traceback).
+"""
+
+
+def _config_file(argv) -> str:
+  """The --config file named on the command line, or '' when there is none."""
+  for n, arg in enumerate(argv):
+    if arg.startswith("--config="):
+      return arg.split("=", 1)[1]
+    if arg == "--config" and n + 1 < len(argv):
+      return argv[n + 1]
+  return ""
+
+
+def _config_fields(config, prefix="--config.") -> list[str]:
+  lines = []
+  for key, value in config.items():
+    if hasattr(value, "items"):
+      lines.extend(_config_fields(value, f"{prefix}{key}."))
+    else:
+      lines.append(f"  {prefix}{key}={value!r}")
+  return lines
+
+
+def _help_text(argv) -> str:
+  """USAGE, the flags, and the config fields with their defaults (of --config, if given)."""
+  import importlib.util  # pylint: disable=g-import-not-at-top
+  path = _config_file(argv)
+  if path and pathlib.Path(path).is_file():
+    spec = importlib.util.spec_from_file_location("train_help_config", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    config, source = module.get_config(), path
+  else:
+    from spinnet_jax.training import configs  # pylint: disable=g-import-not-at-top
+    config, source = configs.default_config("3dmatch"), "the published 3DMatch settings"
+    if path:
+      source += f" ({path} is not a file)"
+  return (f"{USAGE}\nFlags:\n{flags.FLAGS.main_module_help()}\n\nConfig fields and their "
+          f"defaults ({source}; a config file sets some of them):\n" +
+          "\n".join(_config_fields(config)))
+
+
+def _check_config() -> None:
+  """Loads the config file now, so that a missing or broken one is a one-line error."""
+  path = config_flags.get_config_filename(flags.FLAGS["config"])
+  if not pathlib.Path(path).is_file():
+    raise FileNotFoundError(f"--config {path}: no such file (the configs are in configs/*.py, "
+                            "e.g. --config configs/smoke.py)")
+  _ = _CONFIG.value  # ml_collections reports a failed load only when the value is read
 
 
 def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
   from spinnet_jax import cli  # pylint: disable=g-import-not-at-top
+  cli.plain_log_lines(_VERBOSE.value)
+  if len(argv) > 1:
+    print(f"train.py: error: unexpected arguments: {' '.join(argv[1:])} (see train.py --help)",
+          file=sys.stderr)
+    return 2
   try:
     return _train()
   except cli.user_errors() as e:
@@ -69,6 +136,9 @@ def _train() -> int:
 
 
 if __name__ == "__main__":
-  from spinnet_jax.cli import quiet_startup_noise  # pylint: disable=g-import-not-at-top
-  quiet_startup_noise()
-  app.run(main)
+  from spinnet_jax import cli  # pylint: disable=g-import-not-at-top
+  cli.quiet_startup_noise()
+  if any(a in ("-h", "--help", "-?", "--helpshort") for a in sys.argv[1:]):
+    print(_help_text(sys.argv))
+    sys.exit(0)  # absl's own --help exits 1
+  app.run(main, flags_parser=cli.absl_flags_parser("train.py", check=_check_config))

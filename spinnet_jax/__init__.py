@@ -11,6 +11,7 @@ flags); the XLA options our programs want are passed to each of them (`spinnet_j
 
 from spinnet_jax.api import (DescribeFn, cylindrical_volume, describe, describe_patches,
                              make_describe_fn)
+from spinnet_jax import io  # read_point_cloud, read_transform (open3d only when a file needs it)
 from spinnet_jax.compilation import enable_persistent_cache
 from spinnet_jax.keypoints import sample_keypoints
 from spinnet_jax.model import SpinNetModel, load_pretrained
@@ -18,7 +19,7 @@ from spinnet_jax.presets import PRESETS, Preset, get_preset
 
 __all__ = [
     "PRESETS", "DescribeFn", "Preset", "SpinNetModel", "cylindrical_volume", "describe",
-    "describe_patches", "enable_persistent_cache", "get_preset", "load_pretrained",
+    "describe_patches", "enable_persistent_cache", "get_preset", "io", "load_pretrained",
     "make_describe_fn", "register", "sample_keypoints",
 ]
 __version__ = "0.1.0"

@@ -64,6 +64,80 @@ def user_errors() -> tuple[type[BaseException], ...]:
           weights.WeightsUnavailableError)
 
 
+# The log line entry points print: `12:10:33 INFO message` (absl's own format only with --verbose).
+LOG_FORMAT = "%(asctime)s %(levelname)s %(message)s"
+LOG_DATE_FORMAT = "%H:%M:%S"
+
+
+def plain_log_lines(verbose: bool) -> None:
+  """Logs as `time level message` lines; absl's format (and JAX's INFO chatter) with `verbose`.
+
+  For entry points only: it changes the process's handlers. Under absl (`app.run` installed its
+  handler on the root logger) the absl handler gets the plain format; otherwise a stderr handler
+  is installed on the root logger.
+  """
+  from absl import logging as absl_logging  # pylint: disable=g-import-not-at-top
+  root = logging.getLogger()
+  absl_handler = absl_logging.get_absl_handler()
+  under_absl = absl_handler in root.handlers
+  if under_absl:
+    if not verbose:
+      absl_handler.setFormatter(logging.Formatter(LOG_FORMAT, LOG_DATE_FORMAT))
+  else:
+    logging.basicConfig(format=LOG_FORMAT, datefmt=LOG_DATE_FORMAT)
+  root.setLevel(logging.DEBUG if verbose else logging.INFO)
+  if not verbose:
+    # jax/orbax chatter at INFO is not for a command-line user; an absl app logs its own progress
+    # through the "absl" logger (orbax's INFO lines there are dropped by quiet_startup_noise).
+    for name in ("jax", "orbax") if under_absl else ("jax", "absl", "orbax"):
+      logging.getLogger(name).setLevel(logging.WARNING)
+
+
+def one_line(error: BaseException) -> str:
+  """An exception's message on one line (ml_collections' messages hold escaped newlines)."""
+  text = str(error)
+  if "\\n" in text or "\\'" in text:
+    text = text.encode("utf-8", "backslashreplace").decode("unicode_escape")
+  text = " ".join(text.split())
+  if len(text) > 1 and text[0] == text[-1] and text[0] in "'\"":
+    text = text[1:-1]  # a KeyError's repr
+  return text
+
+
+def absl_flags_parser(prog: str, check=None):
+  """An `app.run(flags_parser=...)` that turns any command-line error into one `error:` line.
+
+  absl's own parser ends a bad flag with "FATAL Flags parsing error" and exit 1, and a config
+  override it cannot apply (`--config.batch_sise=8`) with a traceback. Here each is one line
+  `prog: error: ...` on stderr and exit 2, as for every other bad input. `check()`, if given,
+  runs after parsing (e.g. to load a config file, which ml_collections defers) and may raise.
+  """
+
+  def parse(argv):
+    from absl import flags  # pylint: disable=g-import-not-at-top
+    try:
+      rest = flags.FLAGS(argv)
+      if check is not None:
+        check()
+      return rest
+    except (flags.Error, AttributeError, KeyError, TypeError, ValueError, OSError) as e:
+      print(f"{prog}: error: {_flag_error_text(e, argv)} (see {prog} --help)", file=sys.stderr)
+      sys.exit(2)
+
+  return parse
+
+
+def _flag_error_text(error: BaseException, argv) -> str:
+  text = one_line(error)
+  if isinstance(error, (AttributeError, KeyError)):
+    # ml_collections names the field but not the flag: find the override that holds it.
+    for arg in argv[1:]:
+      name = arg.lstrip("-").split("=")[0]
+      if "." in name and name.rsplit(".", 1)[-1] in text:
+        return f"--{name}: no such config field ({text})"
+  return text
+
+
 def report_user_error(prog: str, error: BaseException, verbose: bool) -> None:
   """Prints `prog: error: message` on stderr (with the traceback when `verbose`)."""
   if verbose:
@@ -152,9 +226,30 @@ def _position(text: str) -> np.ndarray:
   return np.asarray(values)
 
 
+# What `spinnet-register --help` opens with (the module docstring is for developers).
+USAGE = """Aligns one point cloud onto another with SpinNet descriptors, RANSAC and ICP.
+
+  spinnet-register source.ply target.ply --out T.txt --plot before_after.png
+  spinnet-register scan_mm_1.ply scan_mm_2.ply --scale 0.001     # clouds in millimetres
+
+Reads .ply, .pcd, .npz, .npy, .pth and KITTI .bin files, in metres for the published models
+(--scale converts), and prints the 4x4 transform that moves the source into the target's frame
+(in the files' own units), its fitness and inlier RMSE. Exit status: 0 registered, 1 no
+transform found, 2 bad input (one error line; --verbose adds the traceback).
+"""
+
+
+class _Parser(argparse.ArgumentParser):
+  """argparse that reports a bad command line as one `prog: error:` line, exit status 2."""
+
+  def error(self, message):
+    print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
+    sys.exit(2)
+
+
 def _parser() -> argparse.ArgumentParser:
-  parser = argparse.ArgumentParser(
-      prog="spinnet-register", description=__doc__.split("\n\n")[0],
+  parser = _Parser(
+      prog="spinnet-register", description=USAGE,
       formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("source", help="cloud to move (.ply/.pcd/.npz/.npy/.pth/.bin)")
   parser.add_argument("target", help="cloud that stays")
@@ -178,29 +273,34 @@ def _parser() -> argparse.ArgumentParser:
                            "--target_sensor); default the origin")
   parser.add_argument("--target_sensor", type=_position, default=None, metavar="X,Y,Z",
                       help="sensor position in the target's frame (default: --sensor)")
-  parser.add_argument("--seed", type=int, default=0)
+  parser.add_argument("--scale", type=float, default=None, metavar="FACTOR",
+                      help="multiply both clouds by FACTOR before registering (0.001 for "
+                           "millimetres); the printed and written transform stay in the files' "
+                           "units, and so does --ground_truth")
+  parser.add_argument("--seed", type=int, default=0, help="seeds keypoints, patches and RANSAC")
   parser.add_argument("--precision", choices=PRECISIONS, default="float32",
                       help="the network's arithmetic: " + PRECISION_HELP)
   parser.add_argument("--no-icp", dest="icp", action="store_false", help="skip ICP refinement")
   parser.add_argument("--ground_truth", default=None,
                       help="optional 4x4 ground truth (text): also print RRE and RTE")
-  parser.add_argument("--verbose", action="store_true", help="show tracebacks and debug logs")
+  parser.add_argument("--verbose", action="store_true",
+                      help="show tracebacks, debug logs and JAX's own messages")
   return parser
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-  args = _parser().parse_args(argv)
+  parser = _parser()
+  args = parser.parse_args(argv)
   quiet_startup_noise()
-  logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                      format="%(levelname)s %(message)s")
-  if not args.verbose:  # absl/orbax/jax chatter at INFO is not for a command-line user
-    for name in ("jax", "absl", "orbax"):
-      logging.getLogger(name).setLevel(logging.WARNING)
+  plain_log_lines(args.verbose)
   if args.keypoints and args.num_keypoints is not None:
-    print("spinnet-register: error: give --keypoints or --num_keypoints, not both.",
-          file=sys.stderr)
-    return 2
-  keypoints = args.keypoints or f"random:{args.num_keypoints or 1000}"
+    parser.error("give --keypoints or --num_keypoints, not both.")
+  if args.num_keypoints is not None and args.num_keypoints < 1:
+    parser.error(f"--num_keypoints {args.num_keypoints}: give a positive count (default 1000).")
+  if args.scale is not None and not (np.isfinite(args.scale) and args.scale > 0):
+    parser.error(f"--scale {args.scale}: give a positive factor (0.001 turns millimetres into "
+                 "metres).")
+  keypoints = args.keypoints or f"random:{1000 if args.num_keypoints is None else args.num_keypoints}"
   sensor = None
   if args.sensor is not None or args.target_sensor is not None:
     src_sensor = np.zeros(3) if args.sensor is None else args.sensor
@@ -216,34 +316,45 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     spinnet_jax.enable_persistent_cache()
     model = spinnet_jax.load_pretrained(args.model or args.preset or "3dmatch",
                                         preset=args.preset)
+    scale = 1.0 if args.scale is None else args.scale
     for cloud, name in ((source, f"source {args.source}"), (target, f"target {args.target}")):
-      warning = scale_warning(cloud, model.preset.support_radius, name)
+      warning = scale_warning(cloud * scale, model.preset.support_radius, name)
       if warning:
         logging.warning("%s", warning)
-    result = registration.register(source, target, model=model, keypoints=keypoints,
-                                   sensor=sensor, seed=args.seed, icp=args.icp,
-                                   precision=args.precision)
+    result = registration.register(
+        source * scale, target * scale, model=model, keypoints=keypoints,
+        sensor=None if sensor is None else tuple(scale * p for p in sensor), seed=args.seed,
+        icp=args.icp, precision=args.precision)
   except registration.RegistrationError as e:
     report_user_error("spinnet-register", e, args.verbose)
     return 1
   except user_errors() as e:
     report_user_error("spinnet-register", e, args.verbose)
     return 2
+  transform = unscale_transform(result.transform, scale)  # in the files' units
   np.set_printoptions(precision=6, suppress=True)
-  print("Transform (source -> target):")
-  print(result.transform)
-  print(f"fitness {result.fitness:.4f}  inlier RMSE {result.inlier_rmse:.4f}  "
+  print("Transform (source -> target" + ("" if scale == 1 else ", in the files' units") + "):")
+  print(transform)
+  units = "" if scale == 1 else " (scaled units)"
+  print(f"fitness {result.fitness:.4f}  inlier RMSE {result.inlier_rmse:.4f}{units}  "
         f"mutual matches {result.num_matches}")
   if truth is not None:
-    print(f"RRE {metrics.rotation_error_deg(result.transform, truth):.3f} deg  "
-          f"RTE {100 * metrics.translation_error(result.transform, truth):.2f} cm")
+    print(f"RRE {metrics.rotation_error_deg(transform, truth):.3f} deg  "
+          f"RTE {100 * scale * metrics.translation_error(transform, truth):.2f} cm")
   if args.out:
-    print(f"wrote {io.write_transform(args.out, result.transform)}")
+    print(f"wrote {io.write_transform(args.out, transform)}")
   if args.plot:
-    print(f"wrote {plot_before_after(source, target, result.transform, args.plot)}")
+    print(f"wrote {plot_before_after(source, target, transform, args.plot)}")
   if args.save_aligned:
-    print(f"wrote {write_aligned(args.save_aligned, source, target, result.transform)}")
+    print(f"wrote {write_aligned(args.save_aligned, source, target, transform)}")
   return 0
+
+
+def unscale_transform(transform: np.ndarray, scale: float) -> np.ndarray:
+  """A transform estimated on clouds multiplied by `scale`, in the clouds' original units."""
+  out = np.array(transform, np.float64)
+  out[:3, 3] /= scale
+  return out
 
 
 if __name__ == "__main__":

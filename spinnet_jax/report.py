@@ -149,7 +149,7 @@ def _expected_lines(runs: list[dict]) -> list[str]:
   p = runs[0]["protocol"]
   default = (p.get("dataset") == "synthetic" and p.get("num_keypoints") == 250 and
              p.get("register") and p.get("ransac_iterations") == 50_000 and
-             len(p.get("scenes", ())) == 2 and
+             len(p.get("scenes", ())) == 2 and p.get("scale", 1.0) == 1.0 and
              "--keypoints" not in p.get("keypoint_source", "random:250"))
   if not default:
     return []

@@ -201,6 +201,51 @@ def _homogeneous(rotation: np.ndarray) -> np.ndarray:
   return out
 
 
+class ScaledDataset(RegistrationDataset):
+  """Wraps a data set and multiplies every fragment by `scale` about its origin (`--scale`).
+
+  For data in other units than the presets' metres (millimetres: scale 0.001). The ground-truth
+  translations scale with the points, rotations do not; a gt.info matrix is rescaled so that the
+  registration-recall RMSE comes out in the new units (x = (t, q) gets t * scale, so the
+  translation-rotation blocks take `scale` and the rotation block `scale**2`).
+  """
+
+  def __init__(self, base: RegistrationDataset, scale: float):
+    if not np.isfinite(scale) or scale <= 0:
+      raise ValueError(f"--scale {scale}: give a positive factor (0.001 turns millimetres into "
+                       "metres).")
+    self.base, self.scale = base, float(scale)
+    self.name = base.name
+    self.default_preset = base.default_preset
+    self.success_criterion = base.success_criterion
+    blocks = np.diag([1.0, 1.0, 1.0, scale, scale, scale])
+    pairs = []
+    for p in base.pairs:
+      transform = np.array(p.transform, np.float64)
+      transform[:3, 3] *= scale
+      frame = np.array(p.information_frame, np.float64)
+      frame[:3, 3] *= scale
+      information = None if p.information is None else blocks @ p.information @ blocks
+      pairs.append(dataclasses.replace(p, transform=transform, information=information,
+                                       information_frame=frame))
+    super().__init__(pairs, seed=base.seed)
+    self.keypoint_source = base.keypoint_source
+
+  def load_points(self, key):
+    return self.base.load_points(key) * np.float32(self.scale)
+
+  def has_keypoint_file(self, key):
+    return self.base.has_keypoint_file(key)
+
+  def keypoints(self, key, points, num_keypoints, **kwargs):
+    return self.base.keypoints(key, points / self.scale, num_keypoints, **kwargs) * self.scale
+
+  def describe_protocol(self):
+    protocol = self.base.describe_protocol()
+    protocol.update(scale=self.scale)
+    return protocol
+
+
 class ResampledDataset(RegistrationDataset):
   """Wraps a data set and chooses every fragment's keypoints by a `KeypointSpec` instead.
 
