@@ -27,6 +27,9 @@ _SESSION_ENV = ("SPINNET_JAX_HOME", "JAX_COMPILATION_CACHE_DIR",
                 "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
 # Names the session's home to pytest-xdist workers (where xdist is used).
 _HOME_MARK = "SPINNET_JAX_TEST_SESSION_HOME"
+# The user's own SPINNET_JAX_HOME (or ~/.cache/spinnet_jax) before the session replaced it: where
+# `released_weights` looks for the official checkpoints outside the development checkout.
+_USER_HOME_MARK = "SPINNET_JAX_TEST_USER_HOME"
 _saved_env: dict = {}
 _session_home: list = []
 
@@ -48,7 +51,10 @@ def pytest_configure(config):
     return
   home = pathlib.Path(tempfile.mkdtemp(prefix="spinnet_jax_test_home_"))
   _session_home.append(home)
-  _saved_env.update({name: os.environ.get(name) for name in _SESSION_ENV + (_HOME_MARK,)})
+  _saved_env.update({name: os.environ.get(name)
+                     for name in _SESSION_ENV + (_HOME_MARK, _USER_HOME_MARK)})
+  os.environ[_USER_HOME_MARK] = os.environ.get(
+      "SPINNET_JAX_HOME", os.path.expanduser(os.path.join("~", ".cache", "spinnet_jax")))
   os.environ[_HOME_MARK] = str(home)
   os.environ.update(SPINNET_JAX_HOME=str(home), JAX_COMPILATION_CACHE_DIR=str(home / "xla_cache"),
                     JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=_MIN_COMPILE_SECS)
@@ -101,6 +107,31 @@ def weights_home(shared_dir) -> pathlib.Path:
       copying = home / f".{name}.{os.getpid()}.copying"
       shutil.copy(shared_dir / "weights" / name, copying)
       os.replace(copying, home / name)
+  return home
+
+
+@pytest.fixture(scope="session")
+def released_weights() -> pathlib.Path:
+  """The session's SPINNET_JAX_HOME holding the official checkpoints, with or without ../shared.
+
+  From ../shared/weights in the development checkout; elsewhere from the user's own
+  SPINNET_JAX_HOME (or ~/.cache/spinnet_jax) where a `python -m spinnet_jax.selfcheck` or any
+  first use downloaded them. Skips when neither has them (the tests never download).
+  """
+  home = _session_home[-1]
+  sources = [_shared_dir() / "weights",
+             pathlib.Path(os.environ.get(_USER_HOME_MARK, "/nonexistent"))]
+  for name in ("3DMatch_best.pkl", "KITTI_best.pkl"):
+    if (home / name).exists():
+      continue
+    found = [d / name for d in sources if (d / name).is_file()]
+    if not found:
+      pytest.skip(f"the official {name} is neither in {sources[0]} nor in {sources[1]}; "
+                  "run `python -m spinnet_jax.selfcheck` once (it downloads them) or set "
+                  "SPINNET_JAX_HOME to a folder that holds them.")
+    copying = home / f".{name}.{os.getpid()}.copying"
+    shutil.copy(found[0], copying)
+    os.replace(copying, home / name)
   return home
 
 

@@ -1,0 +1,112 @@
+"""`python -m spinnet_jax.selfcheck`: does this installation reproduce the published model?
+
+Describes a few patches shipped inside the package (`selfcheck_data/`, cut from the reference
+outputs of the official SpinNet code with the released weights; `selfcheck_data/README.md` says
+which) with the released weights, found in $SPINNET_JAX_HOME or downloaded, and compares the
+descriptors with the reference ones. Prints the figures and pass or fail per model; exit status 0
+when every model passes, 1 when one fails, 2 when the weights cannot be had.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.resources
+import sys
+from typing import Optional, Sequence
+
+import numpy as np
+
+# The bounds tests/test_parity.py asserts (cosine, and 1e-4 per entry for "within"): on the
+# development machine these patches come within 4.6e-6 (3dmatch) and 2.1e-6 (kitti) of the
+# reference, so the bounds leave room for other CPUs and GPUs and none for a wrong weight.
+MIN_COSINE = 0.9999
+MAX_ABS_DIFFERENCE = 1e-4
+MODELS = ("3dmatch", "kitti")
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckResult:
+  """One model's comparison with the reference descriptors."""
+
+  model: str
+  source: str
+  patches: int
+  min_cosine: float
+  max_abs_difference: float
+
+  @property
+  def passed(self) -> bool:
+    return self.min_cosine > MIN_COSINE and self.max_abs_difference < MAX_ABS_DIFFERENCE
+
+  def line(self) -> str:
+    verdict = "pass" if self.passed else "FAIL"
+    return (f"{self.model}: {verdict}: {self.patches} patches with {self.source}: min cosine "
+            f"{self.min_cosine:.7f} (needs > {MIN_COSINE}), max |difference| "
+            f"{self.max_abs_difference:.2e} (needs < {MAX_ABS_DIFFERENCE:g})")
+
+
+def golden() -> dict:
+  """The shipped reference arrays, {name: array} (`selfcheck_data/selfcheck_golden.npz`)."""
+  path = importlib.resources.files("spinnet_jax") / "selfcheck_data" / "selfcheck_golden.npz"
+  with importlib.resources.as_file(path) as file, np.load(file) as data:
+    return {k: data[k] for k in data.files}
+
+
+def check(name: str = "3dmatch", model=None, reference: Optional[dict] = None) -> CheckResult:
+  """Describes the shipped patches of `name` ("3dmatch" or "kitti") and compares them.
+
+  Args:
+    name: which reference set (and, without `model`, which released weights).
+    model: a loaded `SpinNetModel` to check instead of the released weights of `name`.
+    reference: the golden arrays (default: the shipped ones).
+  """
+  import spinnet_jax  # pylint: disable=g-import-not-at-top  (JAX only when checking)
+  reference = golden() if reference is None else reference
+  if name not in MODELS:
+    raise ValueError(f"model {name!r}: the self-check has references for {', '.join(MODELS)}.")
+  loaded = spinnet_jax.load_pretrained(name) if model is None else model
+  ours = np.asarray(spinnet_jax.describe_patches(reference[f"{name}_patches"], model=loaded,
+                                                 normalize=False), np.float64)
+  ref = reference[f"{name}_descriptor"].astype(np.float64)
+  cosine = np.sum(ours * ref, 1) / np.maximum(
+      np.linalg.norm(ours, axis=1) * np.linalg.norm(ref, axis=1), 1e-30)
+  # NaN descriptors must fail, not compare as "not below the bound".
+  min_cosine = float(np.nan_to_num(cosine, nan=-1.0).min())
+  difference = float(np.nan_to_num(np.abs(ours - ref), nan=np.inf).max())
+  return CheckResult(name, loaded.source, len(ref), min_cosine, difference)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+  parser = argparse.ArgumentParser(
+      prog="python -m spinnet_jax.selfcheck",
+      description="Checks that this installation reproduces the published SpinNet model: a few "
+                  "patches shipped with the package are described with the released weights "
+                  "($SPINNET_JAX_HOME, else downloaded once) and compared with the official "
+                  "code's descriptors. Exit status 0 pass, 1 fail, 2 weights unavailable.")
+  parser.add_argument("--model", choices=MODELS + ("all",), default="all",
+                      help="which released weights to check (default all)")
+  args = parser.parse_args(argv)
+  from spinnet_jax import cli, weights  # pylint: disable=g-import-not-at-top
+  cli.quiet_startup_noise()
+  cli.plain_log_lines(False)
+  names = MODELS if args.model == "all" else (args.model,)
+  reference = golden()
+  results = []
+  for name in names:
+    try:
+      result = check(name, reference=reference)
+    except (weights.WeightsUnavailableError, FileNotFoundError) as e:
+      print(f"selfcheck: error: {e}", file=sys.stderr)
+      return 2
+    print(result.line(), flush=True)
+    results.append(result)
+  ok = all(r.passed for r in results)
+  print("self-check passed: this installation reproduces the published model's descriptors."
+        if ok else "self-check FAILED: the descriptors differ from the published model's; "
+        "reinstall, or report it with the lines above.")
+  return 0 if ok else 1
+
+
+if __name__ == "__main__":
+  sys.exit(main())

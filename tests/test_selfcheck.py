@@ -1,0 +1,72 @@
+"""`python -m spinnet_jax.selfcheck` against the golden shipped inside the package.
+
+These tests need only the package and the released weights (../shared/weights in the development
+checkout, else the user's SPINNET_JAX_HOME): they run outside the checkout too.
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from spinnet_jax import selfcheck
+
+
+def test_the_shipped_golden_is_small_and_says_where_it_came_from():
+  folder = importlib.resources.files("spinnet_jax") / "selfcheck_data"
+  npz = folder / "selfcheck_golden.npz"
+  assert npz.is_file() and len(npz.read_bytes()) <= 1_000_000
+  assert "QingyongHu/SpinNet" in (folder / "README.md").read_text()
+  g = selfcheck.golden()
+  for name in selfcheck.MODELS:
+    assert g[f"{name}_patches"].shape[1:] == (2048, 3)
+    assert g[f"{name}_descriptor"].shape == (len(g[f"{name}_patches"]), 32)
+    assert "QingyongHu/SpinNet@" in str(g[f"{name}_source"])
+  assert g["3dmatch_num_neighbors"].min() < 2048  # the repeat-padding branch is covered
+
+
+@pytest.mark.slow
+def test_selfcheck_command_passes(tmp_path, released_weights):
+  del released_weights  # the session's SPINNET_JAX_HOME, inherited by the child
+  result = subprocess.run([sys.executable, "-m", "spinnet_jax.selfcheck"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=900)
+  assert result.returncode == 0, result.stdout + result.stderr[-3000:]
+  lines = result.stdout.splitlines()
+  assert [line.split(":")[:2] for line in lines[:2]] == [["3dmatch", " pass"], ["kitti", " pass"]]
+  assert "min cosine" in lines[0] and "max |difference|" in lines[0]
+  assert "self-check passed" in result.stdout
+
+
+def _with_one_weight_changed(model, delta):
+  """The model with one scalar of its largest kernel moved by `delta`."""
+  from flax import nnx  # pylint: disable=g-import-not-at-top
+  import spinnet_jax  # pylint: disable=g-import-not-at-top
+  leaves, treedef = jax.tree.flatten(model.params)
+  biggest = int(np.argmax([leaf.size for leaf in leaves]))
+  changed = np.array(leaves[biggest])
+  changed.reshape(-1)[0] += delta
+  leaves[biggest] = jax.numpy.asarray(changed)
+  network = nnx.merge(model.graphdef, jax.tree.unflatten(treedef, leaves))
+  return spinnet_jax.SpinNetModel(network, model.preset, model.source + " (one weight changed)")
+
+
+@pytest.mark.slow
+def test_selfcheck_fails_when_one_weight_is_altered(released_weights):
+  del released_weights
+  import spinnet_jax  # pylint: disable=g-import-not-at-top
+  released = spinnet_jax.load_pretrained("3dmatch")
+  good = selfcheck.check("3dmatch", model=released)
+  assert good.passed, good.line()
+  bad = selfcheck.check("3dmatch", model=_with_one_weight_changed(released, 0.05))
+  assert not bad.passed and "FAIL" in bad.line(), bad.line()
+  assert bad.max_abs_difference > selfcheck.MAX_ABS_DIFFERENCE
+
+
+def test_nan_descriptors_fail():
+  bad = selfcheck.CheckResult("3dmatch", "x", 4, float("nan"), float("nan"))
+  assert not bad.passed
