@@ -20,15 +20,15 @@ from spinnet_jax.presets import PRESETS, Preset, get_preset
 __all__ = [
     "PRESETS", "DescribeFn", "Preset", "SpinNetModel", "cylindrical_volume", "describe",
     "describe_patches", "enable_persistent_cache", "get_preset", "io", "load_pretrained",
-    "make_describe_fn", "register", "sample_keypoints",
+    "make_describe_fn", "register", "register_many", "sample_keypoints",
 ]
 __version__ = "0.1.0"
 
 
 def __getattr__(name: str):
-  # `register` lives in the open3d-using registration module; importing it on first use keeps
-  # `import spinnet_jax` free of open3d.
-  if name == "register":
-    from spinnet_jax.registration import register  # pylint: disable=g-import-not-at-top
-    return register
+  # `register` and `register_many` live in the open3d-using pipeline module; importing it on
+  # first use keeps `import spinnet_jax` free of open3d.
+  if name in ("register", "register_many"):
+    from spinnet_jax import pipeline  # pylint: disable=g-import-not-at-top
+    return getattr(pipeline, name)
   raise AttributeError(f"module 'spinnet_jax' has no attribute {name!r}")

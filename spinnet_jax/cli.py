@@ -1,15 +1,12 @@
-"""`spinnet-register`, and what every entry point shares: quiet start-up, user errors, unit hints.
+"""`spinnet-register`, and what every entry point shares: quiet start-up, user errors, logs.
 
-  spinnet-register source.ply target.ply [--preset 3dmatch] [--model PATH] [--out T.txt]
-                   [--plot before_after.png] [--save_aligned aligned.ply]
-                   [--keypoints random:1000] [--sensor x,y,z] [--no-icp]
-                   [--precision float32|bfloat16] [--ground_truth T_gt.txt] [--verbose]
-
-Reads .ply/.pcd/.npz/.npy/.pth/KITTI .bin, warns when the clouds' scale does not fit the preset,
-prints the 4x4 transform taking the source into the target frame, its fitness and inlier RMSE,
-and writes a before/after picture. Exit status: 0 registered, 1 registration failed, 2 bad input.
-Also `python -m spinnet_jax.cli`. `evaluate.py` and `train.py` use `quiet_startup_noise` and
-`report_user_error` from here; nothing in this module acts at import.
+The command's user-facing text is USAGE (its --help). It registers one pair, a --pairs file or a
+--sequence through `spinnet_jax.pipeline`, prints each transform with its verdict and writes what
+`spinnet_jax.register_output` knows how to write. Exit status: 0 registered and likely correct,
+3 likely wrong (many pairs: any pair likely wrong or failed), 1 no transform, 2 bad input. Also
+`python -m spinnet_jax.cli`. `evaluate.py` and `train.py` use `quiet_startup_noise`,
+`plain_log_lines`, `absl_flags_parser` and `report_user_error` from here; nothing in this module
+acts at import.
 """
 
 from __future__ import annotations
@@ -24,7 +21,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from spinnet_jax import input_checks, io, metrics
+from spinnet_jax import input_checks, io, metrics, register_output
+from spinnet_jax.register_output import plot_before_after, unscale_transform, write_aligned
 from spinnet_jax.network import PRECISIONS
 
 # How the entry points' --precision is documented (spinnet-register here, evaluate.py).
@@ -157,65 +155,6 @@ def scale_warning(points: np.ndarray, support_radius: float, name: str = "cloud"
                                  name) or None
 
 
-def plot_before_after(source: np.ndarray, target: np.ndarray, transform: np.ndarray,
-                      path, max_points: int = 20_000) -> pathlib.Path:
-  """Two panels (identity, estimate) projected on the target's two main axes, same ranges."""
-  from matplotlib.figure import Figure  # pylint: disable=g-import-not-at-top
-  rng = np.random.default_rng(0)
-  pick = lambda p: p[rng.choice(len(p), size=min(max_points, len(p)), replace=False)]
-  src, tgt = pick(source), pick(target)
-  centre = tgt.mean(axis=0)
-  # The target's two directions of largest spread give a readable view of scenes and scans.
-  _, _, axes = np.linalg.svd(tgt - centre, full_matrices=False)
-  view = lambda p: (p - centre) @ axes[:2].T
-  panels = [("before (identity)", view(src)),
-            ("after (estimated transform)", view(metrics.transform_points(transform, src)))]
-  target_2d = view(tgt)
-  both = np.concatenate([target_2d] + [p for _, p in panels])
-  low, high = np.percentile(both, 0.5, axis=0), np.percentile(both, 99.5, axis=0)
-  pad = 0.05 * (high - low).max()
-  fig = Figure(figsize=(11, 5.2))
-  for n, (title, moved) in enumerate(panels):
-    ax = fig.add_subplot(1, 2, n + 1)
-    # Target first and faint, source on top: where the two overlap both stay visible.
-    ax.scatter(target_2d[:, 0], target_2d[:, 1], s=0.3, c="tab:blue", alpha=0.35,
-               label="target", rasterized=True)
-    ax.scatter(moved[:, 0], moved[:, 1], s=0.3, c="tab:orange", alpha=0.35,
-               label="source", rasterized=True)
-    ax.set_xlim(low[0] - pad, high[0] + pad)
-    ax.set_ylim(low[1] - pad, high[1] + pad)
-    ax.set_aspect("equal")
-    ax.set_title(title)
-    ax.set_xlabel("target's 1st principal axis (m)")
-    ax.set_ylabel("target's 2nd principal axis (m)")
-    ax.legend(markerscale=20, loc="upper right")
-  fig.suptitle("Orthographic projection onto the target cloud's two main axes", fontsize=10)
-  fig.tight_layout()
-  path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  fig.savefig(path, dpi=110)
-  return path
-
-
-def write_aligned(path, source: np.ndarray, target: np.ndarray,
-                  transform: np.ndarray) -> pathlib.Path:
-  """Both clouds in the target frame, source orange and target blue, as one .ply/.pcd."""
-  import open3d as o3d  # pylint: disable=g-import-not-at-top
-  path = pathlib.Path(path)
-  if path.suffix.lower() not in (".ply", ".pcd"):
-    raise ValueError(f"--save_aligned {path}: use a .ply or .pcd file (a coloured point cloud).")
-  moved = metrics.transform_points(transform, np.asarray(source, np.float64))
-  colours = np.concatenate([np.tile([1.0, 0.5, 0.05], (len(moved), 1)),
-                            np.tile([0.12, 0.47, 0.71], (len(target), 1))])
-  cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
-      np.concatenate([moved, np.asarray(target, np.float64)])))
-  cloud.colors = o3d.utility.Vector3dVector(colours)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  if not o3d.io.write_point_cloud(str(path), cloud):
-    raise OSError(f"open3d could not write {path}.")
-  return path
-
-
 def _position(text: str) -> np.ndarray:
   try:
     values = [float(v) for v in text.split(",")]
@@ -227,15 +166,23 @@ def _position(text: str) -> np.ndarray:
 
 
 # What `spinnet-register --help` opens with (the module docstring is for developers).
-USAGE = """Aligns one point cloud onto another with SpinNet descriptors, RANSAC and ICP.
+USAGE = """Aligns point clouds with SpinNet descriptors, RANSAC and ICP, and says how far to trust it.
 
   spinnet-register source.ply target.ply --out T.txt --plot before_after.png
   spinnet-register scan_mm_1.ply scan_mm_2.ply --scale 0.001     # clouds in millimetres
+  spinnet-register --pairs pairs.txt --table results.csv         # lines "source target"
+  spinnet-register --sequence scan_*.ply --table poses.json      # each scan onto the previous
 
 Reads .ply, .pcd, .npz, .npy, .pth and KITTI .bin files, in metres for the published models
 (--scale converts), and prints the 4x4 transform that moves the source into the target's frame
-(in the files' own units), its fitness and inlier RMSE. Exit status: 0 registered, 1 no
-transform found, 2 bad input (one error line; --verbose adds the traceback).
+(in the files' own units), its fitness and inlier RMSE, and a verdict: the probability that the
+transform is within the benchmark's success thresholds (RRE < 15 deg and RTE < 30 cm; KITTI
+presets RRE < 5 deg and RTE < 2 m), calibrated on held-out 3DMatch pairs (docs/registration.md).
+With --pairs or --sequence every cloud is described once, however many pairs it is in.
+
+Exit status: 0 registered and likely correct; 3 registered but likely wrong (or, for many pairs,
+any pair likely wrong or failed); 1 no transform found; 2 bad input (one error line; --verbose
+adds the traceback).
 """
 
 
@@ -248,11 +195,23 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _parser() -> argparse.ArgumentParser:
-  parser = _Parser(
-      prog="spinnet-register", description=USAGE,
-      formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("source", help="cloud to move (.ply/.pcd/.npz/.npy/.pth/.bin)")
-  parser.add_argument("target", help="cloud that stays")
+  parser = _Parser(prog="spinnet-register", description=USAGE,
+                   formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("clouds", nargs="*", metavar="CLOUD",
+                      help="source (the cloud to move) and target (the one that stays); with "
+                           "--sequence, the scans in order (.ply/.pcd/.npz/.npy/.pth/.bin)")
+  parser.add_argument("--pairs", default=None, metavar="FILE",
+                      help="register many pairs: a text file of 'source target' lines (paths "
+                           "relative to the file's folder; # starts a comment)")
+  parser.add_argument("--sequence", action="store_true",
+                      help="register each CLOUD onto the previous one and chain the poses into "
+                           "the first one's frame")
+  parser.add_argument("--table", default=None, metavar="FILE",
+                      help="write the results (transform, verdict, timings per pair) as .csv or "
+                           ".json")
+  parser.add_argument("--correspondences", default=None, metavar="PATH",
+                      help="write the mutual matches (coordinates and residual) as CSV: a file "
+                           "for one pair, a folder (one file per pair) for many")
   parser.add_argument("--preset", default=None,
                       help="geometry preset (3dmatch, eth, kitti, ...); default: the model's")
   parser.add_argument("--model", default=None,
@@ -274,13 +233,20 @@ def _parser() -> argparse.ArgumentParser:
   parser.add_argument("--target_sensor", type=_position, default=None, metavar="X,Y,Z",
                       help="sensor position in the target's frame (default: --sensor)")
   parser.add_argument("--scale", type=float, default=None, metavar="FACTOR",
-                      help="multiply both clouds by FACTOR before registering (0.001 for "
-                           "millimetres); the printed and written transform stay in the files' "
+                      help="multiply the clouds by FACTOR before registering (0.001 for "
+                           "millimetres); the printed and written transforms stay in the files' "
                            "units, and so does --ground_truth")
   parser.add_argument("--seed", type=int, default=0, help="seeds keypoints, patches and RANSAC")
   parser.add_argument("--precision", choices=PRECISIONS, default="float32",
                       help="the network's arithmetic: " + PRECISION_HELP)
-  parser.add_argument("--no-icp", dest="icp", action="store_false", help="skip ICP refinement")
+  parser.add_argument("--icp", choices=("point_to_point", "point_to_plane"),
+                      default="point_to_point",
+                      help="ICP refinement: point_to_point (default) or point_to_plane (normals "
+                           "estimated from the target)")
+  parser.add_argument("--no-icp", dest="no_icp", action="store_true", help="skip ICP refinement")
+  parser.add_argument("--cache_dir", default=None,
+                      help="descriptor cache folder to read and fill (evaluate.py's, e.g. "
+                           "$SPINNET_JAX_HOME/descriptor_cache); default: describe anew")
   parser.add_argument("--ground_truth", default=None,
                       help="optional 4x4 ground truth (text): also print RRE and RTE")
   parser.add_argument("--verbose", action="store_true",
@@ -288,11 +254,8 @@ def _parser() -> argparse.ArgumentParser:
   return parser
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
-  parser = _parser()
-  args = parser.parse_args(argv)
-  quiet_startup_noise()
-  plain_log_lines(args.verbose)
+def _check_arguments(parser, args) -> None:
+  """Refuses contradictory or out-of-range arguments (one error line, exit 2)."""
   if args.keypoints and args.num_keypoints is not None:
     parser.error("give --keypoints or --num_keypoints, not both.")
   if args.num_keypoints is not None and args.num_keypoints < 1:
@@ -300,31 +263,73 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   if args.scale is not None and not (np.isfinite(args.scale) and args.scale > 0):
     parser.error(f"--scale {args.scale}: give a positive factor (0.001 turns millimetres into "
                  "metres).")
+  many = args.pairs is not None or args.sequence
+  if args.pairs is not None and (args.sequence or args.clouds):
+    parser.error("--pairs reads the clouds from its file: give no CLOUD and no --sequence.")
+  if args.sequence and len(args.clouds) < 2:
+    parser.error("--sequence needs at least two clouds.")
+  if not many and len(args.clouds) != 2:
+    parser.error(f"give a source and a target cloud (got {len(args.clouds)} paths), or --pairs "
+                 "FILE, or --sequence CLOUD...")
+  if many:
+    single_only = [f"--{name}" for name in ("out", "plot", "save_aligned", "ground_truth")
+                   if getattr(args, name)]
+    if single_only or (args.keypoints and "," in args.keypoints):
+      parser.error(f"{', '.join(single_only) or '--keypoints FILE,FILE'} is for one pair; with "
+                   "many pairs use --table and --correspondences.")
+
+
+def _read_pairs(path) -> list[tuple[str, str]]:
+  """The (source, target) paths of a --pairs file, relative to its folder."""
+  path = pathlib.Path(path)
+  pairs = []
+  for number, line in enumerate(path.read_text().splitlines(), start=1):
+    fields = line.split("#", 1)[0].split()
+    if not fields:
+      continue
+    if len(fields) != 2:
+      raise ValueError(f"--pairs {path}, line {number}: expected 'source target', got "
+                       f"{line.strip()!r}.")
+    pairs.append(tuple(str(p if p.is_absolute() else path.parent / p)
+                       for p in map(pathlib.Path, fields)))
+  if not pairs:
+    raise ValueError(f"--pairs {path}: no 'source target' lines.")
+  return pairs
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+  parser = _parser()
+  args = parser.parse_args(argv)
+  _check_arguments(parser, args)
+  quiet_startup_noise()
+  plain_log_lines(args.verbose)
   keypoints = args.keypoints or f"random:{1000 if args.num_keypoints is None else args.num_keypoints}"
   sensor = None
   if args.sensor is not None or args.target_sensor is not None:
     src_sensor = np.zeros(3) if args.sensor is None else args.sensor
     sensor = (src_sensor, src_sensor if args.target_sensor is None else args.target_sensor)
-  from spinnet_jax import registration  # pylint: disable=g-import-not-at-top  (open3d)
+  scale = 1.0 if args.scale is None else args.scale
+  icp = False if args.no_icp else args.icp
+  from spinnet_jax import pipeline, registration  # pylint: disable=g-import-not-at-top  (open3d)
   try:
-    source, target = io.read_point_cloud(args.source), io.read_point_cloud(args.target)
+    if args.table and pathlib.Path(args.table).suffix.lower() not in (".csv", ".json"):
+      raise ValueError(f"--table {args.table}: use a .csv or .json file.")
+    if args.pairs is not None or args.sequence:
+      return _register_many(args, keypoints, sensor, scale, icp)
+    source, target = (io.read_point_cloud(p) for p in args.clouds)
     truth = io.read_transform(args.ground_truth) if args.ground_truth else None
     if args.save_aligned and pathlib.Path(args.save_aligned).suffix.lower() not in (".ply",
                                                                                       ".pcd"):
       raise ValueError(f"--save_aligned {args.save_aligned}: use a .ply or .pcd file.")
-    import spinnet_jax  # pylint: disable=g-import-not-at-top  (JAX only once inputs are good)
-    spinnet_jax.enable_persistent_cache()
-    model = spinnet_jax.load_pretrained(args.model or args.preset or "3dmatch",
-                                        preset=args.preset)
-    scale = 1.0 if args.scale is None else args.scale
-    for cloud, name in ((source, f"source {args.source}"), (target, f"target {args.target}")):
+    model = _load_model(args)
+    for cloud, name in ((source, f"source {args.clouds[0]}"), (target, f"target {args.clouds[1]}")):
       warning = scale_warning(cloud * scale, model.preset.support_radius, name)
       if warning:
         logging.warning("%s", warning)
-    result = registration.register(
+    result = pipeline.register(
         source * scale, target * scale, model=model, keypoints=keypoints,
         sensor=None if sensor is None else tuple(scale * p for p in sensor), seed=args.seed,
-        icp=args.icp, precision=args.precision)
+        icp=icp, precision=args.precision, cache_dir=args.cache_dir)
   except registration.RegistrationError as e:
     report_user_error("spinnet-register", e, args.verbose)
     return 1
@@ -338,6 +343,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   units = "" if scale == 1 else " (scaled units)"
   print(f"fitness {result.fitness:.4f}  inlier RMSE {result.inlier_rmse:.4f}{units}  "
         f"mutual matches {result.num_matches}")
+  print(result.verdict.line())
   if truth is not None:
     print(f"RRE {metrics.rotation_error_deg(transform, truth):.3f} deg  "
           f"RTE {100 * scale * metrics.translation_error(transform, truth):.2f} cm")
@@ -347,14 +353,60 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     print(f"wrote {plot_before_after(source, target, transform, args.plot)}")
   if args.save_aligned:
     print(f"wrote {write_aligned(args.save_aligned, source, target, transform)}")
+  if args.table:
+    one = pipeline.PairResult(args.clouds[0], args.clouds[1], result)
+    print(f"wrote {register_output.write_table([one], args.table, scale)}")
+  if args.correspondences:
+    print(f"wrote {register_output.write_correspondences(result, args.correspondences, scale)}")
+  if not result.verdict.likely_correct:
+    print("spinnet-register: the transform is likely wrong (exit status 3): check the overlap "
+          "and units, give the sensor positions, or try more keypoints.", file=sys.stderr)
+    return 3
   return 0
 
 
-def unscale_transform(transform: np.ndarray, scale: float) -> np.ndarray:
-  """A transform estimated on clouds multiplied by `scale`, in the clouds' original units."""
-  out = np.array(transform, np.float64)
-  out[:3, 3] /= scale
-  return out
+def _load_model(args):
+  import spinnet_jax  # pylint: disable=g-import-not-at-top  (JAX only once inputs are good)
+  spinnet_jax.enable_persistent_cache()
+  return spinnet_jax.load_pretrained(args.model or args.preset or "3dmatch", preset=args.preset)
+
+
+def _register_many(args, keypoints, sensor, scale, icp) -> int:
+  """--pairs and --sequence: every cloud described once; a table, and exit 3 if any pair fails."""
+  from spinnet_jax import pipeline  # pylint: disable=g-import-not-at-top
+  pairs = _read_pairs(args.pairs) if args.pairs is not None else None
+  names = list(dict.fromkeys(p for pair in pairs for p in pair)) if pairs else args.clouds
+  for name in names:
+    if not pathlib.Path(name).is_file():
+      raise FileNotFoundError(f"{name}: file not found.")
+  model = _load_model(args)
+  clouds = {name: io.read_point_cloud(name) * scale for name in names}
+  for name, cloud in clouds.items():
+    warning = scale_warning(cloud, model.preset.support_radius, name)
+    if warning:
+      logging.warning("%s", warning)
+  sensors = None if sensor is None else {name: scale * sensor[0] for name in names}
+  results = pipeline.register_many(clouds, pairs, sequence=args.sequence, model=model,
+                                   keypoints=keypoints, sensors=sensors, seed=args.seed, icp=icp,
+                                   precision=args.precision, cache_dir=args.cache_dir)
+  trusted = 0
+  for r in results:
+    if r.registration is None:
+      print(f"{r.source} -> {r.target}: failed: {r.error}")
+      continue
+    trusted += r.registration.verdict.likely_correct
+    print(f"{r.source} -> {r.target}: {r.registration.verdict.line()}")
+  print(f"{trusted} of {len(results)} pairs registered and likely correct.")
+  if args.table:
+    print(f"wrote {register_output.write_table(results, args.table, scale)}")
+  if args.correspondences:
+    folder = pathlib.Path(args.correspondences)
+    for n, r in enumerate(results):
+      if r.registration is not None:
+        name = f"{n:04d}_{pathlib.Path(r.source).stem}_{pathlib.Path(r.target).stem}.csv"
+        register_output.write_correspondences(r.registration, folder / name, scale)
+    print(f"wrote the correspondences of {len(results)} pairs to {folder}/")
+  return 0 if trusted == len(results) else 3
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from spinnet_jax import metrics, registration
+from spinnet_jax import metrics, registration, verdict as verdict_lib
 from spinnet_jax.datasets import RegistrationDataset, fragment_seed
 # Re-exported: the cache lives in its own module (integrity checks), evaluate() uses it.
 from spinnet_jax.evaluation_cache import DescriptorCache
@@ -154,9 +154,14 @@ def _pair_keypoints(pair, described: dict, protocol: Protocol):
   return src_kp, src_desc, tgt_kp, tgt_desc
 
 
-def evaluate_pair(pair, described: dict, protocol: Protocol,
-                  criterion: str) -> tuple[dict, np.ndarray]:
-  """Every per-pair number of the protocol, plus the match residuals (for the curves)."""
+def evaluate_pair(pair, described: dict, protocol: Protocol, criterion: str,
+                  clouds: Optional[dict] = None, preset=None) -> tuple[dict, np.ndarray]:
+  """Every per-pair number of the protocol, plus the match residuals (for the curves).
+
+  With `clouds` ({fragment key: voxel-downsampled points}) and the descriptor's `preset`, a
+  registered pair also carries the verdict on RANSAC's estimate (`spinnet_jax.verdict`): its
+  probability of being within the success thresholds, from what the registration itself sees.
+  """
   src_kp, src_desc, tgt_kp, tgt_desc = _pair_keypoints(pair, described, protocol)
   matches = metrics.mutual_nearest_neighbours(src_desc, tgt_desc)
   residuals = metrics.match_residuals(src_kp, tgt_kp, matches, pair.transform)
@@ -186,7 +191,27 @@ def evaluate_pair(pair, described: dict, protocol: Protocol,
     elif criterion == "rte_rre":
       row.update(eligible=True, registered=bool(row["rte"] < protocol.max_rte and
                                                 row["rre"] < protocol.max_rre))
+    if clouds is not None and preset is not None:
+      judged = verdict_lib.judge_ransac(clouds[pair.source_key], clouds[pair.target_key], src_kp,
+                                        tgt_kp, matches, estimate, result.fitness, preset)
+      row.update(verdict_probability=judged.probability,
+                 verdict_likely_correct=judged.likely_correct, verdict_figures=judged.figures)
   return row, residuals
+
+
+def _verdict_inputs(dataset, backend, protocol, described) -> tuple:
+  """(preset, {fragment key: voxel-downsampled points}) for the per-pair verdicts, or Nones."""
+  if not protocol.register:
+    return None, None
+  from spinnet_jax import keypoints as keypoints_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
+  preset = backend.preset or get_preset(dataset.default_preset)
+  clouds = {}
+  for key in described:
+    points = dataset.load_points(key)
+    clouds[key] = keypoints_lib.sample_keypoints(points, len(points), "voxel",
+                                                 voxel_size=preset.support_radius / 12)
+  return preset, clouds
 
 
 def _summary(rows: list[dict], residuals: list[np.ndarray], protocol: Protocol) -> dict:
@@ -232,8 +257,10 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
   described = describe_fragments(dataset, backend, protocol, cache)
   describe_seconds = time.perf_counter() - start
   rows, residuals = [], []
+  preset, clouds = _verdict_inputs(dataset, backend, protocol, described)
   for pair in _progress(dataset.pairs, desc="matching"):
-    row, res = evaluate_pair(pair, described, protocol, dataset.success_criterion)
+    row, res = evaluate_pair(pair, described, protocol, dataset.success_criterion, clouds,
+                             preset)
     rows.append(row)
     residuals.append(res)
   scenes = {}

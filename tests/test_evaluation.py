@@ -98,6 +98,11 @@ def test_fmr_ir_rr_match_the_hand_computation(tmp_path):
   assert results["mean"]["FMR"] == 0.5 and results["std"]["FMR"] == 0.5
   assert results["mean"]["IR"] == pytest.approx(15 / 32)
   assert results["mean"]["RR"] == 0.25
+  # Every registered pair carries the verdict on its estimate (spinnet_jax.verdict).
+  for row in results["pairs"]:
+    assert 0.0 <= row["verdict_probability"] <= 1.0
+    assert row["verdict_likely_correct"] == (row["verdict_probability"] >= 0.5)
+    assert row["verdict_figures"]["num_matches"] == row["num_matches"]
   assert results["overall"]["FMR"] == pytest.approx(2 / 3)
   # At tau_2 = 0.9 only c->d (IR 1) counts; at tau_1 = 0.04 pair c->d's 0.05 m residual fails.
   strict = evaluation.evaluate(HandDataset(), _hand_backend([]), evaluation.Protocol(
@@ -182,7 +187,9 @@ def test_evaluate_py_fpfh_on_synthetic(tmp_path):
   assert result.returncode == 0, result.stderr[-3000:]
   assert "Protocol 'default': synthetic" in result.stderr and "tau_1 = 0.100 m" in result.stderr
   assert "FMR %" in result.stdout and "room_0_0" in result.stdout
-  assert json.loads((tmp_path / "r.json").read_text())["protocol"]["descriptor"].startswith("fpfh")
+  written = json.loads((tmp_path / "r.json").read_text())
+  assert written["protocol"]["descriptor"].startswith("fpfh")
+  assert all("verdict_probability" in row for row in written["pairs"])
   assert (tmp_path / "plots" / "fmr_over_tau_2.png").exists()
 
 

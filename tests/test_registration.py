@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from spinnet_jax import cli, io, metrics, registration
+from spinnet_jax import cli, io, metrics, pipeline, registration
 from spinnet_jax.datasets import random_rotation
 
 REDKITCHEN = "data/3dmatch/fragments_2p5cm/7-scenes-redkitchen"
@@ -123,7 +123,7 @@ def test_register_takes_a_precision_and_refuses_unknown_ones(tmp_path):
   assert result.returncode == 2 and len(errors) == 1, result.stderr[-2000:]
   assert "--precision" in errors[0] and "bfloat16" in errors[0] and "Traceback" not in result.stderr
   with pytest.raises(ValueError, match="precision must be one of"):
-    registration.register(np.zeros((10, 3)), np.zeros((10, 3)), precision="half")
+    pipeline.register(np.zeros((10, 3)), np.zeros((10, 3)), precision="half")
 
 
 def test_register_reports_bad_inputs_clearly(tmp_path, shared_dir):
@@ -207,12 +207,12 @@ def test_register_failure_exits_1_with_advice(tmp_path, shared_dir, weights_home
 
 def test_register_function_errors(cloud):
   with pytest.raises(ValueError, match="one file cannot hold"):
-    registration._register_keypoints(__file__, cloud, cloud, 0)  # pylint: disable=protected-access
+    pipeline._keypoint_pair(__file__, cloud, cloud, 0)  # pylint: disable=protected-access
   with pytest.raises(ValueError, match="spec string"):
-    registration._register_keypoints(5, cloud, cloud, 0)  # pylint: disable=protected-access
+    pipeline._keypoint_pair(5, cloud, cloud, 0)  # pylint: disable=protected-access
   with pytest.raises(ValueError, match="sensor must be"):
-    registration._register_sensors([1.0, 2.0])  # pylint: disable=protected-access
-  both = registration._register_sensors([1.0, 2.0, 3.0])  # pylint: disable=protected-access
+    pipeline._sensors([1.0, 2.0])  # pylint: disable=protected-access
+  both = pipeline._sensors([1.0, 2.0, 3.0])  # pylint: disable=protected-access
   np.testing.assert_array_equal(both[0], both[1])
 
 

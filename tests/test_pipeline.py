@@ -1,0 +1,190 @@
+"""register / register_many end to end, the verdict they carry, and spinnet-register's many pairs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from spinnet_jax import evaluation, pipeline, verdict
+
+# The issue's low-overlap pair: full-resolution 3DMatch redkitchen fragment 7 onto fragment 1,
+# the default random:1000 keypoints. Its RANSAC outcome depends on the RANSAC seed (open3d's
+# RANSAC runs in parallel); over seeds 0-11 six outcomes were right and six wrong
+# (docs/registration.md, "The 157-degree pair"). These are the figures register() measured on
+# 2026-12-17 at RANSAC seed 10 (RRE 109.8 deg, RTE 283 cm) and seed 0 (RRE 2.6 deg, RTE 17 cm).
+WRONG_157 = {"num_matches": 204, "num_inliers": 2, "inlier_ratio": 0.00980392156862745,
+             "ransac_fitness": 0.156, "fitness": 0.23971409694275933,
+             "inlier_rmse_voxels": 0.9003958893004287, "overlap": 0.18518324332826508,
+             "icp_rotation_deg": 2.7910151144670876, "icp_shift_voxels": 2.4170313758966726}
+RIGHT_157 = {"num_matches": 204, "num_inliers": 11, "inlier_ratio": 0.05392156862745098,
+             "ransac_fitness": 0.142, "fitness": 0.2466814823713136,
+             "inlier_rmse_voxels": 0.8656142203055236, "overlap": 0.2228280815812929,
+             "icp_rotation_deg": 4.346420785144009, "icp_shift_voxels": 6.227700361234861}
+
+
+def test_fit_logistic_separates_and_calibrates():
+  rng = np.random.default_rng(0)
+  good = rng.normal(2.0, 1.0, size=(300, 2))
+  bad = rng.normal(-2.0, 1.0, size=(300, 2))
+  x = np.vstack([good, bad])
+  y = np.r_[np.ones(300), np.zeros(300)]
+  model = verdict.fit_logistic(x, y, l2=1.0)
+  z = ((x - model["mean"]) / np.asarray(model["scale"])) @ model["weights"] + model["bias"]
+  p = 1 / (1 + np.exp(-z))
+  assert np.mean((p > 0.5) == (y == 1)) > 0.97
+  # Calibrated: where it says ~0.5..0.9, about that share is right.
+  middle = (p > 0.5) & (p < 0.95)
+  if middle.sum() > 5:
+    assert 0.4 < y[middle].mean() <= 1.0
+
+
+def test_thresholds_follow_the_preset():
+  assert verdict.thresholds_for("3dmatch") == (15.0, 0.30)
+  assert verdict.thresholds_for("eth") == (15.0, 0.30)
+  assert verdict.thresholds_for("kitti_to_3dmatch") == (15.0, 0.30)
+  assert verdict.thresholds_for("kitti") == (5.0, 2.0)
+  assert verdict.thresholds_for("3dmatch_to_kitti") == (5.0, 2.0)
+
+
+def test_the_committed_model_reads_this_codes_features():
+  model = verdict.fitted_model()
+  assert tuple(model["features"]) == verdict.FEATURES
+  assert len(model["weights"]) == len(verdict.FEATURES)
+  assert "fit_verdict.py" in model["fitted_on"]["script"]
+
+
+def _figures(**changes):
+  # A staged 3DMatch pair (hotel_uc 1 onto 0, 250 keypoints): RRE 1.2 deg, RTE 3 cm.
+  figures = {"num_matches": 93, "num_inliers": 13, "inlier_ratio": 0.1398,
+             "ransac_fitness": 0.152, "fitness": 0.8459, "inlier_rmse_voxels": 0.7692,
+             "overlap": 0.8781, "icp_rotation_deg": 1.2685, "icp_shift_voxels": 1.6924}
+  figures.update(changes)
+  return figures
+
+
+def test_a_clear_success_and_a_clear_failure():
+  good = verdict.judge(_figures(), "3dmatch")
+  # A 3DLoMatch pair (redkitchen 34 onto 0, 250 keypoints) that RANSAC got wrong: RRE 106 deg.
+  bad = verdict.judge(_figures(num_matches=44, num_inliers=2, inlier_ratio=0.0455,
+                               ransac_fitness=0.044, fitness=0.1634, inlier_rmse_voxels=1.0383,
+                               overlap=0.1338, icp_rotation_deg=6.6953, icp_shift_voxels=6.6221),
+                      "3dmatch")
+  assert good.likely_correct and good.probability > 0.8, good
+  assert not bad.likely_correct and bad.probability < 0.2, bad
+  assert "LIKELY WRONG" in bad.line() and "likely correct" in good.line()
+
+
+@pytest.fixture(scope="module")
+def room():
+  """Three overlapping synthetic fragments of one room (exact ground truth)."""
+  dataset = evaluation.make_dataset("synthetic", seed=0)
+  keys = dataset.fragments[:3]
+  return dataset, keys, [dataset.load_points(k) for k in keys]
+
+
+@pytest.mark.slow
+def test_register_many_describes_each_cloud_once(room, weights_home, monkeypatch, tmp_path):
+  del weights_home
+  import spinnet_jax  # pylint: disable=g-import-not-at-top
+  calls = []
+  real = spinnet_jax.describe
+  monkeypatch.setattr(spinnet_jax, "describe", lambda *a, **k: calls.append(1) or real(*a, **k))
+  _, _, clouds = room
+  results = pipeline.register_many(clouds, [(0, 1), (1, 2), (0, 2), (2, 0)],
+                                   keypoints="random:40", ransac_iterations=5000,
+                                   cache_dir=tmp_path / "cache")
+  assert len(calls) == 3  # three clouds, four pairs
+  assert [(r.source, r.target) for r in results] == [("0", "1"), ("1", "2"), ("0", "2"),
+                                                     ("2", "0")]
+  for r in results:
+    if r.registration is not None:
+      assert 0.0 <= r.registration.verdict.probability <= 1.0
+      assert set(r.registration.timings) >= {"match", "ransac", "icp", "verdict"}
+  assert results[3].registration is None or results[3].registration.timings[
+      "describe_source"] == 0.0  # described for an earlier pair
+  # A second run reads every cloud from the cache: no describing at all.
+  calls.clear()
+  again = pipeline.register_many(clouds, [(0, 1)], keypoints="random:40",
+                                 ransac_iterations=5000, cache_dir=tmp_path / "cache")
+  assert calls == [] and again[0].source == "0"
+  # A sequence chains its poses into the first cloud's frame.
+  chain = pipeline.register_many(clouds, sequence=True, keypoints="random:40",
+                                 ransac_iterations=5000, cache_dir=tmp_path / "cache")
+  assert [(r.source, r.target) for r in chain] == [("1", "0"), ("2", "1")]
+  if all(r.registration is not None for r in chain):
+    np.testing.assert_allclose(chain[1].pose,
+                               chain[0].registration.transform @ chain[1].registration.transform)
+
+
+def test_register_many_refuses_unknown_names_and_no_pairs():
+  clouds = {"a": np.zeros((10, 3)), "b": np.zeros((10, 3))}
+  with pytest.raises(ValueError, match="not given: c"):
+    pipeline.register_many(clouds, [("a", "c")])
+  with pytest.raises(ValueError, match="pairs"):
+    pipeline.register_many(clouds)
+  with pytest.raises(ValueError, match="point_to_plane"):
+    pipeline.register_many(clouds, [("a", "b")], icp="plane")
+
+
+@pytest.mark.slow
+def test_register_cli_many_pairs_table_and_correspondences(room, weights_home, tmp_path):
+  del weights_home
+  _, _, clouds = room
+  for n, cloud in enumerate(clouds):
+    np.save(tmp_path / f"scan{n}.npy", cloud)
+  (tmp_path / "pairs.txt").write_text("# source target\nscan0.npy scan1.npy\n"
+                                      "scan1.npy scan2.npy\nscan0.npy scan2.npy\n")
+  result = subprocess.run(
+      [sys.executable, "-m", "spinnet_jax.cli", "--pairs", tmp_path / "pairs.txt",
+       "--keypoints", "random:40", "--table", tmp_path / "table.csv", "--icp", "point_to_plane",
+       "--correspondences", tmp_path / "matches"], capture_output=True, text=True, timeout=1800)
+  assert result.returncode in (0, 3), result.stderr[-3000:]
+  described = [line for line in result.stderr.splitlines() if "Described " in line]
+  assert len(described) == 3, result.stderr[-3000:]  # each cloud once, for three pairs
+  assert "3 pairs from 3 clouds, each described once" in result.stderr
+  rows = list(csv.DictReader((tmp_path / "table.csv").open()))
+  assert len(rows) == 3 and {"probability", "likely_correct", "t03", "total_s"} <= set(rows[0])
+  assert len(list((tmp_path / "matches").glob("*.csv"))) == sum(
+      r["status"] == "registered" for r in rows)
+  trusted = sum(r.get("likely_correct") == "True" for r in rows)
+  assert result.returncode == (0 if trusted == 3 else 3)
+
+
+def test_the_low_overlap_pair_wrong_outcome_is_reported_likely_wrong():
+  wrong, right = verdict.judge(WRONG_157, "3dmatch"), verdict.judge(RIGHT_157, "3dmatch")
+  assert not wrong.likely_correct, wrong.line()
+  assert right.probability > wrong.probability
+
+
+def _fake_registration(transform):
+  judged = verdict.Verdict(0.9, True, 15.0, 0.3, _figures())
+  kp = np.arange(12, dtype=np.float64).reshape(4, 3)
+  return pipeline.Registration(transform, 0.6, 0.01, 4, transform, 0.2, kp, kp + 1.0, judged,
+                               np.array([[0, 0], [1, 1], [2, 3]]),
+                               {"match": 0.1, "ransac": 0.2, "icp": 0.3, "verdict": 0.05})
+
+
+def test_table_and_correspondences_in_the_files_units(tmp_path):
+  from spinnet_jax import register_output  # pylint: disable=g-import-not-at-top
+  transform = np.eye(4)
+  transform[:3, 3] = [0.5, -0.25, 1.0]  # metres, after --scale 0.001
+  results = [pipeline.PairResult("a.ply", "b.ply", _fake_registration(transform)),
+             pipeline.PairResult("b.ply", "c.ply", None, "RANSAC found no consensus")]
+  register_output.write_table(results, tmp_path / "t.json", scale=0.001)
+  rows = json.loads((tmp_path / "t.json").read_text())
+  assert rows[0]["transform"][3] == pytest.approx(500.0)  # millimetres again
+  assert rows[0]["probability"] == 0.9 and rows[0]["total_s"] == pytest.approx(0.65)
+  assert rows[1]["status"] == "failed" and "consensus" in rows[1]["error"]
+  register_output.write_table(results, tmp_path / "t.csv")
+  table = list(csv.DictReader((tmp_path / "t.csv").open()))
+  assert float(table[0]["t03"]) == 0.5 and table[1]["status"] == "failed"
+  with pytest.raises(ValueError, match=".csv or .json"):
+    register_output.write_table(results, tmp_path / "t.txt")
+  path = register_output.write_correspondences(results[0].registration, tmp_path / "m.csv")
+  lines = path.read_text().splitlines()
+  assert lines[0] == "sx,sy,sz,tx,ty,tz,residual" and len(lines) == 4
