@@ -188,3 +188,29 @@ def test_table_and_correspondences_in_the_files_units(tmp_path):
   path = register_output.write_correspondences(results[0].registration, tmp_path / "m.csv")
   lines = path.read_text().splitlines()
   assert lines[0] == "sx,sy,sz,tx,ty,tz,residual" and len(lines) == 4
+
+
+def test_register_cli_exits_3_when_the_result_is_likely_wrong(tmp_path, monkeypatch, capsys):
+  from spinnet_jax import cli, presets  # pylint: disable=g-import-not-at-top
+  cloud = np.random.default_rng(0).uniform(0, 2, size=(500, 3))
+  for name in ("a.npy", "b.npy"):
+    np.save(tmp_path / name, cloud)
+
+  class Loaded:
+    preset = presets.get_preset("3dmatch")
+
+  monkeypatch.setattr(cli, "_load_model", lambda args: Loaded())
+  # The command's process-wide log and filter set-up is not for the test process.
+  monkeypatch.setattr(cli, "plain_log_lines", lambda verbose: None)
+  monkeypatch.setattr(cli, "quiet_startup_noise", lambda: None)
+  for probability, status in ((0.2, 3), (0.9, 0)):
+    fake = _fake_registration(np.eye(4))
+    fake = pipeline.Registration(**{**fake.__dict__, "verdict": verdict.Verdict(
+        probability, probability >= 0.5, 15.0, 0.3, _figures())})
+    monkeypatch.setattr(pipeline, "register", lambda *a, fake=fake, **k: fake)
+    assert cli.main([str(tmp_path / "a.npy"), str(tmp_path / "b.npy"), "--table",
+                     str(tmp_path / "t.json")]) == status
+    out = capsys.readouterr()
+    assert ("LIKELY WRONG" in out.out) == (status == 3)
+    assert ("exit status 3" in out.err) == (status == 3)
+  assert json.loads((tmp_path / "t.json").read_text())[0]["probability"] == 0.9
