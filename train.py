@@ -115,7 +115,8 @@ def _train() -> int:
   if _DISTRIBUTED.value:
     jax.distributed.initialize()
   workdir = _WORKDIR.value or str(
-      pathlib.Path("runs") / pathlib.Path(config_flags.get_config_filename(flags.FLAGS["config"])).stem)
+      pathlib.Path("runs") /
+      pathlib.Path(config_flags.get_config_filename(flags.FLAGS["config"])).stem)
   logging.info("Workdir %s; devices: %s. Preparing data, then compiling the train step (the "
                "first step takes a while; the ETA starts after it).", workdir, jax.devices())
   summary = loop.train_and_evaluate(_CONFIG.value, workdir)

@@ -4,10 +4,10 @@
       --cache_dir /work/bench/cache_main [--write]
 
 Registers every staged 3DMatch and 3DLoMatch pair (--both_directions: also target onto source)
-and the synthetic rooms' pairs exactly as `spinnet_jax.register` does (mutual matches, RANSAC, ICP on the 2.5 cm clouds),
-from 250 seeded random keypoints per fragment and from a seeded subset of 60 of them (fewer
-keypoints give the failures a user meets with small keypoint counts), with descriptors from the
-evaluation cache. Each registration gives the verdict's figures (`spinnet_jax.verdict.measure`)
+and the synthetic rooms' pairs exactly as `spinnet_jax.register` does (mutual matches, RANSAC,
+ICP on the 2.5 cm clouds), from 250 seeded random keypoints per fragment and from a seeded
+subset of 60 of them (fewer keypoints give the failures a user meets with small keypoint
+counts), with descriptors from the evaluation cache. Each registration gives the verdict's figures (`spinnet_jax.verdict.measure`)
 and a label from the ground truth (RRE < 15 deg and RTE < 30 cm). Then:
 
 * leave-one-scene-out: for each scene, the model is fitted on the other scenes and judges this
@@ -33,8 +33,10 @@ import numpy as np
 REPO = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from spinnet_jax import evaluation, keypoints as keypoints_lib, metrics, registration, verdict  # noqa: E402  pylint: disable=wrong-import-position
-from spinnet_jax.datasets import fragment_seed  # noqa: E402  pylint: disable=wrong-import-position
+# pylint: disable=wrong-import-position
+from spinnet_jax import evaluation, metrics, registration, verdict  # noqa: E402
+from spinnet_jax import keypoints as keypoints_lib  # noqa: E402
+from spinnet_jax.datasets import fragment_seed  # noqa: E402
 
 SUBSETS = (250, 60)
 OUT = REPO / "spinnet_jax" / "verdict_model.json"

@@ -166,7 +166,7 @@ def _position(text: str) -> np.ndarray:
 
 
 # What `spinnet-register --help` opens with (the module docstring is for developers).
-USAGE = """Aligns point clouds with SpinNet descriptors, RANSAC and ICP, and says how far to trust it.
+USAGE = """Aligns point clouds with SpinNet descriptors, RANSAC and ICP; says how far to trust it.
 
   spinnet-register source.ply target.ply --out T.txt --plot before_after.png
   spinnet-register scan_mm_1.ply scan_mm_2.ply --scale 0.001     # clouds in millimetres
@@ -303,7 +303,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   _check_arguments(parser, args)
   quiet_startup_noise()
   plain_log_lines(args.verbose)
-  keypoints = args.keypoints or f"random:{1000 if args.num_keypoints is None else args.num_keypoints}"
+  count = 1000 if args.num_keypoints is None else args.num_keypoints
+  keypoints = args.keypoints or f"random:{count}"
   sensor = None
   if args.sensor is not None or args.target_sensor is not None:
     src_sensor = np.zeros(3) if args.sensor is None else args.sensor

@@ -128,9 +128,10 @@ def test_train_py_logs_plain_lines(tmp_path):
 
 
 def test_the_library_never_sets_log_formats():
-  # Only entry points call plain_log_lines; the library modules never do.
+  # Only entry points call plain_log_lines (spinnet-register's cli.py and the main() of
+  # `python -m spinnet_jax.selfcheck`); the library modules never do.
   users = [p.name for p in (REPO / "spinnet_jax").rglob("*.py")
-           if "plain_log_lines(" in p.read_text() and p.name != "cli.py"]
+           if "plain_log_lines(" in p.read_text() and p.name not in ("cli.py", "selfcheck.py")]
   assert users == []
 
 

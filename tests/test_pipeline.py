@@ -1,4 +1,4 @@
-"""register / register_many end to end, the verdict they carry, and spinnet-register's many pairs."""
+"""register / register_many end to end, their verdict, and spinnet-register's many pairs."""
 
 from __future__ import annotations
 
