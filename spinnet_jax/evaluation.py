@@ -24,7 +24,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from spinnet_jax import metrics, ransac, registration
+from spinnet_jax import metrics, ransac, registration, verdict as verdict_lib
 from spinnet_jax.datasets import RegistrationDataset, fragment_seed
 # Re-exported: the cache lives in its own module (integrity checks), evaluate() uses it.
 from spinnet_jax.evaluation_cache import DescriptorCache
@@ -168,9 +168,14 @@ def pair_ransac_seed(protocol: Protocol, pair) -> int:
   return fragment_seed(protocol.seed, (pair.scene, f"{pair.source}->{pair.target}"))
 
 
-def evaluate_pair(pair, described: dict, protocol: Protocol,
-                  criterion: str) -> tuple[dict, np.ndarray]:
-  """Every per-pair number of the protocol, plus the match residuals (for the curves)."""
+def evaluate_pair(pair, described: dict, protocol: Protocol, criterion: str,
+                  clouds: Optional[dict] = None, preset=None) -> tuple[dict, np.ndarray]:
+  """Every per-pair number of the protocol, plus the match residuals (for the curves).
+
+  With `clouds` ({fragment key: voxel-downsampled points}) and the descriptor's `preset`, a
+  registered pair also carries the verdict on RANSAC's estimate (`spinnet_jax.verdict`): its
+  probability of being within the success thresholds, from what the registration itself sees.
+  """
   src_kp, src_desc, tgt_kp, tgt_desc, truth, moved = _pair_keypoints(pair, described, protocol)
   matches = metrics.mutual_nearest_neighbours(src_desc, tgt_desc)
   residuals = metrics.match_residuals(src_kp, tgt_kp, matches, truth)
@@ -202,7 +207,29 @@ def evaluate_pair(pair, described: dict, protocol: Protocol,
     elif criterion == "rte_rre":
       row.update(eligible=True, registered=bool(row["rte"] < protocol.max_rte and
                                                 row["rre"] < protocol.max_rre))
+    if clouds is not None and preset is not None:
+      # Judged in RANSAC's own direction: its source cloud, keypoints and transform.
+      other = pair.target_key if moved == pair.source_key else pair.source_key
+      judged = verdict_lib.judge_ransac(clouds[moved], clouds[other], src_kp, tgt_kp, matches,
+                                        result.transform, result.fitness, preset)
+      row.update(verdict_probability=judged.probability,
+                 verdict_likely_correct=judged.likely_correct, verdict_figures=judged.figures)
   return row, residuals
+
+
+def _verdict_inputs(dataset, backend, protocol, described) -> tuple:
+  """(preset, {fragment key: voxel-downsampled points}) for the per-pair verdicts, or Nones."""
+  if not protocol.register:
+    return None, None
+  from spinnet_jax import keypoints as keypoints_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
+  preset = backend.preset or get_preset(dataset.default_preset)
+  clouds = {}
+  for key in described:
+    points = dataset.load_points(key)
+    clouds[key] = keypoints_lib.sample_keypoints(points, len(points), "voxel",
+                                                 voxel_size=preset.support_radius / 12)
+  return preset, clouds
 
 
 def _summary(rows: list[dict], residuals: list[np.ndarray], protocol: Protocol) -> dict:
@@ -271,8 +298,10 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
     pairs, ground_truth = ground_truth_lib.refine_pairs(
         dataset, None if cache_dir is None else pathlib.Path(cache_dir) / "icp_ground_truth")
   rows, residuals = [], []
+  preset, clouds = _verdict_inputs(dataset, backend, protocol, described)
   for pair, given in zip(_progress(pairs, desc="matching"), dataset.pairs):
-    row, res = evaluate_pair(pair, described, protocol, dataset.success_criterion)
+    row, res = evaluate_pair(pair, described, protocol, dataset.success_criterion, clouds,
+                             preset)
     if ground_truth is not None and "estimated_transform" in row:
       # The same estimate against the data set's own ground truth, before the ICP refinement.
       estimate = np.reshape(row["estimated_transform"], (4, 4))
