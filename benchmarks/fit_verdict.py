@@ -1,7 +1,7 @@
 """Fits the registration verdict (spinnet_jax/verdict_model.json) and prints how well it holds.
 
-  python benchmarks/fit_verdict.py --data_dir /work/bench/old_main/layout \
-      --cache_dir /work/bench/cache_main [--write]
+  python benchmarks/fit_verdict.py --data_dir OUT/layout --cache_dir CACHE [--write]
+  (OUT/layout: the folder benchmarks/shared_3dmatch.py lays out; CACHE: its descriptor cache)
 
 Registers every staged 3DMatch and 3DLoMatch pair (--both_directions: also target onto source)
 and the synthetic rooms' pairs exactly as `spinnet_jax.register` does (mutual matches, RANSAC,
