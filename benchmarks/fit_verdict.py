@@ -144,8 +144,10 @@ def report(samples, p) -> list[str]:
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument("--data_dir", default="/work/bench/old_main/layout")
-  parser.add_argument("--cache_dir", default="/work/bench/cache_main")
+  parser.add_argument("--data_dir", help="the 3DMatch layout benchmarks/shared_3dmatch.py "
+                      "writes (OUT/layout); needed unless --from_samples")
+  parser.add_argument("--cache_dir", help="descriptor cache holding (or to hold) its "
+                      "fragments' descriptors")
   parser.add_argument("--synthetic_cache_dir", default=None,
                       help="descriptor cache for the synthetic rooms (default --cache_dir)")
   parser.add_argument("--samples", default=str(REPO / "results" / "verdict_samples.json"))
@@ -159,6 +161,8 @@ def main() -> None:
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--write", action="store_true", help=f"write {OUT.relative_to(REPO)}")
   args = parser.parse_args()
+  if not args.from_samples and not args.data_dir:
+    parser.error("--data_dir is needed (or --from_samples to refit from stored samples)")
   samples_path = pathlib.Path(args.samples)
   if args.from_samples:
     samples = json.loads(samples_path.read_text())
