@@ -356,14 +356,15 @@ class DescribeFn:
   overrides the function's own for that call.
 
   Attributes:
-    params: the model's weights (an `nnx.State` pytree).
+    params: the model's weights, values (an `nnx.State` of jax.Arrays, a new container on each
+      access, as `SpinNetModel.params`).
     preset: the patch geometry.
     precision: the network's arithmetic when a call names none.
   """
 
   def __init__(self, model: model_lib.SpinNetModel, normalize: bool, batch_size: int,
                precision: compilation.Precision = "float32"):
-    self.params = model.params
+    self._params = model.params
     self.preset = model.preset
     self.precision = network_lib.check_precision(precision)
     self._graphdef = model.graphdef
@@ -379,7 +380,11 @@ class DescribeFn:
 
   def __call__(self, points: jax.Array, keypoints: jax.Array, key: jax.Array, *,
                precision: compilation.Precision | None = None) -> jax.Array:
-    return self.apply(self.params, points, keypoints, key, precision=precision)
+    return self.apply(self._params, points, keypoints, key, precision=precision)
+
+  @property
+  def params(self):
+    return jax.tree.map(lambda x: x, self._params)
 
 
 def make_describe_fn(model: ModelLike = "3dmatch", *, normalize: bool = True,

@@ -30,31 +30,34 @@ logger = logging.getLogger(__name__)
 class SpinNetModel:
   """SpinNet weights and the geometry they are used with; immutable.
 
-  The weights are held as a pure pytree (`params`) beside the network's structure, so a model
-  (a cached released one included) cannot be changed by its users: `network` hands out a fresh
-  Flax module each time, and changing that module leaves the model as it was.
+  The weights are values: a pytree of `jax.Array`s beside the network's structure, never live
+  Flax variables. A model (a cached released one included) cannot be changed by its users:
+  `params` hands out a new container over the (immutable) arrays each time, so neither
+  `m.params["point_kernel"][...] = 0` (a TypeError: jax arrays are immutable) nor
+  `m.params["point_kernel"] = 0` (it changes only that copy) reaches the model, and `network`
+  builds a fresh Flax module whose in-place changes stay in that module.
 
   Attributes:
     preset: the patch and grid geometry.
     source: where the weights came from (for logs and result files).
-    params: the network's variables (an `nnx.State` of jax.Arrays), for pure functions such as
-      `make_describe_fn(model).apply`.
+    params: the network's variables as an `nnx.State` whose leaves are plain jax.Arrays (no
+      `nnx.Variable`s), for pure functions such as `make_describe_fn(model).apply`;
+      `nnx.merge(model.graphdef, model.params)` gives a module with its own variables.
     graphdef: the network's structure, as `nnx.split` gives it.
   """
 
-  __slots__ = ("graphdef", "params", "preset", "source")
+  __slots__ = ("_params", "graphdef", "preset", "source")
   graphdef: nnx.GraphDef
-  params: nnx.State
   preset: presets_lib.Preset
   source: str
 
   def __init__(self, network: network_lib.SpinNet, preset: presets_lib.Preset, source: str):
     graphdef, params = nnx.split(network)
-    # New containers over immutable jax arrays: later in-place changes to `network` (training,
+    # Pure values: the Variables are dropped, so later in-place changes to `network` (training,
     # `nnx.update`) do not reach this model. Converted weights arrive as numpy arrays, which
-    # `variable[...] = x` would overwrite in place, so every leaf becomes a jax.Array here.
-    params = jax.tree.map(jnp.asarray, params)
-    for name, value in (("graphdef", graphdef), ("params", params), ("preset", preset),
+    # can be written in place, so every leaf becomes a (fresh, immutable) jax.Array here.
+    params = jax.tree.map(lambda x: jnp.array(x, copy=True), nnx.as_pure(params))
+    for name, value in (("graphdef", graphdef), ("_params", params), ("preset", preset),
                         ("source", source)):
       object.__setattr__(self, name, value)
 
@@ -66,11 +69,15 @@ class SpinNetModel:
     return f"SpinNetModel(preset={self.preset.name!r}, source={self.source!r})"
 
   @property
+  def params(self) -> nnx.State:
+    """The weights: a new `nnx.State` container over the model's immutable jax.Arrays."""
+    return jax.tree.map(lambda x: x, self._params)
+
+  @property
   def network(self) -> network_lib.SpinNet:
     """A fresh Flax module holding the weights (changing it does not change the model)."""
-    # nnx.merge reuses the State's Variable objects, so the module gets its own containers:
-    # without them, `network.point_norm.var[...] = ...` would rewrite the cached model's weights.
-    return nnx.merge(self.graphdef, jax.tree.map(lambda x: x, self.params))
+    # The params hold plain arrays, so nnx.merge makes new Variables for this module alone.
+    return nnx.merge(self.graphdef, self._params)
 
   def with_preset(self, preset: str | presets_lib.Preset) -> "SpinNetModel":
     """The same weights used with another geometry (the network is fully convolutional)."""
@@ -86,7 +93,7 @@ class SpinNetModel:
     a multiple of the number of local devices (`describe` pads for you). `precision` is the
     network's arithmetic, "float32" (parity) or "bfloat16" (see `spinnet_jax.describe`).
     """
-    return network_program(self.graphdef, self.preset, precision)(self.params, offsets,
+    return network_program(self.graphdef, self.preset, precision)(self._params, offsets,
                                                                    keypoints)
 
 

@@ -118,3 +118,24 @@ def test_models_are_immutable_and_cached_ones_are_not_shared_state(weights_home)
   assert again is model, "still loaded once per process"
   jax.tree.map(np.testing.assert_array_equal, jax.tree.map(np.asarray, again.params), before)
   assert again.network.point_norm.use_running_average, "still in inference mode"
+
+
+def test_the_issue_snippet_cannot_corrupt_the_cached_model(weights_home):
+  from flax import nnx  # pylint: disable=g-import-not-at-top
+  model = spinnet_jax.load_pretrained("3dmatch")
+  before = np.array(model.params["point_kernel"], copy=True)
+  assert all(isinstance(leaf, jax.Array) for leaf in jax.tree.leaves(model.params))
+  assert not any(isinstance(leaf, nnx.Variable) for leaf in jax.tree.leaves(
+      model.params, is_leaf=lambda x: isinstance(x, nnx.Variable)))
+  with pytest.raises(TypeError):
+    model.params["point_kernel"][...] = 0  # the issue's snippet: jax arrays are immutable
+  copy = model.params
+  copy["point_kernel"] = np.zeros_like(before)  # replaces an entry of this container only
+  fn = spinnet_jax.make_describe_fn(model)
+  fn_params = fn.params
+  fn_params["point_kernel"] = np.zeros_like(before)
+  merged = nnx.merge(model.graphdef, model.params)
+  merged.point_kernel[...] = 0  # the merged module has its own variables
+  np.testing.assert_array_equal(spinnet_jax.load_pretrained("3dmatch").params["point_kernel"],
+                                before)
+  np.testing.assert_array_equal(fn.params["point_kernel"], before)

@@ -450,3 +450,26 @@ def test_pool_schedule_serves_each_slot_once_per_cycle_with_leftovers_carried():
   assert len(schedule.pairs_of_step(0)) == 5  # every pair of the first pool of 5
   with pytest.raises(ValueError, match="fewer patches than one batch"):
     pool.PoolSchedule(2, anchors_per_pair=20, pool_pairs=5, batch_size=76, shuffle=True, seed=0)
+
+
+def test_a_training_step_from_a_loaded_model_leaves_the_cached_one_unchanged(
+    dataset_root, tmp_path, weights_home):
+  import spinnet_jax  # pylint: disable=g-import-not-at-top
+  cached = spinnet_jax.load_pretrained("3dmatch")
+  before = jax.tree.map(lambda x: np.array(x, copy=True), cached.params)
+  config = tiny_config(dataset_root, tmp_path / "cache", init_from="3dmatch")
+  trainer = loop.Trainer(config, steps_per_epoch=10, devices=jax.devices()[:1])
+  chex.assert_trees_all_equal(trainer.state["params"],
+                              checkpoints.network_variables(cached.network)["params"])
+  rng = np.random.default_rng(0)
+  offsets = lambda: (rng.normal(size=(4, 64, 3)) * 0.12).astype(np.float32)
+  batch = dict(anchor_offsets=offsets(), positive_offsets=offsets(),
+               anchor_keypoints=rng.normal(size=(4, 3)).astype(np.float32) + [0, 0, 2],
+               positive_keypoints=rng.normal(size=(4, 3)).astype(np.float32) + [0, 0, 2])
+  state, _ = trainer.train_step(trainer.state, trainer.device_batch(batch))  # donates its input
+  assert not all(jax.tree.leaves(jax.tree.map(np.array_equal, jax.device_get(state["params"]),
+                                              checkpoints.network_variables(cached.network)[
+                                                  "params"])))
+  again = spinnet_jax.load_pretrained("3dmatch")
+  assert again is cached
+  chex.assert_trees_all_equal(jax.tree.map(np.asarray, again.params), before)
