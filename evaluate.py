@@ -26,6 +26,7 @@ from absl import app, flags, logging
 
 import spinnet_jax
 from spinnet_jax import cli, evaluation, protocols
+from spinnet_jax.errors import InputError
 from spinnet_jax.network import PRECISIONS
 
 FLAGS = flags.FLAGS
@@ -83,7 +84,7 @@ def _help_text() -> str:
 def _backends(dataset):
   unknown = [d for d in FLAGS.descriptor if d not in _DESCRIPTORS]
   if unknown or not FLAGS.descriptor:
-    raise ValueError(f"--descriptor {','.join(FLAGS.descriptor)}: choose among "
+    raise InputError(f"--descriptor {','.join(FLAGS.descriptor)}: choose among "
                      f"{', '.join(_DESCRIPTORS)} (comma-separated).")
   from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
   backends, preset = [], None
@@ -111,11 +112,11 @@ def _keypoints(dataset):
             FLAGS.num_keypoints or 0)
   spec = keypoints.parse_spec(FLAGS.keypoints)
   if spec.method == "file":
-    raise ValueError(f"--keypoints {FLAGS.keypoints}: evaluate.py needs a file per fragment; "
+    raise InputError(f"--keypoints {FLAGS.keypoints}: evaluate.py needs a file per fragment; "
                      "give a path template with {scene} and {fragment}, e.g. "
                      "kp/{scene}/{fragment}.txt.")
   if FLAGS.num_keypoints is not None and FLAGS.num_keypoints != spec.count:
-    raise ValueError(f"--keypoints {FLAGS.keypoints} and --num_keypoints {FLAGS.num_keypoints} "
+    raise InputError(f"--keypoints {FLAGS.keypoints} and --num_keypoints {FLAGS.num_keypoints} "
                      "disagree; give one of them.")
   return datasets.ResampledDataset(dataset, spec), spec.count
 
@@ -137,7 +138,7 @@ def _outputs(dataset_name: str):
 
 def _check_precision() -> None:
   if FLAGS.precision not in PRECISIONS:
-    raise ValueError(f"--precision {FLAGS.precision}: choose {' or '.join(PRECISIONS)} (float32, "
+    raise InputError(f"--precision {FLAGS.precision}: choose {' or '.join(PRECISIONS)} (float32, "
                      "the default, is the parity mode; bfloat16 the faster opt-in).")
 
 

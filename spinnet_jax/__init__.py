@@ -12,14 +12,16 @@ flags); the XLA options our programs want are passed to each of them (`spinnet_j
 from spinnet_jax.api import (DescribeFn, cylindrical_volume, describe, describe_patches,
                              make_describe_fn)
 from spinnet_jax.compilation import enable_persistent_cache
+from spinnet_jax.errors import SpinNetInputError
+from spinnet_jax.exporting import export, export_weights
 from spinnet_jax.keypoints import sample_keypoints
 from spinnet_jax.model import SpinNetModel, load_pretrained
 from spinnet_jax.presets import PRESETS, Preset, get_preset
 
 __all__ = [
-    "PRESETS", "DescribeFn", "Preset", "SpinNetModel", "cylindrical_volume", "describe",
-    "describe_patches", "enable_persistent_cache", "get_preset", "load_pretrained",
-    "make_describe_fn", "register", "sample_keypoints",
+    "PRESETS", "DescribeFn", "Preset", "SpinNetInputError", "SpinNetModel", "cylindrical_volume",
+    "describe", "describe_patches", "enable_persistent_cache", "export", "export_weights",
+    "get_preset", "load_pretrained", "make_describe_fn", "register", "sample_keypoints",
 ]
 __version__ = "0.1.0"
 

@@ -25,6 +25,7 @@ from spinnet_jax import model as model_lib
 from spinnet_jax import network as network_lib
 from spinnet_jax import patches as patches_lib
 from spinnet_jax import spatial_transformer
+from spinnet_jax.errors import InputError
 from spinnet_jax.presets import Preset, get_preset
 
 logger = logging.getLogger(__name__)
@@ -227,7 +228,7 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
   queries64 = queries.astype(np.float64)
   sensor64 = np.asarray(sensor, np.float64)
   if sensor64.shape != (3,) or not np.isfinite(sensor64).all():
-    raise ValueError(f"sensor must be a finite (3,) position, got {sensor!r}.")
+    raise InputError(f"sensor must be a finite (3,) position, got {sensor!r}.")
   # The neighbour search runs in float32 around a local origin, so that large absolute coordinates
   # do not cost precision; the patches themselves are centred in float64 below.
   origin = np.round(cloud64.mean(axis=0)) if np.abs(cloud64).max() > 1e4 else np.zeros(3)
@@ -276,10 +277,10 @@ def describe_patches(patches: np.ndarray | jax.Array, *, model: ModelLike = "3dm
   return_jax = _is_jax(patches)
   arr = np.asarray(patches)
   if arr.ndim != 3 or arr.shape[-1] != 3 or arr.shape[1] < 2:
-    raise ValueError(f"patches must have shape (B, n, 3) with n >= 2 and the keypoint as the last "
+    raise InputError(f"patches must have shape (B, n, 3) with n >= 2 and the keypoint as the last "
                      f"row, got {arr.shape}.")
   if not np.isfinite(arr).all():
-    raise ValueError("patches contain NaN or Inf; remove those points first.")
+    raise InputError("patches contain NaN or Inf; remove those points first.")
   if batch_size is not None:
     input_checks.check_batch_size(batch_size)
   input_checks.warn_low_precision(arr)

@@ -16,6 +16,8 @@ import pathlib
 import tempfile
 from typing import Iterable
 
+from spinnet_jax.errors import InputError
+
 logger = logging.getLogger(__name__)
 
 CHECKSUMS_FILE = "checksums.json"
@@ -27,7 +29,7 @@ _STEPS_FOLDER = "checkpoints"
 PathLike = str | os.PathLike
 
 
-class CheckpointIntegrityError(ValueError):
+class CheckpointIntegrityError(InputError):
   """A checkpoint's files differ from the checksums recorded when it was saved, or are missing."""
 
 

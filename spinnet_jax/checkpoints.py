@@ -28,6 +28,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from spinnet_jax import presets
+from spinnet_jax.errors import InputError
 # CHECKSUMS_FILE, CheckpointIntegrityError and verify_checksums are part of this module's API too.
 from spinnet_jax.checkpoint_integrity import (CHECKSUMS_FILE, CheckpointIntegrityError,
                                              describe_checkpoint, record_checksums,
@@ -62,7 +63,7 @@ def load_network_variables(network: nnx.Module, variables: Mapping[str, Any]) ->
     try:
       nnx.replace_by_pure_dict(state, variables[name])
     except (KeyError, ValueError) as e:
-      raise ValueError(f"Checkpoint {name} do not fit this SpinNet network ({e}); was it written "
+      raise InputError(f"Checkpoint {name} do not fit this SpinNet network ({e}); was it written "
                        "by another version of the architecture?") from e
     nnx.update(network, state)
 
@@ -73,16 +74,16 @@ def _metadata(preset: presets.Preset, source: str) -> dict[str, Any]:
 
 def _preset_from_metadata(metadata: Mapping[str, Any], where: pathlib.Path) -> presets.Preset:
   if metadata.get("format") != _FORMAT:
-    raise ValueError(f"{where} has metadata of format {metadata.get('format')!r}; expected "
+    raise InputError(f"{where} has metadata of format {metadata.get('format')!r}; expected "
                      f"{_FORMAT!r} (written by spinnet_jax.checkpoints.save_model).")
   try:
     return presets.Preset(**metadata["preset"])
   except TypeError as e:
-    raise ValueError(f"{where}: the stored preset {metadata['preset']} does not match "
+    raise InputError(f"{where}: the stored preset {metadata['preset']} does not match "
                      f"spinnet_jax.presets.Preset ({e}).") from e
 
 
-class ConfigMismatchError(ValueError):
+class ConfigMismatchError(InputError):
   """A run cannot resume: its config differs from the checkpoint's in a field that matters."""
 
 
@@ -178,7 +179,7 @@ def resolve_model_directory(path: PathLike) -> pathlib.Path:
                 VALIDATION_METRIC, workdir)
     return workdir / CHECKPOINT_SUBDIR / str(step)
   contents = sorted(p.name for p in path.iterdir())[:10] if path.is_dir() else "not a folder"
-  raise ValueError(
+  raise InputError(
       f"{path} is not a SpinNet checkpoint. Expected either a model directory written by "
       f"save_model (sub-folders {MODEL_ITEM}/ and {METADATA_ITEM}/) or a training workdir "
       f"(sub-folder {CHECKPOINT_SUBDIR}/<step>/); found: {contents}.")

@@ -25,6 +25,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from spinnet_jax import input_checks, io, metrics
+from spinnet_jax.errors import InputError
 from spinnet_jax.network import PRECISIONS
 
 # How the entry points' --precision is documented (spinnet-register here, evaluate.py).
@@ -58,10 +59,16 @@ def quiet_startup_noise() -> None:
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
-  """Exceptions that mean bad input or setup (a file, a folder, the weights), not a bug."""
+  """Exceptions that mean bad input or setup (a file, a folder, the weights), not a bug.
+
+  The project's own `SpinNetInputError` (every input check raises one; the file-format errors
+  `io.PointCloudError`, `CheckpointFormatError`, ... are kinds of it), a missing or unreadable
+  file or folder, and weights that cannot be fetched. Not `ValueError` as such: one raised from
+  inside the library is a bug, and shows its traceback.
+  """
   from spinnet_jax import weights  # pylint: disable=g-import-not-at-top
-  return (FileNotFoundError, PermissionError, IsADirectoryError, ValueError,
-          weights.WeightsUnavailableError)
+  return (InputError, FileNotFoundError, PermissionError, IsADirectoryError,
+          NotADirectoryError, weights.WeightsUnavailableError)
 
 
 def report_user_error(prog: str, error: BaseException, verbose: bool) -> None:
@@ -129,7 +136,7 @@ def write_aligned(path, source: np.ndarray, target: np.ndarray,
   import open3d as o3d  # pylint: disable=g-import-not-at-top
   path = pathlib.Path(path)
   if path.suffix.lower() not in (".ply", ".pcd"):
-    raise ValueError(f"--save_aligned {path}: use a .ply or .pcd file (a coloured point cloud).")
+    raise InputError(f"--save_aligned {path}: use a .ply or .pcd file (a coloured point cloud).")
   moved = metrics.transform_points(transform, np.asarray(source, np.float64))
   colours = np.concatenate([np.tile([1.0, 0.5, 0.05], (len(moved), 1)),
                             np.tile([0.12, 0.47, 0.71], (len(target), 1))])
@@ -211,7 +218,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     truth = io.read_transform(args.ground_truth) if args.ground_truth else None
     if args.save_aligned and pathlib.Path(args.save_aligned).suffix.lower() not in (".ply",
                                                                                       ".pcd"):
-      raise ValueError(f"--save_aligned {args.save_aligned}: use a .ply or .pcd file.")
+      raise InputError(f"--save_aligned {args.save_aligned}: use a .ply or .pcd file.")
     import spinnet_jax  # pylint: disable=g-import-not-at-top  (JAX only once inputs are good)
     spinnet_jax.enable_persistent_cache()
     model = spinnet_jax.load_pretrained(args.model or args.preset or "3dmatch",

@@ -26,6 +26,7 @@ import numpy as np
 
 from spinnet_jax import metrics, registration
 from spinnet_jax.datasets import RegistrationDataset, fragment_seed
+from spinnet_jax.errors import InputError
 # Re-exported: the cache lives in its own module (integrity checks), evaluate() uses it.
 from spinnet_jax.evaluation_cache import DescriptorCache
 from spinnet_jax.protocols import DIFFERENCES, PROTOCOLS, Protocol, make_protocol  # noqa: F401
@@ -145,7 +146,7 @@ def _pair_keypoints(pair, described: dict, protocol: Protocol):
   (src_kp, src_desc), (tgt_kp, tgt_desc) = described[pair.source_key], described[pair.target_key]
   if protocol.shared_subsets and len(src_kp) > protocol.num_keypoints:
     if len(tgt_kp) < len(src_kp):
-      raise ValueError(f"{pair.name}: a shared keypoint subset needs the target to have as many "
+      raise InputError(f"{pair.name}: a shared keypoint subset needs the target to have as many "
                        f"keypoints as the source ({len(tgt_kp)} < {len(src_kp)}).")
     rng = np.random.default_rng([protocol.seed, fragment_seed(protocol.seed, pair.source_key),
                                  fragment_seed(protocol.seed, pair.target_key)])
@@ -293,7 +294,7 @@ def make_dataset(name: str, data_dir=None, *, seed: int = 0, scenes=None,
   ones; `synthetic_config` sizes them)."""
   from spinnet_jax.datasets import RotatedDataset  # pylint: disable=g-import-not-at-top
   if name not in DATASETS:
-    raise ValueError(f"Unknown dataset {name!r}; choose one of {', '.join(DATASETS)}.")
+    raise InputError(f"Unknown dataset {name!r}; choose one of {', '.join(DATASETS)}.")
   if name == "synthetic":
     from spinnet_jax.datasets import synthetic  # pylint: disable=g-import-not-at-top
     return synthetic.SyntheticIndoor(synthetic_config or synthetic.SyntheticConfig(), seed=seed)
@@ -302,7 +303,7 @@ def make_dataset(name: str, data_dir=None, *, seed: int = 0, scenes=None,
     return synthetic_lidar.SyntheticLidar(
         synthetic_config or synthetic_lidar.SyntheticLidarConfig(), seed=seed)
   if data_dir is None:
-    raise ValueError(f"--dataset {name} needs --data_dir, the folder holding the data set. Its "
+    raise InputError(f"--dataset {name} needs --data_dir, the folder holding the data set. Its "
                      f"layout: {DATA_LAYOUTS[name]}")
   if name in ("3dmatch", "3dmatch_rotated", "3dlomatch"):
     from spinnet_jax.datasets import threedmatch  # pylint: disable=g-import-not-at-top

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from spinnet_jax.errors import OptionError, ScaleError, ShapeError
 from spinnet_jax.presets import Preset
 
 logger = logging.getLogger(__name__)
@@ -38,7 +39,7 @@ def check_shape(x, what: str, *, rows: str = "N") -> None:
   if shape is None:
     return
   if len(shape) != 2 or shape[1] != 3:
-    raise ValueError(f"{what} must have shape ({rows}, 3), got {tuple(shape)}. Pass xyz columns "
+    raise ShapeError(f"{what} must have shape ({rows}, 3), got {tuple(shape)}. Pass xyz columns "
                      "only (drop colours, normals or intensity).")
 
 
@@ -57,7 +58,7 @@ def check_key(key) -> None:
 def check_batch_size(batch_size) -> None:
   if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) \
       or batch_size < 1:
-    raise ValueError(f"batch_size must be a positive integer (patches per network call), got "
+    raise OptionError(f"batch_size must be a positive integer (patches per network call), got "
                      f"{batch_size!r}; leave it unset for the default.")
 
 
@@ -80,11 +81,11 @@ def as_points(x, what: str, *, allow_empty: bool = False) -> np.ndarray:
   if not np.issubdtype(arr.dtype, np.floating) and not np.issubdtype(arr.dtype, np.integer):
     raise TypeError(f"{what} must be numeric, got dtype {arr.dtype}.")
   if arr.shape[0] == 0 and not allow_empty:
-    raise ValueError(f"{what} is empty (shape {arr.shape}); give at least one point.")
+    raise ShapeError(f"{what} is empty (shape {arr.shape}); give at least one point.")
   bad = ~np.isfinite(arr).all(axis=1)
   if bad.any():
     rows = np.flatnonzero(bad)
-    raise ValueError(f"{what} has {rows.size} rows with NaN or Inf (first rows: "
+    raise ShapeError(f"{what} has {rows.size} rows with NaN or Inf (first rows: "
                      f"{rows[:5].tolist()}); remove them before describing.")
   return arr
 
@@ -118,7 +119,14 @@ def scale_hint(extent: float, support_radius: float, what: str = "cloud") -> str
 
 
 def check_scale(points: np.ndarray, counts: np.ndarray, preset: Preset) -> None:
-  """Stops or warns about clouds whose units do not fit the preset, given every keypoint's count.
+  """Stops or warns about clouds whose units do not fit the preset, and about lonely keypoints.
+
+  One rule per keypoint, whatever the other keypoints of the call: a keypoint without a
+  neighbour within the support radius (count <= 1: at most itself) gets a warning and a finite
+  descriptor of a patch holding only the keypoint, unless the cloud's own size says its units
+  are wrong for the preset (`scale_hint`), in which case it is a `ScaleError` naming the fix.
+  Both conditions are properties of the cloud and of that keypoint, so a keypoint gives the same
+  outcome alone, among others, or in any chunk of a longer list.
 
   Args:
     points: the whole (N, 3) cloud.
@@ -128,11 +136,12 @@ def check_scale(points: np.ndarray, counts: np.ndarray, preset: Preset) -> None:
   extent = cloud_extent(points)
   hint = scale_hint(extent, preset.support_radius)
   lonely = counts <= 1
-  if lonely.all():
-    raise ValueError(
-        f"No keypoint has a neighbour within the support radius {preset.support_radius} of preset "
-        f"{preset.name!r}. "
-        f"{hint or 'Check the units of the cloud and that the keypoints lie on it.'}")
+  if lonely.any() and hint:
+    raise ScaleError(
+        f"{int(lonely.sum())} of {counts.size} keypoints (rows "
+        f"{np.flatnonzero(lonely)[:5].tolist()}...) have no neighbour within the support radius "
+        f"{preset.support_radius} of preset {preset.name!r}, and the cloud's size does not fit "
+        f"it. {hint}")
   if hint and extent < _SMALL_SPAN_IN_RADII * preset.support_radius:
     logger.warning("Descriptors of this cloud carry little information for preset %r. %s",
                    preset.name, hint)
@@ -141,6 +150,6 @@ def check_scale(points: np.ndarray, counts: np.ndarray, preset: Preset) -> None:
                    float(np.median(counts)), preset.name, hint)
   if lonely.any():
     logger.warning("%d of %d keypoints have no neighbour within %.3g (rows %s...); their patches "
-                   "hold only the keypoint and their descriptors carry no information.",
-                   int(lonely.sum()), counts.size, preset.support_radius,
-                   np.flatnonzero(lonely)[:5].tolist())
+                   "hold only the keypoint and their descriptors carry no information. Check "
+                   "that the keypoints lie on the cloud.", int(lonely.sum()), counts.size,
+                   preset.support_radius, np.flatnonzero(lonely)[:5].tolist())

@@ -20,6 +20,8 @@ from typing import Union
 
 import numpy as np
 
+from spinnet_jax.errors import InputError
+
 logger = logging.getLogger(__name__)
 
 PathLike = Union[str, os.PathLike]
@@ -28,7 +30,7 @@ _OPEN3D_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts")
 SUPPORTED_SUFFIXES = _OPEN3D_SUFFIXES + (".npz", ".npy", ".pth", ".bin")
 
 
-class PointCloudError(ValueError):
+class PointCloudError(InputError):
   """A file exists but holds no usable point cloud (empty, or in a format we cannot parse)."""
 
 
@@ -78,7 +80,7 @@ def write_point_cloud(path: PathLike, points: np.ndarray) -> pathlib.Path:
   path = pathlib.Path(path)
   points = np.asarray(points, dtype=np.float64)
   if points.ndim != 2 or points.shape[1] != 3:
-    raise ValueError(f"points must have shape (N, 3), got {points.shape}.")
+    raise InputError(f"points must have shape (N, 3), got {points.shape}.")
   path.parent.mkdir(parents=True, exist_ok=True)
   suffix = path.suffix.lower()
   if suffix == ".npz":
@@ -91,7 +93,7 @@ def write_point_cloud(path: PathLike, points: np.ndarray) -> pathlib.Path:
     if not o3d.io.write_point_cloud(str(path), cloud):
       raise OSError(f"open3d could not write {path}.")
   else:
-    raise ValueError(f"Cannot write {suffix!r}; use .ply, .pcd, .npz or .npy.")
+    raise InputError(f"Cannot write {suffix!r}; use .ply, .pcd, .npz or .npy.")
   return path
 
 
@@ -102,7 +104,7 @@ def read_transform(path: PathLike) -> np.ndarray:
     raise FileNotFoundError(f"Transform file not found: {path}")
   values = np.loadtxt(path, dtype=np.float64, comments="#").reshape(-1)
   if values.size != 16:
-    raise ValueError(f"{path}: expected 16 numbers (a 4x4 matrix), found {values.size}.")
+    raise InputError(f"{path}: expected 16 numbers (a 4x4 matrix), found {values.size}.")
   return values.reshape(4, 4)
 
 
@@ -111,7 +113,7 @@ def write_transform(path: PathLike, transform: np.ndarray) -> pathlib.Path:
   path = pathlib.Path(path)
   transform = np.asarray(transform, dtype=np.float64)
   if transform.shape != (4, 4):
-    raise ValueError(f"transform must be 4x4, got {transform.shape}.")
+    raise InputError(f"transform must be 4x4, got {transform.shape}.")
   path.parent.mkdir(parents=True, exist_ok=True)
   np.savetxt(path, transform, fmt="%.10e")
   return path

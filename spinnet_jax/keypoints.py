@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from spinnet_jax.errors import InputError
+
 METHODS = ("random", "voxel", "fps")
 SPEC_HELP = ("random:COUNT, voxel:VOXEL_SIZE:COUNT (metres), fps:COUNT, or a file of keypoint "
              "indices (one integer a line) or coordinates (x y z a line; .txt, .npy)")
@@ -79,11 +81,11 @@ def keypoint_indices(points: np.ndarray, count: int, method: str = "random", *, 
   """The row indices `sample_keypoints` picks (same arguments)."""
   points = np.asarray(points)
   if points.ndim != 2 or points.shape[1] != 3:
-    raise ValueError(f"points must have shape (N, 3), got {points.shape}.")
+    raise InputError(f"points must have shape (N, 3), got {points.shape}.")
   if int(count) < 0:
-    raise ValueError(f"count must be >= 0, got {count}.")
+    raise InputError(f"count must be >= 0, got {count}.")
   if method not in METHODS:
-    raise ValueError(f"Unknown keypoint method {method!r}; choose one of {', '.join(METHODS)}.")
+    raise InputError(f"Unknown keypoint method {method!r}; choose one of {', '.join(METHODS)}.")
   count = int(count)
   rng = np.random.default_rng(seed)
   if method == "random":
@@ -91,7 +93,7 @@ def keypoint_indices(points: np.ndarray, count: int, method: str = "random", *, 
     return np.sort(rng.choice(len(points), size=take, replace=False))
   if method == "voxel":
     if voxel_size is None or not voxel_size > 0:
-      raise ValueError(f"method 'voxel' needs a positive voxel_size, got {voxel_size!r} "
+      raise InputError(f"method 'voxel' needs a positive voxel_size, got {voxel_size!r} "
                        "(e.g. voxel_size=0.05 for 5 cm in a cloud in metres).")
     grid = np.floor((points - points.min(axis=0)) / voxel_size).astype(np.int64)
     _, first = np.unique(grid, axis=0, return_index=True)
@@ -144,9 +146,9 @@ def parse_spec(spec: str) -> KeypointSpec:
         raise ValueError
       return KeypointSpec(parts[0], int(parts[1]))
     except ValueError:
-      raise ValueError(f"Cannot read keypoints {text!r}: expected {SPEC_HELP}.") from None
+      raise InputError(f"Cannot read keypoints {text!r}: expected {SPEC_HELP}.") from None
   if not os.path.isfile(text):
-    raise ValueError(f"Keypoints {text!r} is neither a method nor an existing file: expected "
+    raise InputError(f"Keypoints {text!r} is neither a method nor an existing file: expected "
                      f"{SPEC_HELP}.")
   return KeypointSpec("file", path=text)
 
@@ -166,17 +168,17 @@ def read_keypoint_file(path, points: np.ndarray) -> np.ndarray:
     else:
       array = np.loadtxt(path, delimiter="," if path.suffix == ".csv" else None, ndmin=1)
   except (OSError, ValueError) as e:
-    raise ValueError(f"{path}: could not read keypoints ({e}); expected {SPEC_HELP}.") from e
+    raise InputError(f"{path}: could not read keypoints ({e}); expected {SPEC_HELP}.") from e
   if array.ndim == 1 or (array.ndim == 2 and array.shape[1] == 1):
     indices = array.reshape(-1)
     if indices.size and not np.all(indices == np.round(indices)):
-      raise ValueError(f"{path}: one column of non-integers; keypoint indices must be integers.")
+      raise InputError(f"{path}: one column of non-integers; keypoint indices must be integers.")
     indices = indices.astype(np.int64)
     bad = indices[(indices < 0) | (indices >= len(points))]
     if bad.size:
-      raise ValueError(f"{path}: keypoint index {bad[0]} is out of range for a cloud of "
+      raise InputError(f"{path}: keypoint index {bad[0]} is out of range for a cloud of "
                        f"{len(points)} points.")
     return np.asarray(points)[indices]
   if array.ndim == 2 and array.shape[1] == 3:
     return array.astype(np.float64)
-  raise ValueError(f"{path}: found an array of shape {array.shape}; expected {SPEC_HELP}.")
+  raise InputError(f"{path}: found an array of shape {array.shape}; expected {SPEC_HELP}.")

@@ -14,6 +14,8 @@ from typing import Sequence
 
 import numpy as np
 
+from spinnet_jax.errors import InputError
+
 TAU_1 = 0.10  # metres: inlier distance
 TAU_2 = 0.05  # inlier ratio a pair needs to count as matched
 RMSE_THRESHOLD = 0.2  # metres: 3DMatch registration success
@@ -154,9 +156,9 @@ def registration_rmse(estimated: np.ndarray, ground_truth: np.ndarray,
   """
   information = np.asarray(information, dtype=np.float64)
   if information.shape != (6, 6):
-    raise ValueError(f"information must be 6x6, got {information.shape}.")
+    raise InputError(f"information must be 6x6, got {information.shape}.")
   if information[0, 0] <= 0:
-    raise ValueError("information[0, 0] (the point count) must be positive; an all-zero gt.info "
+    raise InputError("information[0, 0] (the point count) must be positive; an all-zero gt.info "
                      "entry cannot score a registration.")
   error = np.linalg.inv(np.asarray(ground_truth, dtype=np.float64)) @ np.asarray(estimated)
   x = np.concatenate([error[:3, 3], rotation_to_quaternion(error[:3, :3])[1:]])

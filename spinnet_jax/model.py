@@ -23,6 +23,7 @@ from spinnet_jax import presets as presets_lib
 from spinnet_jax import spatial_transformer
 from spinnet_jax import torch_checkpoint
 from spinnet_jax import weights as weights_lib
+from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
 
@@ -163,7 +164,7 @@ def _preset_for_checkpoint_file(path: pathlib.Path) -> presets_lib.Preset:
       logger.info("%s is not an official release file (its SHA-256 matches neither); choosing the "
                   "%s preset from its file name. Pass preset=... if that is wrong.", path, preset)
       return presets_lib.get_preset(preset)
-  raise ValueError(f"Cannot tell which preset goes with {path}: it is not an official release "
+  raise InputError(f"Cannot tell which preset goes with {path}: it is not an official release "
                    f"file and its name names neither release; pass preset=..., one of "
                    f"{sorted(presets_lib.PRESETS)}.")
 

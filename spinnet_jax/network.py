@@ -27,6 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from spinnet_jax.errors import InputError
+
 # (out channels, kernel, dilation, batch norm, relu) of the seven 2D layers.
 CONV2D_LAYERS = ((128, 3, 1, True, True), (128, 3, 2, True, True), (64, 3, 2, True, True),
                  (64, 3, 4, True, True), (32, 2, 4, True, False), (32, 2, 8, True, False),
@@ -42,7 +44,7 @@ PRECISIONS = ("float32", "bfloat16")
 def check_precision(precision: str) -> str:
   """Returns `precision` if it is one of PRECISIONS, else raises a ValueError saying which are."""
   if precision not in PRECISIONS:
-    raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}.")
+    raise InputError(f"precision must be one of {PRECISIONS}, got {precision!r}.")
   return precision
 
 
@@ -396,6 +398,6 @@ def torch_state_dict_to_variables(state_dict: dict[str, np.ndarray]) -> dict:
       op += 1
     in_features = out_features
   if problems:
-    raise ValueError("The state dict does not match SpinNet's architecture: " +
+    raise InputError("The state dict does not match SpinNet's architecture: " +
                      "; ".join(problems))
   return variables

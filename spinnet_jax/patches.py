@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from spinnet_jax.errors import InputError
 from spinnet_jax.presets import Preset
 from spinnet_jax.spatial_transformer import first_hits, pack_hits
 
@@ -49,9 +50,53 @@ def scan_order(num_points: int, preset: Preset, key: jax.Array | None) -> jax.Ar
     (N,) int32 permutation of range(N).
   """
   if key is None:
-    raise ValueError(f"Preset {preset.name!r}: patches are cut from a shuffled cloud; pass a PRNG "
+    raise InputError(f"Preset {preset.name!r}: patches are cut from a shuffled cloud; pass a PRNG "
                      "key (jax.random.key(seed)).")
   return jax.random.permutation(key, num_points).astype(jnp.int32)
+
+
+def _shuffle_rounds(size: int) -> int:
+  """Sorting rounds `jax.random.permutation` uses for `size` rows (jax/_src/random: _shuffle)."""
+  return int(np.ceil(3 * np.log(max(1, size)) / np.log(np.iinfo(np.uint32).max)))
+
+
+def padded_scan_order(num_rows: int, num_valid: jax.Array | int, key: jax.Array) -> jax.Array:
+  """`scan_order` of a cloud's first `num_valid` rows, for a cloud padded to `num_rows` rows.
+
+  The first `num_valid` entries are `jax.random.permutation(key, num_valid)` (so a padded cloud
+  gets the patches of the unpadded one), the padding rows after them. `num_valid` may be
+  traced (one program for clouds of every size up to `num_rows`, e.g. under `jax.vmap`).
+
+  `jax.random.permutation` sorts the rows by fresh random 32-bit keys, a number of rounds that
+  grows with the size; the random keys of a row depend only on its position (JAX's default
+  partitionable threefry), so the same rounds sorting by (is padding, key) reorder the valid
+  rows exactly as the unpadded call does. `test_describe_traced.py` checks the equality, which
+  rests on that algorithm of JAX's.
+  """
+  rows = jnp.arange(num_rows, dtype=jnp.int32)
+  num_valid = jnp.asarray(num_valid, jnp.int32)
+  orders = [rows]
+  for _ in range(_shuffle_rounds(num_rows)):
+    key, subkey = jax.random.split(key)
+    bits = jax.random.bits(subkey, (num_rows,), jnp.uint32)
+    _, _, shuffled = jax.lax.sort(((orders[-1] >= num_valid).astype(jnp.int32), bits, orders[-1]),
+                                  num_keys=2, is_stable=True)
+    orders.append(shuffled)
+  # The unpadded call's number of rounds, from the sizes at which each round starts.
+  rounds = sum((num_valid >= start).astype(jnp.int32) for start in _round_starts(num_rows))
+  return jnp.stack(orders)[rounds]
+
+
+def _round_starts(num_rows: int) -> list[int]:
+  """For r = 1, 2, ...: the smallest size that `jax.random.permutation` sorts r rounds."""
+  starts = []
+  for r in range(1, _shuffle_rounds(num_rows) + 1):
+    low, high = 1, num_rows
+    while low < high:
+      mid = (low + high) // 2
+      low, high = (low, mid) if _shuffle_rounds(mid) >= r else (mid + 1, high)
+    starts.append(low)
+  return starts
 
 
 def neighbour_rows(scanned: jax.Array, keypoints: jax.Array, preset: Preset,
@@ -70,6 +115,8 @@ def neighbour_rows(scanned: jax.Array, keypoints: jax.Array, preset: Preset,
     counts: (K,) int32 number of cloud points strictly inside the support ball.
   """
   n = preset.points_per_patch
+  # Which rows: integers, without a derivative (the gathers that use them carry the gradient).
+  scanned, keypoints = jax.lax.stop_gradient(scanned), jax.lax.stop_gradient(keypoints)
   words = pack_hits(keypoints, scanned, preset.support_radius)
   if num_points is not None:
     bit = jnp.arange(scanned.shape[0], dtype=jnp.int32).reshape(-1, _WORD_BITS)
@@ -120,7 +167,8 @@ def pad_cloud(points: jax.Array, size: int | None = None) -> tuple[jax.Array, ja
 
 
 def neighbour_indices(points: jax.Array, keypoints: jax.Array, preset: Preset, *,
-                      key: jax.Array | None = None, seed: int = 0
+                      key: jax.Array | None = None, seed: int = 0,
+                      num_valid: jax.Array | int | None = None
                       ) -> tuple[jax.Array, jax.Array]:
   """Cloud row indices of every keypoint's patch, pure JAX.
 
@@ -130,6 +178,8 @@ def neighbour_indices(points: jax.Array, keypoints: jax.Array, preset: Preset, *
     preset: patch size, radius and sampling scheme.
     key: PRNG key of the scan order (defaults to `jax.random.key(seed)`), every preset.
     seed: used when `key` is None.
+    num_valid: only the first `num_valid` rows of `points` are the cloud, the rest padding
+      (never selected); may be traced. The patches are those of `points[:num_valid]`.
 
   Returns:
     indices: (K, n) int32 rows of `points`, `KEYPOINT_ROW` (-1) where the row is the keypoint.
@@ -139,14 +189,20 @@ def neighbour_indices(points: jax.Array, keypoints: jax.Array, preset: Preset, *
   keypoints = jnp.asarray(keypoints, jnp.float32)
   if key is None:
     key = jax.random.key(seed)
-  order = scan_order(points.shape[0], preset, key)
-  scanned, num_points = pad_cloud(points[order])
+  if num_valid is None:
+    order = scan_order(points.shape[0], preset, key)
+    scanned, num_points = pad_cloud(points[order])
+  else:
+    order = padded_scan_order(points.shape[0], num_valid, key)
+    scanned, _ = pad_cloud(points[order])
+    num_points = jnp.asarray(num_valid, jnp.int32)
   rows, counts = neighbour_rows(scanned, keypoints, preset, num_points)
   return jnp.where(rows == KEYPOINT_ROW, KEYPOINT_ROW, order[jnp.maximum(rows, 0)]), counts
 
 
 def extract_patches(points: jax.Array, keypoints: jax.Array, preset: Preset, *,
-                    key: jax.Array | None = None, seed: int = 0
+                    key: jax.Array | None = None, seed: int = 0,
+                    num_valid: jax.Array | int | None = None
                     ) -> tuple[jax.Array, jax.Array]:
   """Centred float32 patches around keypoints, pure JAX (float32 arithmetic throughout).
 
@@ -158,6 +214,7 @@ def extract_patches(points: jax.Array, keypoints: jax.Array, preset: Preset, *,
   """
   points = jnp.asarray(points, jnp.float32)
   keypoints = jnp.asarray(keypoints, jnp.float32)
-  indices, counts = neighbour_indices(points, keypoints, preset, key=key, seed=seed)
+  indices, counts = neighbour_indices(points, keypoints, preset, key=key, seed=seed,
+                                      num_valid=num_valid)
   gathered = points[jnp.maximum(indices, 0)] - keypoints[:, None, :]
   return jnp.where((indices == KEYPOINT_ROW)[..., None], 0.0, gathered), counts

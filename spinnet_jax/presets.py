@@ -11,6 +11,8 @@ import dataclasses
 import difflib
 from typing import Literal
 
+from spinnet_jax.errors import InputError
+
 EmptyVoxelMode = Literal["published", "zeros"]
 PatchSampling = Literal["random", "index_order"]
 
@@ -53,27 +55,27 @@ class Preset:
                   "points_per_patch"):
       value = getattr(self, field)
       if not isinstance(value, int) or value < 1:
-        raise ValueError(f"Preset {self.name!r}: {field} must be a positive integer, got {value!r}.")
+        raise InputError(f"Preset {self.name!r}: {field} must be a positive integer, got {value!r}.")
     if self.radial_shells != 9:
       # The network's four unpadded 3x3x3 convolutions shrink the radial axis by 8 and the
       # published architecture drops it when exactly one shell is left.
-      raise ValueError(f"Preset {self.name!r}: radial_shells must be 9 (the network reduces 9 "
+      raise InputError(f"Preset {self.name!r}: radial_shells must be 9 (the network reduces 9 "
                        f"shells to 1), got {self.radial_shells}.")
     if self.elevation_rings <= 8:
       # The last convolution (kernel 2, dilation 16, 8 cells of zero padding each side) reads
       # rings r - 8 and r + 8: with 8 rings or fewer it sees only padding and every descriptor
       # would be the same constant.
-      raise ValueError(f"Preset {self.name!r}: elevation_rings must be at least 9 (the last "
+      raise InputError(f"Preset {self.name!r}: elevation_rings must be at least 9 (the last "
                        f"dilated convolution reaches 8 rings up and down), got "
                        f"{self.elevation_rings}.")
     if not self.support_radius > 0 or not self.voxel_radius > 0:
-      raise ValueError(f"Preset {self.name!r}: support_radius and voxel_radius must be > 0, got "
+      raise InputError(f"Preset {self.name!r}: support_radius and voxel_radius must be > 0, got "
                        f"{self.support_radius!r} and {self.voxel_radius!r}.")
     if self.patch_sampling not in ("random", "index_order"):
-      raise ValueError(f"Preset {self.name!r}: patch_sampling must be 'random' or 'index_order', "
+      raise InputError(f"Preset {self.name!r}: patch_sampling must be 'random' or 'index_order', "
                        f"got {self.patch_sampling!r}.")
     if self.empty_voxel not in ("published", "zeros"):
-      raise ValueError(f"Preset {self.name!r}: empty_voxel must be 'published' or 'zeros', got "
+      raise InputError(f"Preset {self.name!r}: empty_voxel must be 'published' or 'zeros', got "
                        f"{self.empty_voxel!r}.")
 
   @property
@@ -110,7 +112,7 @@ def get_preset(preset: "str | Preset") -> Preset:
   try:
     return PRESETS[preset]
   except KeyError:
-    raise ValueError(f"Unknown preset {preset!r}; choose one of {sorted(PRESETS)}."
+    raise InputError(f"Unknown preset {preset!r}; choose one of {sorted(PRESETS)}."
                      f"{did_you_mean(preset)}") from None
 
 

@@ -23,6 +23,7 @@ import dataclasses
 from typing import Optional
 
 from spinnet_jax import metrics
+from spinnet_jax.errors import InputError
 
 PROTOCOLS = ("default", "published")
 
@@ -104,10 +105,10 @@ class Protocol:
                            ("ransac_matches", ("mutual", "features")),
                            ("kitti_errors", ("successful", "per_criterion"))):
       if getattr(self, field) not in allowed:
-        raise ValueError(f"Protocol.{field} must be one of {allowed}, got "
+        raise InputError(f"Protocol.{field} must be one of {allowed}, got "
                          f"{getattr(self, field)!r}.")
     if self.num_keypoints < 1 or self.ransac_n < 3 or not 0 <= self.ransac_confidence <= 1:
-      raise ValueError(f"Protocol needs num_keypoints >= 1, ransac_n >= 3 and a confidence in "
+      raise InputError(f"Protocol needs num_keypoints >= 1, ransac_n >= 3 and a confidence in "
                        f"[0, 1]; got {self.num_keypoints}, {self.ransac_n}, "
                        f"{self.ransac_confidence}.")
 
@@ -165,7 +166,7 @@ def make_protocol(name: str, dataset, preset=None, *, num_keypoints: int = 5000,
     The Protocol.
   """
   if name not in PROTOCOLS:
-    raise ValueError(f"Unknown protocol {name!r}; choose one of {', '.join(PROTOCOLS)}.")
+    raise InputError(f"Unknown protocol {name!r}; choose one of {', '.join(PROTOCOLS)}.")
   common = dict(name=name, num_keypoints=num_keypoints, seed=seed, tau_1=tau_1, tau_2=tau_2,
                 register=register)
   if name == "default":

@@ -16,6 +16,7 @@ import numpy as np
 import open3d as o3d
 
 from spinnet_jax import metrics
+from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
 
@@ -119,7 +120,7 @@ def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarra
       source_descriptors.shape[1] != target_descriptors.shape[1] or \
       len(source_descriptors) != len(source_keypoints) or \
       len(target_descriptors) != len(target_keypoints):
-    raise ValueError(f"Descriptors must be (K, D) rows of their keypoints with one D; got "
+    raise InputError(f"Descriptors must be (K, D) rows of their keypoints with one D; got "
                      f"{source_descriptors.shape} for {len(source_keypoints)} and "
                      f"{target_descriptors.shape} for {len(target_keypoints)} keypoints.")
   if min(len(source_keypoints), len(target_keypoints)) < ransac_n:
@@ -285,19 +286,19 @@ def _register_keypoints(keypoints, source: np.ndarray, target: np.ndarray,
     if isinstance(keypoints, str) and "," in text:
       files = [s.strip() for s in text.split(",")]
       if len(files) != 2:
-        raise ValueError(f"keypoints {text!r}: give two files, 'SOURCE_FILE,TARGET_FILE'.")
+        raise InputError(f"keypoints {text!r}: give two files, 'SOURCE_FILE,TARGET_FILE'.")
       return (keypoints_lib.read_keypoint_file(files[0], source),
               keypoints_lib.read_keypoint_file(files[1], target))
     spec = keypoints if isinstance(keypoints, keypoints_lib.KeypointSpec) else \
         keypoints_lib.parse_spec(text)
     if spec.method == "file":
-      raise ValueError(f"keypoints {text!r}: one file cannot hold the keypoints of two clouds; "
+      raise InputError(f"keypoints {text!r}: one file cannot hold the keypoints of two clouds; "
                        "give 'SOURCE_FILE,TARGET_FILE' or a method such as 'random:1000'.")
     return spec.sample(source, seed=seed), spec.sample(target, seed=seed + 1)
   try:
     kp_source, kp_target = keypoints
   except (TypeError, ValueError):
-    raise ValueError("keypoints must be a spec string ('random:1000', 'voxel:0.05:1000', "
+    raise InputError("keypoints must be a spec string ('random:1000', 'voxel:0.05:1000', "
                      "'fps:1000') or a pair (source_keypoints, target_keypoints) of (K, 3) "
                      "arrays.") from None
   return np.asarray(kp_source, np.float64), np.asarray(kp_target, np.float64)
@@ -312,7 +313,7 @@ def _register_sensors(sensor) -> tuple[np.ndarray, np.ndarray]:
     return array, array
   if array.shape == (2, 3):
     return array[0], array[1]
-  raise ValueError(f"sensor must be (x, y, z) for both clouds or ((x, y, z), (x, y, z)) for "
+  raise InputError(f"sensor must be (x, y, z) for both clouds or ((x, y, z), (x, y, z)) for "
                    f"source and target, got shape {array.shape}.")
 
 

@@ -18,6 +18,8 @@ from typing import Optional
 
 import numpy as np
 
+from spinnet_jax.errors import InputError
+
 _COLUMNS = (("FMR", "FMR %"), ("IR", "IR %"), ("RR", "RR %"), ("RTE_cm", "RTE cm"),
             ("RRE_deg", "RRE deg"))
 _PERCENT = {"FMR", "IR", "RR"}
@@ -231,7 +233,7 @@ def compare_pairs(a: dict, b: dict) -> dict:
   names_a, names_b = [_pair_name(r) for r in rows_a], [_pair_name(r) for r in rows_b]
   if names_a != names_b:
     only = sorted(set(names_a) ^ set(names_b))
-    raise ValueError(f"The results are not on the same pairs ({len(names_a)} and "
+    raise InputError(f"The results are not on the same pairs ({len(names_a)} and "
                      f"{len(names_b)} pairs; first differences: {only[:3] or 'the order'}); "
                      "compare runs of one data set, --max_pairs and --scenes.")
   labels = (_label(a), _label(b))

@@ -312,7 +312,13 @@ def voxel_query(aligned: jax.Array, preset: Preset, index_dtype=jnp.int32
   Returns:
     indices: (V, k_v) first hits in row order (0 in unused slots), `index_dtype`.
     counts: (V,) int32 number of points strictly inside each voxel ball (not capped).
+    Neither carries a gradient (`aligned` is read under `jax.lax.stop_gradient`).
   """
+  # Integer-valued: the indices and counts have no derivative, so the search sees the points
+  # through stop_gradient. Besides saying so, this keeps autodiff out of the pruned query, whose
+  # custom_vmap switch has no JVP rule; gradients reach the points through the gathers of
+  # `spun_coordinates`, which read the differentiable `aligned`.
+  aligned = jax.lax.stop_gradient(aligned)
   return jax.lax.platform_dependent(
       aligned, cpu=functools.partial(voxel_query_pruned, preset=preset, index_dtype=index_dtype),
       default=functools.partial(voxel_query_dense, preset=preset, index_dtype=index_dtype))

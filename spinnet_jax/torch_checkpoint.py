@@ -19,12 +19,14 @@ from typing import Any
 
 import numpy as np
 
+from spinnet_jax.errors import InputError
+
 _EXPECTED = "expected a PyTorch zip checkpoint such as 3DMatch_best.pkl from the SpinNet release"
 # The first object of a legacy (pre-1.6, non-zip) torch.save file.
 _LEGACY_MAGIC = 0x1950A86A20F9469CFC6C
 
 
-class CheckpointFormatError(ValueError):
+class CheckpointFormatError(InputError):
   """A file is not a PyTorch zip checkpoint holding a plain state dict of tensors."""
 
 

@@ -24,6 +24,7 @@ import urllib.request
 import numpy as np
 
 # Also importable from here (public names), where they lived before the reader got its module.
+from spinnet_jax.errors import InputError
 from spinnet_jax.torch_checkpoint import CheckpointFormatError, read_torch_state_dict
 
 logger = logging.getLogger(__name__)
@@ -104,7 +105,7 @@ def _lookup(name: str) -> OfficialWeights:
     if name.lower() in (entry.name.lower(), entry.filename.lower()):
       return entry
   known = ", ".join(f"{e.name!r} ({e.filename})" for e in OFFICIAL_WEIGHTS.values())
-  raise ValueError(f"Unknown official SpinNet weights {name!r}; choose one of {known}.")
+  raise InputError(f"Unknown official SpinNet weights {name!r}; choose one of {known}.")
 
 
 def _unavailable(entry: OfficialWeights, target: pathlib.Path, problem: str) -> str:

@@ -110,12 +110,44 @@ def test_millimetre_cloud_is_diagnosed(model, cloud):
 
 
 def test_keypoints_far_from_the_cloud(model, cloud, caplog):
-  with pytest.raises(ValueError, match="No keypoint has a neighbour"):
-    spinnet_jax.describe(cloud, cloud[:2] + 100.0, model=model)
+  with caplog.at_level(logging.WARNING):
+    out = spinnet_jax.describe(cloud, cloud[:2] + 100.0, model=model)
+  assert "2 of 2 keypoints have no neighbour" in caplog.text and np.isfinite(out).all()
+  caplog.clear()
   with caplog.at_level(logging.WARNING):
     out = spinnet_jax.describe(cloud, np.concatenate([cloud[:2], cloud[:1] + 100.0]), model=model)
   assert "have no neighbour" in caplog.text
   assert np.isfinite(out).all()
+
+
+def test_a_lonely_keypoint_has_one_outcome_alone_mixed_and_in_any_chunk(model, cloud, caplog,
+                                                                         monkeypatch):
+  # The rule (input_checks.check_scale): a keypoint without a neighbour gets a warning and the
+  # descriptor of a patch holding only itself, whatever the other keypoints of the call.
+  far = cloud[:1] + 100.0
+  ordinary = cloud[:8]
+  chunks = {"alone": far, "mixed": np.concatenate([ordinary[:3], far, ordinary[3:6]]),
+            "chunk 1": np.concatenate([far, ordinary[:3]]),
+            "chunk 3": np.concatenate([ordinary[6:8], far])}
+  lonely_row = {"alone": 0, "mixed": 3, "chunk 1": 0, "chunk 3": 2}
+  descriptors = {}
+  for name, keypoints in chunks.items():
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+      out = spinnet_jax.describe(cloud, keypoints, model=model)
+    assert "1 of" in caplog.text and "have no neighbour" in caplog.text, name
+    assert np.isfinite(out).all(), name
+    descriptors[name] = out[lonely_row[name]]
+  for name, descriptor in descriptors.items():
+    np.testing.assert_allclose(descriptor, descriptors["alone"], atol=1e-6, err_msg=name)
+  # The same list as one call of three search and network chunks, and through the traced path.
+  monkeypatch.setattr(spinnet_jax.api, "_SEARCH_CHUNK", 4)
+  full = np.concatenate([far, ordinary[:7], far])  # rows 0 and 8: the first and third chunks
+  whole = spinnet_jax.describe(cloud, full, model=model, batch_size=3)
+  np.testing.assert_allclose(whole[[0, 8]], np.stack([descriptors["alone"]] * 2), atol=1e-6)
+  traced = jax.jit(spinnet_jax.make_describe_fn(model))(
+      jnp.asarray(cloud, jnp.float32), jnp.asarray(far, jnp.float32), jax.random.key(0))
+  np.testing.assert_allclose(np.asarray(traced)[0], descriptors["alone"], atol=1e-5)
 
 
 @pytest.mark.parametrize("kind", ["flat", "line", "single"])
@@ -168,8 +200,10 @@ def test_every_chunk_is_checked_for_neighbours(model, cloud, monkeypatch, caplog
   with caplog.at_level(logging.WARNING):
     out = spinnet_jax.describe(cloud, np.concatenate([far, cloud[:2]]), model=model)
   assert "8 of 10 keypoints have no neighbour" in caplog.text and np.isfinite(out).all()
-  with pytest.raises(ValueError, match="No keypoint has a neighbour"):
-    spinnet_jax.describe(cloud, np.concatenate([far, far[:2]]), model=model)
+  caplog.clear()
+  with caplog.at_level(logging.WARNING):
+    out = spinnet_jax.describe(cloud, np.concatenate([far, far[:2]]), model=model)
+  assert "10 of 10 keypoints have no neighbour" in caplog.text and np.isfinite(out).all()
 
 
 def test_small_api_edges(model, cloud):

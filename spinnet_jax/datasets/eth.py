@@ -21,6 +21,7 @@ import numpy as np
 
 from spinnet_jax import io
 from spinnet_jax.datasets import (DatasetLayoutError, FragmentPair, RegistrationDataset,
+from spinnet_jax.errors import InputError
                                   fragment_seed, sample_keypoints, subsample_keypoints)
 from spinnet_jax.datasets.threedmatch import read_gt_log
 
@@ -80,7 +81,7 @@ class ETH(RegistrationDataset):
       return sample_keypoints(points, num_keypoints, seed=seed)
     indices = np.loadtxt(path, dtype=np.int64, ndmin=1)
     if indices.size and (indices.min() < 0 or indices.max() >= len(points)):
-      raise ValueError(f"{path}: keypoint index {indices.max()} is out of range for a scan of "
+      raise InputError(f"{path}: keypoint index {indices.max()} is out of range for a scan of "
                        f"{len(points)} points.")
     return subsample_keypoints(points[indices], num_keypoints, seed)
 

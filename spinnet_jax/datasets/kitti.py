@@ -20,6 +20,7 @@ import numpy as np
 
 from spinnet_jax import io
 from spinnet_jax.datasets import DatasetLayoutError, FragmentPair, RegistrationDataset
+from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
 
@@ -36,7 +37,7 @@ def read_poses(path) -> np.ndarray:
     raise FileNotFoundError(f"KITTI poses file not found: {path}")
   values = np.loadtxt(path, dtype=np.float64, ndmin=2)
   if values.shape[1] != 12:
-    raise ValueError(f"{path}: each KITTI pose line holds 12 numbers (a 3 x 4 matrix), found "
+    raise InputError(f"{path}: each KITTI pose line holds 12 numbers (a 3 x 4 matrix), found "
                      f"{values.shape[1]}.")
   poses = np.tile(np.eye(4), (values.shape[0], 1, 1))
   poses[:, :3, :] = values.reshape(-1, 3, 4)
@@ -58,7 +59,7 @@ def read_calibration(path) -> dict[str, np.ndarray]:
       continue
     calib[name.strip()] = numbers.reshape(3, 4)
   if "Tr" not in calib:
-    raise ValueError(f"{path}: no 'Tr:' line (the Velodyne-to-camera transform) found.")
+    raise InputError(f"{path}: no 'Tr:' line (the Velodyne-to-camera transform) found.")
   velodyne_to_cam0 = np.eye(4)
   velodyne_to_cam0[:3, :] = calib["Tr"]
   calib["Tr"] = velodyne_to_cam0

@@ -27,6 +27,7 @@ import numpy as np
 import open3d as o3d
 
 from spinnet_jax.datasets import FragmentPair, RegistrationDataset
+from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
 
@@ -66,12 +67,12 @@ class SyntheticLidarConfig:
 
   def __post_init__(self):
     if self.spacing < MIN_SPACING:
-      raise ValueError(f"spacing must be at least {MIN_SPACING:g} m (the KITTI pair rule), got "
+      raise InputError(f"spacing must be at least {MIN_SPACING:g} m (the KITTI pair rule), got "
                        f"{self.spacing}.")
     if self.scans_per_scene < 2 or self.num_scenes < 1:
-      raise ValueError("A synthetic LiDAR benchmark needs at least one scene of two scans.")
+      raise InputError("A synthetic LiDAR benchmark needs at least one scene of two scans.")
     if self.keypoints not in ("shared", "random"):
-      raise ValueError(f"keypoints must be 'shared' or 'random', got {self.keypoints!r}.")
+      raise InputError(f"keypoints must be 'shared' or 'random', got {self.keypoints!r}.")
 
 
 def _box(size, centre, yaw=0.0) -> o3d.geometry.TriangleMesh:

@@ -26,6 +26,7 @@ import numpy as np
 
 from spinnet_jax import io
 from spinnet_jax.datasets import (DatasetLayoutError, FragmentPair, RegistrationDataset,
+from spinnet_jax.errors import InputError
                                   fragment_seed, sample_keypoints, subsample_keypoints)
 
 logger = logging.getLogger(__name__)
@@ -60,14 +61,14 @@ def _read_blocks(path, rows: int):
     raise FileNotFoundError(f"Ground-truth file not found: {path}")
   lines = [line.split() for line in path.read_text().splitlines() if line.strip()]
   if len(lines) % (rows + 1):
-    raise ValueError(f"{path}: expected blocks of one 'i j N' line and {rows} rows of {rows} "
+    raise InputError(f"{path}: expected blocks of one 'i j N' line and {rows} rows of {rows} "
                      f"numbers; {len(lines)} non-empty lines do not divide into them.")
   blocks = []
   for start in range(0, len(lines), rows + 1):
     header = lines[start]
     body = np.array(lines[start + 1:start + 1 + rows], dtype=np.float64)
     if len(header) < 3 or body.shape != (rows, rows):
-      raise ValueError(f"{path}, line {start + 1}: malformed block (header {header}).")
+      raise InputError(f"{path}, line {start + 1}: malformed block (header {header}).")
     blocks.append((int(header[0]), int(header[1]), int(header[2]), body))
   return blocks
 
@@ -96,7 +97,7 @@ def read_keypts_bin(path) -> np.ndarray:
   """Reads SpinNet's `cloud_bin_<i>.keypts.bin`: float32 count, then count x 3 coordinates."""
   values = np.fromfile(path, dtype=np.float32)
   if values.size < 1 or values.size != 1 + 3 * int(values[0]):
-    raise ValueError(f"{path}: expected a float32 count followed by count x 3 coordinates "
+    raise InputError(f"{path}: expected a float32 count followed by count x 3 coordinates "
                      f"({values.size} values found).")
   return values[1:].reshape(-1, 3).astype(np.float64)
 
@@ -147,7 +148,7 @@ def read_fragment_pose(path_without_suffix: pathlib.Path) -> np.ndarray:
       # First line: "scene seq first_frame last_frame"; then the 4 x 4 pose.
       pose = np.loadtxt(info, skiprows=1, dtype=np.float64)
     except ValueError as e:
-      raise ValueError(f"{info}: could not read a 4x4 pose after the header line ({e}).") from e
+      raise InputError(f"{info}: could not read a 4x4 pose after the header line ({e}).") from e
   elif npy.exists():
     pose = np.load(npy)
   else:
@@ -155,7 +156,7 @@ def read_fragment_pose(path_without_suffix: pathlib.Path) -> np.ndarray:
                              f"(3DMatch) or {npy.name} beside it.")
   pose = np.asarray(pose, np.float64)
   if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
-    raise ValueError(f"The pose of {path_without_suffix} is not a finite 4x4 matrix "
+    raise InputError(f"The pose of {path_without_suffix} is not a finite 4x4 matrix "
                      f"(shape {pose.shape}).")
   return pose
 
@@ -170,7 +171,7 @@ class ThreeDMatch(RegistrationDataset):
   def __init__(self, root, *, benchmark: str = "3DMatch",
                scenes: Optional[Iterable[str]] = None, seed: int = 0):
     if benchmark not in ("3DMatch", "3DLoMatch"):
-      raise ValueError(f"benchmark must be '3DMatch' or '3DLoMatch', got {benchmark!r}.")
+      raise InputError(f"benchmark must be '3DMatch' or '3DLoMatch', got {benchmark!r}.")
     self.root = pathlib.Path(root)
     self.benchmark = benchmark
     self.name = benchmark.lower()
@@ -260,7 +261,7 @@ class ThreeDMatch(RegistrationDataset):
     else:
       indices = np.loadtxt(path, dtype=np.int64, ndmin=1)
       if indices.size and (indices.min() < 0 or indices.max() >= len(points)):
-        raise ValueError(f"{path}: keypoint index {indices.max()} is out of range for a "
+        raise InputError(f"{path}: keypoint index {indices.max()} is out of range for a "
                          f"fragment of {len(points)} points.")
       keypoints = points[indices]
     return subsample_keypoints(keypoints, num_keypoints, seed)

@@ -37,6 +37,7 @@ from spinnet_jax import patches as patches_lib
 from spinnet_jax import presets
 from spinnet_jax.datasets import DatasetLayoutError, FragmentPair, RegistrationDataset, random_rotation
 from spinnet_jax.datasets.threedmatch import read_fragment_pose, scene_fragments
+from spinnet_jax.errors import InputError
 from spinnet_jax.training import pool as pool_lib
 
 logger = logging.getLogger(__name__)
@@ -97,7 +98,7 @@ class ThreeDMatchFragments(RegistrationDataset):
       kept = [(key, ratio) for key, ratio in overlaps.items() if ratio > self.min_overlap]
       if not kept:
         best = max(overlaps.items(), key=lambda kv: kv[1], default=(("-", "-"), 0.0))
-        raise ValueError(f"Scene {self.root / scene} has no fragment pair with overlap above "
+        raise InputError(f"Scene {self.root / scene} has no fragment pair with overlap above "
                          f"{self.min_overlap:.0%} (best: {best[0][0]} / {best[0][1]} at "
                          f"{best[1]:.1%}); drop it from the scene list or check its poses.")
       for (first, second), ratio in kept:
@@ -234,12 +235,12 @@ class PatchBatches:
                positive_radius: float = 0.03, cache_fragments: int = 64,
                anchors_per_pair: int = 0, pool_pairs: int = 2000, shuffle: bool = True):
     if not dataset.pairs:
-      raise ValueError(f"{dataset.name}: no fragment pairs to train on.")
+      raise InputError(f"{dataset.name}: no fragment pairs to train on.")
     if batch_size < 2 or not 1 <= pairs_per_batch <= batch_size:
-      raise ValueError(f"batch_size ({batch_size}) must be >= 2 and pairs_per_batch "
+      raise InputError(f"batch_size ({batch_size}) must be >= 2 and pairs_per_batch "
                        f"({pairs_per_batch}) between 1 and batch_size.")
     if rotation not in ("so3", "z", "none"):
-      raise ValueError(f"rotation must be 'so3', 'z' or 'none', got {rotation!r}.")
+      raise InputError(f"rotation must be 'so3', 'z' or 'none', got {rotation!r}.")
     self.dataset, self.preset = dataset, preset
     self.batch_size, self.pairs_per_batch = batch_size, pairs_per_batch
     self.seed, self.rotation, self.positive_radius = seed, rotation, positive_radius
@@ -303,7 +304,7 @@ class PatchBatches:
       if len(anchors) >= count:
         break
     if not anchors:
-      raise ValueError(f"Pair {pair.name}: no source point has a target point within "
+      raise InputError(f"Pair {pair.name}: no source point has a target point within "
                        f"{self.positive_radius} m under the ground truth; check its transform.")
     take = rng.choice(len(anchors), size=count, replace=len(anchors) < count)
     return np.asarray(anchors)[take], np.asarray(positives)[take]

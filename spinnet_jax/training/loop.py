@@ -31,6 +31,7 @@ from spinnet_jax import checkpoints
 from spinnet_jax import network as network_lib
 from spinnet_jax import presets
 from spinnet_jax import spatial_transformer
+from spinnet_jax.errors import InputError
 from spinnet_jax.training import data as data_lib
 from spinnet_jax.training import losses, optim
 from spinnet_jax.training import resume as resume_lib
@@ -69,7 +70,7 @@ def build_datasets(config: ml_collections.ConfigDict):
   d = config.data
   if d.dataset == "3dmatch":
     if not d.root:
-      raise ValueError("Set --config.data.root to the 3DMatch training fragments "
+      raise InputError("Set --config.data.root to the 3DMatch training fragments "
                        "(<root>/<scene>/cloud_bin_<i>.ply with cloud_bin_<i>.info.txt).")
     make = lambda scenes: data_lib.ThreeDMatchFragments(
         d.root, scenes, min_overlap=d.min_overlap, overlap_radius=d.overlap_radius,
@@ -78,7 +79,7 @@ def build_datasets(config: ml_collections.ConfigDict):
   elif d.dataset == "kitti":
     from spinnet_jax.datasets import kitti  # pylint: disable=g-import-not-at-top
     if not d.root:
-      raise ValueError("Set --config.data.root to the KITTI odometry folder (sequences/, poses/).")
+      raise InputError("Set --config.data.root to the KITTI odometry folder (sequences/, poses/).")
     train = kitti.KITTIOdometry(d.root, sequences=d.train_sequences, seed=config.seed)
     val = kitti.KITTIOdometry(d.root, sequences=d.val_sequences, seed=config.seed)
   elif d.dataset == "synthetic":
@@ -89,7 +90,7 @@ def build_datasets(config: ml_collections.ConfigDict):
     train = make(d.synthetic_train_scenes, config.seed)
     val = make(d.synthetic_val_scenes, config.seed + 1000)
   else:
-    raise ValueError(f"Unknown data set {d.dataset!r}; choose '3dmatch', 'kitti' or 'synthetic'.")
+    raise InputError(f"Unknown data set {d.dataset!r}; choose '3dmatch', 'kitti' or 'synthetic'.")
   for dataset, limit in ((train, d.max_train_pairs), (val, d.max_val_pairs)):
     if limit > 0:
       dataset.pairs = dataset.pairs[:limit]
@@ -183,7 +184,7 @@ class Trainer:
     self.preset = preset_from_config(config)
     devices = list(devices if devices is not None else jax.devices())
     if config.batch_size % len(devices):
-      raise ValueError(f"batch_size {config.batch_size} must be divisible by the {len(devices)} "
+      raise InputError(f"batch_size {config.batch_size} must be divisible by the {len(devices)} "
                        "devices the batch is sharded over.")
     self.mesh = jax.sharding.Mesh(np.array(devices), ("data",))
     self.replicated = NamedSharding(self.mesh, PartitionSpec())
@@ -265,7 +266,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
   train_set, val_set = build_datasets(config)
   d = config.data
   if d.batch_mode not in ("pool", "pairs"):
-    raise ValueError(f"config.data.batch_mode must be 'pool' or 'pairs', got {d.batch_mode!r}.")
+    raise InputError(f"config.data.batch_mode must be 'pool' or 'pairs', got {d.batch_mode!r}.")
   make_batches = lambda dataset, seed, shuffle: data_lib.PatchBatches(
       dataset, preset, batch_size=config.batch_size, pairs_per_batch=d.pairs_per_batch,
       seed=seed, rotation=d.rotation, positive_radius=d.positive_radius,

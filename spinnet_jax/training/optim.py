@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import ml_collections
 import optax
 
+from spinnet_jax.errors import InputError
+
 SCHEDULES = ("reference", "staircase", "constant")
 
 
@@ -30,7 +32,7 @@ def decay_count(epoch, interval: int, kind: str):
     return epoch // interval
   if kind == "constant":
     return jnp.zeros_like(epoch)
-  raise ValueError(f"Unknown learning-rate schedule {kind!r}; choose one of {SCHEDULES}.")
+  raise InputError(f"Unknown learning-rate schedule {kind!r}; choose one of {SCHEDULES}.")
 
 
 def learning_rate_schedule(config: ml_collections.ConfigDict,
@@ -46,10 +48,10 @@ def learning_rate_schedule(config: ml_collections.ConfigDict,
     An optax schedule: step -> learning rate (float32).
   """
   if config.schedule not in SCHEDULES:
-    raise ValueError(f"Unknown learning-rate schedule {config.schedule!r}; choose one of "
+    raise InputError(f"Unknown learning-rate schedule {config.schedule!r}; choose one of "
                      f"{SCHEDULES}.")
   if steps_per_epoch < 1 or config.decay_every_epochs < 1:
-    raise ValueError(f"steps_per_epoch ({steps_per_epoch}) and decay_every_epochs "
+    raise InputError(f"steps_per_epoch ({steps_per_epoch}) and decay_every_epochs "
                      f"({config.decay_every_epochs}) must be >= 1.")
 
   def schedule(step):

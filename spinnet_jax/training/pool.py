@@ -19,6 +19,8 @@ import functools
 
 import numpy as np
 
+from spinnet_jax.errors import InputError
+
 
 class PoolSchedule:
   """The published batch stream over `num_pairs` pairs, as global slot ids per batch.
@@ -35,11 +37,11 @@ class PoolSchedule:
   def __init__(self, num_pairs: int, *, anchors_per_pair: int, pool_pairs: int, batch_size: int,
                shuffle: bool, seed: int):
     if num_pairs < 1 or anchors_per_pair < 1 or pool_pairs < 1 or batch_size < 1:
-      raise ValueError(f"PoolSchedule needs positive sizes, got num_pairs={num_pairs}, "
+      raise InputError(f"PoolSchedule needs positive sizes, got num_pairs={num_pairs}, "
                        f"anchors_per_pair={anchors_per_pair}, pool_pairs={pool_pairs}, "
                        f"batch_size={batch_size}.")
     if num_pairs * anchors_per_pair < batch_size:
-      raise ValueError(f"{num_pairs} pairs x {anchors_per_pair} anchors hold fewer patches than "
+      raise InputError(f"{num_pairs} pairs x {anchors_per_pair} anchors hold fewer patches than "
                        f"one batch of {batch_size}; lower batch_size or raise anchors_per_pair.")
     self.num_pairs, self.anchors_per_pair = num_pairs, anchors_per_pair
     self.pool_pairs, self.batch_size = pool_pairs, batch_size
@@ -54,7 +56,7 @@ class PoolSchedule:
       leftover = size % batch_size
     self._cycle_batches = sum(self._file_batches)
     if self._cycle_batches == 0:
-      raise ValueError("No file holds a whole batch; raise pool_pairs.")
+      raise InputError("No file holds a whole batch; raise pool_pairs.")
     self._first_batch = np.cumsum([0] + self._file_batches)
 
   def _file_slots(self, f: int) -> np.ndarray:
