@@ -310,15 +310,17 @@ def cylindrical_volume(patches, preset: str | Preset = "3dmatch") -> jax.Array:
 
 
 def pure_describe(graphdef, params, preset: Preset, points: jax.Array, keypoints: jax.Array,
-                  key: jax.Array, *, sensor=None, batch_size: int = DEFAULT_CPU_BATCH,
-                  normalize: bool = True, precision: compilation.Precision = "float32"
-                  ) -> jax.Array:
+                  key: jax.Array, *, sensor=None, num_valid=None,
+                  batch_size: int = DEFAULT_CPU_BATCH, normalize: bool = True,
+                  precision: compilation.Precision = "float32") -> jax.Array:
   """Descriptors (K, 32) of keypoints on a cloud, pure JAX (float32 coordinates throughout).
 
   The computation behind `make_describe_fn` and `describe` on traced input: the patches are
   built from `key`, and the network runs on `batch_size` patches at a time with `lax.map`, as the
   eager path's compiled program does, to bound memory. `precision` (static) is the network's
-  arithmetic, as in `describe`.
+  arithmetic, as in `describe`. `num_valid` (may be traced): only the first `num_valid` rows of
+  `points` are the cloud, the rest padding that no patch uses; the descriptors are those of
+  `points[:num_valid]`.
   """
   network_lib.check_precision(precision)
   input_checks.check_shape(points, "points")
@@ -329,7 +331,8 @@ def pure_describe(graphdef, params, preset: Preset, points: jax.Array, keypoints
   num = keypoints.shape[0]
   if num == 0:
     return jnp.zeros((0, 32), jnp.float32)
-  offsets, _ = patches_lib.extract_patches(points, keypoints, preset, key=key)
+  offsets, _ = patches_lib.extract_patches(points, keypoints, preset, key=key,
+                                           num_valid=num_valid)
   if sensor is not None:
     keypoints = keypoints - jnp.asarray(sensor, jnp.float32)
   batch = min(batch_size, num)
@@ -353,8 +356,13 @@ class DescribeFn:
   Calling it uses the model's weights as constants of the user's program; `apply(params, ...)`
   takes them as an argument instead (pass `fn.params`, or other weights of the same network),
   so that a jitted caller gets them as a device buffer rather than baked into the executable.
-  Both take an optional `precision` ("float32" or "bfloat16", a static Python string) that
-  overrides the function's own for that call.
+  Both take keyword arguments, each may be traced (and batched under `jax.vmap`):
+
+  - `sensor`: (3,) sensor position in the cloud's frame (default the origin), as in `describe`.
+  - `num_valid`: the cloud is `points[:num_valid]`, the rows after it padding that no patch
+    uses, so clouds of different sizes padded to one N share a program and `jax.vmap` needs no
+    far-away padding trick; the descriptors equal those of the unpadded cloud with the same key.
+  - `precision` ("float32" or "bfloat16", a static Python string) overrides the function's own.
 
   Attributes:
     params: the model's weights, values (an `nnx.State` of jax.Arrays, a new container on each
@@ -373,15 +381,19 @@ class DescribeFn:
     self._batch_size = batch_size
 
   def apply(self, params, points: jax.Array, keypoints: jax.Array, key: jax.Array, *,
+            sensor=None, num_valid=None,
             precision: compilation.Precision | None = None) -> jax.Array:
     """Descriptors with `params` as the network's weights."""
     return pure_describe(self._graphdef, params, self.preset, points, keypoints, key,
-                         batch_size=self._batch_size, normalize=self._normalize,
+                         sensor=sensor, num_valid=num_valid, batch_size=self._batch_size,
+                         normalize=self._normalize,
                          precision=self.precision if precision is None else precision)
 
   def __call__(self, points: jax.Array, keypoints: jax.Array, key: jax.Array, *,
+               sensor=None, num_valid=None,
                precision: compilation.Precision | None = None) -> jax.Array:
-    return self.apply(self._params, points, keypoints, key, precision=precision)
+    return self.apply(self._params, points, keypoints, key, sensor=sensor, num_valid=num_valid,
+                      precision=precision)
 
   @property
   def params(self):
@@ -393,7 +405,8 @@ def make_describe_fn(model: ModelLike = "3dmatch", *, normalize: bool = True,
                      precision: compilation.Precision = "float32") -> DescribeFn:
   """A pure function `(points (N, 3), keypoints (K, 3), key) -> (K, 32)` descriptors.
 
-  Usable under `jax.jit` and `jax.vmap`. Coordinates are float32 throughout (centre large-offset
+  Usable under `jax.jit`, `jax.vmap` and `jax.grad` (docs/functional.md says what the gradient
+  means); `sensor=` and `num_valid=` (padded clouds) as `DescribeFn` describes. Coordinates are float32 throughout (centre large-offset
   clouds yourself first), the patch order is drawn from `key` for random-sampling presets, and
   patches are processed `batch_size` at a time with `lax.map` to bound memory. Its `apply(params,
   points, keypoints, key)` takes the weights as an argument. Under your own `jax.jit` the

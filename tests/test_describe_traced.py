@@ -95,3 +95,26 @@ def test_small_calls_run_at_a_small_bucket(model, cloud, monkeypatch):
                                                                                    **kw))
   spinnet_jax.describe(cloud, cloud[:24], model=model, batch_size=300)
   assert shapes == [(32, 256, 3)]
+
+
+def test_vmap_over_padded_clouds_of_different_sizes_equals_each_cloud_alone(model, cloud):
+  fn = spinnet_jax.make_describe_fn(model, batch_size=4)
+  key = jax.random.key(11)
+  sizes = (1500, 2600)  # one round below 1626 rows, two above: both kinds of scan order
+  rng = np.random.default_rng(3)
+  clouds = [cloud[rng.choice(len(cloud), n, replace=False)].astype(np.float32) for n in sizes]
+  keypoints = np.stack([c[:5] for c in clouds])
+  sensors = np.array([[0.0, 0.0, 0.0], [0.1, -0.2, 0.05]], np.float32)
+  rows = 3000
+  # Padding rows on the surface itself: a patch that used one would differ.
+  padded = np.stack([np.concatenate([c, np.repeat(c[:1], rows - len(c), 0)]) for c in clouds])
+  batched = jax.jit(jax.vmap(lambda p, k, s, n: fn(p, k, key, sensor=s, num_valid=n)))(
+      padded, keypoints, sensors, np.asarray(sizes, np.int32))
+  for i, c in enumerate(clouds):
+    alone = jax.jit(lambda p, k, s: fn(p, k, key, sensor=s))(c, keypoints[i], sensors[i])
+    np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(alone), atol=2e-5)
+    eager = spinnet_jax.describe(c, keypoints[i], model=model, key=key, sensor=sensors[i])
+    assert _cosines(batched[i], eager).min() > 0.9999
+  # Without num_valid the padding rows would be part of the cloud: other patches.
+  unmasked = jax.jit(lambda p, k: fn(p, k, key))(padded[0], keypoints[0])
+  assert np.abs(np.asarray(unmasked) - np.asarray(batched[0])).max() > 1e-4
