@@ -32,15 +32,25 @@ def main() -> None:
     patch = f["patches"][args.patch]
   start = time.perf_counter()
   check = PointGradientCheck(patch)
-  found = check.search(args.wanted, args.max_tries)
-  errors = np.asarray(found.errors)
-  print(f"{len(errors)} smooth directions in {found.tried} tries ({found.weak} below the noise "
-        f"floor, {found.crossings} crossing a boundary, {found.kinks} with a kink); "
+  errors, tried, weak, crossings, kinks = [], 0, 0, 0, 0
+  seed = 0
+  while len(errors) < args.wanted and tried < args.max_tries:
+    # One direction at a time (seeds 0, 1, ...), printed as found, so a long search shows progress.
+    found = check.search(1, min(100, args.max_tries - tried), seed=seed)
+    seed += 1
+    errors += found.errors
+    tried, weak = tried + found.tried, weak + found.weak
+    crossings, kinks = crossings + found.crossings, kinks + found.kinks
+    if found.errors:
+      print(f"direction {len(errors)}: relative error {found.errors[0]:.4f} "
+            f"({tried} tried so far)", flush=True)
+  errors = np.asarray(errors)
+  print(f"{len(errors)} smooth directions in {tried} tries ({weak} below the noise floor, "
+        f"{crossings} crossing a boundary, {kinks} with a kink); "
         f"{time.perf_counter() - start:.0f} s")
   if errors.size:
     print(f"relative error: max {errors.max():.4f}, median {np.median(errors):.4f}, "
           f"under 1e-2: {(errors < 1e-2).sum()} of {errors.size}")
-    print("errors:", " ".join(f"{e:.4f}" for e in sorted(errors)))
   print(f"load average: {open('/proc/loadavg').read().split()[:3]}")
 
 

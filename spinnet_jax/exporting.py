@@ -31,7 +31,7 @@ def export_weights(model: api.ModelLike) -> tuple[jax.Array, ...]:
   return tuple(jax.tree.leaves(model_lib.load_pretrained(model).params))
 
 
-def export(model: api.ModelLike = "3dmatch", num_points: int = 0, num_keypoints: int = 0, *,
+def export(model: api.ModelLike, num_points: int, num_keypoints: int, *,
            platforms: Sequence[str] = ("cpu", "cuda"), weights_as_argument: bool = False,
            normalize: bool = True, batch_size: int | None = None,
            precision: compilation.Precision = "float32") -> jax.export.Exported:

@@ -21,9 +21,9 @@ import numpy as np
 
 from spinnet_jax import io
 from spinnet_jax.datasets import (DatasetLayoutError, FragmentPair, RegistrationDataset,
-from spinnet_jax.errors import InputError
                                   fragment_seed, sample_keypoints, subsample_keypoints)
 from spinnet_jax.datasets.threedmatch import read_gt_log
+from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
 

@@ -26,8 +26,8 @@ import numpy as np
 
 from spinnet_jax import io
 from spinnet_jax.datasets import (DatasetLayoutError, FragmentPair, RegistrationDataset,
-from spinnet_jax.errors import InputError
                                   fragment_seed, sample_keypoints, subsample_keypoints)
+from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
 
