@@ -26,6 +26,7 @@ from spinnet_jax import model as model_lib
 from spinnet_jax import network as network_lib
 from spinnet_jax import patches as patches_lib
 from spinnet_jax import spatial_transformer
+from spinnet_jax.errors import InputError
 from spinnet_jax.presets import Preset, get_preset
 
 logger = logging.getLogger(__name__)
@@ -232,7 +233,7 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
   queries64 = queries.astype(np.float64)
   sensor64 = np.asarray(sensor, np.float64)
   if sensor64.shape != (3,) or not np.isfinite(sensor64).all():
-    raise ValueError(f"sensor must be a finite (3,) position, got {sensor!r}.")
+    raise InputError(f"sensor must be a finite (3,) position, got {sensor!r}.")
   # The neighbour search runs in float32 around a local origin, so that large absolute coordinates
   # do not cost precision; the patches themselves are centred in float64 below.
   origin = np.round(cloud64.mean(axis=0)) if np.abs(cloud64).max() > 1e4 else np.zeros(3)
@@ -281,10 +282,10 @@ def describe_patches(patches: np.ndarray | jax.Array, *, model: ModelLike = "3dm
   return_jax = _is_jax(patches)
   arr = np.asarray(patches)
   if arr.ndim != 3 or arr.shape[-1] != 3 or arr.shape[1] < 2:
-    raise ValueError(f"patches must have shape (B, n, 3) with n >= 2 and the keypoint as the last "
+    raise InputError(f"patches must have shape (B, n, 3) with n >= 2 and the keypoint as the last "
                      f"row, got {arr.shape}.")
   if not np.isfinite(arr).all():
-    raise ValueError("patches contain NaN or Inf; remove those points first.")
+    raise InputError("patches contain NaN or Inf; remove those points first.")
   if batch_size is not None:
     input_checks.check_batch_size(batch_size)
   input_checks.warn_low_precision(arr)
@@ -315,15 +316,17 @@ def cylindrical_volume(patches, preset: str | Preset = "3dmatch") -> jax.Array:
 
 
 def pure_describe(graphdef, params, preset: Preset, points: jax.Array, keypoints: jax.Array,
-                  key: jax.Array, *, sensor=None, batch_size: int = DEFAULT_CPU_BATCH,
-                  normalize: bool = True, precision: compilation.Precision = "float32"
-                  ) -> jax.Array:
+                  key: jax.Array, *, sensor=None, num_valid=None,
+                  batch_size: int = DEFAULT_CPU_BATCH, normalize: bool = True,
+                  precision: compilation.Precision = "float32") -> jax.Array:
   """Descriptors (K, 32) of keypoints on a cloud, pure JAX (float32 coordinates throughout).
 
   The computation behind `make_describe_fn` and `describe` on traced input: the patches are
   built from `key`, and the network runs on `batch_size` patches at a time with `lax.map`, as the
   eager path's compiled program does, to bound memory. `precision` (static) is the network's
-  arithmetic, as in `describe`.
+  arithmetic, as in `describe`. `num_valid` (may be traced): only the first `num_valid` rows of
+  `points` are the cloud, the rest padding that no patch uses; the descriptors are those of
+  `points[:num_valid]`.
   """
   network_lib.check_precision(precision)
   input_checks.check_shape(points, "points")
@@ -334,7 +337,8 @@ def pure_describe(graphdef, params, preset: Preset, points: jax.Array, keypoints
   num = keypoints.shape[0]
   if num == 0:
     return jnp.zeros((0, 32), jnp.float32)
-  offsets, _ = patches_lib.extract_patches(points, keypoints, preset, key=key)
+  offsets, _ = patches_lib.extract_patches(points, keypoints, preset, key=key,
+                                           num_valid=num_valid)
   if sensor is not None:
     keypoints = keypoints - jnp.asarray(sensor, jnp.float32)
   batch = min(batch_size, num)
@@ -358,18 +362,24 @@ class DescribeFn:
   Calling it uses the model's weights as constants of the user's program; `apply(params, ...)`
   takes them as an argument instead (pass `fn.params`, or other weights of the same network),
   so that a jitted caller gets them as a device buffer rather than baked into the executable.
-  Both take an optional `precision` ("float32" or "bfloat16", a static Python string) that
-  overrides the function's own for that call.
+  Both take keyword arguments, each may be traced (and batched under `jax.vmap`):
+
+  - `sensor`: (3,) sensor position in the cloud's frame (default the origin), as in `describe`.
+  - `num_valid`: the cloud is `points[:num_valid]`, the rows after it padding that no patch
+    uses, so clouds of different sizes padded to one N share a program and `jax.vmap` needs no
+    far-away padding trick; the descriptors equal those of the unpadded cloud with the same key.
+  - `precision` ("float32" or "bfloat16", a static Python string) overrides the function's own.
 
   Attributes:
-    params: the model's weights (an `nnx.State` pytree).
+    params: the model's weights, values (an `nnx.State` of jax.Arrays, a new container on each
+      access, as `SpinNetModel.params`).
     preset: the patch geometry.
     precision: the network's arithmetic when a call names none.
   """
 
   def __init__(self, model: model_lib.SpinNetModel, normalize: bool, batch_size: int,
                precision: compilation.Precision = "float32"):
-    self.params = model.params
+    self._params = model.params
     self.preset = model.preset
     self.precision = network_lib.check_precision(precision)
     self._graphdef = model.graphdef
@@ -377,15 +387,23 @@ class DescribeFn:
     self._batch_size = batch_size
 
   def apply(self, params, points: jax.Array, keypoints: jax.Array, key: jax.Array, *,
+            sensor=None, num_valid=None,
             precision: compilation.Precision | None = None) -> jax.Array:
     """Descriptors with `params` as the network's weights."""
     return pure_describe(self._graphdef, params, self.preset, points, keypoints, key,
-                         batch_size=self._batch_size, normalize=self._normalize,
+                         sensor=sensor, num_valid=num_valid, batch_size=self._batch_size,
+                         normalize=self._normalize,
                          precision=self.precision if precision is None else precision)
 
   def __call__(self, points: jax.Array, keypoints: jax.Array, key: jax.Array, *,
+               sensor=None, num_valid=None,
                precision: compilation.Precision | None = None) -> jax.Array:
-    return self.apply(self.params, points, keypoints, key, precision=precision)
+    return self.apply(self._params, points, keypoints, key, sensor=sensor, num_valid=num_valid,
+                      precision=precision)
+
+  @property
+  def params(self):
+    return jax.tree.map(lambda x: x, self._params)
 
 
 def make_describe_fn(model: ModelLike = "3dmatch", *, normalize: bool = True,
@@ -393,7 +411,8 @@ def make_describe_fn(model: ModelLike = "3dmatch", *, normalize: bool = True,
                      precision: compilation.Precision = "float32") -> DescribeFn:
   """A pure function `(points (N, 3), keypoints (K, 3), key) -> (K, 32)` descriptors.
 
-  Usable under `jax.jit` and `jax.vmap`. Coordinates are float32 throughout (centre large-offset
+  Usable under `jax.jit`, `jax.vmap` and `jax.grad` (docs/functional.md says what the gradient
+  means); `sensor=` and `num_valid=` (padded clouds) as `DescribeFn` describes. Coordinates are float32 throughout (centre large-offset
   clouds yourself first), the patch order is drawn from `key` for random-sampling presets, and
   patches are processed `batch_size` at a time with `lax.map` to bound memory. Its `apply(params,
   points, keypoints, key)` takes the weights as an argument. Under your own `jax.jit` the

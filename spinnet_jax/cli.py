@@ -23,6 +23,7 @@ import numpy as np
 
 from spinnet_jax import input_checks, io, metrics, register_output
 from spinnet_jax.register_output import plot_before_after, unscale_transform, write_aligned
+from spinnet_jax.errors import InputError
 from spinnet_jax.network import PRECISIONS
 
 # How the entry points' --precision is documented (spinnet-register here, evaluate.py).
@@ -56,10 +57,16 @@ def quiet_startup_noise() -> None:
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
-  """Exceptions that mean bad input or setup (a file, a folder, the weights), not a bug."""
+  """Exceptions that mean bad input or setup (a file, a folder, the weights), not a bug.
+
+  The project's own `SpinNetInputError` (every input check raises one; the file-format errors
+  `io.PointCloudError`, `CheckpointFormatError`, ... are kinds of it), a missing or unreadable
+  file or folder, and weights that cannot be fetched. Not `ValueError` as such: one raised from
+  inside the library is a bug, and shows its traceback.
+  """
   from spinnet_jax import weights  # pylint: disable=g-import-not-at-top
-  return (FileNotFoundError, PermissionError, IsADirectoryError, ValueError,
-          weights.WeightsUnavailableError)
+  return (InputError, FileNotFoundError, PermissionError, IsADirectoryError,
+          NotADirectoryError, weights.WeightsUnavailableError)
 
 
 # The log line entry points print: `12:10:33 INFO message` (absl's own format only with --verbose).
@@ -288,12 +295,12 @@ def _read_pairs(path) -> list[tuple[str, str]]:
     if not fields:
       continue
     if len(fields) != 2:
-      raise ValueError(f"--pairs {path}, line {number}: expected 'source target', got "
+      raise InputError(f"--pairs {path}, line {number}: expected 'source target', got "
                        f"{line.strip()!r}.")
     pairs.append(tuple(str(p if p.is_absolute() else path.parent / p)
                        for p in map(pathlib.Path, fields)))
   if not pairs:
-    raise ValueError(f"--pairs {path}: no 'source target' lines.")
+    raise InputError(f"--pairs {path}: no 'source target' lines.")
   return pairs
 
 
@@ -314,14 +321,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   from spinnet_jax import pipeline, registration  # pylint: disable=g-import-not-at-top  (open3d)
   try:
     if args.table and pathlib.Path(args.table).suffix.lower() not in (".csv", ".json"):
-      raise ValueError(f"--table {args.table}: use a .csv or .json file.")
+      raise InputError(f"--table {args.table}: use a .csv or .json file.")
     if args.pairs is not None or args.sequence:
       return _register_many(args, keypoints, sensor, scale, icp)
     source, target = (io.read_point_cloud(p) for p in args.clouds)
     truth = io.read_transform(args.ground_truth) if args.ground_truth else None
     if args.save_aligned and pathlib.Path(args.save_aligned).suffix.lower() not in (".ply",
                                                                                       ".pcd"):
-      raise ValueError(f"--save_aligned {args.save_aligned}: use a .ply or .pcd file.")
+      raise InputError(f"--save_aligned {args.save_aligned}: use a .ply or .pcd file.")
     model = _load_model(args)
     for cloud, name in ((source, f"source {args.clouds[0]}"), (target, f"target {args.clouds[1]}")):
       warning = scale_warning(cloud * scale, model.preset.support_radius, name)

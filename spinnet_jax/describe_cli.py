@@ -22,6 +22,7 @@ from typing import Optional, Sequence
 
 from spinnet_jax import cli, distributed
 from spinnet_jax.network import PRECISIONS
+from spinnet_jax.errors import InputError
 
 PROG = "spinnet-describe"
 
@@ -70,12 +71,12 @@ def _inputs(args):
   from spinnet_jax import describe_many  # pylint: disable=g-import-not-at-top
   if args.dataset:
     if args.inputs:
-      raise ValueError("give INPUT files or --dataset, not both.")
+      raise InputError("give INPUT files or --dataset, not both.")
     from spinnet_jax import evaluation  # pylint: disable=g-import-not-at-top
     return describe_many.dataset_inputs(
         evaluation.make_dataset(args.dataset, args.data_dir, seed=args.seed))
   if not args.inputs:
-    raise ValueError("nothing to describe: give cloud files, globs or a list file, or "
+    raise InputError("nothing to describe: give cloud files, globs or a list file, or "
                      "--dataset NAME --data_dir D.")
   return describe_many.file_inputs(args.inputs)
 

@@ -33,6 +33,7 @@ import numpy as np
 
 from spinnet_jax import distributed, io
 from spinnet_jax import keypoints as keypoints_lib
+from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
 
@@ -87,7 +88,7 @@ def _unique_names(paths: Sequence[pathlib.Path]) -> list[str]:
   while len(set(names)) < len(names):
     depth += 1
     if depth > max(len(p.parts) for p in paths):
-      raise ValueError("two inputs are the same file: " + ", ".join(
+      raise InputError("two inputs are the same file: " + ", ".join(
           sorted({str(p) for p, n in zip(paths, names) if names.count(n) > 1})[:4]))
     counts = {n: names.count(n) for n in names}
     names = ["-".join(p.resolve().parts[-1 - depth:-1] + (p.stem,)) if counts[n] > 1 else n
@@ -100,7 +101,7 @@ def file_inputs(inputs: Iterable[str | os.PathLike]) -> list[CloudInput]:
   paths = list(dict.fromkeys(p.resolve() for text in inputs for p in _expand(str(text))))
   for path in paths:
     if path.suffix.lower() not in io.SUPPORTED_SUFFIXES:
-      raise ValueError(f"{path}: not a point cloud format spinnet_jax reads "
+      raise InputError(f"{path}: not a point cloud format spinnet_jax reads "
                        f"({', '.join(io.SUPPORTED_SUFFIXES)}); list files end in "
                        f"{'/'.join(LIST_SUFFIXES)}.")
   return [CloudInput(name, str(path), lambda path=path: io.read_point_cloud(path))
@@ -207,7 +208,7 @@ def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir,
   names = [c.name for c in clouds]
   repeated = sorted({n for n in names if names.count(n) > 1})
   if repeated:
-    raise ValueError(f"two inputs would write the same file: {', '.join(repeated[:4])}.")
+    raise InputError(f"two inputs would write the same file: {', '.join(repeated[:4])}.")
   loaded = model_lib.load_pretrained(model)
   output_dir = pathlib.Path(output_dir)
   output_dir.mkdir(parents=True, exist_ok=True)
@@ -216,7 +217,7 @@ def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir,
   else:
     index, count = shard
     if count < 1 or not 0 <= index < count:
-      raise ValueError(f"shard {index}/{count}: the index must be in 0..count-1.")
+      raise InputError(f"shard {index}/{count}: the index must be in 0..count-1.")
     share = clouds[index::count]
   start = time.perf_counter()
   result = DescribeFilesResult([], [], len(share), len(clouds), 0.0)
@@ -261,6 +262,6 @@ def read_descriptors(path) -> dict:
   with np.load(path, allow_pickle=False) as data:
     out = {k: str(data[k]) if data[k].dtype.kind == "U" else data[k] for k in data.files}
   if _checksum(out["keypoints"], out["descriptors"]) != out["checksum"]:
-    raise ValueError(f"{path}: the arrays differ from their recorded checksum (a damaged file; "
+    raise InputError(f"{path}: the arrays differ from their recorded checksum (a damaged file; "
                      "delete it and rerun spinnet-describe).")
   return out

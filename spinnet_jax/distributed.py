@@ -23,6 +23,8 @@ import argparse
 import os
 from typing import Optional, Sequence, TypeVar
 
+from spinnet_jax.errors import InputError
+
 T = TypeVar("T")
 
 # The environment variables JAX's own `initialize` reads when its arguments are None.
@@ -74,7 +76,7 @@ def _from_env(name: str, value):
   try:
     return int(text)
   except ValueError:
-    raise ValueError(f"${_ENV[name]}={text!r}: expected a whole number.") from None
+    raise InputError(f"${_ENV[name]}={text!r}: expected a whole number.") from None
 
 
 def requested(coordinator_address: Optional[str] = None, num_processes: Optional[int] = None,
@@ -104,11 +106,11 @@ def initialize(coordinator_address: Optional[str] = None, num_processes: Optiona
                                         ("--num_processes", num_processes),
                                         ("--process_id", process_id)) if value is None]
     if missing:
-      raise ValueError(f"several processes need {', '.join(missing)} as well (or "
+      raise InputError(f"several processes need {', '.join(missing)} as well (or "
                        f"${', $'.join(_ENV.values())}); or pass --distributed alone on a SLURM, "
                        "Open MPI or Kubernetes cluster for JAX to detect them.")
     if num_processes < 1 or not 0 <= process_id < num_processes:
-      raise ValueError(f"--process_id {process_id} must be in 0..{num_processes - 1} "
+      raise InputError(f"--process_id {process_id} must be in 0..{num_processes - 1} "
                        f"(--num_processes {num_processes}).")
   import jax  # pylint: disable=g-import-not-at-top
   # CPU devices of different processes reach each other through gloo over TCP; the setting is

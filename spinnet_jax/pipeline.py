@@ -20,6 +20,7 @@ import numpy as np
 
 from spinnet_jax import metrics, registration, verdict as verdict_lib
 from spinnet_jax.registration import RegistrationError
+from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
 ICP_METHODS = ("point_to_point", "point_to_plane")
@@ -78,7 +79,7 @@ def _keypoint_pair(keypoints, source: np.ndarray, target: np.ndarray,
     if isinstance(keypoints, str) and "," in text:
       files = [s.strip() for s in text.split(",")]
       if len(files) != 2:
-        raise ValueError(f"keypoints {text!r}: give two files, 'SOURCE_FILE,TARGET_FILE'.")
+        raise InputError(f"keypoints {text!r}: give two files, 'SOURCE_FILE,TARGET_FILE'.")
       return (keypoints_lib.read_keypoint_file(files[0], source),
               keypoints_lib.read_keypoint_file(files[1], target))
     spec = _spec(keypoints)
@@ -86,7 +87,7 @@ def _keypoint_pair(keypoints, source: np.ndarray, target: np.ndarray,
   try:
     kp_source, kp_target = keypoints
   except (TypeError, ValueError):
-    raise ValueError("keypoints must be a spec string ('random:1000', 'voxel:0.05:1000', "
+    raise InputError("keypoints must be a spec string ('random:1000', 'voxel:0.05:1000', "
                      "'fps:1000') or a pair (source_keypoints, target_keypoints) of (K, 3) "
                      "arrays.") from None
   return np.asarray(kp_source, np.float64), np.asarray(kp_target, np.float64)
@@ -97,7 +98,7 @@ def _spec(keypoints):
   spec = keypoints if isinstance(keypoints, keypoints_lib.KeypointSpec) else \
       keypoints_lib.parse_spec(str(keypoints))
   if spec.method == "file":
-    raise ValueError(f"keypoints {str(keypoints)!r}: one file cannot hold the keypoints of two "
+    raise InputError(f"keypoints {str(keypoints)!r}: one file cannot hold the keypoints of two "
                      "clouds; give 'SOURCE_FILE,TARGET_FILE' or a method such as 'random:1000'.")
   return spec
 
@@ -111,7 +112,7 @@ def _sensors(sensor) -> tuple[np.ndarray, np.ndarray]:
     return array, array
   if array.shape == (2, 3):
     return array[0], array[1]
-  raise ValueError(f"sensor must be (x, y, z) for both clouds or ((x, y, z), (x, y, z)) for "
+  raise InputError(f"sensor must be (x, y, z) for both clouds or ((x, y, z), (x, y, z)) for "
                    f"source and target, got shape {array.shape}.")
 
 
@@ -121,7 +122,7 @@ def _icp_method(icp) -> Optional[str]:
   if icp is False or icp is None:
     return None
   if icp not in ICP_METHODS:
-    raise ValueError(f"icp={icp!r}: give True, False, or one of {', '.join(ICP_METHODS)}.")
+    raise InputError(f"icp={icp!r}: give True, False, or one of {', '.join(ICP_METHODS)}.")
   return icp
 
 
@@ -307,15 +308,15 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
   names = list(named)
   if sequence:
     if pairs is not None:
-      raise ValueError("give pairs or sequence=True, not both.")
+      raise InputError("give pairs or sequence=True, not both.")
     pairs = [(names[i], names[i - 1]) for i in range(1, len(names))]
   if pairs is None:
-    raise ValueError("register_many needs pairs=[(source, target), ...] or sequence=True.")
+    raise InputError("register_many needs pairs=[(source, target), ...] or sequence=True.")
   pairs = [tuple(names[p] if isinstance(p, int) and not isinstance(clouds, dict) else str(p)
                  for p in pair) for pair in pairs]
   missing = sorted({p for pair in pairs for p in pair} - set(names))
   if missing:
-    raise ValueError(f"pairs name clouds that were not given: {', '.join(missing[:5])}.")
+    raise InputError(f"pairs name clouds that were not given: {', '.join(missing[:5])}.")
   spec = _spec(keypoints)
   _icp_method(icp)
   describer = _Describer(model, preset=preset, batch_size=batch_size, precision=precision,

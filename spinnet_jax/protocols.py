@@ -20,6 +20,7 @@ import dataclasses
 from typing import Optional
 
 from spinnet_jax import metrics, ransac
+from spinnet_jax.errors import InputError
 
 PROTOCOLS = ("default", "published")
 
@@ -157,11 +158,11 @@ class Protocol:
                            ("ransac_scoring", ransac.SCORINGS),
                            ("kitti_errors", ("successful", "per_criterion"))):
       if getattr(self, field) not in allowed:
-        raise ValueError(f"Protocol.{field} must be one of {allowed}, got "
+        raise InputError(f"Protocol.{field} must be one of {allowed}, got "
                          f"{getattr(self, field)!r}.")
     if (self.num_keypoints is not None and self.num_keypoints < 1) or self.ransac_n < 3 or \
         not 0 <= self.ransac_confidence <= 1:
-      raise ValueError(f"Protocol needs num_keypoints >= 1 (or None: every keypoint of the "
+      raise InputError(f"Protocol needs num_keypoints >= 1 (or None: every keypoint of the "
                        f"files), ransac_n >= 3 and a confidence in [0, 1]; got "
                        f"{self.num_keypoints}, {self.ransac_n}, {self.ransac_confidence}.")
     self.ransac_rules()  # checks the iteration and validation counts
@@ -241,7 +242,7 @@ def make_protocol(name: str, dataset, preset=None, *, num_keypoints: Optional[in
     The Protocol.
   """
   if name not in PROTOCOLS:
-    raise ValueError(f"Unknown protocol {name!r}; choose one of {', '.join(PROTOCOLS)}.")
+    raise InputError(f"Unknown protocol {name!r}; choose one of {', '.join(PROTOCOLS)}.")
   common = dict(name=name, num_keypoints=num_keypoints, seed=seed, tau_1=tau_1, tau_2=tau_2,
                 register=register)
   # The scripts' RANSACConvergenceCriteria(50000, 1000) under open3d 0.10/0.11.

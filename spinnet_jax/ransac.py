@@ -41,6 +41,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from spinnet_jax.errors import InputError
+
 SCORINGS = ("correspondences", "nearest")
 _CHUNK = 1024  # hypotheses per proposal call
 _SLICE = 128  # hypotheses per scoring call
@@ -72,12 +74,12 @@ class RansacRules:
 
   def __post_init__(self):
     if self.scoring not in SCORINGS:
-      raise ValueError(f"RansacRules.scoring must be one of {SCORINGS}, got {self.scoring!r}.")
+      raise InputError(f"RansacRules.scoring must be one of {SCORINGS}, got {self.scoring!r}.")
     if self.max_iteration < 1 or (self.max_validation is not None and self.max_validation < 1):
-      raise ValueError(f"RansacRules needs max_iteration >= 1 and max_validation >= 1 or None; "
+      raise InputError(f"RansacRules needs max_iteration >= 1 and max_validation >= 1 or None; "
                        f"got {self.max_iteration}, {self.max_validation}.")
     if not 0.0 <= self.confidence <= 1.0:
-      raise ValueError(f"RansacRules.confidence must lie in [0, 1], got {self.confidence}.")
+      raise InputError(f"RansacRules.confidence must lie in [0, 1], got {self.confidence}.")
 
 
 # The scripts' RANSACConvergenceCriteria(50000, 1000) under open3d 0.10/0.11.
@@ -224,7 +226,7 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
   target = np.asarray(target, np.float64).reshape(-1, 3)
   corres = np.asarray(correspondences, np.int64).reshape(-1, 2)
   if ransac_n < 3:
-    raise ValueError(f"ransac_n must be at least 3, got {ransac_n}.")
+    raise InputError(f"ransac_n must be at least 3, got {ransac_n}.")
   if len(corres) and (corres.min() < 0 or corres[:, 0].max() >= len(source)
                       or corres[:, 1].max() >= len(target)):
     raise ValueError(f"correspondences index past the keypoints ({len(source)} source, "

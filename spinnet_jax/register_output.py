@@ -17,6 +17,7 @@ import pathlib
 import numpy as np
 
 from spinnet_jax import metrics
+from spinnet_jax.errors import InputError
 
 _STAGES = ("describe_source", "describe_target", "match", "ransac", "icp", "verdict")
 
@@ -60,7 +61,7 @@ def write_table(results, path, scale: float = 1.0) -> pathlib.Path:
     path.write_text(json.dumps(table, indent=1) + "\n")
     return path
   if path.suffix.lower() != ".csv":
-    raise ValueError(f"--table {path}: use a .csv or .json file.")
+    raise InputError(f"--table {path}: use a .csv or .json file.")
   flat = []
   for row in table:
     row = dict(row)
@@ -140,7 +141,7 @@ def write_aligned(path, source: np.ndarray, target: np.ndarray,
   import open3d as o3d  # pylint: disable=g-import-not-at-top
   path = pathlib.Path(path)
   if path.suffix.lower() not in (".ply", ".pcd"):
-    raise ValueError(f"--save_aligned {path}: use a .ply or .pcd file (a coloured point cloud).")
+    raise InputError(f"--save_aligned {path}: use a .ply or .pcd file (a coloured point cloud).")
   moved = metrics.transform_points(transform, np.asarray(source, np.float64))
   colours = np.concatenate([np.tile([1.0, 0.5, 0.05], (len(moved), 1)),
                             np.tile([0.12, 0.47, 0.71], (len(target), 1))])

@@ -20,6 +20,7 @@ import open3d as o3d
 
 from spinnet_jax import metrics
 from spinnet_jax import ransac as ransac_lib
+from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
 
@@ -130,7 +131,7 @@ def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarra
       source_descriptors.shape[1] != target_descriptors.shape[1] or \
       len(source_descriptors) != len(source_keypoints) or \
       len(target_descriptors) != len(target_keypoints):
-    raise ValueError(f"Descriptors must be (K, D) rows of their keypoints with one D; got "
+    raise InputError(f"Descriptors must be (K, D) rows of their keypoints with one D; got "
                      f"{source_descriptors.shape} for {len(source_keypoints)} and "
                      f"{target_descriptors.shape} for {len(target_keypoints)} keypoints.")
   if min(len(source_keypoints), len(target_keypoints)) < ransac_n:

@@ -17,6 +17,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from spinnet_jax.errors import InputError
+
 # The bounds tests/test_parity.py asserts (cosine, and 1e-4 per entry for "within"): on the
 # development machine these patches come within 4.6e-6 (3dmatch) and 2.1e-6 (kitti) of the
 # reference, so the bounds leave room for other CPUs and GPUs and none for a wrong weight.
@@ -64,7 +66,7 @@ def check(name: str = "3dmatch", model=None, reference: Optional[dict] = None) -
   import spinnet_jax  # pylint: disable=g-import-not-at-top  (JAX only when checking)
   reference = golden() if reference is None else reference
   if name not in MODELS:
-    raise ValueError(f"model {name!r}: the self-check has references for {', '.join(MODELS)}.")
+    raise InputError(f"model {name!r}: the self-check has references for {', '.join(MODELS)}.")
   loaded = spinnet_jax.load_pretrained(name) if model is None else model
   ours = np.asarray(spinnet_jax.describe_patches(reference[f"{name}_patches"], model=loaded,
                                                  normalize=False), np.float64)

@@ -17,6 +17,7 @@ from typing import Iterable, Optional
 import numpy as np
 
 from spinnet_jax.keypoints import KeypointSpec, sample_keypoints
+from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
 
@@ -218,7 +219,7 @@ class ScaledDataset(RegistrationDataset):
 
   def __init__(self, base: RegistrationDataset, scale: float):
     if not np.isfinite(scale) or scale <= 0:
-      raise ValueError(f"--scale {scale}: give a positive factor (0.001 turns millimetres into "
+      raise InputError(f"--scale {scale}: give a positive factor (0.001 turns millimetres into "
                        "metres).")
     self.base, self.scale = base, float(scale)
     self.name = base.name
