@@ -23,6 +23,7 @@ from spinnet_jax import compilation
 from spinnet_jax import device_memory
 from spinnet_jax import input_checks
 from spinnet_jax import model as model_lib
+from spinnet_jax import programs
 from spinnet_jax import network as network_lib
 from spinnet_jax import patches as patches_lib
 from spinnet_jax import spatial_transformer
@@ -348,7 +349,7 @@ def pure_describe(graphdef, params, preset: Preset, points: jax.Array, keypoints
     keypoints = jnp.concatenate([keypoints, jnp.repeat(keypoints[:1], pad, 0)])
 
   def one_batch(args):
-    return model_lib.batch_coordinates_descriptors(graphdef, params, *args, preset, precision)
+    return programs.batch_coordinates_descriptors(graphdef, params, *args, preset, precision)
 
   raw = jax.lax.map(one_batch, (offsets.reshape(-1, batch, *offsets.shape[1:]),
                                 keypoints.reshape(-1, batch, 3)))

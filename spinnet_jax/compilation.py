@@ -22,9 +22,9 @@ logger = logging.getLogger(__name__)
 
 Precision = Literal["float32", "bfloat16"]
 
-# XLA:CPU's YNNPACK fusions (on by default in jaxlib 0.10) ran this network's float32
-# convolutions at 111 GFLOP/s against 188 with them off (PERF_NOTES.md); bfloat16 dots, on the
-# other hand, only reach AMX speed (820-950 GFLOP/s) with YNNPACK on.
+# XLA:CPU's YNNPACK fusions (on by default in jaxlib 0.10) run this network's float32
+# convolutions slower than XLA's own kernels (PERF_NOTES.md, docs/speed.md); bfloat16 dots, on
+# the other hand, reach AMX speed only with YNNPACK on.
 _YNN_FUSIONS_OFF = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 # Option sets this jaxlib refused ("No such compile option"); programs then use XLA's defaults.

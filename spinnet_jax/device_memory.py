@@ -85,11 +85,11 @@ def network_batch_size(model, precision: str = "float32") -> int:
   """The accelerator batch of `model`'s network program on the local devices (cached)."""
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import programs  # pylint: disable=g-import-not-at-top
   devices = tuple(jax.local_devices())
   key = (model.graphdef, model.preset, precision, devices)
   if key not in _CHOSEN:
-    program = model_lib.network_program(model.graphdef, model.preset, precision)
+    program = programs.network_program(model.graphdef, model.preset, precision)
     n = model.preset.points_per_patch
     params = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), model.params)
 

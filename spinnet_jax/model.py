@@ -20,7 +20,7 @@ from flax import nnx
 from spinnet_jax import compilation
 from spinnet_jax import network as network_lib
 from spinnet_jax import presets as presets_lib
-from spinnet_jax import spatial_transformer
+from spinnet_jax import programs
 from spinnet_jax import torch_checkpoint
 from spinnet_jax import weights as weights_lib
 from spinnet_jax.errors import InputError
@@ -94,50 +94,8 @@ class SpinNetModel:
     a multiple of the number of local devices (`describe` pads for you). `precision` is the
     network's arithmetic, "float32" (parity) or "bfloat16" (see `spinnet_jax.describe`).
     """
-    return network_program(self.graphdef, self.preset, precision)(self._params, offsets,
+    return programs.network_program(self.graphdef, self.preset, precision)(self._params, offsets,
                                                                    keypoints)
-
-
-def batch_coordinates_descriptors(graphdef: nnx.GraphDef, params: nnx.State,
-                                  offsets: jax.Array, keypoints: jax.Array,
-                                  preset: presets_lib.Preset,
-                                  precision: compilation.Precision = "float32") -> jax.Array:
-  """Raw descriptors of a batch of centred patches, pure (the body of every network program)."""
-  network = nnx.merge(graphdef, params)
-  # Planar coordinates straight into the network: XLA fuses the voxel gathers into the point
-  # layer, so the (B, J, K, L, k_v, 3) volume is never stored.
-  return network.from_coordinates(
-      *spatial_transformer.voxel_coordinates(offsets, keypoints, preset), precision=precision)
-
-
-_PROGRAMS: dict = {}
-
-
-def network_program(graphdef: nnx.GraphDef, preset: presets_lib.Preset,
-                    precision: compilation.Precision = "float32") -> compilation.Program:
-  """`(params, offsets, keypoints) -> raw descriptors`, compiled once per structure, preset and
-  precision (each precision has its own XLA options, `compilation.compiler_options`).
-
-  Several local devices each take a slice of the batch (`shard_map`, so that the spatial
-  transformer's per-patch loop is split too rather than gathered onto every device).
-  """
-  network_lib.check_precision(precision)
-  devices = tuple(jax.local_devices())
-  key = (graphdef, preset, precision, devices)
-  if key not in _PROGRAMS:
-    def local(params, offsets, keypoints):
-      return batch_coordinates_descriptors(graphdef, params, offsets, keypoints, preset,
-                                           precision)
-
-    fun = local
-    if len(devices) > 1:
-      mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
-      spec = jax.sharding.PartitionSpec
-      fun = jax.shard_map(local, mesh=mesh, in_specs=(spec(), spec("batch"), spec("batch")),
-                          out_specs=spec("batch"))
-    _PROGRAMS[key] = compilation.Program(
-        fun, f"the SpinNet network ({preset.name} preset, {precision})", precision=precision)
-  return _PROGRAMS[key]
 
 
 # The preset each release's weights go with, by release name and by the name a file carries.

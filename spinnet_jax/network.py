@@ -7,7 +7,7 @@ and a global max: a 32-d descriptor (SPEC.md section 3). "Cylindrical" means wra
 along azimuth only; elevation is zero-padded (it is not periodic) and the radial axis is not padded.
 
 For speed on CPU each 3x3x3 convolution is evaluated as one 2D convolution over (elevation,
-azimuth) with the three radial slices stacked into channels: XLA:CPU runs that 3-6x faster than its
+azimuth) with the three radial slices stacked into channels: XLA:CPU runs that much faster than its
 native 3D convolution (PERF_NOTES.md). The arithmetic is the same cross-correlation. The zero
 padding along elevation is done by the convolution itself, with one spare output row that keeps
 XLA:CPU's slower YNNPACK fusion away from it under XLA's default options (`_convolve`). In inference
@@ -55,7 +55,7 @@ def _convolve(x: jax.Array, kernel: jax.Array, dilation: int, pad: int,
   The zero padding along elevation happens inside the convolution, with one extra row below
   that is sliced off again. That row is the point: XLA:CPU hands a 2D NHWC convolution to its
   YNNPACK fusion (on by default in jaxlib 0.10) unless the output is larger than the input,
-  and YNNPACK ran these convolutions 3-5x slower than XLA's own (Eigen) convolution. With the
+  and YNNPACK runs these convolutions slower than XLA's own (Eigen) one (docs/speed.md). With the
   extra row the network runs at Eigen speed under XLA's default options too, so it stays fast
   inside a user's own `jax.jit` (benchmarks/api_speed.py; tests/test_backend_paths.py checks
   the compiled program). The extra row costs 1/40 of the work and is never read.
@@ -86,8 +86,8 @@ def _wrapped_buffer(x: jax.Array, azimuth_axis: int) -> jax.Array:
   """`wrap_azimuth(x, 1, azimuth_axis)` written as updates of one buffer, not as a concatenation.
 
   For the point layer's output: XLA fuses the producer of a concatenation into it, and the fused
-  point layer then ran in scalar code (the network took 367 instead of 341 ms per batch of 8 on
-  2 cores). Written into a buffer, the point layer stays one vectorised loop over its own shape.
+  point layer then runs in scalar code. Written into a buffer, the point layer stays one
+  vectorised loop over its own shape.
   """
   sectors = x.shape[azimuth_axis]
   shape = list(x.shape)
@@ -236,7 +236,7 @@ class SpinNet(nnx.Module):
     if folded:
       # The max over the k_v points as a chain of elementwise maxima, one point at a time: XLA:CPU
       # emits that as one vectorised loop over (voxel, feature), where `jnp.max(h, axis=-2)` became
-      # a reduction it ran in scalar code (39 against 12.5 ms per batch of 8, 3dmatch, 2 cores).
+      # a reduction it runs in scalar code (docs/speed.md).
       # Its consumer must not be a concatenation (`radial_features`, `_wrapped_buffer`).
       # Three broadcast multiply-adds rather than a 3-wide dot, so the (.., k_v, 16) embedding is
       # never stored (PERF_NOTES.md).
@@ -303,8 +303,8 @@ class SpinNet(nnx.Module):
 def unfilled_spinnet() -> SpinNet:
   """A SpinNet whose variables are shapes only, for loading weights into.
 
-  `SpinNet(rngs=...)` runs about 40 random initialisers, each compiled on first use: 10-90 s of
-  start-up on 2 CPU cores for values that loading weights overwrites at once. `nnx.eval_shape`
+  `SpinNet(rngs=...)` runs about 40 random initialisers, each compiled on first use: a long
+  start-up for values that loading weights overwrites at once. `nnx.eval_shape`
   builds the same structure without running them; every variable must then be filled (by
   `nnx.update` with a complete state) before the network is used.
   """

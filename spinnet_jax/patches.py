@@ -25,11 +25,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from spinnet_jax.ball_query import WORD_BITS, first_hits, pack_hits
 from spinnet_jax.errors import InputError
 from spinnet_jax.presets import Preset
-from spinnet_jax.spatial_transformer import first_hits, pack_hits
 
-_WORD_BITS = 32
 KEYPOINT_ROW = -1  # index meaning "the keypoint itself" in neighbour index arrays
 
 
@@ -119,9 +118,9 @@ def neighbour_rows(scanned: jax.Array, keypoints: jax.Array, preset: Preset,
   scanned, keypoints = jax.lax.stop_gradient(scanned), jax.lax.stop_gradient(keypoints)
   words = pack_hits(keypoints, scanned, preset.support_radius)
   if num_points is not None:
-    bit = jnp.arange(scanned.shape[0], dtype=jnp.int32).reshape(-1, _WORD_BITS)
+    bit = jnp.arange(scanned.shape[0], dtype=jnp.int32).reshape(-1, WORD_BITS)
     valid = jnp.sum(jnp.where(bit < num_points, jnp.left_shift(
-        jnp.uint32(1), jnp.arange(_WORD_BITS, dtype=jnp.uint32)), jnp.uint32(0)),
+        jnp.uint32(1), jnp.arange(WORD_BITS, dtype=jnp.uint32)), jnp.uint32(0)),
                     axis=-1, dtype=jnp.uint32)
     words = words & valid[None, :]
   hits, counts = first_hits(words, n)
@@ -157,9 +156,9 @@ def pad_cloud(points: jax.Array, size: int | None = None) -> tuple[jax.Array, ja
     num_points: int32 scalar N, for `neighbour_rows(..., num_points=...)`.
   """
   num = points.shape[0]
-  size = num + (-num) % _WORD_BITS if size is None else size
-  if size % _WORD_BITS or size < num:
-    raise ValueError(f"pad_cloud: size must be a multiple of {_WORD_BITS} and at least {num}, "
+  size = num + (-num) % WORD_BITS if size is None else size
+  if size % WORD_BITS or size < num:
+    raise ValueError(f"pad_cloud: size must be a multiple of {WORD_BITS} and at least {num}, "
                      f"got {size}.")
   padded = jnp.concatenate([points, jnp.zeros((size - num, 3), points.dtype)]) if size > num \
       else points

@@ -19,15 +19,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from spinnet_jax.ball_query import WORD_BITS, first_hits_few_words, pack_hits
 from spinnet_jax.presets import Preset
 
-_WORD_BITS = 32
 # Voxels per step of the dense query's loop (bounds its temporaries; see voxel_query_dense).
 _DENSE_VOXEL_BLOCK = 2048
-# From this many words per row on, `first_hits_few_words` locates each slot's word by counting and
-# gathers it (single core, 3dmatch, 8 golden patches: the voxel query 13.3 -> 12.7 ms per patch,
-# and 4.2 -> 2.8 s to compile, as the unrolled select loop no longer runs over up to 64 words).
-_GATHER_WORDS = 8
 # Full float32 for the few small products here: JAX's default on GPU is TF32, which would move
 # points across voxel boundaries. On CPU it changes nothing.
 _FULL = jax.lax.Precision.HIGHEST
@@ -127,138 +123,13 @@ def _sector_spins(preset: Preset) -> np.ndarray:
   return spins
 
 
-def pack_hits(queries: jax.Array, points: jax.Array, radius: float) -> jax.Array:
-  """Bit-packed membership: bit b of word w of row q is set iff point 32w+b is inside ball q.
-
-  A point is inside iff ((dx^2 + dy^2) + dz^2) < radius^2 (strictly), each operation rounded to
-  float32 as in the published CPU/CUDA kernels, so ball membership is reproduced exactly. Packing
-  32 tests into one word keeps memory at n/8 bytes per query instead of n booleans.
-
-  Args:
-    queries: (q, 3) float32 ball centres.
-    points: (n, 3) float32 points, scanned in row order; n must be a multiple of 32.
-    radius: ball radius.
-
-  Returns:
-    (q, n // 32) uint32 words.
-  """
-  n = points.shape[0]
-  if n % _WORD_BITS:
-    raise ValueError(f"pack_hits needs a multiple of {_WORD_BITS} points, got {n}.")
-  r2 = np.float32(radius) * np.float32(radius)
-  p = points.reshape(1, n // _WORD_BITS, _WORD_BITS, 3)
-  q = queries[:, None, None, :]
-  d = q - p
-  # max(., 0) is a no-op on a square, but it stands between each multiply and the following add,
-  # so the compiler cannot contract them into a fused multiply-add (which rounds once instead of
-  # twice and moves points across ball boundaries).
-  sq = jnp.maximum(d * d, 0.0)
-  d2 = (sq[..., 0] + sq[..., 1]) + sq[..., 2]
-  bits = jnp.left_shift(jnp.uint32(1), jnp.arange(_WORD_BITS, dtype=jnp.uint32))
-  return jnp.sum(jnp.where(d2 < r2, bits, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)
-
-
-def first_hits(words: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
-  """The indices of the first `k` set bits of each row, in index order.
-
-  This is an ordered selection, not a nearest-neighbour search: the published ball query keeps
-  the first k hits in row order, and the released weights were trained with exactly that choice.
-
-  Args:
-    words: (q, w) uint32 bit-packed membership from `pack_hits`.
-    k: slots per row.
-
-  Returns:
-    indices: (q, k) int32, index of the s-th hit (0 where there is none).
-    counts: (q,) int32, number of hits of the row (not capped at k).
-  """
-  num_words = words.shape[1]
-  counts_per_word = jax.lax.population_count(words).astype(jnp.int32)
-  cumulative = jnp.cumsum(counts_per_word, axis=1)  # inclusive prefix counts
-  counts = cumulative[:, -1]
-  slot = jnp.arange(k, dtype=jnp.int32)[None, :]
-  # Binary search for the word holding hit `slot`: the number of words whose inclusive count is
-  # <= slot. Unrolled over the static word count; each step is one gather per (row, slot).
-  word = jnp.zeros((words.shape[0], k), jnp.int32)
-  step = 1 << max(num_words - 1, 0).bit_length()
-  while step:
-    probe = jnp.minimum(word + step - 1, num_words - 1)
-    below = (jnp.take_along_axis(cumulative, probe, axis=1) <= slot) & (word + step <= num_words)
-    word = jnp.where(below, word + step, word)
-    step //= 2
-  word = jnp.minimum(word, num_words - 1)
-  before = jnp.take_along_axis(cumulative - counts_per_word, word, axis=1)
-  rank = slot - before  # which set bit inside the word
-  bits = jnp.take_along_axis(words, word, axis=1)
-  position = _select_bit(bits, rank)
-  indices = word * _WORD_BITS + position
-  return jnp.where(slot < counts[:, None], indices, 0), counts
-
-
-def first_hits_few_words(words: jax.Array, k: int, slot_major: bool = False
-                         ) -> tuple[jax.Array, jax.Array]:
-  """`first_hits` for rows of a few words (up to ~64), with at most two gathers per slot.
-
-  Slot s of a row lies in the word whose exclusive and inclusive prefix counts bracket s. For
-  rows of fewer than `_GATHER_WORDS` words one pass over the words finds it for every slot at
-  once with selects, which XLA:CPU vectorises; for longer rows each slot counts the words before
-  its own and gathers that word. The binary search of `first_hits` needs a gather per step
-  (2-3x slower at this size).
-  Same results as `first_hits`, except that slots past a row's count are unspecified (callers
-  mask them with the returned counts). `slot_major=True` returns the indices as (k, q), the
-  layout they are computed in, so that a caller looping over many blocks of rows can transpose
-  them once after the loop.
-  """
-  num_rows, num_words = words.shape
-  words_t = words.T  # (w, q): the rows run along the vectorised axis
-  per_word = jax.lax.population_count(words_t).astype(jnp.int32)
-  # Not jnp.cumsum: XLA:CPU runs that as a reduce-window of quadratic cost in scalar code (0.4 ms
-  # per call at 32 words); the log-depth scan is a few vectorised adds.
-  inclusive = jax.lax.associative_scan(jnp.add, per_word, axis=0)
-  exclusive = inclusive - per_word
-  slot = jnp.arange(k, dtype=jnp.int32)[:, None]
-  if num_words >= _GATHER_WORDS:
-    # Many words: count the words before each slot's (one compare and add per word and slot)
-    # and fetch its word and prefix with two gathers, instead of three selects per word and slot.
-    word = jnp.sum((inclusive[:, None, :] <= slot[None]).astype(jnp.int32), axis=0)
-    word = jnp.minimum(word, num_words - 1)
-    bits = jnp.take_along_axis(words_t, word, axis=0, mode="promise_in_bounds")
-    before = jnp.take_along_axis(exclusive, word, axis=0, mode="promise_in_bounds")
-  else:
-    word = jnp.zeros((k, num_rows), jnp.int32)
-    bits = jnp.zeros((k, num_rows), jnp.uint32)
-    before = jnp.zeros((k, num_rows), jnp.int32)
-    for w in range(num_words):
-      here = (exclusive[w][None] <= slot) & (slot < inclusive[w][None])
-      word = jnp.where(here, w, word)
-      bits = jnp.where(here, words_t[w][None], bits)
-      before = jnp.where(here, exclusive[w][None], before)
-  indices = word * _WORD_BITS + _select_bit(bits, slot - before)
-  return (indices if slot_major else indices.T), inclusive[-1]
-
-
-def _select_bit(bits: jax.Array, rank: jax.Array) -> jax.Array:
-  """Position of the rank-th (0-based) set bit of each 32-bit word, by halving: 5 popcounts."""
-  position = jnp.zeros_like(rank)
-  width = _WORD_BITS // 2
-  while width:
-    low_mask = jnp.uint32((1 << width) - 1)
-    low = jax.lax.population_count(jnp.right_shift(bits, position.astype(jnp.uint32)) &
-                                   low_mask).astype(jnp.int32)
-    go_high = rank >= low
-    rank = jnp.where(go_high, rank - low, rank)
-    position = jnp.where(go_high, position + width, position)
-    width //= 2
-  return position
-
-
 def _candidate_buckets(num_points: int) -> tuple[int, ...]:
   """Candidate-list sizes the voxel query chooses from: n, n/2, n/4, ... down to 64 points."""
-  n = num_points + (-num_points) % _WORD_BITS
+  n = num_points + (-num_points) % WORD_BITS
   sizes = {n}
   divisor = 2
-  while n // divisor >= 2 * _WORD_BITS:
-    sizes.add((n // divisor) // _WORD_BITS * _WORD_BITS)
+  while n // divisor >= 2 * WORD_BITS:
+    sizes.add((n // divisor) // WORD_BITS * WORD_BITS)
     divisor *= 2
   return tuple(sorted(sizes))
 
@@ -330,13 +201,13 @@ def voxel_query_dense(aligned: jax.Array, preset: Preset, index_dtype=jnp.int32
                       ) -> tuple[jax.Array, jax.Array]:
   """`voxel_query` as a brute-force scan: every voxel ball tests every point of the patch.
 
-  The voxels go through in blocks of `_DENSE_VOXEL_BLOCK` (a loop): the slot search of a block
-  holds a (words, k_v, voxels) comparison that, for all 28,800 voxels of the 3dmatch grid at
-  once, took 239 MiB of temporaries per patch (XLA:CPU's memory_analysis, batch under vmap);
-  in blocks of 2048 it takes 20 MiB, with the same indices and counts (each voxel is independent).
+  The voxels go through in blocks of `_DENSE_VOXEL_BLOCK` (a loop), because the slot search of a
+  block holds a (words, k_v, voxels) comparison: for every voxel at once that is an order of
+  magnitude more temporary memory per patch (docs/scaling.md has the figures). Each voxel is
+  independent, so the indices and counts are the same.
   """
   n = aligned.shape[0]
-  padded = jnp.concatenate([aligned, jnp.full(((-n) % _WORD_BITS, 3), np.float32(1e30),
+  padded = jnp.concatenate([aligned, jnp.full(((-n) % WORD_BITS, 3), np.float32(1e30),
                                               aligned.dtype)])
   centres = voxel_centres(preset)
   num_voxels = centres.shape[0]
@@ -472,7 +343,7 @@ def _take_rows(values: jax.Array, rows: jax.Array) -> jax.Array:
 
   One flat gather with XLA's own bounds handling (`promise_in_bounds`: XLA clamps) instead of
   a vmapped gather with jnp's default masking: the rows come from `voxel_query` and are always in
-  range, and on XLA:CPU the flat form ran 1.6x faster (7 against 11 ms per patch on one core).
+  range, and on XLA:CPU the flat form is the faster one (docs/speed.md).
   """
   if values.ndim == 1:
     return values.at[rows].get(mode="promise_in_bounds")
@@ -516,8 +387,7 @@ def voxel_lookup(offsets: jax.Array, keypoints: jax.Array, preset: Preset
   keypoints = jnp.asarray(keypoints, jnp.float32)
 
   # Row indices in int16 where they fit: the per-patch loop writes them and three gathers read
-  # them, so half the bytes made the transformer faster (single core: gathers 7.3 -> 6.3 ms per
-  # patch).
+  # them, so half the bytes is less memory traffic.
   index_dtype = jnp.int16 if offsets.shape[1] <= np.iinfo(np.int16).max else jnp.int32
 
   def one(args):
@@ -526,7 +396,7 @@ def voxel_lookup(offsets: jax.Array, keypoints: jax.Array, preset: Preset
 
   # On CPU a loop rather than vmap over the batch keeps one patch's bit masks alive at a time and
   # stops XLA from duplicating the ordered selection into its consumers (see PERF_NOTES.md); the
-  # gathers that follow are batched outside the loop, where XLA:CPU runs them 3x faster. Wide
+  # gathers that follow are batched outside the loop, where XLA:CPU runs them faster. Wide
   # parallel devices want the whole batch at once.
   return jax.lax.platform_dependent(
       offsets, keypoints, cpu=lambda o, k: jax.lax.map(one, (o, k)),

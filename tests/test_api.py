@@ -12,7 +12,7 @@ import pytest
 
 import spinnet_jax
 from spinnet_jax import compilation
-from spinnet_jax import model as model_lib
+from spinnet_jax import programs
 from helpers import random_model, random_rotation, small_preset, surface_cloud
 
 PRESET = small_preset("3dmatch", points_per_patch=256)
@@ -275,8 +275,8 @@ def test_bfloat16_reaches_the_network_with_a_program_of_its_own(model, cloud):
   full = spinnet_jax.describe_patches(patches, model=model)
   half = spinnet_jax.describe_patches(patches, model=model, precision="bfloat16")
   assert np.sum(full * half, axis=1).min() > 0.99 and not np.array_equal(full, half)
-  program = model_lib.network_program(model.graphdef, PRESET, "bfloat16")
-  assert program is not model_lib.network_program(model.graphdef, PRESET)
+  program = programs.network_program(model.graphdef, PRESET, "bfloat16")
+  assert program is not programs.network_program(model.graphdef, PRESET)
   assert program.options == compilation.compiler_options(precision="bfloat16")
   # describe's four patches have the same shapes: the bfloat16 program compiled once serves both.
   described = spinnet_jax.describe(cloud, cloud[:4], model=model, precision="bfloat16")

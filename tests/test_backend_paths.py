@@ -18,6 +18,7 @@ import pytest
 from flax import nnx
 
 from helpers import random_model, small_preset, surface_cloud
+from spinnet_jax import ball_query
 from spinnet_jax import network as network_lib
 from spinnet_jax import spatial_transformer as st
 from spinnet_jax.presets import get_preset
@@ -74,7 +75,7 @@ def test_dense_query_equals_pruned_on_golden_patches(golden):
   np.testing.assert_array_equal(dense[0], pruned[0])
 
 
-@pytest.mark.parametrize("num_words", [1, 3, st._GATHER_WORDS - 1, st._GATHER_WORDS, 20, 64])
+@pytest.mark.parametrize("num_words", [1, 3, ball_query.GATHER_WORDS - 1, ball_query.GATHER_WORDS, 20, 64])
 def test_first_hits_few_words_both_formulations_match_a_reference(num_words):
   # Rows of fewer than _GATHER_WORDS words take the select scan, longer ones the count-and-gather
   # form; both must give the first k set bits in index order, in either layout.
@@ -86,8 +87,8 @@ def test_first_hits_few_words_both_formulations_match_a_reference(num_words):
   for b in range(32):
     words |= bits[:, b::32].astype(np.uint32) << np.uint32(b)
   k = 30
-  hits, counts = jax.jit(lambda w: st.first_hits_few_words(w, k))(jnp.asarray(words))
-  hits_t, counts_t = jax.jit(lambda w: st.first_hits_few_words(w, k, slot_major=True))(
+  hits, counts = jax.jit(lambda w: ball_query.first_hits_few_words(w, k))(jnp.asarray(words))
+  hits_t, counts_t = jax.jit(lambda w: ball_query.first_hits_few_words(w, k, slot_major=True))(
       jnp.asarray(words))
   np.testing.assert_array_equal(np.asarray(hits_t).T, hits)
   np.testing.assert_array_equal(counts_t, counts)

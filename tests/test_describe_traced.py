@@ -10,6 +10,7 @@ import pytest
 import spinnet_jax
 from spinnet_jax import api
 from spinnet_jax import model as model_lib
+from spinnet_jax import programs
 from helpers import random_model, surface_cloud
 from test_api import PRESET, cloud, model  # pylint: disable=unused-import (shared fixtures)
 
@@ -71,7 +72,7 @@ def test_clouds_of_similar_sizes_and_reloaded_models_compile_once(cloud):
   preset = PRESET.replace(name="compile_count")  # programs of its own, counted from zero
   search = api.neighbour_search(preset)
   first = random_model(preset, seed=1)
-  network = model_lib.network_program(first.graphdef, preset)
+  network = programs.network_program(first.graphdef, preset)
   rng = np.random.default_rng(5)
   for size, seed in ((20_000, 1), (21_000, 2), (23_000, 1)):
     points = surface_cloud(rng, size, 0.5)

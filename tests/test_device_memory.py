@@ -9,7 +9,7 @@ import pytest
 
 from helpers import random_model, small_preset
 from spinnet_jax import device_memory
-from spinnet_jax import model as model_lib
+from spinnet_jax import programs
 from spinnet_jax import spatial_transformer
 from spinnet_jax.presets import get_preset
 
@@ -62,7 +62,7 @@ def test_too_little_memory_runs_one_patch_with_a_warning(caplog):
 def test_measured_cost_predicts_a_larger_batch():
   """memory_analysis of the CPU network program: linear in the batch, as the rule assumes."""
   model = random_model(small_preset(points_per_patch=128, elevation_rings=10))
-  program = model_lib.network_program(model.graphdef, model.preset)
+  program = programs.network_program(model.graphdef, model.preset)
   params = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), model.params)
   n = model.preset.points_per_patch
 
@@ -89,7 +89,7 @@ def test_the_describe_program_lowers_for_cuda_on_a_cpu(precision):
   """The GPU program (dense query, vmapped patches) lowers without a GPU: no CPU-only op."""
   model = random_model(small_preset(elevation_rings=10, points_per_patch=256))
   params = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), model.params)
-  fun = jax.jit(lambda p, o, k: model_lib.batch_coordinates_descriptors(
+  fun = jax.jit(lambda p, o, k: programs.batch_coordinates_descriptors(
       model.graphdef, p, o, k, model.preset, precision))
   args = (params, jax.ShapeDtypeStruct((4, 256, 3), jnp.float32),
           jax.ShapeDtypeStruct((4, 3), jnp.float32))

@@ -53,7 +53,7 @@ _IMPORT_AFTER_JAX = """
     model = random_model(small_preset("3dmatch", points_per_patch=256), seed=1)
     cloud = surface_cloud(np.random.default_rng(0), 3000, 0.5)
     out = spinnet_jax.describe(cloud, cloud[:4], model=model)
-    program = spinnet_jax.model.network_program(model.graphdef, model.preset)
+    program = spinnet_jax.programs.network_program(model.graphdef, model.preset)
     offsets = np.zeros((8, 256, 3), np.float32)
     ours = program.compile(model.params, offsets, cloud[:8].astype(np.float32)).as_text()
     print("RESULT" + json.dumps(dict(
@@ -108,7 +108,7 @@ _TWO_DEVICES = """
     described = spinnet_jax.describe(cloud, cloud[:6], model=model)
     patches = np.load({patches!r})
     from_patches = spinnet_jax.describe_patches(patches, model=model)
-    program = spinnet_jax.model.network_program(model.graphdef, model.preset)
+    program = spinnet_jax.programs.network_program(model.graphdef, model.preset)
     network_hlo = program.compile(model.params, np.zeros((8, 256, 3), np.float32),
                                   np.ones((8, 3), np.float32)).as_text()
     np.savez({out!r}, described=described, from_patches=from_patches)
