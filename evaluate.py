@@ -12,7 +12,8 @@ import sys
 from absl import app, flags
 
 import spinnet_jax
-from spinnet_jax import cli, distributed, evaluation, protocols
+from spinnet_jax import distributed, evaluation, protocols
+from spinnet_jax.cli import common as cli
 from spinnet_jax.errors import InputError
 from spinnet_jax.network import PRECISIONS
 

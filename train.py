@@ -100,7 +100,7 @@ def _check_config() -> None:
 
 
 def main(argv):
-  from spinnet_jax import cli  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.cli import common as cli  # pylint: disable=g-import-not-at-top
   cli.plain_log_lines(_VERBOSE.value)
   if len(argv) > 1:
     print(f"train.py: error: unexpected arguments: {' '.join(argv[1:])} (see train.py --help)",
@@ -144,7 +144,7 @@ def _train() -> int:
 
 
 if __name__ == "__main__":
-  from spinnet_jax import cli  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.cli import common as cli  # pylint: disable=g-import-not-at-top
   cli.quiet_startup_noise()
   if any(a in ("-h", "--help", "-?", "--helpshort") for a in sys.argv[1:]):
     print(_help_text(sys.argv))

@@ -48,7 +48,7 @@ def _port() -> int:
 
 
 def _commands(listing, output_dir, args, processes: int) -> list[list[str]]:
-  base = [sys.executable, "-m", "spinnet_jax.describe_cli", str(listing), "--output_dir",
+  base = [sys.executable, "-m", "spinnet_jax.cli.describe", str(listing), "--output_dir",
           str(output_dir), "--keypoints", f"random:{args.keypoints}"]
   if args.batch_size:
     base += ["--batch_size", str(args.batch_size)]

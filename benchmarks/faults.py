@@ -182,7 +182,7 @@ def cloud_faults(shared, scratch):
 
   @fault("cloud: truncated fragment through spinnet-register")
   def _(log):
-    result = subprocess.run([sys.executable, "-m", "spinnet_jax.cli", str(half),
+    result = subprocess.run([sys.executable, "-m", "spinnet_jax.cli.register", str(half),
                              str(fragment)], capture_output=True, text=True, cwd=ROOT,
                             check=False, timeout=300)
     if result.returncode != 0 and "truncated" in result.stderr and "Traceback" not in \

@@ -89,7 +89,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   parser.add_argument("--model", choices=MODELS + ("all",), default="all",
                       help="which released weights to check (default all)")
   args = parser.parse_args(argv)
-  from spinnet_jax import cli, weights  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import weights  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.cli import common as cli  # pylint: disable=g-import-not-at-top
   cli.quiet_startup_noise()
   cli.plain_log_lines(False)
   names = MODELS if args.model == "all" else (args.model,)

@@ -124,7 +124,7 @@ def test_spinnet_describe_on_two_processes_writes_the_one_process_folder(tmp_pat
   clouds.mkdir()
   for i in range(3):
     np.save(clouds / f"scan_{i}.npy", surface_cloud(rng, 3000 + 500 * i, 1.0))
-  args = ["-m", "spinnet_jax.describe_cli", str(clouds / "*.npy"), "--output_dir",
+  args = ["-m", "spinnet_jax.cli.describe", str(clouds / "*.npy"), "--output_dir",
           str(tmp_path / "two"), "--keypoints", "random:8", "--seed", "5"]
   codes = mp.run_job(args, 2, tmp_path / "log", timeout_s=_HUNG_S, env=mp.child_env(
       SPINNET_JAX_HOME=str(weights_home)))

@@ -12,14 +12,15 @@ import sys
 import numpy as np
 import pytest
 
-from spinnet_jax import cli, metrics
+from spinnet_jax import metrics
+from spinnet_jax.cli import register as cli
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 ABSL_LINE = re.compile(r"^[IWEF]\d{4} \d\d:\d\d:\d\d\.\d+ +\d+ \S+:\d+\]")
 PLAIN_LINE = re.compile(r"^\d\d:\d\d:\d\d (INFO|WARNING|ERROR|DEBUG) \S")
 
 COMMANDS = {"train.py": [str(REPO / "train.py")], "evaluate.py": [str(REPO / "evaluate.py")],
-            "spinnet-register": ["-m", "spinnet_jax.cli"]}
+            "spinnet-register": ["-m", "spinnet_jax.cli.register"]}
 
 
 def _run(command, *args, cwd=None, home=None):
@@ -128,10 +129,13 @@ def test_train_py_logs_plain_lines(tmp_path):
 
 
 def test_the_library_never_sets_log_formats():
-  # Only entry points call plain_log_lines (spinnet-register's cli.py and the main() of
+  # Only entry points call plain_log_lines (the commands in spinnet_jax/cli/ and the main() of
   # `python -m spinnet_jax.selfcheck`); the library modules never do.
-  users = [p.name for p in (REPO / "spinnet_jax").rglob("*.py")
-           if "plain_log_lines(" in p.read_text() and p.name not in ("cli.py", "selfcheck.py")]
+  entry_points = {"cli/common.py", "cli/register.py", "cli/describe.py", "selfcheck.py"}
+  package = REPO / "spinnet_jax"
+  users = [p.relative_to(package).as_posix() for p in package.rglob("*.py")
+           if "plain_log_lines(" in p.read_text()
+           and p.relative_to(package).as_posix() not in entry_points]
   assert users == []
 
 

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import spinnet_jax
-from spinnet_jax import checkpoint_integrity, checkpoints, cli, errors, io, torch_checkpoint
+from spinnet_jax import checkpoint_integrity, checkpoints, errors, io, torch_checkpoint
+from spinnet_jax.cli import common as cli
 
 
 def test_the_file_format_errors_are_user_errors_and_still_value_errors():
@@ -35,7 +36,8 @@ def test_input_checks_raise_the_project_types():
 _REGISTER = textwrap.dedent("""
     import sys
     import numpy as np
-    from spinnet_jax import cli, network
+    from spinnet_jax import network
+    from spinnet_jax.cli import register as cli
     {patch}
     rng = np.random.default_rng(0)
     cloud = rng.uniform(-1.0, 1.0, (400, 3)) * [1.0, 1.0, 0.05] + [0.0, 0.0, 2.0]

@@ -128,7 +128,7 @@ def test_unknown_precision(tmp_path):
 
 
 def test_quiet_startup_drops_only_the_two_noise_lines():
-  code = ("import logging; logging.basicConfig(); from spinnet_jax import cli; "
+  code = ("import logging; logging.basicConfig(); from spinnet_jax.cli import common as cli; "
           "cli.quiet_startup_noise(); "
           "logging.getLogger('matplotlib.font_manager').warning("
           "'Matplotlib is building the font cache; this may take a moment.'); "

@@ -174,8 +174,8 @@ def test_persistent_cache_is_only_switched_on_when_asked(tmp_path, monkeypatch):
 
 
 def test_library_modules_leave_process_state_alone():
-  """A source scan: only the entry-point modules (cli.py, describe_cli.py) may install filters or
-  set logging up."""
+  """A source scan: only the entry-point modules (cli/common.py, cli/register.py, cli/describe.py)
+  may install filters or set logging up."""
   forbidden = [(re.compile(r"(?<![.\w])logging\.(info|warning|error|debug|exception|basicConfig)\("),
                 "root-logger call (use logging.getLogger(__name__))"),
                (re.compile(r"\.addFilter\(|\.addHandler\("), "process-wide log filter or handler"),
@@ -185,7 +185,8 @@ def test_library_modules_leave_process_state_alone():
   package = pathlib.Path(spinnet_jax.__file__).parent
   found = []
   for path in sorted(package.rglob("*.py")):
-    if path.name in ("cli.py", "describe_cli.py"):
+    if path.relative_to(package).as_posix() in ("cli/common.py", "cli/register.py",
+                                                "cli/describe.py"):
       continue
     for number, line in enumerate(path.read_text().splitlines(), 1):
       for pattern, what in forbidden:

@@ -140,7 +140,7 @@ def test_register_cli_many_pairs_table_and_correspondences(room, weights_home, t
   (tmp_path / "pairs.txt").write_text("# source target\nscan0.npy scan1.npy\n"
                                       "scan1.npy scan2.npy\nscan0.npy scan2.npy\n")
   result = subprocess.run(
-      [sys.executable, "-m", "spinnet_jax.cli", "--pairs", tmp_path / "pairs.txt",
+      [sys.executable, "-m", "spinnet_jax.cli.register", "--pairs", tmp_path / "pairs.txt",
        "--keypoints", "random:40", "--table", tmp_path / "table.csv", "--icp", "point_to_plane",
        "--correspondences", tmp_path / "matches"], capture_output=True, text=True, timeout=1800)
   assert result.returncode in (0, 3), result.stderr[-3000:]
@@ -170,7 +170,7 @@ def _fake_registration(transform):
 
 
 def test_table_and_correspondences_in_the_files_units(tmp_path):
-  from spinnet_jax import register_output  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.cli import register_output  # pylint: disable=g-import-not-at-top
   transform = np.eye(4)
   transform[:3, 3] = [0.5, -0.25, 1.0]  # metres, after --scale 0.001
   results = [pipeline.PairResult("a.ply", "b.ply", _fake_registration(transform)),
@@ -191,7 +191,8 @@ def test_table_and_correspondences_in_the_files_units(tmp_path):
 
 
 def test_register_cli_exits_3_when_the_result_is_likely_wrong(tmp_path, monkeypatch, capsys):
-  from spinnet_jax import cli, presets  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import presets  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.cli import register as cli  # pylint: disable=g-import-not-at-top
   cloud = np.random.default_rng(0).uniform(0, 2, size=(500, 3))
   for name in ("a.npy", "b.npy"):
     np.save(tmp_path / name, cloud)

@@ -11,7 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-from spinnet_jax import cli, io, metrics, pipeline, registration
+from spinnet_jax import io, metrics, pipeline, registration
+from spinnet_jax.cli import register as cli
 from spinnet_jax.datasets import random_rotation
 
 REDKITCHEN = "data/3dmatch/fragments_2p5cm/7-scenes-redkitchen"
@@ -101,17 +102,17 @@ def test_scale_warning_names_the_likely_unit():
 
 
 def _run_register(*args):
-  return subprocess.run([sys.executable, "-m", "spinnet_jax.cli", *map(str, args)],
+  return subprocess.run([sys.executable, "-m", "spinnet_jax.cli.register", *map(str, args)],
                         capture_output=True, text=True, timeout=3000)
 
 
 def test_benchmarks_run_modules_that_exist():
-  # benchmarks/faults.py once ran `-m spinnet_jax.register` after the command moved to cli.py
+  # benchmarks/faults.py once ran `-m spinnet_jax.register` after the command had moved
   # (spinnet_jax.register is now a function): the import error was graded as a silent fault.
   benchmarks = pathlib.Path(__file__).resolve().parent.parent / "benchmarks"
   modules = {m for path in benchmarks.glob("*.py")
              for m in re.findall(r'"-m",\s*"([\w.]+)"', path.read_text())}
-  assert "spinnet_jax.cli" in modules
+  assert "spinnet_jax.cli.register" in modules
   assert [m for m in sorted(modules) if importlib.util.find_spec(m) is None] == []
 
 

@@ -10,7 +10,7 @@ INPUT: cloud files (.ply/.pcd/.xyz/.npz/.npy/.pth/.bin), quoted globs ('scans/*.
 files (.txt/.lst, one path a line). Writes DIR/<cloud stem>.npz per cloud (keypoints,
 descriptors, model, preset, seed, precision, package version); a rerun skips clouds whose file
 verifies. On N processes each describes its share; docs/scaling.md has the commands. Exit
-status: 0 done, 2 bad input. Also `python -m spinnet_jax.describe_cli`.
+status: 0 done, 2 bad input. Also `python -m spinnet_jax.cli.describe`.
 """
 
 from __future__ import annotations
@@ -20,9 +20,10 @@ import logging
 import sys
 from typing import Optional, Sequence
 
-from spinnet_jax import cli, distributed
-from spinnet_jax.network import PRECISIONS
+from spinnet_jax import distributed
+from spinnet_jax.cli import common as cli
 from spinnet_jax.errors import InputError
+from spinnet_jax.network import PRECISIONS
 
 PROG = "spinnet-describe"
 
