@@ -12,7 +12,7 @@ import sys
 from absl import app, flags
 
 import spinnet_jax
-from spinnet_jax import distributed, evaluation, protocols
+from spinnet_jax import distributed, evaluation, protocols, report
 from spinnet_jax.cli import common as cli
 from spinnet_jax.errors import InputError
 from spinnet_jax.network import PRECISIONS
@@ -50,7 +50,7 @@ flags.DEFINE_string("keypoints", None, "How keypoints are chosen where the bench
 flags.DEFINE_integer("seed", 0, "Seeds keypoints, patches, rotations, RANSAC and synthetic data.")
 flags.DEFINE_float("tau_1", 0.10, "Inlier distance threshold (m).")
 flags.DEFINE_float("tau_2", 0.05, "Inlier ratio threshold of feature matching recall.")
-flags.DEFINE_enum("protocol", "default", list(evaluation.PROTOCOLS),
+flags.DEFINE_enum("protocol", "default", list(protocols.PROTOCOLS),
                   "Evaluation rules: 'published' follows the official SpinNet scripts rule by "
                   "rule, with open3d 0.10/0.11's RANSAC loops reimplemented; what still differs "
                   "from the scripts: " + protocols.DIFFERENCES_HELP + ". 'default' departs from "
@@ -188,21 +188,21 @@ def run() -> pathlib.Path:
       return None
   results = [evaluation.evaluate(dataset, backend, protocol, cache_dir=cache_dir)
              for backend in backends]
-  table = evaluation.format_table(results)
+  table = report.format_table(results)
   print(table)
   run_dir, json_path, plots = _outputs(dataset.name)
   written = []
   for n, (backend, result) in enumerate(zip(backends, results)):
     if json_path:
       path = json_path if n == 0 else json_path.with_name(f"{json_path.stem}_{backend.name}.json")
-      written.append(evaluation.write_json(result, path))
+      written.append(report.write_json(result, path))
   if run_dir:
     run_dir.mkdir(parents=True, exist_ok=True)
     written.append(run_dir / "table.txt")
     written[-1].write_text(table + "\n")
   if plots:
     others = [json.loads(pathlib.Path(p).read_text()) for p in FLAGS.compare]
-    written += evaluation.plot_curves(results + others, plots)
+    written += report.plot_curves(results + others, plots)
   for folder in dict.fromkeys(p.parent for p in written):
     names = ", ".join(p.name for p in written if p.parent == folder)
     print(f"Wrote {names} to {folder}/")

@@ -34,7 +34,7 @@ REPO = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 # pylint: disable=wrong-import-position
-from spinnet_jax import evaluation, metrics, registration, verdict  # noqa: E402
+from spinnet_jax import evaluation, evaluation_cache, metrics, protocols, registration, verdict  # noqa: E402
 from spinnet_jax import keypoints as keypoints_lib  # noqa: E402
 from spinnet_jax.datasets import fragment_seed  # noqa: E402
 
@@ -46,8 +46,8 @@ def _samples_of(dataset, benchmark: str, cache_dir, seed: int,
                 directions=("forward",)) -> list[dict]:
   backend = evaluation.spinnet_backend("3dmatch")
   preset = backend.preset
-  protocol = evaluation.make_protocol("default", dataset, preset, num_keypoints=250, seed=seed)
-  cache = evaluation.DescriptorCache(cache_dir)
+  protocol = protocols.make_protocol("default", dataset, preset, num_keypoints=250, seed=seed)
+  cache = evaluation_cache.DescriptorCache(cache_dir)
   described = evaluation.describe_fragments(dataset, backend, protocol, cache)
   print(f"{benchmark}: {len(dataset.pairs)} pairs, {cache.hits} of {len(described)} fragments "
         "from the cache", flush=True)

@@ -33,14 +33,14 @@ def main() -> None:
   parser.add_argument("--cache_dir", type=pathlib.Path, default=None)
   args = parser.parse_args()
   import open3d as o3d  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import evaluation, metrics, protocols, ransac  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import evaluation, evaluation_cache, metrics, protocols, ransac  # pylint: disable=g-import-not-at-top
   dataset = evaluation.make_dataset("3dmatch", args.layout)
   backend = (evaluation.fpfh_backend(0.30) if args.descriptor == "fpfh" else
              evaluation.spinnet_backend("3dmatch"))
   protocol = protocols.make_protocol("default", dataset, backend.preset,
                                      num_keypoints=args.num_keypoints)
   described = evaluation.describe_fragments(dataset, backend, protocol,
-                                            evaluation.DescriptorCache(args.cache_dir))
+                                            evaluation_cache.DescriptorCache(args.cache_dir))
   reg = o3d.pipelines.registration
   cloud = lambda p: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))  # noqa: E731
   inputs = []

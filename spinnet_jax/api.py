@@ -12,7 +12,6 @@ network's `precision`: "float32" (the default, parity with the published model) 
 from __future__ import annotations
 
 import logging
-import sys
 from typing import Any, Callable
 
 import jax
@@ -23,12 +22,13 @@ from spinnet_jax import compilation
 from spinnet_jax import device_memory
 from spinnet_jax import input_checks
 from spinnet_jax import model as model_lib
-from spinnet_jax import programs
 from spinnet_jax import network as network_lib
 from spinnet_jax import patches as patches_lib
+from spinnet_jax import programs
 from spinnet_jax import spatial_transformer
 from spinnet_jax.errors import InputError
 from spinnet_jax.presets import Preset, get_preset
+from spinnet_jax.progress import progress_bar
 
 logger = logging.getLogger(__name__)
 
@@ -39,9 +39,6 @@ ModelLike = Any  # a preset name, a checkpoint path, or a `SpinNetModel`
 DEFAULT_CPU_BATCH = 8
 # Keypoints whose neighbour search runs at once (bit masks of N/8 bytes each).
 _SEARCH_CHUNK = 256
-# Clouds are padded to a bucket of rows so that clouds of similar sizes share one compiled
-# neighbour search (as training/data.py buckets its fragments).
-_CLOUD_BUCKET = 8192
 
 
 def _default_batch_size(model: model_lib.SpinNetModel, precision: str) -> int:
@@ -57,25 +54,6 @@ def _is_jax(x) -> bool:
 
 def _is_traced(*xs) -> bool:
   return any(isinstance(leaf, jax.core.Tracer) for x in xs for leaf in jax.tree.leaves(x))
-
-
-def _progress(total: int, desc: str):
-  """A progress bar on interactive terminals, a no-op object elsewhere."""
-  if sys.stderr.isatty() and total > 1:
-    try:
-      from tqdm.auto import tqdm  # pylint: disable=g-import-not-at-top
-      return tqdm(total=total, desc=desc, unit="patch")
-    except ImportError:
-      pass
-
-  class _Silent:
-    def update(self, _):
-      pass
-
-    def close(self):
-      pass
-
-  return _Silent()
 
 
 def _round_up(value: int, multiple: int) -> int:
@@ -97,9 +75,9 @@ def network_batch(total: int, batch_size: int, num_devices: int = 1) -> int:
 
 def cloud_rows(num_points: int) -> int:
   """Padded row count of a cloud for the neighbour search (a few compiled sizes in all)."""
-  if num_points <= _CLOUD_BUCKET:
+  if num_points <= patches_lib.CLOUD_BUCKET:
     return max(32, 1 << (num_points - 1).bit_length())
-  return _round_up(num_points, _CLOUD_BUCKET)
+  return _round_up(num_points, patches_lib.CLOUD_BUCKET)
 
 
 def _run_network(model: model_lib.SpinNetModel, offsets_of: Callable[[int, int], np.ndarray],
@@ -251,7 +229,7 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
     centred = cloud64[np.maximum(rows, 0)] - queries64[start:stop, None, :]
     return np.where((rows < 0)[..., None], 0.0, centred).astype(np.float32)
 
-  progress = _progress(queries.shape[0], f"SpinNet ({preset.name})")
+  progress = progress_bar(queries.shape[0], f"SpinNet ({preset.name})", "patch")
   try:
     # The network sees keypoints only through the axis orientation: relative to the sensor.
     raw = _run_network(loaded, offsets_of, (queries64 - sensor64).astype(np.float32), batch_size,
@@ -297,7 +275,7 @@ def describe_patches(patches: np.ndarray | jax.Array, *, model: ModelLike = "3dm
   arr = arr.astype(np.float32)
   keypoints = arr[:, -1, :]
   offsets = arr - keypoints[:, None, :]  # float32 subtraction, as the published model centres
-  progress = _progress(arr.shape[0], f"SpinNet ({loaded.preset.name})")
+  progress = progress_bar(arr.shape[0], f"SpinNet ({loaded.preset.name})", "patch")
   try:
     raw = _run_network(loaded, lambda start, stop: offsets[start:stop], keypoints,
                        batch_size or _default_batch_size(loaded, precision), progress,

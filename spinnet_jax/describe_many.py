@@ -24,7 +24,6 @@ import hashlib
 import logging
 import os
 import pathlib
-import sys
 import tempfile
 import time
 from typing import Callable, Iterable, Optional, Sequence
@@ -34,6 +33,7 @@ import numpy as np
 from spinnet_jax import distributed, io
 from spinnet_jax import keypoints as keypoints_lib
 from spinnet_jax.errors import InputError
+from spinnet_jax.progress import progress_bar
 
 logger = logging.getLogger(__name__)
 
@@ -167,13 +167,6 @@ def _keypoints_of(spec: str, cloud: CloudInput, points: np.ndarray, seed: int) -
   return np.asarray(keypoints_lib.parse_spec(spec).sample(points, seed=seed), np.float64)
 
 
-def _progress(total: int, desc: str):
-  if sys.stderr.isatty() and total > 1:
-    from tqdm.auto import tqdm  # pylint: disable=g-import-not-at-top
-    return tqdm(total=total, desc=desc, unit="cloud")
-  return None
-
-
 def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir, *,
                    keypoints: str = "random:5000", model="3dmatch", seed: int = 0,
                    precision: str = "float32", batch_size: Optional[int] = None,
@@ -221,7 +214,7 @@ def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir,
     share = clouds[index::count]
   start = time.perf_counter()
   result = DescribeFilesResult([], [], len(share), len(clouds), 0.0)
-  bar = _progress(len(share), f"describing (process {_process_label()})")
+  bar = progress_bar(len(share), f"describing (process {_process_label()})", "cloud")
   try:
     for cloud in share:
       path = output_dir / f"{cloud.name}.npz"
@@ -242,11 +235,9 @@ def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir,
         result.written.append(path)
         logger.info("%s: %d points, %d keypoints in %.1f s -> %s", cloud.source, len(points),
                     len(kp), time.perf_counter() - tick, path)
-      if bar is not None:
-        bar.update(1)
+      bar.update(1)
   finally:
-    if bar is not None:
-      bar.close()
+    bar.close()
   result.seconds = time.perf_counter() - start
   return result
 

@@ -18,7 +18,6 @@ import dataclasses
 import hashlib
 import logging
 import pathlib
-import sys
 import time
 from typing import Callable, Optional
 
@@ -27,11 +26,9 @@ import numpy as np
 from spinnet_jax import metrics, ransac, registration, verdict as verdict_lib
 from spinnet_jax.datasets import RegistrationDataset, fragment_seed
 from spinnet_jax.errors import InputError
-# Re-exported: the cache lives in its own module (integrity checks), evaluate() uses it.
 from spinnet_jax.evaluation_cache import DescriptorCache
-from spinnet_jax.protocols import DIFFERENCES, PROTOCOLS, Protocol, make_protocol  # noqa: F401
-# The table, JSON and plots of a result live in `report`; re-exported here, where users look.
-from spinnet_jax.report import format_table, legend, plot_curves, write_json  # pylint: disable=unused-import
+from spinnet_jax.progress import progress
+from spinnet_jax.protocols import Protocol
 
 logger = logging.getLogger(__name__)
 
@@ -63,15 +60,15 @@ def spinnet_backend(model="3dmatch", *, batch_size: Optional[int] = None,
   The model is loaded once here, so fragments do not reload it. `precision` is the network's
   arithmetic ("float32", the parity default, or "bfloat16"; see `spinnet_jax.describe`).
   """
-  import spinnet_jax  # pylint: disable=g-import-not-at-top  (the core imports JAX)
+  from spinnet_jax import api, model as model_lib  # pylint: disable=g-import-not-at-top
   from spinnet_jax import network  # pylint: disable=g-import-not-at-top
   network.check_precision(precision)
-  loaded = spinnet_jax.load_pretrained(model, preset=preset)
+  loaded = model_lib.load_pretrained(model, preset=preset)
   identity = (f"spinnet:{loaded.source}|{loaded.preset.name}|{_weights_digest(loaded)}|"
               f"{precision}")
 
   def describe(points, keypoints, seed):
-    return np.asarray(spinnet_jax.describe(points, keypoints, model=loaded, seed=seed,
+    return np.asarray(api.describe(points, keypoints, model=loaded, seed=seed,
                                            batch_size=batch_size, precision=precision))
 
   # The float32 label stays the one results and tables have always shown.
@@ -101,13 +98,6 @@ def _weights_digest(loaded) -> str:
   return h.hexdigest()[:16]
 
 
-def _progress(iterable, **kwargs):
-  if not sys.stderr.isatty():
-    return iterable
-  from tqdm import tqdm  # pylint: disable=g-import-not-at-top
-  return tqdm(iterable, **kwargs)
-
-
 def describe_fragments(dataset: RegistrationDataset, backend: DescriptorBackend,
                        protocol: Protocol, cache: DescriptorCache, fragments=None) -> dict:
   """{fragment key: (keypoints, descriptors)} for every fragment the pairs use (or `fragments`)."""
@@ -115,7 +105,7 @@ def describe_fragments(dataset: RegistrationDataset, backend: DescriptorBackend,
   fragments = dataset.fragments if fragments is None else fragments
   # None: every keypoint of the files (a data set that samples needs a count: 5000 then).
   count = protocol.num_keypoints
-  for n, key in enumerate(_progress(fragments, desc=f"describing ({backend.name})"), start=1):
+  for n, key in enumerate(progress(fragments, desc=f"describing ({backend.name})"), start=1):
     start = time.perf_counter()
     points = dataset.load_points(key)
     has_file = dataset.has_keypoint_file(key)
@@ -300,7 +290,7 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
         dataset, None if cache_dir is None else pathlib.Path(cache_dir) / "icp_ground_truth")
   rows, residuals = [], []
   preset, clouds = _verdict_inputs(dataset, backend, protocol, described)
-  for pair, given in zip(_progress(pairs, desc="matching"), dataset.pairs):
+  for pair, given in zip(progress(pairs, desc="matching"), dataset.pairs):
     row, res = evaluate_pair(pair, described, protocol, dataset.success_criterion, clouds,
                              preset)
     if ground_truth is not None and "estimated_transform" in row:

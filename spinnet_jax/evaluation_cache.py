@@ -34,8 +34,8 @@ _PACKAGE = pathlib.Path(__file__).resolve().parent
 # the whole package (safe, if it invalidates more often).
 _CODE_FOR_BACKEND = {
     # compilation.py: the XLA options of each precision change how the arithmetic is rounded.
-    "spinnet": ("api.py", "compilation.py", "model.py", "network.py", "patches.py", "presets.py",
-                "spatial_transformer.py", "torch_checkpoint.py"),
+    "spinnet": ("api.py", "ball_query.py", "compilation.py", "model.py", "network.py", "patches.py",
+                "presets.py", "programs.py", "spatial_transformer.py", "torch_checkpoint.py"),
     "fpfh": ("registration.py",),
 }
 

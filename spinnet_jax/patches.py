@@ -30,6 +30,9 @@ from spinnet_jax.errors import InputError
 from spinnet_jax.presets import Preset
 
 KEYPOINT_ROW = -1  # index meaning "the keypoint itself" in neighbour index arrays
+# Clouds are padded to a multiple of this many rows, so that clouds of similar sizes share one
+# compiled neighbour search (describe) or patch builder (training) instead of one per cloud.
+CLOUD_BUCKET = 8192
 
 
 def scan_order(num_points: int, preset: Preset, key: jax.Array | None) -> jax.Array:

@@ -131,26 +131,26 @@ class _Describer:
 
   def __init__(self, model, *, preset=None, batch_size=None, precision="float32",
                cache_dir=None):
-    import spinnet_jax  # pylint: disable=g-import-not-at-top  (the core imports JAX)
+    from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top (imports JAX)
     from spinnet_jax import network  # pylint: disable=g-import-not-at-top
     network.check_precision(precision)  # before any keypoint is drawn
-    self.model = spinnet_jax.load_pretrained(model, preset=preset)
+    self.model = model_lib.load_pretrained(model, preset=preset)
     self.preset = self.model.preset
     self.voxel = self.preset.support_radius / 12  # 2.5 cm at 3DMatch's radius
     self.batch_size, self.precision = batch_size, precision
     self.cache, self._backend = None, None
     if cache_dir is not None:
-      from spinnet_jax import evaluation  # pylint: disable=g-import-not-at-top
-      self.cache = evaluation.DescriptorCache(cache_dir)
+      from spinnet_jax import evaluation, evaluation_cache  # pylint: disable=g-import-not-at-top
+      self.cache = evaluation_cache.DescriptorCache(cache_dir)
       self._backend = evaluation.spinnet_backend(self.model, batch_size=batch_size,
                                                  precision=precision)
 
   def __call__(self, points: np.ndarray, keypoints: np.ndarray, seed: int,
                sensor: np.ndarray) -> DescribedCloud:
-    import spinnet_jax  # pylint: disable=g-import-not-at-top
+    from spinnet_jax import api  # pylint: disable=g-import-not-at-top
     from spinnet_jax import keypoints as keypoints_lib  # pylint: disable=g-import-not-at-top
     start = time.perf_counter()
-    describe = lambda p, k, s: np.asarray(spinnet_jax.describe(
+    describe = lambda p, k, s: np.asarray(api.describe(
         p, k, model=self.model, seed=s, sensor=sensor, batch_size=self.batch_size,
         precision=self.precision))
     cached = False

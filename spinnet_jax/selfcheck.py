@@ -63,12 +63,12 @@ def check(name: str = "3dmatch", model=None, reference: Optional[dict] = None) -
     model: a loaded `SpinNetModel` to check instead of the released weights of `name`.
     reference: the golden arrays (default: the shipped ones).
   """
-  import spinnet_jax  # pylint: disable=g-import-not-at-top  (JAX only when checking)
+  from spinnet_jax import api, model as model_lib  # pylint: disable=g-import-not-at-top
   reference = golden() if reference is None else reference
   if name not in MODELS:
     raise InputError(f"model {name!r}: the self-check has references for {', '.join(MODELS)}.")
-  loaded = spinnet_jax.load_pretrained(name) if model is None else model
-  ours = np.asarray(spinnet_jax.describe_patches(reference[f"{name}_patches"], model=loaded,
+  loaded = model_lib.load_pretrained(name) if model is None else model
+  ours = np.asarray(api.describe_patches(reference[f"{name}_patches"], model=loaded,
                                                  normalize=False), np.float64)
   ref = reference[f"{name}_descriptor"].astype(np.float64)
   cosine = np.sum(ours * ref, 1) / np.maximum(

@@ -25,7 +25,7 @@ import numpy as np
 
 # Also importable from here (public names), where they lived before the reader got its module.
 from spinnet_jax.errors import InputError
-from spinnet_jax.torch_checkpoint import CheckpointFormatError, read_torch_state_dict
+from spinnet_jax.torch_checkpoint import read_torch_state_dict
 
 logger = logging.getLogger(__name__)
 

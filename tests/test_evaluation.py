@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 
-from spinnet_jax import evaluation, metrics
+from spinnet_jax import evaluation, metrics, protocols, report
 from spinnet_jax.datasets import FragmentPair, RegistrationDataset, RotatedDataset, synthetic
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
@@ -78,7 +78,7 @@ def _hand_backend(calls):
 
 def test_fmr_ir_rr_match_the_hand_computation(tmp_path):
   results = evaluation.evaluate(HandDataset(), _hand_backend([]),
-                                evaluation.Protocol(num_keypoints=10, ransac_distance=0.05))
+                                protocols.Protocol(num_keypoints=10, ransac_distance=0.05))
   pairs = {(r["source"], r["target"]): r for r in results["pairs"]}
   # a->b: all 8 descriptors are mutual neighbours; 7 residuals are 0, one is 0.3 m: IR = 7/8.
   # RANSAC on 7 exact matches recovers the shift: RMSE 0, registered.
@@ -105,7 +105,7 @@ def test_fmr_ir_rr_match_the_hand_computation(tmp_path):
     assert row["verdict_figures"]["num_matches"] == row["num_matches"]
   assert results["overall"]["FMR"] == pytest.approx(2 / 3)
   # At tau_2 = 0.9 only c->d (IR 1) counts; at tau_1 = 0.04 pair c->d's 0.05 m residual fails.
-  strict = evaluation.evaluate(HandDataset(), _hand_backend([]), evaluation.Protocol(
+  strict = evaluation.evaluate(HandDataset(), _hand_backend([]), protocols.Protocol(
       num_keypoints=10, tau_1=0.04, tau_2=0.9, register=False))
   assert strict["scenes"]["s1"]["FMR"] == 0.0 and "RR" not in strict["mean"]
   curves = results["overall"]["curves"]
@@ -114,36 +114,36 @@ def test_fmr_ir_rr_match_the_hand_computation(tmp_path):
 
 
 def test_outputs_table_json_and_plots(tmp_path):
-  results = evaluation.evaluate(HandDataset(), _hand_backend([]), evaluation.Protocol(
+  results = evaluation.evaluate(HandDataset(), _hand_backend([]), protocols.Protocol(
       num_keypoints=10))
-  table = evaluation.format_table(results)
+  table = report.format_table(results)
   assert "FMR %" in table and "RR %" in table
   assert [line.split()[0] for line in table.splitlines()[3:5]] == ["s1", "s2"]
   assert "mean" in table and "100.0" in table
   # Two scenes: a std row would be noise, so there is none; the legend names the thresholds.
   assert not any(line.startswith("std") for line in table.splitlines())
   assert "tau_1 = 0.1 m" in table and "RMSE under 0.2 m" in table
-  path = evaluation.write_json(results, tmp_path / "results.json")
+  path = report.write_json(results, tmp_path / "results.json")
   loaded = json.loads(path.read_text())
   assert loaded["protocol"]["tau_1"] == 0.1 and loaded["protocol"]["tau_2"] == 0.05
   assert loaded["protocol"]["matching"].startswith("mutual")
   assert len(loaded["pairs"]) == 3 and len(loaded["pairs"][0]["estimated_transform"]) == 16
-  plots = evaluation.plot_curves([results, results], tmp_path / "plots", labels=["x", "y"])
+  plots = report.plot_curves([results, results], tmp_path / "plots", labels=["x", "y"])
   assert [p.name for p in plots] == ["fmr_over_tau_1.png", "fmr_over_tau_2.png"]
   assert all(p.stat().st_size > 5000 for p in plots)
 
 
 def test_descriptor_cache_makes_reruns_matching_only(tmp_path):
   calls = []
-  first = evaluation.evaluate(HandDataset(), _hand_backend(calls), evaluation.Protocol(
+  first = evaluation.evaluate(HandDataset(), _hand_backend(calls), protocols.Protocol(
       num_keypoints=10), cache_dir=tmp_path)
   assert len(calls) == 6
-  again = evaluation.evaluate(HandDataset(), _hand_backend(calls), evaluation.Protocol(
+  again = evaluation.evaluate(HandDataset(), _hand_backend(calls), protocols.Protocol(
       num_keypoints=10, tau_1=0.4), cache_dir=tmp_path)
   assert len(calls) == 6 and again["timing"]["cached_fragments"] == 6
   assert again["scenes"]["s1"]["IR"] == 1.0  # new threshold, same descriptors
   assert first["scenes"]["s1"]["IR"] < 1.0
-  evaluation.evaluate(HandDataset(), _hand_backend(calls), evaluation.Protocol(
+  evaluation.evaluate(HandDataset(), _hand_backend(calls), protocols.Protocol(
       num_keypoints=10, seed=1), cache_dir=tmp_path)
   assert len(calls) == 12  # another seed draws other patches: described again
 
@@ -157,7 +157,7 @@ def small_synthetic():
 def test_rotation_leaves_fpfh_numbers_unchanged(small_synthetic):
   # FPFH with normals towards the sensor is invariant to rotations about the sensor, and the
   # rotated data set describes the same surface points: the protocol must give the same numbers.
-  protocol = evaluation.Protocol(num_keypoints=200, register=False)
+  protocol = protocols.Protocol(num_keypoints=200, register=False)
   backend = evaluation.fpfh_backend(0.3)
   plain = evaluation.evaluate(small_synthetic, backend, protocol)
   rotated = evaluation.evaluate(RotatedDataset(small_synthetic, seed=2), backend, protocol)
@@ -212,13 +212,13 @@ def test_evaluate_py_spinnet_on_synthetic_end_to_end(tmp_path, weights_home):
 
 
 def test_the_results_say_which_precision_described_them():
-  protocol = evaluation.Protocol(num_keypoints=10, register=False)
+  protocol = protocols.Protocol(num_keypoints=10, register=False)
   plain = evaluation.evaluate(HandDataset(), _hand_backend([]), protocol)
   assert "precision" not in plain["protocol"]  # a descriptor without that choice
   backend = dataclasses.replace(_hand_backend([]), identity="hand|bfloat16",
                                 label="hand (bfloat16)", precision="bfloat16")
   results = evaluation.evaluate(HandDataset(), backend, protocol)
   assert results["protocol"]["precision"] == "bfloat16"
-  assert "(bfloat16 network)" in evaluation.format_table(results)
+  assert "(bfloat16 network)" in report.format_table(results)
   # The per-pair rows a comparison of two precisions needs are in every result.
   assert {"scene", "source", "target", "inlier_ratio", "matched"} <= set(results["pairs"][0])

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import spinnet_jax
-from spinnet_jax import checkpoints, weights
+from spinnet_jax import checkpoints, torch_checkpoint, weights
 
 
 def test_load_by_name_uses_the_cache_and_the_preset(weights_home):
@@ -31,7 +31,7 @@ def test_bad_names_and_files(tmp_path):
     spinnet_jax.load_pretrained("3dmatchh")
   text = tmp_path / "notes.pkl"
   text.write_text("not a checkpoint")
-  with pytest.raises(weights.CheckpointFormatError, match="expected a PyTorch zip checkpoint"):
+  with pytest.raises(torch_checkpoint.CheckpointFormatError, match="expected a PyTorch zip checkpoint"):
     spinnet_jax.load_pretrained(text)
   with pytest.raises(ValueError, match="not a SpinNet checkpoint"):
     spinnet_jax.load_pretrained(tmp_path)

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from spinnet_jax import evaluation, metrics, protocols, ransac, registration
+from spinnet_jax import evaluation, metrics, protocols, ransac, registration, report
 from spinnet_jax.datasets import FragmentPair, RegistrationDataset
 
 
@@ -235,11 +235,11 @@ def test_published_json_mean_ir_is_nan_when_a_scene_has_no_matched_pair():
   assert np.isnan(result["scenes"]["bad"]["IR"]) and result["scenes"]["good"]["IR"] == 1.0
   assert np.isnan(result["mean"]["IR"])  # sum / count over the scenes, as the script divides
   assert result["mean_of_scenes_with_a_value"]["IR"] == 1.0
-  table = evaluation.format_table(result)
+  table = report.format_table(result)
   assert "IR mean nan, as the script prints it" in table and "100.0 %" in table
   dataset.pairs = dataset.pairs[:1]  # the "bad" scene alone: no scene has an IR to average
   alone = evaluation.evaluate(dataset, _identity_backend(), published)
-  assert np.isnan(alone["mean"]["IR"]) and "no scene has a pair" in evaluation.format_table(alone)
+  assert np.isnan(alone["mean"]["IR"]) and "no scene has a pair" in report.format_table(alone)
   dataset = _TwoScenes()
   default = dataclasses.replace(published, name="default", ir_pairs="all", script_means=False)
   result = evaluation.evaluate(dataset, _identity_backend(), default)

@@ -43,9 +43,6 @@ from spinnet_jax.training import pool as pool_lib
 logger = logging.getLogger(__name__)
 
 _OVERLAP_CACHE_VERSION = 1
-# Clouds are padded to a multiple of this many rows (far outside every ball) so that the jitted
-# patch builder compiles once per size class, not once per fragment.
-_CLOUD_BUCKET = 8192
 Batch = dict[str, np.ndarray]
 
 
@@ -184,7 +181,7 @@ def build_patches(points: np.ndarray, keypoints: np.ndarray, preset: presets.Pre
 
   The cloud is scanned in `patches.scan_order` drawn from `seed`, as `describe` scans it.
   """
-  pad = (-len(points)) % _CLOUD_BUCKET
+  pad = (-len(points)) % patches_lib.CLOUD_BUCKET
   padded = np.concatenate([points, np.full((pad, 3), 1e30)]) if pad else points
   return np.asarray(_patch_offsets(padded.astype(np.float32), keypoints.astype(np.float32),
                                    jax.random.key(seed), preset))

@@ -102,8 +102,8 @@ def initial_network(config: ml_collections.ConfigDict) -> network_lib.SpinNet:
   """A random SpinNet (seeded), or the weights named by `config.init_from`."""
   network = network_lib.SpinNet(rngs=nnx.Rngs(config.seed))
   if config.init_from:
-    import spinnet_jax  # pylint: disable=g-import-not-at-top
-    model = spinnet_jax.load_pretrained(config.init_from)
+    from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top
+    model = model_lib.load_pretrained(config.init_from)
     checkpoints.load_network_variables(network, checkpoints.network_variables(model.network))
     logger.info("Fine-tuning from %s.", model.source)
   return network
