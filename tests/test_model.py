@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import spinnet_jax
-from spinnet_jax import checkpoints, torch_checkpoint, weights
+from spinnet_jax import checkpoints, torch_checkpoint
 
 
 def test_load_by_name_uses_the_cache_and_the_preset(weights_home):
