@@ -8,14 +8,8 @@ import numpy as np
 import pytest
 
 import spinnet_jax
-from helpers import random_model, small_preset, surface_cloud
-
-PRESET = small_preset("3dmatch", points_per_patch=256)
-
-
-@pytest.fixture(scope="module")
-def model():
-  return random_model(PRESET, seed=3)
+from helpers import surface_cloud
+from test_api import PRESET, model  # pylint: disable=unused-import (shared fixtures)
 
 
 @pytest.fixture(scope="module")
