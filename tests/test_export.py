@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import spinnet_jax
-from helpers import surface_cloud
+from helpers import random_model, surface_cloud
 from test_api import PRESET, model  # pylint: disable=unused-import (shared fixtures)
 
 
