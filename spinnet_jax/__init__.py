@@ -19,6 +19,7 @@ from spinnet_jax.exporting import export, export_weights
 from spinnet_jax.keypoints import sample_keypoints
 from spinnet_jax.model import SpinNetModel, load_pretrained
 from spinnet_jax.presets import PRESETS, Preset, get_preset
+from spinnet_jax.version import __version__
 
 __all__ = [
     "PRESETS", "DescribeFn", "Preset", "SpinNetInputError", "SpinNetModel", "cylindrical_volume",
@@ -26,7 +27,6 @@ __all__ = [
     "export_weights", "get_preset", "io", "load_pretrained", "make_describe_fn", "register",
     "register_many", "sample_keypoints",
 ]
-__version__ = "0.1.0"
 
 
 def __getattr__(name: str):

@@ -189,7 +189,8 @@ def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir,
   Returns:
     This process's `DescribeFilesResult`.
   """
-  from spinnet_jax import __version__, api  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import api  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.version import __version__  # pylint: disable=g-import-not-at-top
   from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top
   from spinnet_jax.network import check_precision  # pylint: disable=g-import-not-at-top
   check_precision(precision)
