@@ -26,8 +26,9 @@ SPINNET_JAX_SHARED=/nonexistent: the training loss (20-step windows) falls from 
 to 1.235 at step 200 and the hardest-pair accuracy rises from 0.19 to about 0.6 (0.60-0.68 over
 the last three windows); validation loss 1.272 (step 50) -> 1.186 (step 200, the best
 checkpoint), validation accuracy 0.70 -> 0.75; `python evaluate.py --model runs/smoke
---descriptor spinnet` then gave FMR 16.7 %, IR 4.0 %, RR 50 % on the 6 default pairs (the released
-3DMatch weights: 100 / 13.7 / 100). It took 80 minutes on a 2-core machine that four
+--descriptor spinnet` then gave FMR 16.7 %, IR 4.0 %, RR 50 % on the 6 default pairs, RR with
+open3d's RANSAC, which the package no longer uses (not re-measured with spinnet_jax.ransac; the
+released 3DMatch weights on the same pairs: FMR 100 %, IR 13.7 %, RR 83.3 % with it, seed 0). It took 80 minutes on a 2-core machine that four
 other jobs kept at load average 15-24 (the steps are the same size as with the real fragments,
 so the 4-9 minutes above should hold on idle cores; not measured on idle cores here).
 """

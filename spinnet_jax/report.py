@@ -26,11 +26,13 @@ _PERCENT = {"FMR", "IR", "RR"}
 # A standard deviation over fewer scenes says nothing a reader can use.
 MIN_SCENES_FOR_STD = 3
 # What a correct installation gets on the default synthetic benchmark (`python evaluate.py`: two
-# rooms, 250 keypoints, 50,000 RANSAC iterations), measured with evaluate.py at these seeds;
-# printed under the table so that a first run can be judged. {descriptor: {column: (low, high)}}
-# with FMR, IR and RR in percent. Only measured figures go here: seed 0 gave exactly these in two
-# separate runs (2026-12-15 on the development checkout, 2026-12-16 from a fresh clone and venv).
-SYNTHETIC_EXPECTED_SEEDS: tuple[int, ...] = (0,)
+# rooms, 250 keypoints, 50,000 RANSAC iterations), printed under the table so that a first run
+# can be judged: {descriptor: {column: (low, high)}} with FMR, IR and RR in percent, the range
+# over the seeds below and 1 and 2 threads each (`python benchmarks/synthetic_expected.py`,
+# 2026-12-17; each seed gave the same figures on both thread counts). Only measured figures go
+# here, and only for the seeds they were measured at.
+SYNTHETIC_EXPECTED_SEEDS: tuple[int, ...] = (0, 1, 2, 3, 4)
+SYNTHETIC_EXPECTED_THREADS = "1 and 2 threads"
 # Which descriptors those figures were measured with: the released 3DMatch weights (the digest of
 # their variables and preset, the third field of `spinnet_backend`'s identity) and FPFH at the
 # 3dmatch preset's radius. A trained or fine-tuned model has other weights and gets no
@@ -40,8 +42,8 @@ SYNTHETIC_EXPECTED_DESCRIPTORS: dict[str, str] = {
     "fpfh": "fpfh:r=0.3",
 }
 SYNTHETIC_EXPECTED: dict[str, dict[str, tuple[float, float]]] = {
-    "spinnet": {"FMR": (100.0, 100.0), "IR": (13.7, 13.7), "RR": (100.0, 100.0)},
-    "fpfh": {"FMR": (0.0, 0.0), "IR": (2.4, 2.4), "RR": (0.0, 0.0)},
+    "spinnet": {"FMR": (75.0, 100.0), "IR": (10.3, 23.1), "RR": (75.0, 100.0)},
+    "fpfh": {"FMR": (0.0, 75.0), "IR": (2.4, 5.9), "RR": (16.7, 83.3)},
 }
 
 
@@ -168,7 +170,8 @@ def _expected_lines(runs: list[dict]) -> list[str]:
     return []
   if p.get("seed", 0) not in SYNTHETIC_EXPECTED_SEEDS:
     return []
-  seeds = " and ".join(map(str, SYNTHETIC_EXPECTED_SEEDS))
+  *first, last = map(str, SYNTHETIC_EXPECTED_SEEDS)
+  seeds = f"{', '.join(first)} and {last}" if first else last
   out = []
   for r in runs:
     identity = r["protocol"]["descriptor"]
@@ -180,7 +183,8 @@ def _expected_lines(runs: list[dict]) -> list[str]:
     if ranges and r["protocol"].get("precision", "float32") == "float32":
       figures = ", ".join(f"{k} {lo:g}{'' if lo == hi else f'-{hi:g}'}"
                           f"{' %' if k in _PERCENT else ''}" for k, (lo, hi) in ranges.items())
-      out.append(f"Expected for {_label(r)} here (measured at seeds {seeds}): {figures}.")
+      out.append(f"Expected for {_label(r)} here (measured at seeds {seeds}, "
+                 f"{SYNTHETIC_EXPECTED_THREADS}): {figures}.")
   return out
 
 

@@ -134,13 +134,13 @@ def test_concurrent_writers_of_one_entry(setup):
 
 def test_float32_and_bfloat16_descriptors_never_share_an_entry(tmp_path, monkeypatch):
   import types  # pylint: disable=g-import-not-at-top
-  import spinnet_jax  # pylint: disable=g-import-not-at-top
   from spinnet_jax import evaluation  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top
   from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
   # The identity's parts other than the precision come from the model; a stand-in spares the
   # test building a network (tens of seconds of initialisation on a busy CPU).
   stand_in = types.SimpleNamespace(source="weights.pkl", preset=get_preset("3dmatch"))
-  monkeypatch.setattr(spinnet_jax, "load_pretrained", lambda model, preset=None: stand_in)
+  monkeypatch.setattr(model_lib, "load_pretrained", lambda model, preset=None: stand_in)
   monkeypatch.setattr(evaluation, "_weights_digest", lambda loaded: "d1g35t")
   full, half = (evaluation.spinnet_backend("3dmatch", precision=p)
                 for p in ("float32", "bfloat16"))

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from spinnet_jax import evaluation, pipeline, verdict
+from spinnet_jax import api, evaluation, pipeline, verdict
 
 # The low-overlap pair: full-resolution 3DMatch redkitchen fragment 7 onto fragment 1,
 # the default random:1000 keypoints. Its RANSAC outcome depends on the RANSAC seed (open3d's
@@ -92,8 +92,8 @@ def test_register_many_describes_each_cloud_once(room, weights_home, monkeypatch
   del weights_home
   import spinnet_jax  # pylint: disable=g-import-not-at-top
   calls = []
-  real = spinnet_jax.describe
-  monkeypatch.setattr(spinnet_jax, "describe", lambda *a, **k: calls.append(1) or real(*a, **k))
+  real = api.describe  # what the pipeline calls
+  monkeypatch.setattr(api, "describe", lambda *a, **k: calls.append(1) or real(*a, **k))
   _, _, clouds = room
   results = pipeline.register_many(clouds, [(0, 1), (1, 2), (0, 2), (2, 0)],
                                    keypoints="random:40", ransac_iterations=5000,

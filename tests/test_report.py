@@ -40,7 +40,8 @@ def test_side_by_side_with_cache_note_and_legend(monkeypatch):
   assert "SpinNet (3dmatch): all 6 fragments from the descriptor cache" in table
   assert "FPFH (r = 0.3 m): 6 fragments described in 1.5 s" in table
   assert not any(line.startswith("std") for line in lines)  # two scenes
-  assert "Expected for SpinNet (3dmatch) here (measured at seeds 0 and 1): FMR 90-100 %" in table
+  assert ("Expected for SpinNet (3dmatch) here (measured at seeds 0 and 1, "
+          f"{report.SYNTHETIC_EXPECTED_THREADS}): FMR 90-100 %") in table
   assert "Expected for FPFH" not in table  # no measured range for it
 
 
