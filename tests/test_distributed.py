@@ -8,6 +8,7 @@ when it overruns (tests/multiprocess.py).
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 import sys
 import time
@@ -153,6 +154,20 @@ def _without_timing(path: pathlib.Path) -> dict:
   return result
 
 
+def _same(a, b) -> bool:
+  """Equal JSON, floats to 1e-9 relative: open3d's ICP (behind each pair's verdict figures) sums
+  over OpenMP threads, so its last bits depend on how many threads the process had."""
+  if isinstance(a, float) or isinstance(b, float):
+    return isinstance(a, (int, float)) and isinstance(b, (int, float)) and (
+        a == b or (math.isnan(a) and math.isnan(b))
+        or math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12))
+  if isinstance(a, dict) and isinstance(b, dict):
+    return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+  if isinstance(a, list) and isinstance(b, list):
+    return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+  return a == b
+
+
 def test_evaluate_on_two_processes_gives_the_one_process_json(tmp_path, weights_home):
   args = [str(mp.REPO / "evaluate.py"), "--num_keypoints", "100", "--max_pairs", "3",
           "--ransac_iterations", "2000"]
@@ -168,7 +183,8 @@ def test_evaluate_on_two_processes_gives_the_one_process_json(tmp_path, weights_
   for name in ("results.json", "results_fpfh.json"):
     two_result = json.loads((tmp_path / "two" / name).read_text())
     assert two_result["timing"]["cached_fragments"] == 3  # all described before process 0 ran
-    assert _without_timing(tmp_path / "two" / name) == _without_timing(tmp_path / "one" / name)
+    two_json, one_json = (_without_timing(tmp_path / d / name) for d in ("two", "one"))
+    assert _same(two_json, one_json), f"{name}: the 2-process results differ from 1 process"
   assert not (tmp_path / "two" / "results.json").with_name("table.txt").exists()
   # Both processes wrote into the one cache: one entry per fragment and descriptor.
   assert len(list((tmp_path / "cache_two").rglob("*.npz"))) == 2 * 3
