@@ -47,7 +47,7 @@ def test_side_by_side_with_cache_note_and_legend(monkeypatch):
 
 @pytest.mark.parametrize("change", [{"num_keypoints": 40}, {"scenes": ["room_0_0"]},
                                     {"keypoint_source": "--keypoints fps:250 per fragment"},
-                                    {"dataset": "3dmatch"}, {"seed": 3},
+                                    {"dataset": "3dmatch"}, {"seed": 7},  # seeds 0-4 were measured
                                     {"descriptor": "spinnet:runs/smoke|3dmatch|0123456789abcdef|"
                                                    "float32"},
                                     {"descriptor": "spinnet:3DMatch_best.pkl|3dmatch"}])
