@@ -1,11 +1,15 @@
-"""Finite differences against jax.grad of describe w.r.t. the points, on 20 smooth directions.
+"""Finite differences against jax.grad of describe w.r.t. the points, on many random directions.
 
-Searches random one-point directions of a real 3DMatch patch (golden patch 0) until `--wanted`
-segments lie inside one smooth piece of the descriptor (tests/gradient_check.py says how) and
-prints the relative error of each, with how many directions were tried and why the others were
-left out (derivative below float32 noise, a voxel/ball boundary, a ReLU/max-pool kink).
+Draws random one-point directions of a real 3DMatch patch (golden patch 0), each over a segment
+that crosses no voxel-ball or support-ball surface and has no ReLU/max-pool kink, and compares the
+finite-difference slope with jax.grad at the segment's centre (tests/gradient_check.py says
+how). Prints the relative error of each direction, and how many were drawn and why the others
+were left out.
 
-Run:  python benchmarks/gradient_check.py [--wanted 20] [--max_tries 2000]
+Run:  python benchmarks/gradient_check.py [--model 3dmatch|kitti] [--wanted 100] [--seed 0]
+          [--patch 0] [--min_change 2e-4] [--max_eps M] [--max_kink 2e-3] [--num_samples 11]
+The CI test's settings: --model kitti --wanted 20 --max_eps 1e-4 --min_change 5e-5
+          --max_kink 5e-3 --num_samples 7; and --model 3dmatch --wanted 3 --min_change 4e-4.
 """
 
 from __future__ import annotations
@@ -23,34 +27,43 @@ sys.path.insert(0, str(ROOT / "tests"))
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--wanted", type=int, default=20)
-  parser.add_argument("--max_tries", type=int, default=2000)
+  parser.add_argument("--max_tries", type=int, default=5000)
+  parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--patch", type=int, default=0)
+  parser.add_argument("--model", choices=("3dmatch", "kitti"), default="3dmatch",
+                      help="the released model and its golden patches")
+  parser.add_argument("--min_change", type=float, default=2e-4)
+  parser.add_argument("--max_eps", type=float, default=None,
+                      help="half-length cap (m); default 2e-4 of the support radius")
+  parser.add_argument("--max_kink", type=float, default=2e-3)
+  parser.add_argument("--num_samples", type=int, default=11)
   args = parser.parse_args()
   import numpy as np  # pylint: disable=g-import-not-at-top
   from gradient_check import PointGradientCheck  # pylint: disable=g-import-not-at-top
-  with np.load(ROOT.parent / "shared/golden/spinnet_3dmatch_golden.npz") as f:
+  with np.load(ROOT.parent / f"shared/golden/spinnet_{args.model}_golden.npz") as f:
     patch = f["patches"][args.patch]
   start = time.perf_counter()
-  check = PointGradientCheck(patch)
-  errors, tried, weak, crossings, kinks = [], 0, 0, 0, 0
-  seed = 0
-  while len(errors) < args.wanted and tried < args.max_tries:
-    # One direction at a time (seeds 0, 1, ...), printed as found, so a long search shows progress.
-    found = check.search(1, min(100, args.max_tries - tried), seed=seed)
-    seed += 1
-    errors += found.errors
-    tried, weak = tried + found.tried, weak + found.weak
-    crossings, kinks = crossings + found.crossings, kinks + found.kinks
-    if found.errors:
-      print(f"direction {len(errors)}: relative error {found.errors[0]:.4f} "
-            f"({tried} tried so far)", flush=True)
-  errors = np.asarray(errors)
-  print(f"{len(errors)} smooth directions in {tried} tries ({weak} below the noise floor, "
-        f"{crossings} crossing a boundary, {kinks} with a kink); "
-        f"{time.perf_counter() - start:.0f} s")
+  check = PointGradientCheck(patch, args.model)
+  setup = time.perf_counter() - start
+  found = check.search(args.wanted, args.max_tries, seed=args.seed, min_change=args.min_change,
+                       max_eps=args.max_eps, max_kink=args.max_kink, num_samples=args.num_samples,
+                       progress=lambda f: print(f"  {len(f.segments)} compared, {f.tried} drawn, "
+                                                f"{time.perf_counter() - start:.0f} s", flush=True))
+  seconds = time.perf_counter() - start
+  print(f"{'point':>6} {'eps m':>8} {'margin m':>9} {'fd slope':>10} {'jax.grad':>10} "
+        f"{'forward':>10} {'rel err':>8}")
+  for s in found.segments:
+    print(f"{s.point:6d} {s.eps:8.1e} {s.margin:9.1e} {s.numeric:10.4f} {s.analytic:10.4f} "
+          f"{s.forward:10.4f} {s.error:8.4f}")
+  errors = found.errors
+  print(f"{len(errors)} directions compared of {found.tried} drawn; left out: {found.frame} "
+        f"turning the frame would carry another point across a surface, {found.weak} below "
+        f"the float32 noise floor, {found.crossings} with a structure change all the same, "
+        f"{found.kinks} with a kink over {args.max_kink:g}; {seconds:.0f} s ({setup:.0f} s of it loading, compiling "
+        f"and measuring surfaces)")
   if errors.size:
-    print(f"relative error: max {errors.max():.4f}, median {np.median(errors):.4f}, "
-          f"under 1e-2: {(errors < 1e-2).sum()} of {errors.size}")
+    print(f"relative error of the finite difference vs jax.grad: max {errors.max():.4f}, "
+          f"median {np.median(errors):.4f}, under 1e-2: {(errors < 1e-2).sum()} of {errors.size}")
   print(f"load average: {open('/proc/loadavg').read().split()[:3]}")
 
 

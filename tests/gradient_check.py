@@ -1,15 +1,33 @@
 """Finite-difference checks of descriptor gradients, shared by tests/test_gradients.py and
 benchmarks/gradient_check.py.
 
-The descriptor is piecewise smooth: the patch's rows and every voxel's hits are integers (read
-under stop_gradient), and the network's ReLUs and max-pools switch branch as points move, so the
-gradient is that of the smooth piece the input lies on. Finite differences are compared along
-segments inside one piece: the integer structure is the same at both ends and the middle, and
-the directional derivative (forward mode) agrees there to 1%. The pipeline runs in float32,
-whose rounding leaves ~1e-5 of noise in the scalar; the slope is fitted over 21 samples of a
-+-2e-4 m segment and compared where it stands out of that noise (|slope| >= 3). Points
-coinciding with the keypoint are left out: there a voxel's max-pool has a tie between the point
-and the keypoint's own row, a kink at the input itself. See docs/functional.md.
+With respect to one point, the descriptor is piecewise linear: the patch's rows and every voxel's
+hits are integers (read under stop_gradient), so it jumps where a point crosses a voxel ball's or
+the support ball's surface (a boundary); between boundaries the network (ReLU, max-pool, convs
+and inference batch norm) is piecewise linear, with kinks where a ReLU or max-pool switches, and
+only the reference axis (which a point moves a little) is curved. Kinks are dense, about one per
+1e-4 m along a random one-point direction, and float32 leaves ~1e-6 of rounding noise in a unit
+projection of the descriptor, so the check picks its segments rather than searching for them:
+
+1. A direction moves one of the points with the largest gradient along a random unit vector u,
+   over +-eps. eps is at most a third of the point's distance to its nearest voxel-ball or
+   support-ball surface (in the aligned frame the voxel query sees), so the point crosses none.
+   Moving it also turns the reference axis, which moves every other point (~1e-4 of eps); eps is
+   cut so they move under 1e-7 m, and a direction that would carry one of them across a surface
+   (float64 replay of the alignment) is left out.
+2. The scalar is w . descriptor with w the unit vector of the descriptor's forward-mode
+   derivative along the direction (the projection that changes most; any fixed w is a valid
+   test function). A direction is compared when eps * derivative >= `min_change`, enough for
+   the noise to move the fitted slope by < 0.3 %.
+3. At K points of the segment the integer structure (patch rows, voxel hits and counts) is
+   checked equal, and the forward-mode derivative of the scalar equal to 0.2 %: then the segment
+   has no boundary and no kink that matters, the scalar is linear along it, and its
+   least-squares slope over the K samples is the finite difference.
+4. The finite difference is compared with `jax.grad` of the scalar at the segment's centre,
+   dotted with the direction.
+
+Points coinciding with the keypoint are left out: there a voxel's max-pool has a tie between
+the point and the keypoint's own row, a kink at the input itself. See docs/functional.md.
 """
 
 from __future__ import annotations
@@ -24,20 +42,70 @@ import spinnet_jax
 from spinnet_jax import patches as patches_lib
 from spinnet_jax import spatial_transformer
 
-STEPS = np.linspace(-1.0, 1.0, 21)
+STEPS = np.linspace(-1.0, 1.0, 21)  # finite differences w.r.t. the weights (test_gradients.py)
+_OTHERS_MOVE = 1e-7  # m: how far the turning reference axis may move the other points
+_NEAR = 1e-6  # m: surfaces nearer than this to a point are replayed per direction
+
+
+@dataclasses.dataclass
+class Segment:
+  point: int  # the cloud row moved
+  eps: float  # half-length (m)
+  margin: float  # the point's distance to its nearest ball surface (m)
+  numeric: float  # least-squares slope of the scalar's K samples
+  analytic: float  # jax.grad of the scalar at the centre, along the direction
+  forward: float  # the forward-mode derivative at the centre, along the direction
+  reverse: float  # jax.grad at the centre, along the direction (not the rounded path)
+
+  @property
+  def error(self) -> float:
+    return abs(self.numeric - self.analytic) / abs(self.analytic)
 
 
 @dataclasses.dataclass
 class Search:
-  errors: list  # relative errors |fd - analytic| / |analytic| of the smooth segments found
-  tried: int
-  weak: int  # directional derivative below the float32 noise floor
-  crossings: int  # the segment crosses a ball or voxel boundary
-  kinks: int  # a ReLU or max-pool switches inside the segment
+  segments: list  # the compared segments
+  tried: int = 0  # directions drawn
+  frame: int = 0  # the turning reference axis would carry another point across a surface
+  weak: int = 0  # eps * derivative below `min_change`
+  crossings: int = 0  # the integer structure changed along the segment all the same
+  kinks: int = 0  # the derivative changed along the segment by more than `max_kink`
+  kink_sizes: list = dataclasses.field(default_factory=list)  # those changes, relative
+
+  @property
+  def errors(self) -> np.ndarray:
+    return np.asarray([s.error for s in self.segments])
+
+
+def _aligned64(offsets: np.ndarray, keypoint: np.ndarray) -> np.ndarray:
+  """The alignment of `spatial_transformer.aligned_patch`, replayed in float64 (no degenerate
+  axis here): scatter matrix, smallest eigenvector towards the sensor, Rodrigues rotation."""
+  _, vectors = np.linalg.eigh(offsets.T @ offsets)
+  axis = vectors[:, 0] if vectors[:, 0] @ keypoint <= 0 else -vectors[:, 0]
+  cross = np.cross(axis, [0.0, 0.0, 1.0])
+  c = cross / np.linalg.norm(cross)
+  theta = np.arccos(np.clip(axis[2], -1.0, 1.0))
+  k = np.array([[0.0, -c[2], c[1]], [c[2], 0.0, -c[0]], [-c[1], c[0], 0.0]])
+  rotation = np.eye(3) + np.sin(theta) * k + (1.0 - np.cos(theta)) * k @ k
+  return offsets @ rotation.T
+
+
+def _in_chunks(fn, size: int, *arrays):
+  """fn over the leading axis in chunks of exactly `size` (the last padded), so each jitted
+  function compiles once, whatever the number of samples; numpy results."""
+  total = len(arrays[0])
+  outs = []
+  for start in range(0, total, size):
+    chunk = [np.asarray(a[start:start + size]) for a in arrays]
+    pad = size - len(chunk[0])
+    if pad:
+      chunk = [np.concatenate([c, np.repeat(c[-1:], pad, 0)]) for c in chunk]
+    outs.append(jax.tree.map(lambda x: np.asarray(x)[:size - pad], fn(*chunk)))
+  return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
 
 
 class PointGradientCheck:
-  """The scalar w . describe(points, keypoint) of a real 3DMatch patch, and its pieces."""
+  """The descriptor of a real 3DMatch patch as a function of its points, and its pieces."""
 
   def __init__(self, patch: np.ndarray, model="3dmatch"):
     self.cloud = np.unique(patch, axis=0).astype(np.float32)
@@ -45,12 +113,17 @@ class PointGradientCheck:
     model = spinnet_jax.load_pretrained(model)
     fn = spinnet_jax.make_describe_fn(model, normalize=False)
     self.params = fn.params
-    key = jax.random.key(0)
+    self.preset = preset = model.preset
+    self.key = key = jax.random.key(0)
     weights = np.asarray(jax.random.normal(jax.random.key(1), (1, 32)))
-    keypoint, preset = self.keypoint, model.preset
+    keypoint = self.keypoint
+
+    def describe(params, points):
+      return fn.apply(params, points, keypoint, key)[0]
 
     def scalar(params, points):
-      return jnp.sum(fn.apply(params, points, keypoint, key) * weights)
+      """A fixed random projection of the descriptor (the weight-gradient test's scalar)."""
+      return jnp.sum(describe(params, points) * weights)
 
     def structure(points):
       """Everything integer the descriptor depends on: patch rows, voxel hits and counts."""
@@ -59,46 +132,181 @@ class PointGradientCheck:
       _, hits, counts = spatial_transformer.voxel_lookup(offsets, keypoint, preset)
       return rows, hits, counts
 
-    def slope_along(points, direction):
-      return jax.jvp(lambda p: scalar(self.params, p), (points,), (direction,))[1]
+    # The weights go in as arguments: closed over, XLA would constant-fold them for minutes.
+    def forward(params, points, tangent):
+      return jax.jvp(lambda p: describe(params, p), (points,), (tangent,))
 
+    def projected_grad(params, points, w):
+      return jax.grad(lambda p: jnp.dot(describe(params, p), w))(points)
+
+    forwards = jax.jit(jax.vmap(forward, in_axes=(None, 0, 0)))
+    projected_grads = jax.jit(jax.vmap(projected_grad, in_axes=(None, 0, 0)))
+    structures = jax.jit(jax.vmap(structure))
     self.scalar = scalar
-    self.values = jax.jit(jax.vmap(lambda p: scalar(self.params, p)))
-    self.structures = jax.jit(jax.vmap(structure))
-    self.slopes = jax.jit(jax.vmap(slope_along, in_axes=(0, None)))
+    self.structures = lambda clouds: _in_chunks(structures, 8, clouds)
+    self.forwards = lambda clouds, tangents: _in_chunks(
+        lambda c, t: forwards(self.params, c, t), 8, clouds, tangents)
+    self.projected_grads = lambda clouds, ws: _in_chunks(
+        lambda c, w: projected_grads(self.params, c, w), 4, clouds, ws)
     self.grad = np.asarray(jax.jit(jax.grad(scalar, argnums=1))(self.params, self.cloud))
+    self._measure_surfaces()
 
-  def search(self, wanted: int, max_tries: int, seed: int = 0, eps: float = 2e-4,
-             min_slope: float = 3.0) -> Search:
-    """Relative errors of finite differences along random one-point directions."""
-    cloud, grad = self.cloud, self.grad
-    rng = np.random.default_rng(seed)
-    # Directions moving one point among those the scalar depends on most (elsewhere the
-    # derivative is below what float32 finite differences resolve).
+  def point_jacobians(self, points: list[int]) -> np.ndarray:
+    """(len(points), 32, 3) Jacobians of the descriptor w.r.t. each listed point (forward mode)."""
+    tangents = np.zeros((3 * len(points),) + self.cloud.shape, np.float32)
+    for i, point in enumerate(points):
+      tangents[3 * i:3 * i + 3, point] = np.eye(3)
+    _, columns = self.forwards(jnp.asarray(np.repeat(self.cloud[None], len(tangents), 0)),
+                               jnp.asarray(tangents))
+    return np.asarray(columns, np.float64).reshape(len(points), 3, 32).transpose(0, 2, 1)
+
+  def _measure_surfaces(self) -> None:
+    """Each cloud row's distance (m) to its nearest voxel-ball or support-ball surface
+    (`self.margins`, inf for rows not in the patch) and the (row, centre) pairs nearer than
+    `_NEAR`, from the aligned patch the voxel query reads."""
+    preset, cloud, keypoint = self.preset, self.cloud, self.keypoint
+    rows, _ = patches_lib.neighbour_indices(cloud, keypoint, preset, key=self.key)
+    offsets, _ = patches_lib.extract_patches(cloud, keypoint, preset, key=self.key)
+    aligned = spatial_transformer.aligned_patch(offsets[0], jnp.asarray(keypoint[0]),
+                                                preset.use_reference_axis)
+    self.rows = rows = np.asarray(rows[0])
+    self.offsets = np.asarray(offsets[0], np.float64)
+    self.aligned = aligned = np.asarray(aligned, np.float64)
+    self.centres = centres = spatial_transformer.voxel_centres(preset).astype(np.float64)
+    row_margin = np.empty(len(rows))
+    near_rows, near_centres = [], []
+    for start in range(0, len(rows), 128):
+      distance = np.linalg.norm(aligned[start:start + 128, None, :] - centres[None], axis=-1)
+      signed = distance - preset.voxel_radius
+      row_margin[start:start + 128] = np.abs(signed).min(axis=1)
+      r, c = np.nonzero(np.abs(signed) < _NEAR)
+      near_rows.append(r + start)
+      near_centres.append(c)
+    self.near_rows, self.near_centres = np.concatenate(near_rows), np.concatenate(near_centres)
+    self.near_inside = (np.linalg.norm(aligned[self.near_rows] - centres[self.near_centres],
+                                       axis=1) < preset.voxel_radius)
+    support = np.abs(np.linalg.norm(cloud.astype(np.float64) - keypoint.astype(np.float64),
+                                    axis=1) - preset.support_radius)
+    margins = np.full(len(cloud), np.inf)
+    np.minimum.at(margins, rows[rows >= 0], row_margin[rows >= 0])
+    self.margins = np.minimum(margins, support)
+
+  def _frame_safe(self, point: int, direction: np.ndarray, eps: float) -> tuple[float, bool]:
+    """eps cut so the other points move < _OTHERS_MOVE, and whether none of them crosses."""
+    if not self.preset.use_reference_axis:
+      return eps, True  # no reference axis (KITTI): moving a point moves no other
+    own = self.rows == point
+    keypoint = self.keypoint[0].astype(np.float64)
+
+    def others_at(step):
+      offsets = self.offsets.copy()
+      offsets[own] += step * direction
+      return _aligned64(offsets, keypoint)
+
+    base = _aligned64(self.offsets, keypoint)
+    moved = max(np.abs(others_at(s * eps) - base)[~own].max() for s in (-1.0, 1.0))
+    if moved > _OTHERS_MOVE:
+      eps *= _OTHERS_MOVE / moved
+    pairs = ~own[self.near_rows]
+    rows, centres = self.near_rows[pairs], self.centres[self.near_centres[pairs]]
+    for s in (-1.0, 1.0):
+      shift = (others_at(s * eps) - base)[rows]
+      inside = np.linalg.norm(self.aligned[rows] + shift - centres, axis=1) < \
+          self.preset.voxel_radius
+      if (inside != self.near_inside[pairs]).any():
+        return eps, False
+    return eps, True
+
+  def search(self, wanted: int, max_tries: int, seed: int = 0, max_eps: float | None = None,
+             min_change: float = 2e-4, max_kink: float = 2e-3, candidates: int = 32,
+             num_samples: int = 11, progress=None) -> Search:
+    """Compares finite differences with jax.grad on `wanted` random one-point directions.
+
+    A direction moves one of the `candidates` points with the largest gradient (elsewhere the
+    derivative is below what float32 finite differences resolve) along a random unit vector, over
+    +-eps with eps <= min(max_eps, margin / 3), cut further so the other points stay put.
+    `max_eps` defaults to 2e-4 of the support radius (6e-5 m for 3DMatch, 4e-4 m for KITTI).
+    """
+    if max_eps is None:
+      max_eps = 2e-4 * self.preset.support_radius
+    cloud, margins = self.cloud, self.margins
     at_keypoint = (cloud == self.keypoint).all(axis=1)
-    strong = [i for i in np.argsort(-np.linalg.norm(grad, axis=1)) if not at_keypoint[i]][:128]
-    found = Search([], 0, 0, 0, 0)
-    while len(found.errors) < wanted and found.tried < max_tries:
-      found.tried += 1
-      direction = np.zeros_like(cloud)
-      direction[rng.choice(strong)] = rng.normal(size=3)
-      direction /= np.linalg.norm(direction)
-      analytic = float(np.sum(grad * direction))
-      if abs(analytic) < min_slope:
-        found.weak += 1
+    usable = np.isfinite(margins) & ~at_keypoint
+    order = [i for i in np.argsort(-np.linalg.norm(self.grad, axis=1)) if usable[i]]
+    order = order[:candidates]
+    jacobians = dict(zip(order, self.point_jacobians(order)))
+    rng = np.random.default_rng(seed)
+    found = Search([])
+    samples = np.linspace(-1.0, 1.0, num_samples)
+    middle = num_samples // 2
+    while len(found.segments) < wanted and found.tried < max_tries:
+      # Directions are drawn in rounds and their segments evaluated together.
+      drawn = []
+      while len(drawn) < 3 * (wanted - len(found.segments)) and found.tried < max_tries:
+        found.tried += 1
+        point = int(rng.choice(order))
+        u = rng.normal(size=3)
+        u /= np.linalg.norm(u)
+        eps = min(max_eps, margins[point] / 3)
+        # The descriptor's derivative along u (forward mode) picks the scalar w . descriptor.
+        tangent = jacobians[point] @ u
+        if eps * np.linalg.norm(tangent) < min_change:
+          found.weak += 1
+          continue
+        eps, safe = self._frame_safe(point, u, eps)
+        if not safe:
+          found.frame += 1
+          continue
+        if eps * np.linalg.norm(tangent) < min_change:
+          found.weak += 1
+          continue
+        direction = np.zeros_like(cloud)
+        direction[point] = u
+        drawn.append((point, eps, direction, tangent))
+      if not drawn:
+        break
+      strong = list(range(len(drawn)))
+      tangents = [t for *_, t in drawn]
+      clouds = np.stack([cloud[None] + (drawn[i][1] * samples.astype(np.float32))[:, None, None]
+                         * drawn[i][2][None] for i in strong])  # (D, K, N, 3)
+      flat = jnp.asarray(clouds.reshape(-1, *cloud.shape))
+      structures = jax.tree.map(lambda s: np.asarray(s).reshape(len(strong), num_samples, -1),
+                                self.structures(flat))
+      values, slopes = self.forwards(flat, jnp.asarray(np.repeat(
+          np.stack([drawn[i][2] for i in strong]), num_samples, 0)))
+      values = np.asarray(values, np.float64).reshape(len(strong), num_samples, -1)
+      slopes = np.asarray(slopes, np.float64).reshape(len(strong), num_samples, -1)
+      accepted = []
+      for row, i in enumerate(strong):
+        if not all((s[row] == s[row, :1]).all() for s in structures):
+          found.crossings += 1
+          continue
+        w = tangents[i] / np.linalg.norm(tangents[i])
+        along = slopes[row] @ w
+        kink = float(np.abs(along - along[middle]).max() / abs(along[middle]))
+        if kink > max_kink:
+          found.kinks += 1
+          found.kink_sizes.append(kink)
+          continue
+        accepted.append((row, i, w))
+      accepted = accepted[:wanted - len(found.segments)]
+      if not accepted:
         continue
-      clouds = cloud[None] + (eps * STEPS.astype(np.float32))[:, None, None] * direction[None]
-      probe = clouds[[0, len(STEPS) // 2, -1]]
-      structures = jax.tree.map(np.asarray, self.structures(probe))
-      if not all((s == s[:1]).all() for s in structures):
-        found.crossings += 1
-        continue
-      ends = np.asarray(self.slopes(probe, direction))
-      assert abs(ends[1] - analytic) < 1e-4 * abs(analytic), "forward and reverse mode differ"
-      if np.abs(ends - ends[1]).max() > 1e-2 * abs(analytic):
-        found.kinks += 1
-        continue
-      values = np.asarray(self.values(clouds), np.float64)
-      slope = float(np.polyfit(eps * STEPS, values, 1)[0])
-      found.errors.append(abs(slope - analytic) / abs(analytic))
+      grads = np.asarray(self.projected_grads(
+          jnp.asarray(np.stack([clouds[row, middle] for row, _, _ in accepted])),
+          jnp.asarray(np.stack([w for _, _, w in accepted]).astype(np.float32))), np.float64)
+      for (row, i, w), grad in zip(accepted, grads):
+        point, eps, direction, _ = drawn[i]
+        # Both slopes are fitted over the float32 path the samples lie on (its points are the
+        # nominal ones rounded, ~3e-8 m): the scalar's values, and jax.grad's linear prediction.
+        t = eps * samples
+        path = clouds[row, :, point].astype(np.float64) - clouds[row, middle, point]
+        numeric = float(np.polyfit(t, values[row] @ w, 1)[0])
+        analytic = float(np.polyfit(t, path @ grad[point], 1)[0])
+        forward = float(slopes[row, middle] @ w)
+        reverse = float(grad[point] @ direction[point])
+        found.segments.append(Segment(point, eps, float(margins[point]), numeric, analytic,
+                                      forward, reverse))
+      if progress is not None:
+        progress(found)
     return found

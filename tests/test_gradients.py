@@ -1,13 +1,15 @@
 """Gradients of descriptors with respect to the points and the weights, against finite differences
-(the method and its limits: tests/gradient_check.py; 20 directions: benchmarks/gradient_check.py)."""
+(the method and its limits: tests/gradient_check.py; more directions: benchmarks/gradient_check.py)."""
 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from gradient_check import STEPS, PointGradientCheck
+from spinnet_jax import spatial_transformer
 
 pytestmark = pytest.mark.slow
 
@@ -18,13 +20,47 @@ def check(weights_home, golden):
   return PointGradientCheck(golden("3dmatch")["patches"][0])  # a real 3DMatch patch
 
 
-def test_gradient_with_respect_to_the_points_matches_finite_differences(check):
+@pytest.fixture(scope="module")
+def kitti_check(weights_home, golden):
+  del weights_home
+  return PointGradientCheck(golden("kitti")["patches"][0], "kitti")  # a real KITTI scan's patch
+
+
+def test_gradient_with_respect_to_the_points_matches_finite_differences(kitti_check):
+  # The released KITTI model (no reference axis): 20 random one-point directions away from
+  # every boundary and kink (tests/gradient_check.py), finite differences against jax.grad.
+  check = kitti_check
   assert np.isfinite(check.grad).all() and np.abs(check.grad).max() > 0
-  # Smooth, resolvable segments are rare (seed 0: 2 in 150 tries; 71 crossed a boundary, 17 a
-  # kink, 60 were below the noise floor); benchmarks/gradient_check.py collects 20.
-  found = check.search(wanted=2, max_tries=150)
-  assert len(found.errors) == 2, found
-  assert max(found.errors) < 1e-2, found
+  found = check.search(wanted=20, max_tries=2000, max_eps=1e-4, min_change=5e-5,
+                       max_kink=5e-3, num_samples=7)
+  assert len(found.segments) == 20, found
+  assert found.errors.max() < 1e-2, found
+  assert len({s.point for s in found.segments}) >= 5, found  # not one point's directions
+  for s in found.segments:  # forward and reverse mode agree at every centre
+    assert abs(s.forward - s.reverse) < 1e-4 * abs(s.reverse), s
+
+
+def test_gradient_of_the_3dmatch_model_matches_finite_differences(check):
+  # The same through the reference axis. Turning it, a moved point carries every other point
+  # by ~1e-4 of its own step, and float32's eigh leaves ~1e-5 of noise in the scalar, so fewer,
+  # stronger directions fit a CI run (benchmarks/gradient_check.py: 20, and the figures).
+  assert np.isfinite(check.grad).all() and np.abs(check.grad).max() > 0
+  found = check.search(wanted=3, max_tries=2000, min_change=4e-4)
+  assert len(found.segments) == 3, found
+  assert found.errors.max() < 1e-2, found
+
+
+def test_forward_and_reverse_mode_agree_on_the_points(check):
+  rng = np.random.default_rng(3)
+  direction = rng.normal(size=check.cloud.shape).astype(np.float32)
+  # Not the point at the keypoint: its max-pool tie is a kink at the input (gradient_check.py).
+  direction[(check.cloud == check.keypoint).all(axis=1)] = 0
+  direction /= np.linalg.norm(direction)
+  _, forward = jax.jit(lambda d: jax.jvp(lambda p: check.scalar(check.params, p),
+                                         (check.cloud,), (d,)))(direction)
+  reverse = float(np.sum(check.grad.astype(np.float64) * direction))
+  scale = float(np.sum(np.abs(check.grad * direction)))
+  assert abs(float(forward) - reverse) < 1e-4 * scale, (forward, reverse, scale)
 
 
 def test_gradient_with_respect_to_the_weights_matches_finite_differences(check):
@@ -46,3 +82,32 @@ def test_gradient_with_respect_to_the_weights_matches_finite_differences(check):
     samples = [values(shift(params, direction, eps * t), cloud) for t in STEPS]
     numeric = float(np.polyfit(eps * STEPS, np.asarray(samples, np.float64), 1)[0])
     assert abs(numeric - analytic) < 1e-2 * max(abs(analytic), 1.0), (numeric, analytic)
+
+
+def test_gradient_through_the_reference_axis_matches_finite_differences(golden):
+  # The reference axis (eigh of the scatter matrix) and the rotation it gives are smooth in the
+  # points, and are what a one-point direction barely moves (the tests above). Here 20 random
+  # directions moving every point of a real patch, against jax.grad of a fixed projection of
+  # the alignment rotation.
+  patch = golden("3dmatch")["patches"][0]
+  keypoint = jnp.asarray(patch[-1])
+  offsets = (patch - patch[-1]).astype(np.float32)
+  rng = np.random.default_rng(5)
+  weights = jnp.asarray(rng.normal(size=(3, 3)).astype(np.float32))
+
+  def scalar(o):
+    axis = spatial_transformer.reference_axis(o, keypoint)
+    return jnp.sum(weights * spatial_transformer.alignment_rotation(axis))
+
+  grad = np.asarray(jax.jit(jax.grad(scalar))(jnp.asarray(offsets)), np.float64)
+  values = jax.jit(jax.vmap(scalar))
+  eps, errors = 1e-1, []  # 2e-3 m per point: the axis is smooth, float32 noise is not
+  for _ in range(20):
+    direction = rng.normal(size=offsets.shape)
+    direction[-1] = 0  # the keypoint's own row stays 0, as in every patch
+    direction /= np.linalg.norm(direction)
+    samples = (offsets[None] + (eps * STEPS)[:, None, None] * direction[None]).astype(np.float32)
+    numeric = float(np.polyfit(eps * STEPS, np.asarray(values(samples), np.float64), 1)[0])
+    analytic = float(np.sum(grad * direction))
+    errors.append(abs(numeric - analytic) / abs(analytic))
+  assert max(errors) < 1e-2, errors
