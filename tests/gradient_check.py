@@ -6,8 +6,9 @@ hits are integers (read under stop_gradient), so it jumps where a point crosses 
 the support ball's surface (a boundary); between boundaries the network (ReLU, max-pool, convs
 and inference batch norm) is piecewise linear, with kinks where a ReLU or max-pool switches, and
 only the reference axis (which a point moves a little) is curved. Kinks are dense, about one per
-1e-4 m along a random one-point direction, and float32 leaves ~1e-6 of rounding noise in a unit
-projection of the descriptor, so the check picks its segments rather than searching for them:
+1e-4 m along a random one-point direction, and float32 leaves ~1e-6 (KITTI) to ~1e-5 (3DMatch:
+its reference axis comes from a float32 eigh) of rounding noise in a unit projection of the
+descriptor, so the check picks its segments rather than searching for them:
 
 1. A direction moves one of the points with the largest gradient along a random unit vector u,
    over +-eps. eps is at most a third of the point's distance to its nearest voxel-ball or
