@@ -71,7 +71,6 @@ class Search:
   weak: int = 0  # eps * derivative below `min_change`
   crossings: int = 0  # the integer structure changed along the segment all the same
   kinks: int = 0  # the derivative changed along the segment by more than `max_kink`
-  kink_sizes: list = dataclasses.field(default_factory=list)  # those changes, relative
 
   @property
   def errors(self) -> np.ndarray:
@@ -157,9 +156,8 @@ class PointGradientCheck:
     tangents = np.zeros((3 * len(points),) + self.cloud.shape, np.float32)
     for i, point in enumerate(points):
       tangents[3 * i:3 * i + 3, point] = np.eye(3)
-    _, columns = self.forwards(jnp.asarray(np.repeat(self.cloud[None], len(tangents), 0)),
-                               jnp.asarray(tangents))
-    return np.asarray(columns, np.float64).reshape(len(points), 3, 32).transpose(0, 2, 1)
+    _, columns = self.forwards(np.repeat(self.cloud[None], len(tangents), 0), tangents)
+    return columns.astype(np.float64).reshape(len(points), 3, 32).transpose(0, 2, 1)
 
   def _measure_surfaces(self) -> None:
     """Each cloud row's distance (m) to its nearest voxel-ball or support-ball surface
@@ -266,38 +264,34 @@ class PointGradientCheck:
         drawn.append((point, eps, direction, tangent))
       if not drawn:
         break
-      strong = list(range(len(drawn)))
-      tangents = [t for *_, t in drawn]
-      clouds = np.stack([cloud[None] + (drawn[i][1] * samples.astype(np.float32))[:, None, None]
-                         * drawn[i][2][None] for i in strong])  # (D, K, N, 3)
-      flat = jnp.asarray(clouds.reshape(-1, *cloud.shape))
-      structures = jax.tree.map(lambda s: np.asarray(s).reshape(len(strong), num_samples, -1),
+      clouds = np.stack([cloud[None] + (eps * samples.astype(np.float32))[:, None, None] *
+                         direction[None] for _, eps, direction, _ in drawn])  # (D, K, N, 3)
+      flat = clouds.reshape(-1, *cloud.shape)
+      structures = jax.tree.map(lambda s: s.reshape(len(drawn), num_samples, -1),
                                 self.structures(flat))
-      values, slopes = self.forwards(flat, jnp.asarray(np.repeat(
-          np.stack([drawn[i][2] for i in strong]), num_samples, 0)))
-      values = np.asarray(values, np.float64).reshape(len(strong), num_samples, -1)
-      slopes = np.asarray(slopes, np.float64).reshape(len(strong), num_samples, -1)
+      values, slopes = self.forwards(flat, np.repeat(
+          np.stack([direction for _, _, direction, _ in drawn]), num_samples, 0))
+      values = values.astype(np.float64).reshape(len(drawn), num_samples, -1)
+      slopes = slopes.astype(np.float64).reshape(len(drawn), num_samples, -1)
       accepted = []
-      for row, i in enumerate(strong):
+      for row, (_, _, _, tangent) in enumerate(drawn):
         if not all((s[row] == s[row, :1]).all() for s in structures):
           found.crossings += 1
           continue
-        w = tangents[i] / np.linalg.norm(tangents[i])
+        w = tangent / np.linalg.norm(tangent)
         along = slopes[row] @ w
-        kink = float(np.abs(along - along[middle]).max() / abs(along[middle]))
-        if kink > max_kink:
+        if np.abs(along - along[middle]).max() > max_kink * abs(along[middle]):
           found.kinks += 1
-          found.kink_sizes.append(kink)
           continue
-        accepted.append((row, i, w))
+        accepted.append((row, w))
       accepted = accepted[:wanted - len(found.segments)]
       if not accepted:
         continue
-      grads = np.asarray(self.projected_grads(
-          jnp.asarray(np.stack([clouds[row, middle] for row, _, _ in accepted])),
-          jnp.asarray(np.stack([w for _, _, w in accepted]).astype(np.float32))), np.float64)
-      for (row, i, w), grad in zip(accepted, grads):
-        point, eps, direction, _ = drawn[i]
+      grads = self.projected_grads(
+          np.stack([clouds[row, middle] for row, _ in accepted]),
+          np.stack([w for _, w in accepted]).astype(np.float32)).astype(np.float64)
+      for (row, w), grad in zip(accepted, grads):
+        point, eps, direction, _ = drawn[row]
         # Both slopes are fitted over the float32 path the samples lie on (its points are the
         # nominal ones rounded, ~3e-8 m): the scalar's values, and jax.grad's linear prediction.
         t = eps * samples
