@@ -50,6 +50,7 @@ class Duration:
   total_steps: int
   checkpoint_every: int
   log_every: int
+  eval_every: int
 
 
 def training_duration(config: ml_collections.ConfigDict, pairs_steps_per_epoch: int) -> Duration:
@@ -59,7 +60,10 @@ def training_duration(config: ml_collections.ConfigDict, pairs_steps_per_epoch: 
            else config.num_epochs * steps_per_epoch)
   every = (config.checkpoint_every_steps if config.checkpoint_every_steps > 0
            else max(1, steps_per_epoch // 2))
-  return Duration(steps_per_epoch, total, every, max(1, config.log_every_steps))
+  # Validation (and the choice of the best checkpoint) once per epoch, as the published trainer
+  # evaluates (`evaluate_interval = 1` epoch); snapshots every half epoch as it saves them.
+  evaluate = config.eval.every_steps if config.eval.every_steps > 0 else steps_per_epoch
+  return Duration(steps_per_epoch, total, every, max(1, config.log_every_steps), evaluate)
 
 
 def preset_from_config(config: ml_collections.ConfigDict) -> presets.Preset:
@@ -69,7 +73,15 @@ def preset_from_config(config: ml_collections.ConfigDict) -> presets.Preset:
 def build_datasets(config: ml_collections.ConfigDict):
   """(train, validation) `RegistrationDataset`s from `config.data` (errors before any write)."""
   d = config.data
-  if d.dataset == "3dmatch":
+  if d.dataset == "3dmatch" and d.format == "predator":
+    from spinnet_jax.training import predator  # pylint: disable=g-import-not-at-top
+    if not d.root:
+      raise InputError("Set --config.data.root to GeoTransformer's data/3DMatch folder, or to "
+                       "Predator's data folder with --config.data.metadata=<train_info.pkl>.")
+    make = lambda split: predator.PredatorPairs(d.root, split, metadata=d.metadata,
+                                                min_overlap=d.min_overlap, seed=config.seed)
+    train, val = make("train"), make("val")
+  elif d.dataset == "3dmatch":
     if not d.root:
       raise InputError("Set --config.data.root to the 3DMatch training fragments "
                        "(<root>/<scene>/cloud_bin_<i>.ply with cloud_bin_<i>.info.txt).")
@@ -96,6 +108,46 @@ def build_datasets(config: ml_collections.ConfigDict):
     if limit > 0:
       dataset.pairs = dataset.pairs[:limit]
   return train, val
+
+
+DATA_FORMATS = ("fragments", "spinnet_patches", "predator")
+
+
+def build_batches(config: ml_collections.ConfigDict, preset: presets.Preset):
+  """(train batches, validation batches, manifest) from `config.data` (errors before any write).
+
+  Each source has `batch(step, rows)` and `steps_per_epoch`; the manifest is what checkpoints
+  record about the data.
+  """
+  d = config.data
+  if d.format not in DATA_FORMATS:
+    raise InputError(f"config.data.format must be one of {DATA_FORMATS}, got {d.format!r}.")
+  if d.format != "fragments" and d.dataset != "3dmatch":
+    raise InputError(f"config.data.format={d.format!r} is a 3DMatch training set; it needs "
+                     f"config.data.dataset='3dmatch', not {d.dataset!r}.")
+  if d.format == "spinnet_patches":
+    from spinnet_jax.training import patch_files  # pylint: disable=g-import-not-at-top
+    if not d.root:
+      raise InputError("Set --config.data.root to the folder holding the released patch "
+                       "folders train/ and val/ (SpinNet's data/3DMatch/patches).")
+    make = lambda split, seed, shuffle: patch_files.PatchFileBatches(
+        patch_files.ReleasedPatchFiles(d.root, split), batch_size=config.batch_size,
+        points_per_patch=preset.points_per_patch, shuffle=shuffle, seed=seed)
+    train = make("train", config.seed, True)
+    val = make("val", config.seed + config.eval.seed_offset, False)
+    return train, val, {"train": train.files.describe(), "val": val.files.describe()}
+  train_set, val_set = build_datasets(config)
+  if d.batch_mode not in ("pool", "pairs"):
+    raise InputError(f"config.data.batch_mode must be 'pool' or 'pairs', got {d.batch_mode!r}.")
+  make = lambda dataset, seed, shuffle: data_lib.PatchBatches(
+      dataset, preset, batch_size=config.batch_size, pairs_per_batch=d.pairs_per_batch,
+      seed=seed, rotation=d.rotation, positive_radius=d.positive_radius,
+      anchors_per_pair=d.anchors_per_pair if d.batch_mode == "pool" else 0,
+      pool_pairs=d.pool_pairs, shuffle=shuffle)
+  # The published trainer does not shuffle its validation patches.
+  return (make(train_set, config.seed, True),
+          make(val_set, config.seed + config.eval.seed_offset, False),
+          {"train": data_lib.pairs_manifest(train_set), "val": data_lib.pairs_manifest(val_set)})
 
 
 def initial_network(config: ml_collections.ConfigDict) -> network_lib.SpinNet:
@@ -129,6 +181,33 @@ def _volumes(batch, preset, mesh: jax.sharding.Mesh | None = None):
   return jax.shard_map(build, mesh=mesh, in_specs=(rows,), out_specs=(rows, rows))(batch)
 
 
+def make_gradient_fn(graphdef, preset: presets.Preset, loss_config,
+                     mesh: jax.sharding.Mesh | None = None) -> Callable:
+  """`(params, batch_stats, batch) -> (loss, metrics, new batch stats, gradients)`.
+
+  What one training step computes before the optimiser: both forward calls (train-mode
+  `graphdef`), the loss and its gradient. `make_train_step` applies the optimiser to it, and
+  `benchmarks/train_step_parity.py` reads the gradient from the same function.
+  """
+  margins = dict(positive_margin=loss_config.positive_margin,
+                 negative_margin=loss_config.negative_margin)
+
+  def gradients(params, batch_stats, batch):
+    anchor_volumes, positive_volumes = _volumes(batch, preset, mesh)
+
+    def loss_fn(params):
+      network = nnx.merge(graphdef, params, batch_stats)
+      anchors = network(anchor_volumes)
+      positives = network(positive_volumes)
+      loss, metrics = losses.hardest_contrastive_loss(anchors, positives, **margins)
+      return loss, (metrics, nnx.to_pure_dict(nnx.state(network, nnx.BatchStat)))
+
+    (loss, (metrics, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    return loss, metrics, new_stats, grads
+
+  return gradients
+
+
 def make_train_step(graphdef, preset: presets.Preset, optimizer: optax.GradientTransformation,
                     schedule: Callable, loss_config, mesh: jax.sharding.Mesh | None = None
                     ) -> Callable[[State, dict], tuple[State, dict]]:
@@ -136,21 +215,10 @@ def make_train_step(graphdef, preset: presets.Preset, optimizer: optax.GradientT
 
   `mesh`: the one-axis ('data') mesh the batch is sharded over, if any (see `_volumes`).
   """
-  margins = dict(positive_margin=loss_config.positive_margin,
-                 negative_margin=loss_config.negative_margin)
+  gradients = make_gradient_fn(graphdef, preset, loss_config, mesh)
 
   def train_step(state: State, batch: dict) -> tuple[State, dict]:
-    anchor_volumes, positive_volumes = _volumes(batch, preset, mesh)
-
-    def loss_fn(params):
-      network = nnx.merge(graphdef, params, state["batch_stats"])
-      anchors = network(anchor_volumes)
-      positives = network(positive_volumes)
-      loss, metrics = losses.hardest_contrastive_loss(anchors, positives, **margins)
-      return loss, (metrics, nnx.to_pure_dict(nnx.state(network, nnx.BatchStat)))
-
-    (loss, (metrics, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-        state["params"])
+    loss, metrics, batch_stats, grads = gradients(state["params"], state["batch_stats"], batch)
     updates, opt_state = optimizer.update(grads, state["opt_state"], state["params"])
     params = optax.apply_updates(state["params"], updates)
     metrics = dict(metrics, loss=loss, grad_norm=optax.tree.norm(grads),
@@ -214,6 +282,10 @@ class Trainer:
                         self.mesh),
         in_shardings=(self.replicated, self.sharded),
         out_shardings=(self.replicated, self.replicated), donate_argnums=(0,))
+    # The gradient the train step takes, without the update (benchmarks/train_step_parity.py).
+    self.gradients = jax.jit(make_gradient_fn(train_graphdef, self.preset, config.loss, self.mesh),
+                             in_shardings=(self.replicated, self.replicated, self.sharded),
+                             out_shardings=self.replicated)
     self.eval_step = jax.jit(make_eval_step(eval_graphdef, self.preset, config.loss, self.mesh),
                              in_shardings=(self.replicated, self.replicated, self.sharded),
                              out_shardings=self.replicated)
@@ -251,6 +323,12 @@ def _check_finite(step: int, metrics: dict, checkpoint_dir: pathlib.Path, last_s
         "data, then rerun the same command to resume from it.")
 
 
+def _data_summary(manifest: dict) -> str:
+  if "num_pairs" in manifest:
+    return f"{manifest['num_pairs']} pairs ({manifest['dataset']})"
+  return f"{manifest['num_patches']} patches in {manifest['files']} files ({manifest['dataset']})"
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, Any]:
   """Trains SpinNet as `config` says, checkpointing into `workdir` and resuming from it.
 
@@ -264,22 +342,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
   workdir = pathlib.Path(workdir)
   preset = preset_from_config(config)
   # Everything that can fail on bad input happens before the workdir is touched.
-  train_set, val_set = build_datasets(config)
+  train_batches, val_batches, manifest = build_batches(config, preset)
   d = config.data
-  if d.batch_mode not in ("pool", "pairs"):
-    raise InputError(f"config.data.batch_mode must be 'pool' or 'pairs', got {d.batch_mode!r}.")
-  make_batches = lambda dataset, seed, shuffle: data_lib.PatchBatches(
-      dataset, preset, batch_size=config.batch_size, pairs_per_batch=d.pairs_per_batch,
-      seed=seed, rotation=d.rotation, positive_radius=d.positive_radius,
-      anchors_per_pair=d.anchors_per_pair if d.batch_mode == "pool" else 0,
-      pool_pairs=d.pool_pairs, shuffle=shuffle)
-  train_batches = make_batches(train_set, config.seed, True)
-  # The published trainer does not shuffle its validation patches.
-  val_batches = make_batches(val_set, config.seed + config.eval.seed_offset, False)
   duration = training_duration(config, train_batches.steps_per_epoch)
-  logger.info("Training pairs: %d (%d steps per epoch), validation pairs: %d; %d steps in all "
-               "on %d device(s), global batch %d.", len(train_set.pairs),
-               duration.steps_per_epoch, len(val_set.pairs), duration.total_steps,
+  logger.info("Training data: %s (%d steps per epoch); validation: %s; %d steps in all on %d "
+               "device(s), global batch %d.", _data_summary(manifest["train"]),
+               duration.steps_per_epoch, _data_summary(manifest["val"]), duration.total_steps,
                jax.device_count(), config.batch_size)
   logger.info("Learning rate: %s", optim.describe_schedule(
       config.optim, -(-duration.total_steps // duration.steps_per_epoch)))
@@ -287,7 +355,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
   rows = trainer.local_rows()
   num_val = config.eval.num_batches if config.eval.num_batches > 0 else val_batches.steps_per_epoch
   val_data = [trainer.device_batch(val_batches.batch(i, rows)) for i in range(num_val)]
-  manifest = {"train": data_lib.pairs_manifest(train_set), "val": data_lib.pairs_manifest(val_set)}
 
   workdir.mkdir(parents=True, exist_ok=True)
   metrics_path = workdir / METRICS_FILE
@@ -311,7 +378,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
     logger.warning("The run in %s is already complete (%d steps).", workdir, start)
   source = f"trained with {config.name} config in {workdir.absolute()}"
 
-  def save(step: int, val_metrics: dict) -> None:
+  def save(step: int, val_metrics: dict | None) -> None:
+    """A checkpoint; one with validation metrics may be chosen as the best."""
     manager.save(step, network_vars=trainer.network_vars(),
                  train_state={"opt_state": trainer.state["opt_state"],
                               "step": trainer.state["step"]},
@@ -321,7 +389,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
                  data_position={"step": step, "epoch": step // duration.steps_per_epoch,
                                 "seed": config.seed},
                  config=_config_json(config), manifest=manifest,
-                 metrics={checkpoints.VALIDATION_METRIC: val_metrics["val_loss"]})
+                 metrics=None if val_metrics is None else
+                 {checkpoints.VALIDATION_METRIC: val_metrics["val_loss"]})
 
   summary: dict[str, Any] = {"start_step": start, "train_losses": []}
   prefetch = data_lib.Prefetcher(lambda s: train_batches.batch(s, rows), start,
@@ -366,16 +435,20 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
           log_file.flush()
           summary["train_losses"].append((done, means["loss"]))
           window, tick, tick_step = [], time.time(), done
-        if done % duration.checkpoint_every == 0 or done == duration.total_steps:
+        validate = done % duration.eval_every == 0 or done == duration.total_steps
+        if validate or done % duration.checkpoint_every == 0:
           flush()
-          val_metrics = trainer.evaluate(val_data)
+          val_metrics = trainer.evaluate(val_data) if validate else None
           save(done, val_metrics)
           last_saved = done
-          logger.info("step %d: validation loss %.4f, hardest-pair accuracy %.3f; saved.", done,
-                       val_metrics["val_loss"], val_metrics["val_accuracy"])
-          log_file.write(json.dumps(dict(step=done, **val_metrics)) + "\n")
-          log_file.flush()
-          summary.update(val_metrics)
+          if val_metrics is None:
+            logger.info("step %d: saved (validation every %d steps).", done, duration.eval_every)
+          else:
+            logger.info("step %d: validation loss %.4f, hardest-pair accuracy %.3f; saved.", done,
+                         val_metrics["val_loss"], val_metrics["val_accuracy"])
+            log_file.write(json.dumps(dict(step=done, **val_metrics)) + "\n")
+            log_file.flush()
+            summary.update(val_metrics)
       flush()
   finally:
     prefetch.close()
