@@ -43,6 +43,16 @@ USAGE = """Trains SpinNet descriptors, or fine-tunes the released weights on you
   python train.py --config configs/3dmatch.py --config.data.root=/data/3DMatch/train
   python train.py --config configs/3dmatch.py --config.data.root=... --config.init_from=3dmatch
 
+The 3DMatch training data as downloaded (--config.data.format):
+
+  python train.py --config configs/3dmatch.py --config.data.format=spinnet_patches \\
+      --config.data.root=/data/3DMatch/patches        # SpinNet's released train/, val/ pickles
+  python train.py --config configs/3dmatch.py --config.data.format=predator \\
+      --config.data.root=/data/GeoTransformer/data/3DMatch   # metadata/train.pkl, data/train/
+  python train.py --config configs/3dmatch.py --config.data.format=predator \\
+      --config.data.root=/data/Predator/data/indoor \\
+      --config.data.metadata=/data/Predator/configs/indoor/train_info.pkl
+
 Checkpoints and metrics.jsonl go into the run folder (--workdir, default runs/<config name>/);
 rerunning the same command resumes from its latest checkpoint. When it finishes, it prints the
 command that evaluates the best checkpoint (python evaluate.py --model <workdir>). Any config

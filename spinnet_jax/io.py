@@ -290,11 +290,14 @@ def _read_npy(path: pathlib.Path) -> np.ndarray:
 
 
 class _NumpyOnlyUnpickler(pickle.Unpickler):
-  """Unpickles numpy arrays and nothing else: a .pth from the internet must not run code."""
+  """Unpickles numpy arrays and scalars in Python containers and nothing else: a file from the
+  internet must not run code (the only globals allowed rebuild arrays, dtypes and scalars)."""
 
   _ALLOWED = {
       ("numpy.core.multiarray", "_reconstruct"),
       ("numpy._core.multiarray", "_reconstruct"),
+      ("numpy.core.multiarray", "scalar"),
+      ("numpy._core.multiarray", "scalar"),
       ("numpy", "ndarray"),
       ("numpy", "dtype"),
       ("_codecs", "encode"),
@@ -302,13 +305,36 @@ class _NumpyOnlyUnpickler(pickle.Unpickler):
 
   def find_class(self, module, name):
     if (module, name) not in self._ALLOWED:
-      raise pickle.UnpicklingError(f"global {module}.{name} is not allowed in a point cloud .pth")
+      raise pickle.UnpicklingError(f"global {module}.{name} is not allowed (numpy arrays only)")
     if module == "_codecs":
       import codecs  # pylint: disable=g-import-not-at-top
       return codecs.encode
     if name == "_reconstruct":
       return np.zeros(0).__reduce__()[0]  # numpy's own _reconstruct, wherever it lives
+    if name == "scalar":
+      return np.float64(0).__reduce__()[0]
     return getattr(np, name)
+
+
+def load_numpy_pickle(path: "str | os.PathLike", what: str = "pickle"):
+  """Reads a pickle holding only numpy arrays, scalars and Python containers (lists, dicts, ...).
+
+  Training metadata (Predator's train_info.pkl, GeoTransformer's metadata/train.pkl) and
+  SpinNet's released patch files are pickles; any other global (a class, a function: what a
+  malicious pickle runs) is refused.
+
+  Raises:
+    InputError: one line naming the file and what is wrong with it.
+  """
+  path = pathlib.Path(path)
+  try:
+    with open(path, "rb") as f:
+      return _NumpyOnlyUnpickler(f).load()
+  except FileNotFoundError as e:
+    raise InputError(f"{path}: no such {what} file.") from e
+  except Exception as e:  # pickle raises many kinds of errors on foreign bytes
+    raise InputError(f"{path}: not a readable {what} of numpy arrays ({type(e).__name__}: "
+                     f"{e}).") from e
 
 
 def _read_predator_pth(path: pathlib.Path) -> np.ndarray:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -94,3 +96,14 @@ def descriptors(model: model_lib.SpinNetModel, offsets, keypoints) -> np.ndarray
   return np.asarray(model.describe_offsets(jnp.asarray(offsets, jnp.float32),
                                            jnp.asarray(keypoints, jnp.float32)))
 
+
+
+def legacy_torch_save(path, array) -> None:
+  """What torch.save(array, path, _use_new_zipfile_serialization=False) writes for a numpy array
+  (Predator's and GeoTransformer's .pth fragments)."""
+  with open(path, "wb") as f:
+    pickle.dump(0x1950a86a20f9469cfc6c, f, protocol=2)
+    pickle.dump(1001, f, protocol=2)
+    pickle.dump({"protocol_version": 1001, "little_endian": True}, f, protocol=2)
+    pickle.dump(array, f, protocol=2)
+    pickle.dump([], f, protocol=2)

@@ -9,6 +9,8 @@ import pytest
 
 from spinnet_jax import io
 
+import helpers
+
 
 @pytest.fixture
 def points():
@@ -38,18 +40,8 @@ def test_kitti_bin_with_wrong_size(tmp_path):
     io.read_point_cloud(tmp_path / "bad.bin")
 
 
-def _legacy_torch_save(path, array):
-  # What torch.save(_use_new_zipfile_serialization=False) writes for a numpy array.
-  with open(path, "wb") as f:
-    pickle.dump(0x1950a86a20f9469cfc6c, f, protocol=2)
-    pickle.dump(1001, f, protocol=2)
-    pickle.dump({"protocol_version": 1001, "little_endian": True}, f, protocol=2)
-    pickle.dump(array, f, protocol=2)
-    pickle.dump([], f, protocol=2)
-
-
 def test_predator_pth(tmp_path, points):
-  _legacy_torch_save(tmp_path / "cloud_bin_0.pth", points)
+  helpers.legacy_torch_save(tmp_path / "cloud_bin_0.pth", points)
   np.testing.assert_array_equal(io.read_point_cloud(tmp_path / "cloud_bin_0.pth"), points)
 
 

@@ -477,3 +477,36 @@ def test_a_training_step_from_a_loaded_model_leaves_the_cached_one_unchanged(
   again = spinnet_jax.load_pretrained("3dmatch")
   assert again is cached
   chex.assert_trees_all_equal(jax.tree.map(np.asarray, again.params), before)
+
+
+def test_validation_runs_once_per_epoch_and_snapshots_every_half_epoch(dataset_root, tmp_path):
+  # The published trainer evaluates once per epoch (evaluate_interval 1) and snapshots every
+  # half epoch; only validated steps can be chosen as the best.
+  config = tiny_config(dataset_root, tmp_path / "cache", steps_per_epoch=4, num_train_steps=8,
+                       checkpoint_every_steps=-1, keep_checkpoints=10)
+  loop.train_and_evaluate(config, tmp_path / "run")
+  records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text()
+             .splitlines()]
+  assert [r["step"] for r in records if "val_loss" in r] == [4, 8]
+  with checkpoints.TrainCheckpoints(tmp_path / "run") as manager:
+    assert manager.all_steps() == [2, 4, 6, 8]
+  assert checkpoints.best_step(tmp_path / "run") in (4, 8)
+
+
+def test_anchors_of_a_pair_are_distinct_even_when_it_has_few(dataset_root, tmp_path):
+  dataset = data_lib.ThreeDMatchFragments(dataset_root, ["scene_a"], cache_dir=tmp_path)
+  batches = data_lib.PatchBatches(dataset, TINY_PRESET, batch_size=4, pairs_per_batch=2, seed=0)
+  pair = min(dataset.pairs, key=lambda p: p.overlap)
+  source = batches.fragment(pair.source_key)
+  moved = source.points @ pair.transform[:3, :3].T + pair.transform[:3, 3]
+  _, distance = batches.fragment(pair.target_key).nearest(moved)
+  hits = int(np.sum(distance < batches.positive_radius))
+  # Asking for every overlapping point gives each exactly once (draws with replacement, or
+  # repeated draws of one point, would make a row its own twin's hardest negative).
+  anchors, positives = batches._correspondences(pair, hits, np.random.default_rng(0))  # pylint: disable=protected-access
+  assert len(np.unique(anchors, axis=0)) == hits == len(anchors)
+  np.testing.assert_allclose(
+      np.linalg.norm(anchors @ pair.transform[:3, :3].T + pair.transform[:3, 3] - positives,
+                     axis=1).max(), 0, atol=batches.positive_radius)
+  with pytest.raises(ValueError, match=f"only {hits} source points have a target point"):
+    batches._correspondences(pair, hits + 1, np.random.default_rng(0))  # pylint: disable=protected-access

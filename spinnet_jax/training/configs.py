@@ -41,7 +41,12 @@ def default_config(preset_name: str) -> ml_collections.ConfigDict:
 
   config.data = ml_collections.ConfigDict(dict(
       dataset="3dmatch",        # '3dmatch' | 'kitti' | 'synthetic'
+      # 3dmatch only: 'fragments' (<root>/<scene>/cloud_bin_<i>.ply with a pose each),
+      # 'spinnet_patches' (the released patch pickles: <root>/train/, <root>/val/) or 'predator'
+      # (GeoTransformer's data/3DMatch, or Predator's data folder with `metadata`).
+      format="fragments",
       root="",
+      metadata="",              # predator format: Predator's train_info.pkl (val_info.pkl beside)
       train_scenes=(), val_scenes=(),            # 3dmatch
       train_sequences=(), val_sequences=(),      # kitti
       synthetic_train_scenes=4, synthetic_val_scenes=1, synthetic_fragments_per_scene=4,
@@ -65,7 +70,9 @@ def default_config(preset_name: str) -> ml_collections.ConfigDict:
 
   config.log_every_steps = 50
   config.checkpoint_every_steps = -1   # -1: every half epoch (the published snapshot interval)
+  # Validation, and so the choice of the best checkpoint, runs every eval.every_steps (-1: once
+  # per epoch, as the published trainer evaluates) and at the last step.
   config.keep_checkpoints = 3          # the latest few; the best by validation loss is kept too
   # Validation batches: -1 is one pass over the validation pairs; the draws are fixed (seeded).
-  config.eval = ml_collections.ConfigDict(dict(num_batches=-1, seed_offset=1))
+  config.eval = ml_collections.ConfigDict(dict(num_batches=-1, seed_offset=1, every_steps=-1))
   return config

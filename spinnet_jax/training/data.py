@@ -179,7 +179,11 @@ def build_patches(points: np.ndarray, keypoints: np.ndarray, preset: presets.Pre
                   seed: int) -> np.ndarray:
   """(K, n, 3) float32 offsets of the patches around `keypoints` (SPEC.md section 1).
 
-  The cloud is scanned in `patches.scan_order` drawn from `seed`, as `describe` scans it.
+  The cloud, padded with rows at 1e30 (which no ball query reaches) to the next multiple of
+  `patches.CLOUD_BUCKET` rows so that clouds of similar size share one compiled program, is
+  scanned in an order drawn from `seed`: the same rule as `describe`, on a padded cloud (describe
+  pads by a row count instead), so a training patch holds the neighbours describe would sample
+  only in distribution, not row for row.
   """
   pad = (-len(points)) % patches_lib.CLOUD_BUCKET
   padded = np.concatenate([points, np.full((pad, 3), 1e30)]) if pad else points
@@ -287,24 +291,33 @@ class PatchBatches:
     return random_rotation(int(rng.integers(2**31)))
 
   def _correspondences(self, pair: FragmentPair, count: int, rng) -> tuple[np.ndarray, np.ndarray]:
-    """`count` anchors of the source with their ground-truth points in the target."""
+    """`count` distinct anchors of the source with their ground-truth points in the target.
+
+    The source points are visited in one random order, 4 x `count` at a time (> 30 % overlap:
+    the first chunk almost always suffices), so no point is drawn twice: a repeated anchor would
+    be its own twin's hardest negative in the batch-hard loss.
+    """
     source, target = self.fragment(pair.source_key), self.fragment(pair.target_key)
-    anchors, positives = [], []
-    for _ in range(8):  # > 30% overlap: a few draws of 4x the need almost always suffice
-      draw = rng.choice(len(source.points), size=min(4 * count, len(source.points)),
-                        replace=False)
+    order = rng.permutation(len(source.points))
+    anchors, positives, found = [], [], 0
+    for start in range(0, len(order), 4 * count):
+      draw = order[start:start + 4 * count]
       moved = source.points[draw] @ pair.transform[:3, :3].T + pair.transform[:3, 3]
       index, distance = target.nearest(moved)
       hit = distance < self.positive_radius
-      anchors.extend(source.points[draw[hit]])
-      positives.extend(target.points[index[hit]])
-      if len(anchors) >= count:
+      anchors.append(source.points[draw[hit]])
+      positives.append(target.points[index[hit]])
+      found += int(hit.sum())
+      if found >= count:
         break
-    if not anchors:
-      raise InputError(f"Pair {pair.name}: no source point has a target point within "
-                       f"{self.positive_radius} m under the ground truth; check its transform.")
-    take = rng.choice(len(anchors), size=count, replace=len(anchors) < count)
-    return np.asarray(anchors)[take], np.asarray(positives)[take]
+    if found < count:
+      raise InputError(f"Pair {pair.name}: only {found} source points have a target point within "
+                       f"{self.positive_radius} m under the ground truth, fewer than the {count} "
+                       "distinct anchors a batch takes from it; check its transform, or raise "
+                       "--config.data.positive_radius or --config.data.min_overlap.")
+    anchors, positives = np.concatenate(anchors), np.concatenate(positives)
+    take = rng.choice(len(anchors), size=count, replace=False)
+    return anchors[take], positives[take]
 
   def batch(self, step: int, rows: slice = slice(None)) -> Batch:
     """Batch `step`: float32 'anchor_offsets'/'positive_offsets' (B, n, 3), '*_keypoints' (B, 3).

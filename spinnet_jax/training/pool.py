@@ -16,6 +16,7 @@ pair `pair`, and the shuffles are seeded instead of global.
 from __future__ import annotations
 
 import functools
+from typing import Sequence
 
 import numpy as np
 
@@ -32,10 +33,13 @@ class PoolSchedule:
     batch_size: patches per batch.
     shuffle: shuffle each file (training) or not (validation).
     seed: seeds the shuffles.
+    file_sizes: pairs per file, when the files are not all `pool_pairs` long (the released
+      patch files, read with `anchors_per_pair=1`: one slot per stored patch); they must add up
+      to `num_pairs`.
   """
 
   def __init__(self, num_pairs: int, *, anchors_per_pair: int, pool_pairs: int, batch_size: int,
-               shuffle: bool, seed: int):
+               shuffle: bool, seed: int, file_sizes: Sequence[int] | None = None):
     if num_pairs < 1 or anchors_per_pair < 1 or pool_pairs < 1 or batch_size < 1:
       raise InputError(f"PoolSchedule needs positive sizes, got num_pairs={num_pairs}, "
                        f"anchors_per_pair={anchors_per_pair}, pool_pairs={pool_pairs}, "
@@ -46,7 +50,15 @@ class PoolSchedule:
     self.num_pairs, self.anchors_per_pair = num_pairs, anchors_per_pair
     self.pool_pairs, self.batch_size = pool_pairs, batch_size
     self.shuffle, self.seed = shuffle, seed
-    self.num_files = -(-num_pairs // pool_pairs)
+    if file_sizes is None:
+      bounds = list(range(0, num_pairs, pool_pairs)) + [num_pairs]
+    else:
+      if any(int(n) < 1 for n in file_sizes) or sum(int(n) for n in file_sizes) != num_pairs:
+        raise InputError(f"file_sizes {list(file_sizes)[:8]}... must be positive and add up to "
+                         f"num_pairs={num_pairs}.")
+      bounds = [0] + np.cumsum([int(n) for n in file_sizes]).tolist()
+    self._bounds = bounds
+    self.num_files = len(bounds) - 1
     self.steps_per_epoch = num_pairs * anchors_per_pair // batch_size
     # Batches per file within one cycle over the files (leftovers carry to the next file).
     self._file_batches, leftover = [], 0
@@ -60,7 +72,7 @@ class PoolSchedule:
     self._first_batch = np.cumsum([0] + self._file_batches)
 
   def _file_slots(self, f: int) -> np.ndarray:
-    first, last = f * self.pool_pairs, min((f + 1) * self.pool_pairs, self.num_pairs)
+    first, last = self._bounds[f], self._bounds[f + 1]
     return np.arange(first * self.anchors_per_pair, last * self.anchors_per_pair)
 
   @functools.lru_cache(maxsize=4)

@@ -26,7 +26,7 @@ logger = logging.getLogger(__name__)
 # chosen by validation losses that are not comparable.
 HARMLESS_CONFIG_FIELDS = frozenset({
     "name", "num_epochs", "num_train_steps", "log_every_steps", "checkpoint_every_steps",
-    "keep_checkpoints", "data.root", "data.cache_dir", "data.prefetch",
+    "keep_checkpoints", "data.root", "data.cache_dir", "data.prefetch", "eval.every_steps",
 })
 
 
