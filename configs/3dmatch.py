@@ -1,4 +1,4 @@
-r"""SpinNet on 3DMatch with the published settings (SPEC.md section 4, `ThreeDMatch/Train`).
+r"""SpinNet on 3DMatch with the published settings (docs/model.md section 4, `ThreeDMatch/Train`).
 
 Commands, by the form the training data comes in (`--config.data.format`):
 

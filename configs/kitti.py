@@ -1,4 +1,4 @@
-r"""SpinNet on KITTI odometry with the published settings (SPEC.md section 4, `KITTI/Train`).
+r"""SpinNet on KITTI odometry with the published settings (docs/model.md section 4, `KITTI/Train`).
 
 Command (the KITTI odometry layout: sequences/<seq>/velodyne/*.bin, poses/<seq>.txt, and
 ideally icp/<seq>_<t0>_<t1>.npy with ICP-refined ground truth):

@@ -153,7 +153,7 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
              precision: compilation.Precision = "float32") -> np.ndarray | jax.Array:
   """SpinNet descriptors of keypoints on a point cloud.
 
-  Builds one patch per keypoint (SPEC.md section 1, reproducible from `seed` or `key`), maps it
+  Builds one patch per keypoint (docs/model.md section 1, reproducible from `seed` or `key`), maps it
   to a cylindrical volume and runs the network, in memory-bounded chunks split across
   `jax.local_devices()`. Inside `jax.jit` or `jax.vmap` (traced arguments) it runs the pure path
   instead: float32 coordinates throughout, no value checks, progress bar or warnings.

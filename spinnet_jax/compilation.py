@@ -23,7 +23,7 @@ logger = logging.getLogger(__name__)
 Precision = Literal["float32", "bfloat16"]
 
 # XLA:CPU's YNNPACK fusions (on by default in jaxlib 0.10) run this network's float32
-# convolutions slower than XLA's own kernels (PERF_NOTES.md, docs/speed.md); bfloat16 dots, on
+# convolutions slower than XLA's own kernels (docs/speed.md); bfloat16 dots, on
 # the other hand, reach AMX speed only with YNNPACK on.
 _YNN_FUSIONS_OFF = {"xla_cpu_experimental_ynn_fusion_type": ""}
 

@@ -1,6 +1,6 @@
 """The benchmark metrics of local-descriptor registration, in one place and in NumPy.
 
-Conventions (SPEC.md section 5): matches are mutual nearest neighbours in descriptor space, as
+Conventions (docs/model.md section 5): matches are mutual nearest neighbours in descriptor space, as
 (source index, target index) rows; the ground truth T maps the source into the target frame. A
 match is an inlier when ||T p_src - p_tgt|| < tau_1 (0.10 m); the inlier ratio (IR) is inliers /
 matches; feature matching recall (FMR) is the share of pairs with IR > tau_2 (0.05). Registration

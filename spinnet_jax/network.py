@@ -3,12 +3,12 @@
 A cylindrical volume (J, K, L, k_v, 3) goes through a shared point layer (Dense 3 -> 16, BatchNorm,
 ReLU, max over the k_v points of each voxel), four cylindrical 3D convolutions that consume the
 radial axis (9 -> 1 shells), seven dilated cylindrical 2D convolutions over (elevation, azimuth),
-and a global max: a 32-d descriptor (SPEC.md section 3). "Cylindrical" means wrap-around padding
+and a global max: a 32-d descriptor (docs/model.md section 3). "Cylindrical" means wrap-around padding
 along azimuth only; elevation is zero-padded (it is not periodic) and the radial axis is not padded.
 
 For speed on CPU each 3x3x3 convolution is evaluated as one 2D convolution over (elevation,
 azimuth) with the three radial slices stacked into channels: XLA:CPU runs that much faster than its
-native 3D convolution (PERF_NOTES.md). The arithmetic is the same cross-correlation. The zero
+native 3D convolution (docs/speed.md). The arithmetic is the same cross-correlation. The zero
 padding along elevation is done by the convolution itself, with one spare output row that keeps
 XLA:CPU's slower YNNPACK fusion away from it under XLA's default options (`_convolve`). In inference
 mode (`eval()`) every BatchNorm is folded into the layer before it (about 5 % faster, rounding-level
@@ -239,7 +239,7 @@ class SpinNet(nnx.Module):
       # a reduction it runs in scalar code (docs/speed.md).
       # Its consumer must not be a concatenation (`radial_features`, `_wrapped_buffer`).
       # Three broadcast multiply-adds rather than a 3-wide dot, so the (.., k_v, 16) embedding is
-      # never stored (PERF_NOTES.md).
+      # never stored (docs/speed.md).
       best = None
       for i in range(x.shape[-1]):
         h = (x[..., i, None] * w[0] + y[..., i, None] * w[1]) + z[..., i, None] * w[2]

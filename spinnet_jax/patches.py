@@ -1,6 +1,6 @@
 """Patch building: the n points around each keypoint that the spatial point transformer consumes.
 
-SPEC.md section 1. Both published schemes reduce to one ordered selection: shuffle the cloud once
+docs/model.md section 1. Both published schemes reduce to one ordered selection: shuffle the cloud once
 per call with a permutation drawn from the seed (`scan_order`, shared by `describe`,
 `make_describe_fn`, evaluation and training), then keep the first n points inside the support
 ball in that order. "index_order" (KITTI scripts, which `np.random.shuffle` the scan first) fills

@@ -2,7 +2,7 @@
 
 The network weights are shared across grid sizes (the network is fully convolutional), so a preset
 only fixes the geometry of the spatial point transformer and which released weights it goes with.
-The values are those the published test scripts pass to the model (SPEC.md, golden/README.md).
+The values are those the published test scripts pass to the model (docs/model.md).
 """
 
 from __future__ import annotations

@@ -67,7 +67,7 @@ def ransac_on_correspondences(source_keypoints: np.ndarray, target_keypoints: np
     target_keypoints: (Kt, 3).
     matches: (M, 2) rows (source index, target index), e.g. mutual nearest neighbours.
     distance_threshold: inlier distance for RANSAC, in the clouds' units (0.05 m for 3DMatch).
-    max_iterations: RANSAC samples at most (SPEC.md: up to 50,000).
+    max_iterations: RANSAC samples at most (docs/model.md section 5: up to 50,000).
     confidence: exit early at this confidence (1.0 never exits early).
     edge_length_similarity: prune samples whose edge lengths disagree by more than this ratio.
     ransac_n: correspondences per sample.

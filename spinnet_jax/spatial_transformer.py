@@ -1,6 +1,6 @@
 """The spatial point transformer: a patch of points becomes a rotation-robust cylindrical volume.
 
-SpinNet (section 3.1 of the paper, SPEC.md section 2) centres a patch on its keypoint, aligns it
+SpinNet (section 3.1 of the paper, docs/model.md section 2) centres a patch on its keypoint, aligns it
 to a reference axis (the normal-like eigenvector of the patch's scatter matrix, oriented towards
 the sensor), queries a spherical grid of J x K x L voxel balls for their first k_v points, and
 spins every voxel's points to a canonical azimuth. The result is equivariant to rotations of the
@@ -395,7 +395,7 @@ def voxel_lookup(offsets: jax.Array, keypoints: jax.Array, preset: Preset
     return (aligned,) + voxel_query(aligned, preset, index_dtype)
 
   # On CPU a loop rather than vmap over the batch keeps one patch's bit masks alive at a time and
-  # stops XLA from duplicating the ordered selection into its consumers (see PERF_NOTES.md); the
+  # stops XLA from duplicating the ordered selection into its consumers (docs/speed.md); the
   # gathers that follow are batched outside the loop, where XLA:CPU runs them faster. Wide
   # parallel devices want the whole batch at once.
   return jax.lax.platform_dependent(

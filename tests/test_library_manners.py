@@ -193,3 +193,16 @@ def test_library_modules_leave_process_state_alone():
         if pattern.search(line):
           found.append(f"{path.relative_to(package)}:{number}: {what}: {line.strip()}")
   assert not found, "\n".join(found)
+
+
+def test_code_cites_the_repository_not_files_outside_it():
+  """The package and its tests point to docs/ (model.md, speed.md), never to the development
+  checkout's notes beside the repository, which a user does not have."""
+  outside = ("SPEC" + ".md", "PERF" + "_NOTES")
+  found = []
+  for folder in (REPO / "spinnet_jax", REPO / "tests", REPO / "configs"):
+    for path in sorted(folder.rglob("*.py")):
+      for number, line in enumerate(path.read_text().splitlines(), 1):
+        if any(name in line for name in outside):
+          found.append(f"{path.relative_to(REPO)}:{number}: {line.strip()}")
+  assert not found, "\n".join(found)

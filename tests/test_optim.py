@@ -1,4 +1,4 @@
-"""The optax chain equals torch's Adam with weight_decay, and the schedules match SPEC.md 4."""
+"""The optax chain equals torch's Adam with weight_decay, and the schedules match docs/model.md section 4."""
 
 from __future__ import annotations
 

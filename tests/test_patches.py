@@ -1,4 +1,4 @@
-"""Patch building (SPEC.md section 1): index-order and random sampling, keypoint rows."""
+"""Patch building (docs/model.md section 1): index-order and random sampling, keypoint rows."""
 
 from __future__ import annotations
 

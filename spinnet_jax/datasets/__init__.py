@@ -162,7 +162,7 @@ class RotatedDataset(RegistrationDataset):
   """Wraps a data set and rotates every fragment about its origin by a seeded random rotation.
 
   The ground truth becomes R_tgt T R_src^-1; the rotation about the origin keeps SpinNet's
-  sensor-at-origin orientation of the reference axis meaningful (SPEC.md, section 2).
+  sensor-at-origin orientation of the reference axis meaningful (docs/model.md section 2).
   """
 
   def __init__(self, base: RegistrationDataset, *, seed: int = 0):

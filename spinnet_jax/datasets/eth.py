@@ -7,7 +7,7 @@ Layout under the data root, for each of gazebo_summer, gazebo_winter, wood_autmn
   <scene>/gt.log                                   (i j N, then a 4x4 M with x_i = M x_j)
   <scene>/01_Keypoints/Hokuyo_<i>_Keypoints.txt    (0-based indices into Hokuyo_<i>.ply)
 
-ETH has no gt.info, so it reports FMR and IR (SPEC.md section 5), with the `eth` preset
+ETH has no gt.info, so it reports FMR and IR (docs/model.md section 5), with the `eth` preset
 (3DMatch weights at R = 0.80 m).
 """
 

@@ -115,7 +115,7 @@ def test_pair_frames(camera_positions: np.ndarray, frames: Sequence[int] | None 
 
 
 class KITTIOdometry(RegistrationDataset):
-  """KITTI odometry registration pairs (SPEC.md section 5: RTE < 2 m and RRE < 5 degrees)."""
+  """KITTI odometry registration pairs (docs/model.md section 5: RTE < 2 m and RRE < 5 degrees)."""
 
   name = "kitti"
   default_preset = "kitti"

@@ -11,7 +11,7 @@ come in two modes: "pool", the published trainer's (fixed anchors per pair, shuf
 pairs, so a batch spans about as many pairs as it has rows; `spinnet_jax.training.pool`), and
 "pairs" (`pairs_per_batch` pairs per batch, B / pairs_per_batch anchors each, fresh draws every
 time: far fewer fragment loads per batch when streaming from raw fragments). Patches are built as
-SPEC.md section 1 says. A batch is a pure function of (seed, step), which makes resuming exact.
+docs/model.md section 1 says. A batch is a pure function of (seed, step), which makes resuming exact.
 """
 
 from __future__ import annotations
@@ -177,7 +177,7 @@ def _patch_offsets(padded_points, keypoints, key, preset):
 
 def build_patches(points: np.ndarray, keypoints: np.ndarray, preset: presets.Preset,
                   seed: int) -> np.ndarray:
-  """(K, n, 3) float32 offsets of the patches around `keypoints` (SPEC.md section 1).
+  """(K, n, 3) float32 offsets of the patches around `keypoints` (docs/model.md section 1).
 
   The cloud, padded with rows at 1e30 (which no ball query reaches) to the next multiple of
   `patches.CLOUD_BUCKET` rows so that clouds of similar size share one compiled program, is

@@ -1,4 +1,4 @@
-"""SpinNet's training objective: the hardest-in-batch contrastive loss (SPEC.md section 4).
+"""SpinNet's training objective: the hardest-in-batch contrastive loss (docs/model.md section 4).
 
 A batch holds B (anchor, positive) descriptor pairs; row i of the anchor-to-positive distance
 matrix D has its positive on the diagonal and its negatives everywhere else. The loss pulls
