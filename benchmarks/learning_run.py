@@ -198,7 +198,8 @@ def run_all(args) -> None:
              "--workdir", str(run), f"--config.data.root={layout}",
              f"--config.data.train_scenes={tuple(train_scenes)!r}",
              f"--config.data.val_scenes={(args.val_scene,)!r}",
-             f"--config.num_train_steps={args.steps}", "--config.checkpoint_every_steps=100"]
+             f"--config.num_train_steps={args.steps}", "--config.checkpoint_every_steps=100",
+             "--config.eval.every_steps=-1"]  # validation once per epoch
   timing_path = args.out / "timing.json"
   if not timing_path.exists():
     start = time.time()

@@ -80,4 +80,6 @@ def get_config():
   config.eval.num_batches = 4
   config.log_every_steps = 20
   config.checkpoint_every_steps = 50
+  # Validated at every checkpoint (the figures above were measured so), not once per epoch.
+  config.eval.every_steps = 50
   return config
