@@ -212,10 +212,15 @@ def evaluate_pair(pair, described: dict, protocol: Protocol, criterion: str,
     if clouds is not None and preset is not None:
       # Judged in RANSAC's own direction: its source cloud, keypoints and transform.
       other = pair.target_key if moved == pair.source_key else pair.source_key
-      judged = verdict_lib.judge_estimate(clouds[moved], clouds[other], src_kp, tgt_kp, matches,
-                                          transform, preset)
+      judged, refined = verdict_lib.judge_estimate(clouds[moved], clouds[other], src_kp, tgt_kp,
+                                                   matches, transform, preset)
+      # The errors of the transform the verdict is about (ICP-refined, as `register` returns
+      # it), in the pair's direction like the estimate's.
+      refined = refined if not protocol.swap_pairs else np.linalg.inv(refined)
       row.update(verdict_probability=judged.probability,
-                 verdict_likely_correct=judged.likely_correct, verdict_figures=judged.figures)
+                 verdict_likely_correct=judged.likely_correct, verdict_figures=judged.figures,
+                 refined_rte=metrics.translation_error(refined, pair.transform),
+                 refined_rre=metrics.rotation_error_deg(refined, pair.transform))
   return row, residuals
 
 

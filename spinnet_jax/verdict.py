@@ -201,26 +201,42 @@ def fit_logistic(features: np.ndarray, labels: np.ndarray, *, l2: float = 1.0,
           "bias": float(w[-1])}
 
 
-def judge_estimate(source_down: np.ndarray, target_down: np.ndarray,
-                   source_keypoints: np.ndarray, target_keypoints: np.ndarray,
-                   matches: np.ndarray, estimate: np.ndarray, preset) -> Verdict:
-  """The verdict on an estimate that was not refined (the evaluation protocols' case).
+def refine(source_down: np.ndarray, target_down: np.ndarray, estimate: np.ndarray,
+           preset) -> np.ndarray:
+  """The ICP refinement the verdict reads, as `spinnet_jax.register` runs it, in the clouds' frame.
 
-  The figures are those `spinnet_jax.register` would see: ICP (point to point, 2 voxels) refines
-  the estimate for the verdict's sake only, so the verdict reads the same figures it was fitted
-  on; the estimate being judged stays the estimator's. Each cloud is centred on its
-  downsampled points' mean first, as `register` does, so the figures do not depend on where the
-  clouds lie.
+  Point to point within 2 voxels (support radius / 6), each cloud centred on its downsampled
+  points' mean first (float64), so the result does not depend on where the clouds lie. The
+  verdict's label is about this transform: `register` returns it, and the evaluation rows record
+  its errors (`refined_rre`, `refined_rte`) beside the estimate's.
   """
   from spinnet_jax import registration  # pylint: disable=g-import-not-at-top  (open3d)
-  frame = centred_frame(source_down, target_down, source_keypoints, target_keypoints, estimate)
+  frame = centred_frame(source_down, target_down, source_down[:0], target_down[:0], estimate)
   voxel = preset.support_radius / 12
   refined = registration.refine_with_icp(frame.source_down, frame.target_down, frame.estimate,
                                          distance_threshold=2 * voxel).transform
+  return frame.to_user(refined)
+
+
+def judge_estimate(source_down: np.ndarray, target_down: np.ndarray,
+                   source_keypoints: np.ndarray, target_keypoints: np.ndarray,
+                   matches: np.ndarray, estimate: np.ndarray,
+                   preset) -> tuple[Verdict, np.ndarray]:
+  """The verdict on an estimate that was not refined (the evaluation protocols' case).
+
+  The figures are those `spinnet_jax.register` would see: ICP (`refine`) refines the estimate
+  for the verdict's sake only, so the verdict reads the figures it was fitted on, and its
+  probability is about the refined transform, as it is in `register`. Returns the verdict and
+  that refined transform (in the clouds' frame); the estimate being scored stays the
+  estimator's.
+  """
+  refined = refine(source_down, target_down, estimate, preset)
+  frame = centred_frame(source_down, target_down, source_keypoints, target_keypoints, estimate)
   figures = measure(frame.source_down, frame.target_down, frame.source_keypoints,
-                    frame.target_keypoints, matches, frame.estimate, refined, voxel=voxel,
+                    frame.target_keypoints, matches, frame.estimate, frame.to_centred(refined),
+                    voxel=preset.support_radius / 12,
                     inlier_distance=preset.support_radius / 6)
-  return judge(figures, preset)
+  return judge(figures, preset), refined
 
 
 @dataclasses.dataclass(frozen=True)

@@ -113,6 +113,11 @@ def test_fmr_ir_rr_match_the_hand_computation(tmp_path):
   assert figures["a", "b"]["num_inliers"] == 7 and figures["a", "b"]["inlier_ratio"] == 7 / 8
   assert figures["a", "b"]["icp_shift_voxels"] < 0.5  # ICP leaves an exact estimate in place
   assert figures["e", "f"]["num_inliers"] == 0
+  # Each row also carries the errors of the transform the verdict is about (the estimate refined
+  # by ICP, as `register` returns it): a->b's exact estimate stays where it is.
+  for row in results["pairs"]:
+    assert {"refined_rre", "refined_rte"} <= set(row)
+  assert pairs["a", "b"]["refined_rte"] == pytest.approx(pairs["a", "b"]["rte"], abs=0.01)
   assert results["overall"]["FMR"] == pytest.approx(2 / 3)
   # At tau_2 = 0.9 only c->d (IR 1) counts; at tau_1 = 0.04 pair c->d's 0.05 m residual fails.
   strict = evaluation.evaluate(HandDataset(), _hand_backend([]), protocols.Protocol(

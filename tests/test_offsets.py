@@ -78,3 +78,30 @@ def test_ransac_at_a_utm_offset(pair):
   back = _shifted(far.transform, -OFFSET)
   assert metrics.translation_error(back, origin.transform) < 1e-3
   assert far.hypothesis == origin.hypothesis and far.fitness == origin.fitness
+
+
+def test_the_verdicts_refinement_fixes_a_near_estimate_at_any_offset(pair):
+  """`verdict.refine` (what the verdict's label is about, as `register` returns it) takes an
+  estimate 4 deg and 12 cm off to within a degree and 5 cm of the truth, at the origin
+  and 4e6 m away alike."""
+  from spinnet_jax import verdict  # pylint: disable=g-import-not-at-top
+  source, target, _, _, _, _, truth = pair
+  preset = presets.get_preset("3dmatch")
+  angle = np.deg2rad(4.0)
+  nudge = np.eye(4)
+  nudge[:3, :3] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
+                   [0, 0, 1]]
+  centre = target.mean(axis=0)  # turned about the target's middle, then shifted 12 cm
+  nudge[:3, 3] = centre - nudge[:3, :3] @ centre + [0.12, 0.0, 0.0]
+  rough = nudge @ truth
+  assert metrics.rotation_error_deg(rough, truth) > 3.9
+  results = {}
+  for name, offset in (("origin", np.zeros(3)), ("utm", OFFSET)):
+    down = [keypoints_lib.sample_keypoints(c + offset, len(c), "voxel", voxel_size=0.025)
+            for c in (source, target)]
+    refined = verdict.refine(down[0], down[1], _shifted(rough, offset), preset)
+    results[name] = _shifted(refined, -offset)
+  for refined in results.values():
+    assert metrics.rotation_error_deg(refined, truth) < 1.0
+    assert metrics.translation_error(refined, truth) < 0.05
+  assert metrics.translation_error(results["utm"], results["origin"]) < 1e-3
