@@ -1,4 +1,5 @@
-r"""evaluate.py: the entry point of `spinnet_jax.evaluation` (flags, run folder, exit status).
+r"""evaluate.py: the entry point of `spinnet_jax.evaluation.runner` (flags, run folder, exit
+status).
 
 What a user reads is USAGE below (`python evaluate.py --help`).
 """
@@ -12,10 +13,11 @@ import sys
 from absl import app, flags
 
 import spinnet_jax
-from spinnet_jax import distributed, evaluation, protocols, report
+from spinnet_jax import distributed
+from spinnet_jax.evaluation import protocols, report, runner
 from spinnet_jax.cli import common as cli
 from spinnet_jax.errors import InputError
-from spinnet_jax.network import PRECISIONS
+from spinnet_jax.descriptor.network import PRECISIONS
 
 FLAGS = flags.FLAGS
 USAGE = """Evaluates SpinNet and FPFH descriptors side by side under the published protocols.
@@ -33,7 +35,7 @@ Descriptors are cached per fragment in $SPINNET_JAX_HOME/descriptor_cache (--noc
 recompute), so a rerun with other thresholds is matching only. A bad flag or input ends with one
 error line and exit status 2 (--verbose adds the traceback and absl's log format).
 """
-flags.DEFINE_enum("dataset", "synthetic", list(evaluation.DATASETS),
+flags.DEFINE_enum("dataset", "synthetic", list(runner.DATASETS),
                   "Benchmark to run; its --data_dir layout is listed below the flags.")
 flags.DEFINE_string("data_dir", None, "Folder of the data set (not needed for synthetic).")
 flags.DEFINE_string("model", None, "Preset name, official .pkl or training checkpoint "
@@ -58,8 +60,8 @@ flags.DEFINE_enum("protocol", "default", list(protocols.PROTOCOLS),
 flags.DEFINE_enum("estimator", "ransac", ["ransac", "sc2"],
                   "How registration recall's transform is estimated: ransac (the protocol's "
                   "RANSAC) or sc2 (SC2-PCR on the nearest descriptors both ways, "
-                  "spinnet_jax.sc2; --protocol default only, the published one is the scripts' "
-                  "RANSAC). docs/evaluation.md compares them on six 3DMatch scenes.")
+                  "spinnet_jax.registration.sc2; --protocol default only, the published one is "
+                  "the scripts' RANSAC). docs/evaluation.md compares them on six 3DMatch scenes.")
 flags.DEFINE_bool("register", True, "Also estimate each pair's transform and report "
                   "registration recall.")
 flags.DEFINE_integer("ransac_iterations", None, "RANSAC samples per pair at most (default: the "
@@ -92,7 +94,7 @@ _DESCRIPTORS = ("spinnet", "fpfh")
 
 
 def _help_text() -> str:
-  layouts = "\n".join(f"  {name}: {text}" for name, text in evaluation.DATA_LAYOUTS.items())
+  layouts = "\n".join(f"  {name}: {text}" for name, text in runner.DATA_LAYOUTS.items())
   return (f"{USAGE}\nData set layouts (--data_dir):\n{layouts}\n\nFlags:\n"
           f"{FLAGS.main_module_help()}")
 
@@ -102,17 +104,17 @@ def _backends(dataset):
   if unknown or not FLAGS.descriptor:
     raise InputError(f"--descriptor {','.join(FLAGS.descriptor)}: choose among "
                      f"{', '.join(_DESCRIPTORS)} (comma-separated).")
-  from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor.presets import get_preset  # pylint: disable=g-import-not-at-top
   backends, preset = [], None
   if "spinnet" in FLAGS.descriptor:
-    spinnet = evaluation.spinnet_backend(FLAGS.model or dataset.default_preset,
+    spinnet = runner.spinnet_backend(FLAGS.model or dataset.default_preset,
                                          preset=FLAGS.preset, batch_size=FLAGS.batch_size,
                                          precision=FLAGS.precision)
     preset = spinnet.preset
   preset = preset or get_preset(FLAGS.preset or dataset.default_preset)
   for name in dict.fromkeys(FLAGS.descriptor):
     backends.append(spinnet if name == "spinnet" else
-                    evaluation.fpfh_backend(preset.support_radius))
+                    runner.fpfh_backend(preset.support_radius))
   return backends, preset
 
 
@@ -161,7 +163,7 @@ def _check_precision() -> None:
 
 def run() -> pathlib.Path:
   _check_precision()  # before any data is read
-  dataset = evaluation.make_dataset(FLAGS.dataset, FLAGS.data_dir, seed=FLAGS.seed,
+  dataset = runner.make_dataset(FLAGS.dataset, FLAGS.data_dir, seed=FLAGS.seed,
                                     scenes=FLAGS.scenes)
   if FLAGS.max_pairs is not None:
     dataset.pairs = dataset.pairs[:FLAGS.max_pairs]
@@ -187,12 +189,12 @@ def run() -> pathlib.Path:
     # Each process describes its share into the shared cache; process 0 then evaluates, every
     # fragment a cache hit, and writes the results alone.
     for backend in backends:
-      evaluation.describe_share(dataset, backend, protocol, cache_dir)
+      runner.describe_share(dataset, backend, protocol, cache_dir)
     distributed.barrier("spinnet_jax_evaluate_descriptors")
     if not distributed.is_main_process():
       print("Described this process's share of the fragments; process 0 writes the results.")
       return None
-  results = [evaluation.evaluate(dataset, backend, protocol, cache_dir=cache_dir)
+  results = [runner.evaluate(dataset, backend, protocol, cache_dir=cache_dir)
              for backend in backends]
   table = report.format_table(results)
   print(table)

@@ -91,8 +91,8 @@ def _help_text(argv) -> str:
     spec.loader.exec_module(module)
     config, source = module.get_config(), path
   else:
-    from spinnet_jax.training import configs  # pylint: disable=g-import-not-at-top
-    config, source = configs.default_config("3dmatch"), "the published 3DMatch settings"
+    from spinnet_jax.training import defaults  # pylint: disable=g-import-not-at-top
+    config, source = defaults.default_config("3dmatch"), "the published 3DMatch settings"
     if path:
       source += f" ({path} is not a file)"
   return (f"{USAGE}\nFlags:\n{flags.FLAGS.main_module_help()}\n\nConfig fields and their "
@@ -126,7 +126,8 @@ def main(argv):
 def _train() -> int:
   import jax  # pylint: disable=g-import-not-at-top
   import spinnet_jax  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import checkpoints, distributed  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import checkpoints  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import distributed  # pylint: disable=g-import-not-at-top
   from spinnet_jax.training import loop  # pylint: disable=g-import-not-at-top
   _JOIN_JOB()
   spinnet_jax.enable_persistent_cache()

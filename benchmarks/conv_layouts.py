@@ -37,7 +37,7 @@ LAYERS = (("3d-1", BATCH * 7, 48, 32, 3, 1), ("3d-2", BATCH * 5, 96, 32, 3, 1),
 
 def _variants():
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import network  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import network  # pylint: disable=g-import-not-at-top
 
   convolve = network._convolve  # pylint: disable=protected-access
 

@@ -64,7 +64,7 @@ def _network(download: bool = False):
   try:
     return spinnet_jax.load_pretrained("3dmatch", download=download).network
   except Exception:  # pylint: disable=broad-except
-    network = spinnet_jax.network.SpinNet(rngs=nnx.Rngs(0))
+    network = spinnet_jax.descriptor.network.SpinNet(rngs=nnx.Rngs(0))
     network.eval()
     return network
 
@@ -74,8 +74,8 @@ def measure(batch: int, precision: str, repeats: int) -> dict:
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   from flax import nnx  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import spatial_transformer as st  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import spatial_transformer as st  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor.presets import get_preset  # pylint: disable=g-import-not-at-top
 
   preset = get_preset("3dmatch")
   patches = jnp.asarray(_patches(batch))

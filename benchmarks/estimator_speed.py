@@ -35,17 +35,18 @@ def main() -> None:
   parser.add_argument("--num_keypoints", type=int, default=250)
   args = parser.parse_args()
   # pylint: disable=g-import-not-at-top
-  from spinnet_jax import evaluation, metrics, protocols, ransac, sc2
-  from spinnet_jax.evaluation_cache import DescriptorCache
-  backend = evaluation.spinnet_backend("3dmatch")
+  from spinnet_jax.evaluation import protocols, runner
+  from spinnet_jax.registration import metrics, ransac, sc2
+  from spinnet_jax.storage.descriptor_cache import DescriptorCache
+  backend = runner.spinnet_backend("3dmatch")
   cache = DescriptorCache(args.cache_dir)
   print(f"load average before: {os.getloadavg()[0]:.2f}")
   for benchmark in ("3dmatch", "3dlomatch"):
-    dataset = evaluation.make_dataset(benchmark, args.out / "layout", scenes=[args.scene])
+    dataset = runner.make_dataset(benchmark, args.out / "layout", scenes=[args.scene])
     dataset.pairs = dataset.pairs[:args.pairs]
     protocol = protocols.make_protocol("default", dataset, backend.preset,
                                        num_keypoints=args.num_keypoints)
-    described = evaluation.describe_fragments(dataset, backend, protocol, cache)
+    described = runner.describe_fragments(dataset, backend, protocol, cache)
     settings = sc2.SC2Settings().scaled(protocol.ransac_distance * 6 / 0.30)
 
     def run_sc2(ks, ds, kt, dt):

@@ -36,8 +36,12 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 # pylint: disable=g-import-not-at-top,wrong-import-position
 import fault_injection as faults
 import jax
-from spinnet_jax import checkpoints, evaluation, evaluation_cache, io, weights
-from spinnet_jax import model as model_lib
+from spinnet_jax.descriptor import checkpoints
+from spinnet_jax.evaluation import runner
+from spinnet_jax.storage import descriptor_cache
+from spinnet_jax import io
+from spinnet_jax.weights import released
+from spinnet_jax.descriptor import model as model_lib
 from spinnet_jax.training import loop
 from test_training import tiny_config, write_scene
 
@@ -203,7 +207,7 @@ def cloud_faults(shared, scratch):
 
 def _hammer(root: str, seed: int) -> int:
   """Writes one shared cache entry 150 times; returns the number of failed writes."""
-  cache = evaluation_cache.DescriptorCache(pathlib.Path(root))
+  cache = descriptor_cache.DescriptorCache(pathlib.Path(root))
   path = pathlib.Path(root) / "shared.npz"
   descriptors = np.random.default_rng(seed).normal(size=(100, 32)).astype(np.float32)
   failures = 0
@@ -218,10 +222,10 @@ def _hammer(root: str, seed: int) -> int:
 def cache_faults(shared, scratch):
   points = io.read_point_cloud(shared / SMALL_FRAGMENT)
   keypoints = points[np.random.default_rng(0).choice(len(points), 100, replace=False)]
-  backend = evaluation.fpfh_backend(0.3)
+  backend = runner.fpfh_backend(0.3)
   root = scratch / "eval_cache"
   shutil.rmtree(root, ignore_errors=True)
-  reference = evaluation_cache.DescriptorCache(root).get_or_compute(backend, points, keypoints, 0)
+  reference = descriptor_cache.DescriptorCache(root).get_or_compute(backend, points, keypoints, 0)
   (entry,) = (root / backend.name).glob("*.npz")
   good = entry.read_bytes()
 
@@ -248,7 +252,7 @@ def cache_faults(shared, scratch):
     def _(log, inject=inject):
       entry.write_bytes(good)
       inject()
-      cache = evaluation_cache.DescriptorCache(root)
+      cache = descriptor_cache.DescriptorCache(root)
       got = cache.get_or_compute(backend, points, keypoints, 0)
       if cache.recomputed == 1 and np.array_equal(got, reference) and str(entry) in log.text:
         return "recovered", "recomputed with a warning naming the entry"
@@ -288,8 +292,8 @@ def weights_faults(shared, scratch):
     blocker.write_text("x")
     with _env(SPINNET_JAX_HOME=str(blocker / "home"),
               SPINNET_JAX_WEIGHTS_URL="http://127.0.0.1:9/"):
-      return raises(lambda: weights.fetch_official_weights("3DMatch"),
-                    weights.WeightsUnavailableError, blocker / "home", weights.HOME_ENV)
+      return raises(lambda: released.fetch_official_weights("3DMatch"),
+                    released.WeightsUnavailableError, blocker / "home", released.HOME_ENV)
 
   served = scratch / "served"
   shutil.rmtree(served, ignore_errors=True)
@@ -308,7 +312,7 @@ def weights_faults(shared, scratch):
   try:
     with _env(SPINNET_JAX_HOME=str(home),
               SPINNET_JAX_WEIGHTS_URL=f"http://127.0.0.1:{server.server_address[1]}/"):
-      path = weights.fetch_official_weights("KITTI")
+      path = released.fetch_official_weights("KITTI")
   finally:
     server.shutdown()
 

@@ -1,6 +1,6 @@
 """Why the ball query keeps two first-hit algorithms: each one timed on both call sites' shapes.
 
-`spinnet_jax.ball_query` picks the first k set bits of bit-packed rows two ways:
+`spinnet_jax.descriptor.ball_query` picks the first k set bits of bit-packed rows two ways:
 `first_hits` (binary search over inclusive prefix counts, one gather per step) and
 `first_hits_few_words` (each slot counts the words before its own, or one pass of selects for
 rows of under 8 words). The package meets three shapes:
@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from spinnet_jax import ball_query
+from spinnet_jax.descriptor import ball_query
 
 # (name, rows, words per row, slots, share of set bits)
 SHAPES = (("pruned block", 640, 4, 30, 0.10), ("dense voxel", 28800, 64, 30, 0.01),

@@ -1,11 +1,13 @@
-"""Fits the registration verdict (spinnet_jax/verdict_model.json) and prints how well it holds.
+"""Fits the registration verdict (spinnet_jax/registration/verdict_model.json) and prints how well
+it holds.
 
   python benchmarks/fit_verdict.py --rows 'results/six_scenes/*_250.json' [--write]
 
 Reads the results JSON files of benchmarks/six_scenes.py (every pair of the six staged 3DMatch
 test scenes, 3DMatch and 3DLoMatch, under each run PROTOCOL:ESTIMATOR): each registered pair
-carries the verdict's figures (`spinnet_jax.verdict.measure`, computed the same way for every
-estimator and protocol) and its RRE and RTE against the ground truth; the label is RRE < 15 deg
+carries the verdict's figures (`spinnet_jax.registration.verdict.measure`, computed the same way for
+every estimator and protocol) and its RRE and RTE against the ground truth; the label is RRE < 15
+deg
 and RTE < 30 cm. Then:
 
 * leave-one-scene-out: for each scene, the model is fitted on the other scenes (both benchmarks,
@@ -31,7 +33,7 @@ REPO = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 # pylint: disable=wrong-import-position
-from spinnet_jax import verdict  # noqa: E402
+from spinnet_jax.registration import verdict  # noqa: E402
 
 OUT = REPO / "spinnet_jax" / "verdict_model.json"
 

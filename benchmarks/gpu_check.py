@@ -5,7 +5,7 @@ For float32 and bfloat16 on the default device (a GPU where there is one; the CP
     counts of the device's query path (dense on GPUs, pruned on CPUs) identical to the published
     ones, and the descriptors' min cosine / max |diff| / count within 1e-4 from the raw patches;
   * patches/s of `describe_patches` at several batch sizes, and at the batch the memory rule
-    picks (`spinnet_jax.device_memory`, with its measured MiB per patch);
+    picks (`spinnet_jax.descriptor.device_memory`, with its measured MiB per patch);
   * peak device memory after each run (`memory_stats()['peak_bytes_in_use']`; on a CPU, which
     reports none, the process's peak RSS, marked as such).
 
@@ -25,8 +25,8 @@ import jax
 import numpy as np
 
 import spinnet_jax
-from spinnet_jax import device_memory
-from spinnet_jax import spatial_transformer as st
+from spinnet_jax.descriptor import device_memory
+from spinnet_jax.descriptor import spatial_transformer as st
 
 GOLDEN = pathlib.Path(__file__).resolve().parent.parent.parent / "shared" / "golden"
 

@@ -188,7 +188,7 @@ def main() -> None:
 def run_all(args) -> None:
   # pylint: disable=g-import-not-at-top
   from flax import nnx
-  from spinnet_jax import checkpoints, model, network
+  from spinnet_jax.descriptor import checkpoints, model, network
   from spinnet_jax.datasets import threedmatch
   args.out.mkdir(parents=True, exist_ok=True)
   train_scenes = args.train_scenes.split(",")

@@ -17,7 +17,7 @@ import jax
 import numpy as np
 
 import spinnet_jax
-from spinnet_jax import spatial_transformer as st
+from spinnet_jax.descriptor import spatial_transformer as st
 
 GOLDEN = pathlib.Path(__file__).resolve().parent.parent.parent / "shared" / "golden"
 

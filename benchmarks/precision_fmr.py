@@ -22,9 +22,10 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
 def compare_files(reference: pathlib.Path, other: pathlib.Path, top: int = 5) -> str:
-  """The comparison of two results files as text (`spinnet_jax.report.format_comparison`)."""
+  """The comparison of two results files as text
+  (`spinnet_jax.evaluation.report.format_comparison`)."""
   sys.path.insert(0, str(ROOT))
-  from spinnet_jax import report  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.evaluation import report  # pylint: disable=g-import-not-at-top
   a, b = (json.loads(pathlib.Path(p).read_text()) for p in (reference, other))
   header = [f"first:  {reference} ({a['protocol'].get('precision', 'no precision recorded')})",
             f"second: {other} ({b['protocol'].get('precision', 'no precision recorded')})"]

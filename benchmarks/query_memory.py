@@ -19,7 +19,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 def main() -> None:
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import presets, spatial_transformer  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import presets, spatial_transformer  # pylint: disable=g-import-not-at-top
   preset = presets.get_preset("3dmatch")
   for name, query in (("dense (GPU path)", spatial_transformer.voxel_query_dense),
                       ("pruned (CPU path)", spatial_transformer.voxel_query_pruned)):

@@ -1,4 +1,5 @@
-"""Time per pair of the JAX RANSAC (spinnet_jax.ransac) against open3d's, on 3DMatch-like inputs.
+"""Time per pair of the JAX RANSAC (spinnet_jax.registration.ransac) against open3d's, on
+3DMatch-like inputs.
 
 Synthetic pairs shaped like the 62-pair benchmark at 250 keypoints: 250 keypoints per side, M
 mutual matches of which a share are inliers (the rest random), 0.05 m threshold. Each rule set
@@ -39,7 +40,7 @@ def main() -> None:
   parser.add_argument("--matches", type=int, default=80)
   parser.add_argument("--inliers", default="0.05,0.3")
   args = parser.parse_args()
-  from spinnet_jax import ransac  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.registration import ransac  # pylint: disable=g-import-not-at-top
   print(f"load average: {open('/proc/loadavg').read().split()[:3]}")
   rules = {"published 3DMatch (1,000 samples, correspondence score)":
            ransac.PUBLISHED_CORRESPONDENCE,

@@ -33,14 +33,16 @@ def main() -> None:
   parser.add_argument("--cache_dir", type=pathlib.Path, default=None)
   args = parser.parse_args()
   import open3d as o3d  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import evaluation, evaluation_cache, metrics, protocols, ransac  # pylint: disable=g-import-not-at-top
-  dataset = evaluation.make_dataset("3dmatch", args.layout)
-  backend = (evaluation.fpfh_backend(0.30) if args.descriptor == "fpfh" else
-             evaluation.spinnet_backend("3dmatch"))
+  from spinnet_jax.evaluation import protocols, runner  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.storage import descriptor_cache  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.registration import metrics, ransac  # pylint: disable=g-import-not-at-top
+  dataset = runner.make_dataset("3dmatch", args.layout)
+  backend = (runner.fpfh_backend(0.30) if args.descriptor == "fpfh" else
+             runner.spinnet_backend("3dmatch"))
   protocol = protocols.make_protocol("default", dataset, backend.preset,
                                      num_keypoints=args.num_keypoints)
-  described = evaluation.describe_fragments(dataset, backend, protocol,
-                                            evaluation_cache.DescriptorCache(args.cache_dir))
+  described = runner.describe_fragments(dataset, backend, protocol,
+                                            descriptor_cache.DescriptorCache(args.cache_dir))
   reg = o3d.pipelines.registration
   cloud = lambda p: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))  # noqa: E731
   inputs = []

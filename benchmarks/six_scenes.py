@@ -6,8 +6,8 @@
 
 Lays `../shared/data/3dmatch/test_2p5cm/` (every fragment of six test scenes: 1,492 3DMatch and
 1,660 3DLoMatch pairs with `../shared/data/3dmatch/benchmarks/`) out in SpinNet's layout, and
-runs `spinnet_jax.evaluation.evaluate` (what `evaluate.py` runs) once per scene, benchmark and
-run (PROTOCOL:ESTIMATOR), each fragment described once into the descriptor cache (250 seeded
+runs `spinnet_jax.evaluation.runner.evaluate` (what `evaluate.py` runs) once per scene, benchmark
+and run (PROTOCOL:ESTIMATOR), each fragment described once into the descriptor cache (250 seeded
 random keypoints per fragment: about 70 minutes on 2 CPU cores; the later runs are cache hits).
 Each run's results JSON (every pair's row, with its verdict figures) goes to
 --out/<scene>/<benchmark>_<protocol>_<estimator>_<K>.json, and the table printed at the end (per scene:
@@ -47,16 +47,16 @@ def run_all(args) -> None:
   """Each scene into --out/<scene>/, so a run can stop and go on, and scenes run as their
   fragments' descriptors are ready."""
   # pylint: disable=g-import-not-at-top
-  from spinnet_jax import evaluation, protocols
+  from spinnet_jax.evaluation import protocols, runner
   from spinnet_jax.datasets import threedmatch
   layout = threedmatch.layout_from_predator(args.data / "test_2p5cm", args.data / "benchmarks",
                                             args.out / "layout")
-  backend = evaluation.spinnet_backend("3dmatch")
+  backend = runner.spinnet_backend("3dmatch")
   scenes = args.scenes.split(",") if args.scenes else sorted(
       p.name for p in (args.data / "test_2p5cm").iterdir() if p.is_dir())
   for scene in scenes:
     for benchmark in args.benchmarks.split(","):
-      dataset = evaluation.make_dataset(benchmark, layout, seed=args.seed, scenes=[scene])
+      dataset = runner.make_dataset(benchmark, layout, seed=args.seed, scenes=[scene])
       for run in args.runs.split(","):
         path = result_path(args.out / scene, benchmark, run, args.num_keypoints)
         if path.exists() and not args.overwrite:
@@ -67,7 +67,7 @@ def run_all(args) -> None:
                                            num_keypoints=args.num_keypoints, seed=args.seed,
                                            estimator=estimator)
         start = time.perf_counter()
-        result = evaluation.evaluate(dataset, backend, protocol, cache_dir=args.cache_dir)
+        result = runner.evaluate(dataset, backend, protocol, cache_dir=args.cache_dir)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(result))
         print(f"{scene}/{path.name}: {len(result['pairs'])} pairs in "

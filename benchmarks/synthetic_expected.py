@@ -6,7 +6,7 @@ seed of --seeds and thread count of --threads, each in a child process pinned to
 multi-threaded and its result depends on the thread count. Descriptors are cached per seed in one
 folder, so the second thread count of a seed only matches and runs RANSAC. Prints every run's
 FMR, IR and RR, then the range per descriptor, written as the `SYNTHETIC_EXPECTED` literal of
-`spinnet_jax/report.py`.
+`spinnet_jax/evaluation/report.py`.
 
 Run:  python benchmarks/synthetic_expected.py --out /tmp/synthetic_expected \\
           [--seeds 0,1,2,3,4] [--threads 1,2]

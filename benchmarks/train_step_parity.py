@@ -62,7 +62,7 @@ def _torch_to_ours(state_dict: dict, like: dict) -> dict:
   """
   # pylint: disable=g-import-not-at-top
   from flax import nnx
-  from spinnet_jax import checkpoints, network as network_lib
+  from spinnet_jax.descriptor import checkpoints, network as network_lib
   full = {k: np.asarray(state_dict.get(k, np.zeros_like(v)), np.float32) for k, v in like.items()}
   net = network_lib.unfilled_spinnet()
   state = nnx.state(net)
@@ -91,10 +91,10 @@ def measure(golden: dict, weights: str) -> dict:
   every step, and the parameters and statistics before and after the steps (flat dicts)."""
   # pylint: disable=g-import-not-at-top
   import jax
-  from spinnet_jax.training import configs, loop
+  from spinnet_jax.training import defaults, loop
   anchors, positives = golden["anchors"], golden["positives"]
   steps, batch_size = anchors.shape[:2]
-  config = configs.default_config("3dmatch")
+  config = defaults.default_config("3dmatch")
   config.init_from = weights
   config.batch_size = int(batch_size)
   config.preset.points_per_patch = int(anchors.shape[2])

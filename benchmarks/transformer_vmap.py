@@ -29,8 +29,8 @@ def main() -> None:
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   import numpy as np  # pylint: disable=g-import-not-at-top
   from describe import OPTIONS, _patches, best_times  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import spatial_transformer as st  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import spatial_transformer as st  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor.presets import get_preset  # pylint: disable=g-import-not-at-top
 
   preset = get_preset("3dmatch")
   patches = jnp.asarray(_patches(args.batch))

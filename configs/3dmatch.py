@@ -47,7 +47,7 @@ fragments the golden descriptors keep cosine 1.000000 for 3 steps when frozen, a
 0.974 when the running averages follow the new data, exactly as at lr 0).
 """
 
-from spinnet_jax.training import configs as base
+from spinnet_jax.training import defaults as base
 from spinnet_jax.training import splits
 
 

@@ -23,7 +23,7 @@ test pairs (`python evaluate.py --dataset kitti --model runs/kitti`; not yet mea
 code).
 """
 
-from spinnet_jax.training import configs as base
+from spinnet_jax.training import defaults as base
 from spinnet_jax.training import splits
 
 

@@ -27,17 +27,18 @@ to 1.235 at step 200 and the hardest-pair accuracy rises from 0.19 to about 0.6 
 the last three windows); validation loss 1.272 (step 50) -> 1.186 (step 200, the best
 checkpoint), validation accuracy 0.70 -> 0.75; `python evaluate.py --model runs/smoke
 --descriptor spinnet` then gave FMR 16.7 %, IR 4.0 %, RR 50 % on the 6 default pairs, RR with
-open3d's RANSAC, which the package no longer uses (not re-measured with spinnet_jax.ransac; the
-released 3DMatch weights on the same pairs: FMR 100 %, IR 13.7 %, RR 83.3 % with it, seed 0). It took 80 minutes on a 2-core machine that four
-other jobs kept at load average 15-24 (the steps are the same size as with the real fragments,
-so the 4-9 minutes above should hold on idle cores; not measured on idle cores here).
+open3d's RANSAC, which the package no longer uses (not re-measured with
+spinnet_jax.registration.ransac; the released 3DMatch weights on the same pairs: FMR 100 %, IR
+13.7 %, RR 83.3 % with it, seed 0). It took 80 minutes on a 2-core machine that four other jobs
+kept at load average 15-24 (the steps are the same size as with the real fragments, so the 4-9
+minutes above should hold on idle cores; not measured on idle cores here).
 """
 
 import os
 import pathlib
 
-from spinnet_jax import presets
-from spinnet_jax.training import configs as base
+from spinnet_jax.descriptor import presets
+from spinnet_jax.training import defaults as base
 
 _REPO = pathlib.Path(__file__).resolve().parent.parent
 _FRAGMENTS = "data/3dmatch/fragments_2p5cm"

@@ -6,19 +6,20 @@ Quick use::
   descriptors = spinnet_jax.describe(points, keypoints, model="3dmatch")  # (K, 32)
 
 Importing the package changes nothing in the process (no environment variables, loggers or XLA
-flags); the XLA options our programs want are passed to each of them (`spinnet_jax.compilation`).
+flags); the XLA options our programs want are passed to each of them
+(`spinnet_jax.descriptor.compilation`).
 """
 
 from spinnet_jax.api import (DescribeFn, cylindrical_volume, describe, describe_patches,
                              make_describe_fn)
 from spinnet_jax import io  # read_point_cloud, read_transform (open3d only when a file needs it)
-from spinnet_jax.compilation import enable_persistent_cache
-from spinnet_jax.describe_many import describe_files
+from spinnet_jax.descriptor.compilation import enable_persistent_cache
+from spinnet_jax.storage.describe_many import describe_files
 from spinnet_jax.errors import SpinNetInputError
 from spinnet_jax.exporting import export, export_weights
 from spinnet_jax.keypoints import sample_keypoints
-from spinnet_jax.model import SpinNetModel, load_pretrained
-from spinnet_jax.presets import PRESETS, Preset, get_preset
+from spinnet_jax.descriptor.model import SpinNetModel, load_pretrained
+from spinnet_jax.descriptor.presets import PRESETS, Preset, get_preset
 from spinnet_jax.version import __version__
 
 __all__ = [
@@ -33,6 +34,6 @@ def __getattr__(name: str):
   # `register` and `register_many` live in the open3d-using pipeline module; importing it on
   # first use keeps `import spinnet_jax` free of open3d.
   if name in ("register", "register_many"):
-    from spinnet_jax import pipeline  # pylint: disable=g-import-not-at-top
+    from spinnet_jax.registration import pipeline  # pylint: disable=g-import-not-at-top
     return getattr(pipeline, name)
   raise AttributeError(f"module 'spinnet_jax' has no attribute {name!r}")

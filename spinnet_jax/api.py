@@ -18,16 +18,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from spinnet_jax import compilation
-from spinnet_jax import device_memory
-from spinnet_jax import input_checks
-from spinnet_jax import model as model_lib
-from spinnet_jax import network as network_lib
-from spinnet_jax import patches as patches_lib
-from spinnet_jax import programs
-from spinnet_jax import spatial_transformer
+from spinnet_jax.descriptor import compilation
+from spinnet_jax.descriptor import device_memory
+from spinnet_jax.descriptor import input_checks
+from spinnet_jax.descriptor import model as model_lib
+from spinnet_jax.descriptor import network as network_lib
+from spinnet_jax.descriptor import patches as patches_lib
+from spinnet_jax.descriptor import programs
+from spinnet_jax.descriptor import spatial_transformer
 from spinnet_jax.errors import InputError
-from spinnet_jax.presets import Preset, get_preset
+from spinnet_jax.descriptor.presets import Preset, get_preset
 from spinnet_jax.progress import progress_bar
 
 logger = logging.getLogger(__name__)
@@ -169,7 +169,7 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
     seed: seed of the random patch sampling, used when `key` is None.
     key: a PRNG key (`jax.random.key`) for the patch sampling, instead of `seed`.
     batch_size: patches per network call (default 8 on CPU; on accelerators as many as
-      the device's free memory holds, `spinnet_jax.device_memory`); calls with
+      the device's free memory holds, `spinnet_jax.descriptor.device_memory`); calls with
       fewer patches run at the next power of two.
     normalize: return L2-normalised descriptors (what matching uses) rather than the raw output.
     sensor: (3,) sensor position in the cloud's frame. The reference axis of each patch is
@@ -289,7 +289,7 @@ def describe_patches(patches: np.ndarray | jax.Array, *, model: ModelLike = "3dm
 def cylindrical_volume(patches, preset: str | Preset = "3dmatch") -> jax.Array:
   """Cylindrical volumes (B, J, K, L, k_v, 3) of patches (B, n, 3) whose last row is the keypoint.
 
-  Pure and jittable with a static preset; see `spinnet_jax.spatial_transformer`.
+  Pure and jittable with a static preset; see `spinnet_jax.descriptor.spatial_transformer`.
   """
   return spatial_transformer.cylindrical_volume(patches, get_preset(preset))
 
@@ -402,7 +402,7 @@ def make_describe_fn(model: ModelLike = "3dmatch", *, normalize: bool = True,
     model: a preset name, a checkpoint path, or a loaded `SpinNetModel`.
     normalize: return L2-normalised descriptors.
     batch_size: patches per `lax.map` step (default 8 on CPU; on accelerators what the
-      device's memory holds, `spinnet_jax.device_memory`).
+      device's memory holds, `spinnet_jax.descriptor.device_memory`).
     precision: the network's arithmetic, "float32" (default, parity with the published model)
       or "bfloat16" (opt-in, for GPUs); see `describe`.
 

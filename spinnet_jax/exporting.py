@@ -21,9 +21,9 @@ import jax
 import jax.numpy as jnp
 
 from spinnet_jax import api
-from spinnet_jax import compilation
+from spinnet_jax.descriptor import compilation
 from spinnet_jax import errors
-from spinnet_jax import model as model_lib
+from spinnet_jax.descriptor import model as model_lib
 
 
 def export_weights(model: api.ModelLike) -> tuple[jax.Array, ...]:

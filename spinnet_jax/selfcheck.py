@@ -79,7 +79,8 @@ def check(name: str = "3dmatch", model=None, reference: Optional[dict] = None) -
     model: a loaded `SpinNetModel` to check instead of the released weights of `name`.
     reference: the golden arrays (default: the shipped ones).
   """
-  from spinnet_jax import api, model as model_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import api  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import model as model_lib  # pylint: disable=g-import-not-at-top
   reference = golden() if reference is None else reference
   if name not in MODELS:
     raise InputError(f"model {name!r}: the self-check has references for {', '.join(MODELS)}.")
@@ -106,7 +107,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   parser.add_argument("--model", choices=MODELS + ("all",), default="all",
                       help="which released weights to check (default all)")
   args = parser.parse_args(argv)
-  from spinnet_jax import weights  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.weights import released  # pylint: disable=g-import-not-at-top
   from spinnet_jax.cli import common as cli  # pylint: disable=g-import-not-at-top
   cli.quiet_startup_noise()
   cli.plain_log_lines(False)
@@ -116,7 +117,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   for name in names:
     try:
       result = check(name, reference=reference)
-    except (weights.WeightsUnavailableError, FileNotFoundError) as e:
+    except (released.WeightsUnavailableError, FileNotFoundError) as e:
       print(f"selfcheck: error: {e}", file=sys.stderr)
       return 2
     print(result.line(), flush=True)

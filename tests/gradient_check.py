@@ -40,8 +40,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import spinnet_jax
-from spinnet_jax import patches as patches_lib
-from spinnet_jax import spatial_transformer
+from spinnet_jax.descriptor import patches as patches_lib
+from spinnet_jax.descriptor import spatial_transformer
 
 STEPS = np.linspace(-1.0, 1.0, 21)  # finite differences w.r.t. the weights (test_gradients.py)
 _OTHERS_MOVE = 1e-7  # m: how far the turning reference axis may move the other points

@@ -10,9 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from spinnet_jax import model as model_lib
-from spinnet_jax import network as network_lib
-from spinnet_jax.presets import Preset, get_preset
+from spinnet_jax.descriptor import model as model_lib
+from spinnet_jax.descriptor import network as network_lib
+from spinnet_jax.descriptor.presets import Preset, get_preset
 
 
 def small_preset(base: str = "3dmatch", **changes) -> Preset:

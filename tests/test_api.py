@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import spinnet_jax
-from spinnet_jax import compilation
-from spinnet_jax import programs
+from spinnet_jax.descriptor import compilation
+from spinnet_jax.descriptor import programs
 from helpers import random_model, random_rotation, small_preset, surface_cloud
 
 PRESET = small_preset("3dmatch", points_per_patch=256)
@@ -78,7 +78,7 @@ def test_rotation_about_the_sensor_keeps_descriptors_close(model, cloud):
 
 
 def test_describe_patches_matches_describe_on_the_same_patches(model, cloud):
-  from spinnet_jax import patches  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import patches  # pylint: disable=g-import-not-at-top
   offsets, _ = patches.extract_patches(cloud, cloud[:3], PRESET, seed=0)
   absolute = np.asarray(offsets) + cloud[:3, None, :].astype(np.float32)
   absolute[:, -1] = cloud[:3]
@@ -249,7 +249,7 @@ def test_float16_input_is_warned_about(model, cloud, caplog):
 @pytest.mark.parametrize("where", [0.0, 1e30])
 def test_padding_rows_never_count_as_neighbours(where):
   """Padding is marked by a count: a keypoint at the padding's old (or any) coordinate is safe."""
-  from spinnet_jax import patches  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import patches  # pylint: disable=g-import-not-at-top
   points = np.random.default_rng(1).uniform(5.0, 6.0, (40, 3)).astype(np.float32)  # 24 pad rows
   indices, counts = patches.neighbour_indices(points, np.full((1, 3), where, np.float32), PRESET)
   assert int(counts[0]) == 0 and (np.asarray(indices) == patches.KEYPOINT_ROW).all()

@@ -18,10 +18,10 @@ import pytest
 from flax import nnx
 
 from helpers import random_model, small_preset, surface_cloud
-from spinnet_jax import ball_query
-from spinnet_jax import network as network_lib
-from spinnet_jax import spatial_transformer as st
-from spinnet_jax.presets import get_preset
+from spinnet_jax.descriptor import ball_query
+from spinnet_jax.descriptor import network as network_lib
+from spinnet_jax.descriptor import spatial_transformer as st
+from spinnet_jax.descriptor.presets import get_preset
 
 
 def _aligned_patches(preset, num, seed=0):

@@ -1,4 +1,5 @@
-"""Round trips of model checkpoints and training workdirs through spinnet_jax.checkpoints."""
+"""Round trips of model checkpoints and training workdirs through
+spinnet_jax.descriptor.checkpoints."""
 
 from __future__ import annotations
 
@@ -8,10 +9,10 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from spinnet_jax import checkpoints
-from spinnet_jax import model as model_lib
-from spinnet_jax import network as network_lib
-from spinnet_jax import presets
+from spinnet_jax.descriptor import checkpoints
+from spinnet_jax.descriptor import model as model_lib
+from spinnet_jax.descriptor import network as network_lib
+from spinnet_jax.descriptor import presets
 
 
 def _perturbed_model(seed: int) -> model_lib.SpinNetModel:

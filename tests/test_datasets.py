@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from spinnet_jax import io, metrics
+from spinnet_jax import io
+from spinnet_jax.registration import metrics
 from spinnet_jax.datasets import (DatasetLayoutError, RotatedDataset, eth, kitti, synthetic,
                                   threedmatch)
 

@@ -12,7 +12,8 @@ import pytest
 
 import spinnet_jax
 from helpers import random_model, small_preset, surface_cloud
-from spinnet_jax import describe_many, io
+from spinnet_jax.storage import describe_many
+from spinnet_jax import io
 from spinnet_jax.cli import describe as describe_cli
 
 

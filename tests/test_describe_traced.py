@@ -9,8 +9,8 @@ import pytest
 
 import spinnet_jax
 from spinnet_jax import api
-from spinnet_jax import model as model_lib
-from spinnet_jax import programs
+from spinnet_jax.descriptor import model as model_lib
+from spinnet_jax.descriptor import programs
 from helpers import random_model, surface_cloud
 from test_api import PRESET, cloud, model  # pylint: disable=unused-import (shared fixtures)
 

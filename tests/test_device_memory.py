@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from helpers import random_model, small_preset
-from spinnet_jax import device_memory
-from spinnet_jax import programs
-from spinnet_jax import spatial_transformer
-from spinnet_jax.presets import get_preset
+from spinnet_jax.descriptor import device_memory
+from spinnet_jax.descriptor import programs
+from spinnet_jax.descriptor import spatial_transformer
+from spinnet_jax.descriptor.presets import get_preset
 
 GiB, MiB = 2**30, 2**20
 

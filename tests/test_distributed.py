@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 import multiprocess as mp
-from spinnet_jax import checkpoints, distributed
+from spinnet_jax.descriptor import checkpoints
+from spinnet_jax import distributed
 
 pytestmark = pytest.mark.slow
 
@@ -119,7 +120,7 @@ def test_two_processes_train_as_one_process_of_two_devices_and_resume_after_a_ki
 def test_spinnet_describe_on_two_processes_writes_the_one_process_folder(tmp_path, weights_home):
   from helpers import surface_cloud  # pylint: disable=g-import-not-at-top
   import spinnet_jax  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import describe_many  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.storage import describe_many  # pylint: disable=g-import-not-at-top
   rng = np.random.default_rng(3)
   clouds = tmp_path / "clouds"
   clouds.mkdir()

@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 
-from spinnet_jax import metrics
+from spinnet_jax.registration import metrics
 from spinnet_jax.cli import register as cli
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
@@ -148,8 +148,9 @@ def test_unscale_transform_returns_the_files_units():
 
 
 def test_scaled_dataset_scales_points_truth_and_the_rmse():
-  from spinnet_jax import datasets, evaluation  # pylint: disable=g-import-not-at-top
-  base = evaluation.make_dataset("synthetic", seed=0)
+  from spinnet_jax import datasets  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.evaluation import runner  # pylint: disable=g-import-not-at-top
+  base = runner.make_dataset("synthetic", seed=0)
   scaled = datasets.ScaledDataset(base, 1000.0)  # metres -> millimetres
   key = base.pairs[0].source_key
   np.testing.assert_allclose(scaled.load_points(key), base.load_points(key) * 1000, rtol=1e-6)

@@ -17,8 +17,8 @@ from flax import nnx
 
 from helpers import (assert_azimuth_equivariant, quarter_turns_z, random_model, rotation_z,
                      small_preset, surface_cloud)
-from spinnet_jax import network as network_lib
-from spinnet_jax import spatial_transformer as st
+from spinnet_jax.descriptor import network as network_lib
+from spinnet_jax.descriptor import spatial_transformer as st
 
 
 def _aligned_patch(preset, seed=0):

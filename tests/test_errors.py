@@ -10,13 +10,15 @@ import numpy as np
 import pytest
 
 import spinnet_jax
-from spinnet_jax import checkpoint_integrity, checkpoints, errors, io, torch_checkpoint
+from spinnet_jax.weights import integrity, torch_checkpoint
+from spinnet_jax.descriptor import checkpoints
+from spinnet_jax import errors, io
 from spinnet_jax.cli import common as cli
 
 
 def test_the_file_format_errors_are_user_errors_and_still_value_errors():
   for kind in (io.PointCloudError, torch_checkpoint.CheckpointFormatError,
-               checkpoints.ConfigMismatchError, checkpoint_integrity.CheckpointIntegrityError,
+               checkpoints.ConfigMismatchError, integrity.CheckpointIntegrityError,
                errors.ShapeError, errors.ScaleError, errors.OptionError):
     assert issubclass(kind, spinnet_jax.SpinNetInputError) and issubclass(kind, ValueError), kind
   caught = cli.user_errors()
@@ -36,7 +38,7 @@ def test_input_checks_raise_the_project_types():
 _REGISTER = textwrap.dedent("""
     import sys
     import numpy as np
-    from spinnet_jax import network
+    from spinnet_jax.descriptor import network
     from spinnet_jax.cli import register as cli
     {patch}
     rng = np.random.default_rng(0)

@@ -12,7 +12,8 @@ import sys
 import numpy as np
 import pytest
 
-from spinnet_jax import evaluation, metrics, protocols, report, verdict
+from spinnet_jax.evaluation import protocols, report, runner
+from spinnet_jax.registration import metrics, verdict
 from spinnet_jax.datasets import FragmentPair, RegistrationDataset, RotatedDataset, synthetic
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
@@ -73,11 +74,11 @@ def _hand_backend(calls):
     calls.append(seed)
     return lookup[np.asarray(keypoints).tobytes()][:, None]
 
-  return evaluation.DescriptorBackend(identity="hand", describe=describe, name="hand")
+  return runner.DescriptorBackend(identity="hand", describe=describe, name="hand")
 
 
 def test_fmr_ir_rr_match_the_hand_computation(tmp_path):
-  results = evaluation.evaluate(HandDataset(), _hand_backend([]),
+  results = runner.evaluate(HandDataset(), _hand_backend([]),
                                 protocols.Protocol(num_keypoints=10, ransac_distance=0.05))
   pairs = {(r["source"], r["target"]): r for r in results["pairs"]}
   # a->b: all 8 descriptors are mutual neighbours; 7 residuals are 0, one is 0.3 m: IR = 7/8.
@@ -98,7 +99,7 @@ def test_fmr_ir_rr_match_the_hand_computation(tmp_path):
   assert results["mean"]["FMR"] == 0.5 and results["std"]["FMR"] == 0.5
   assert results["mean"]["IR"] == pytest.approx(15 / 32)
   assert results["mean"]["RR"] == 0.25
-  # Every registered pair carries the verdict on its estimate (spinnet_jax.verdict).
+  # Every registered pair carries the verdict on its estimate (spinnet_jax.registration.verdict).
   for row in results["pairs"]:
     assert 0.0 <= row["verdict_probability"] <= 1.0
     assert row["verdict_likely_correct"] == (
@@ -115,7 +116,7 @@ def test_fmr_ir_rr_match_the_hand_computation(tmp_path):
   assert figures["e", "f"]["num_inliers"] == 0
   assert results["overall"]["FMR"] == pytest.approx(2 / 3)
   # At tau_2 = 0.9 only c->d (IR 1) counts; at tau_1 = 0.04 pair c->d's 0.05 m residual fails.
-  strict = evaluation.evaluate(HandDataset(), _hand_backend([]), protocols.Protocol(
+  strict = runner.evaluate(HandDataset(), _hand_backend([]), protocols.Protocol(
       num_keypoints=10, tau_1=0.04, tau_2=0.9, register=False))
   assert strict["scenes"]["s1"]["FMR"] == 0.0 and "RR" not in strict["mean"]
   curves = results["overall"]["curves"]
@@ -124,7 +125,7 @@ def test_fmr_ir_rr_match_the_hand_computation(tmp_path):
 
 
 def test_outputs_table_json_and_plots(tmp_path):
-  results = evaluation.evaluate(HandDataset(), _hand_backend([]), protocols.Protocol(
+  results = runner.evaluate(HandDataset(), _hand_backend([]), protocols.Protocol(
       num_keypoints=10))
   table = report.format_table(results)
   assert "FMR %" in table and "RR %" in table
@@ -145,15 +146,15 @@ def test_outputs_table_json_and_plots(tmp_path):
 
 def test_descriptor_cache_makes_reruns_matching_only(tmp_path):
   calls = []
-  first = evaluation.evaluate(HandDataset(), _hand_backend(calls), protocols.Protocol(
+  first = runner.evaluate(HandDataset(), _hand_backend(calls), protocols.Protocol(
       num_keypoints=10), cache_dir=tmp_path)
   assert len(calls) == 6
-  again = evaluation.evaluate(HandDataset(), _hand_backend(calls), protocols.Protocol(
+  again = runner.evaluate(HandDataset(), _hand_backend(calls), protocols.Protocol(
       num_keypoints=10, tau_1=0.4), cache_dir=tmp_path)
   assert len(calls) == 6 and again["timing"]["cached_fragments"] == 6
   assert again["scenes"]["s1"]["IR"] == 1.0  # new threshold, same descriptors
   assert first["scenes"]["s1"]["IR"] < 1.0
-  evaluation.evaluate(HandDataset(), _hand_backend(calls), protocols.Protocol(
+  runner.evaluate(HandDataset(), _hand_backend(calls), protocols.Protocol(
       num_keypoints=10, seed=1), cache_dir=tmp_path)
   assert len(calls) == 12  # another seed draws other patches: described again
 
@@ -168,9 +169,9 @@ def test_rotation_leaves_fpfh_numbers_unchanged(small_synthetic):
   # FPFH with normals towards the sensor is invariant to rotations about the sensor, and the
   # rotated data set describes the same surface points: the protocol must give the same numbers.
   protocol = protocols.Protocol(num_keypoints=200, register=False)
-  backend = evaluation.fpfh_backend(0.3)
-  plain = evaluation.evaluate(small_synthetic, backend, protocol)
-  rotated = evaluation.evaluate(RotatedDataset(small_synthetic, seed=2), backend, protocol)
+  backend = runner.fpfh_backend(0.3)
+  plain = runner.evaluate(small_synthetic, backend, protocol)
+  rotated = runner.evaluate(RotatedDataset(small_synthetic, seed=2), backend, protocol)
   for a, b in zip(plain["pairs"], rotated["pairs"]):
     assert abs(a["num_matches"] - b["num_matches"]) <= max(3, 0.05 * a["num_matches"])
     assert b["inlier_ratio"] == pytest.approx(a["inlier_ratio"], abs=0.03)
@@ -178,9 +179,9 @@ def test_rotation_leaves_fpfh_numbers_unchanged(small_synthetic):
 
 def test_make_dataset_errors():
   with pytest.raises(ValueError, match="needs --data_dir"):
-    evaluation.make_dataset("3dmatch")
+    runner.make_dataset("3dmatch")
   with pytest.raises(ValueError, match="Unknown dataset"):
-    evaluation.make_dataset("modelnet")
+    runner.make_dataset("modelnet")
 
 
 def _evaluate_py(*args, home=None):
@@ -223,11 +224,11 @@ def test_evaluate_py_spinnet_on_synthetic_end_to_end(tmp_path, weights_home):
 
 def test_the_results_say_which_precision_described_them():
   protocol = protocols.Protocol(num_keypoints=10, register=False)
-  plain = evaluation.evaluate(HandDataset(), _hand_backend([]), protocol)
+  plain = runner.evaluate(HandDataset(), _hand_backend([]), protocol)
   assert "precision" not in plain["protocol"]  # a descriptor without that choice
   backend = dataclasses.replace(_hand_backend([]), identity="hand|bfloat16",
                                 label="hand (bfloat16)", precision="bfloat16")
-  results = evaluation.evaluate(HandDataset(), backend, protocol)
+  results = runner.evaluate(HandDataset(), backend, protocol)
   assert results["protocol"]["precision"] == "bfloat16"
   assert "(bfloat16 network)" in report.format_table(results)
   # The per-pair rows a comparison of two precisions needs are in every result.

@@ -9,8 +9,8 @@ import zipfile
 import numpy as np
 import pytest
 
-from spinnet_jax import evaluation_cache
-from spinnet_jax.evaluation import DescriptorBackend
+from spinnet_jax.storage import descriptor_cache
+from spinnet_jax.evaluation.runner import DescriptorBackend
 
 
 class _Counting:
@@ -29,7 +29,7 @@ class _Counting:
 def setup(tmp_path):
   describe = _Counting()
   backend = DescriptorBackend(identity="test:v1", describe=describe, name="test")
-  cache = evaluation_cache.DescriptorCache(tmp_path)
+  cache = descriptor_cache.DescriptorCache(tmp_path)
   rng = np.random.default_rng(0)
   points, keypoints = rng.normal(size=(50, 3)), rng.normal(size=(6, 3))
   first = cache.get_or_compute(backend, points, keypoints, 3)
@@ -74,7 +74,7 @@ def test_hit_uses_the_entry(setup):
 def test_damaged_entry_is_recomputed_with_a_warning(setup, caplog, fault):
   cache, backend, describe, args, first, path = setup
   FAULTS[fault](path, first)
-  caplog.set_level(logging.WARNING, logger=evaluation_cache.__name__)
+  caplog.set_level(logging.WARNING, logger=descriptor_cache.__name__)
   again = cache.get_or_compute(backend, *args)
   np.testing.assert_array_equal(again, first)
   assert describe.calls == 2 and cache.recomputed == 1 and cache.hits == 0
@@ -87,26 +87,27 @@ def test_damaged_entry_is_recomputed_with_a_warning(setup, caplog, fault):
 def test_key_covers_version_and_code(setup, monkeypatch):
   cache, backend, _, args, _, _ = setup
   key = cache.key(backend, *args)
-  monkeypatch.setattr(evaluation_cache, "package_version", lambda: "99.0")
+  monkeypatch.setattr(descriptor_cache, "package_version", lambda: "99.0")
   assert cache.key(backend, *args) != key
   monkeypatch.undo()
-  monkeypatch.setattr(evaluation_cache, "code_fingerprint", lambda name: "edited")
+  monkeypatch.setattr(descriptor_cache, "code_fingerprint", lambda name: "edited")
   assert cache.key(backend, *args) != key
 
 
 def test_code_fingerprint_follows_the_source(tmp_path, monkeypatch):
-  source = evaluation_cache._PACKAGE / "registration.py"  # pylint: disable=protected-access
-  (tmp_path / "registration.py").write_bytes(source.read_bytes())
-  monkeypatch.setattr(evaluation_cache, "_PACKAGE", tmp_path)
-  evaluation_cache.code_fingerprint.cache_clear()
-  before = evaluation_cache.code_fingerprint("fpfh")
-  with open(tmp_path / "registration.py", "a") as f:
+  source = descriptor_cache._PACKAGE / "registration" / "alignment.py"  # pylint: disable=protected-access
+  (tmp_path / "registration").mkdir()
+  (tmp_path / "registration" / "alignment.py").write_bytes(source.read_bytes())
+  monkeypatch.setattr(descriptor_cache, "_PACKAGE", tmp_path)
+  descriptor_cache.code_fingerprint.cache_clear()
+  before = descriptor_cache.code_fingerprint("fpfh")
+  with open(tmp_path / "registration" / "alignment.py", "a") as f:
     f.write("\n# a fix\n")
-  evaluation_cache.code_fingerprint.cache_clear()
-  assert evaluation_cache.code_fingerprint("fpfh") != before
+  descriptor_cache.code_fingerprint.cache_clear()
+  assert descriptor_cache.code_fingerprint("fpfh") != before
   monkeypatch.undo()
-  evaluation_cache.code_fingerprint.cache_clear()
-  assert evaluation_cache.code_fingerprint("spinnet") != evaluation_cache.code_fingerprint("fpfh")
+  descriptor_cache.code_fingerprint.cache_clear()
+  assert descriptor_cache.code_fingerprint("spinnet") != descriptor_cache.code_fingerprint("fpfh")
 
 
 def test_concurrent_writers_of_one_entry(setup):
@@ -134,21 +135,21 @@ def test_concurrent_writers_of_one_entry(setup):
 
 def test_float32_and_bfloat16_descriptors_never_share_an_entry(tmp_path, monkeypatch):
   import types  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import evaluation  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.evaluation import runner  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import model as model_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor.presets import get_preset  # pylint: disable=g-import-not-at-top
   # The identity's parts other than the precision come from the model; a stand-in spares the
   # test building a network (tens of seconds of initialisation on a busy CPU).
   stand_in = types.SimpleNamespace(source="weights.pkl", preset=get_preset("3dmatch"))
   monkeypatch.setattr(model_lib, "load_pretrained", lambda model, preset=None: stand_in)
-  monkeypatch.setattr(evaluation, "_weights_digest", lambda loaded: "d1g35t")
-  full, half = (evaluation.spinnet_backend("3dmatch", precision=p)
+  monkeypatch.setattr(runner, "_weights_digest", lambda loaded: "d1g35t")
+  full, half = (runner.spinnet_backend("3dmatch", precision=p)
                 for p in ("float32", "bfloat16"))
   assert full.identity == "spinnet:weights.pkl|3dmatch|d1g35t|float32"
   assert half.identity == "spinnet:weights.pkl|3dmatch|d1g35t|bfloat16"
   assert full.label == "SpinNet (3dmatch)"  # what float32 results have always shown
   assert half.label == "SpinNet (3dmatch, bfloat16)"
-  cache = evaluation_cache.DescriptorCache(tmp_path)
+  cache = descriptor_cache.DescriptorCache(tmp_path)
   args = (np.zeros((5, 3)), np.zeros((2, 3)), 0)
   assert cache.key(full, *args) != cache.key(half, *args)
   # A backend built by hand that keeps the identity but changes the precision is kept apart too.
@@ -156,7 +157,7 @@ def test_float32_and_bfloat16_descriptors_never_share_an_entry(tmp_path, monkeyp
                                  precision="bfloat16")
   assert cache.key(relabelled, *args) != cache.key(full, *args)
   with pytest.raises(ValueError, match="precision must be one of"):
-    evaluation.spinnet_backend("3dmatch", precision="float16")
+    runner.spinnet_backend("3dmatch", precision="float16")
 
 
 @pytest.mark.parametrize("change", ["jax_version", "jaxlib_version", "backend", "device_kind"])
@@ -179,4 +180,4 @@ def test_another_jax_or_device_misses_the_cache(setup, monkeypatch, change):
     monkeypatch.setattr(jax, "devices", lambda *a: [_Device()])
   cache.get_or_compute(backend, *args)
   assert describe.calls == 2
-  assert change.split("_")[0] in evaluation_cache.runtime_identity("test")
+  assert change.split("_")[0] in descriptor_cache.runtime_identity("test")

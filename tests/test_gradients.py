@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gradient_check import STEPS, PointGradientCheck
-from spinnet_jax import spatial_transformer
+from spinnet_jax.descriptor import spatial_transformer
 
 pytestmark = pytest.mark.slow
 

@@ -18,9 +18,9 @@ import pytest
 from flax import nnx
 
 import fault_injection as faults
-from spinnet_jax import checkpoints
-from spinnet_jax import model as model_lib
-from spinnet_jax import network as network_lib
+from spinnet_jax.descriptor import checkpoints
+from spinnet_jax.descriptor import model as model_lib
+from spinnet_jax.descriptor import network as network_lib
 from spinnet_jax.training import resume
 from test_checkpoints import _perturbed_model
 from test_training import tiny_config

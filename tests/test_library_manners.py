@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 import spinnet_jax
-from spinnet_jax import compilation
+from spinnet_jax.descriptor import compilation
 from helpers import random_model, small_preset, surface_cloud
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
@@ -53,7 +53,7 @@ _IMPORT_AFTER_JAX = """
     model = random_model(small_preset("3dmatch", points_per_patch=256), seed=1)
     cloud = surface_cloud(np.random.default_rng(0), 3000, 0.5)
     out = spinnet_jax.describe(cloud, cloud[:4], model=model)
-    program = spinnet_jax.programs.network_program(model.graphdef, model.preset)
+    program = spinnet_jax.descriptor.programs.network_program(model.graphdef, model.preset)
     offsets = np.zeros((8, 256, 3), np.float32)
     ours = program.compile(model.params, offsets, cloud[:8].astype(np.float32)).as_text()
     print("RESULT" + json.dumps(dict(
@@ -84,7 +84,7 @@ def test_a_jaxlib_without_the_option_falls_back_to_the_defaults(monkeypatch, cap
                       lambda backend=None, precision="float32": {"xla_spinnet_no_such_flag": ""})
   monkeypatch.setattr(compilation, "_REFUSED", set())
   program = compilation.Program(lambda x: 2 * x, "a test program")
-  with caplog.at_level(logging.WARNING, logger="spinnet_jax.compilation"):
+  with caplog.at_level(logging.WARNING, logger="spinnet_jax.descriptor.compilation"):
     np.testing.assert_array_equal(np.asarray(program(jnp.arange(3.0))), [0.0, 2.0, 4.0])
   assert "refused the XLA options" in caplog.text and program.options == {}
   again = compilation.Program(lambda x: 3 * x, "another")
@@ -108,7 +108,7 @@ _TWO_DEVICES = """
     described = spinnet_jax.describe(cloud, cloud[:6], model=model)
     patches = np.load({patches!r})
     from_patches = spinnet_jax.describe_patches(patches, model=model)
-    program = spinnet_jax.programs.network_program(model.graphdef, model.preset)
+    program = spinnet_jax.descriptor.programs.network_program(model.graphdef, model.preset)
     network_hlo = program.compile(model.params, np.zeros((8, 256, 3), np.float32),
                                   np.ones((8, 3), np.float32)).as_text()
     np.savez({out!r}, described=described, from_patches=from_patches)

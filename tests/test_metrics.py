@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from spinnet_jax import metrics
+from spinnet_jax.registration import metrics
 from spinnet_jax.datasets import random_rotation
 
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 import spinnet_jax
-from spinnet_jax import checkpoints, torch_checkpoint
+from spinnet_jax.descriptor import checkpoints
+from spinnet_jax.weights import torch_checkpoint
 
 
 def test_load_by_name_uses_the_cache_and_the_preset(weights_home):
@@ -98,7 +99,7 @@ def test_training_mode_batch_statistics_match_the_released_running_averages(weig
 
 def test_batch_norm_variance_is_stable_for_channels_with_a_large_mean():
   from flax import nnx  # pylint: disable=g-import-not-at-top
-  network = spinnet_jax.network.SpinNet(rngs=nnx.Rngs(0))
+  network = spinnet_jax.descriptor.network.SpinNet(rngs=nnx.Rngs(0))
   network.train()
   x = 1000.0 + 0.01 * jax.random.normal(jax.random.key(0), (4096, 16))
   y = np.asarray(network.point_norm(x))

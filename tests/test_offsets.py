@@ -6,7 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from spinnet_jax import evaluation, metrics, pipeline, presets, ransac
+from spinnet_jax.evaluation import runner
+from spinnet_jax.registration import metrics, pipeline, ransac
+from spinnet_jax.descriptor import presets
 from spinnet_jax import keypoints as keypoints_lib
 
 OFFSET = np.array([4e6, 2e6, 0.0])  # UTM-like easting, northing
@@ -22,7 +24,7 @@ def _shifted(transform, offset):
 @pytest.fixture(scope="module")
 def pair():
   """A synthetic room pair with exact ground truth, keypoints and descriptors that match 40 %."""
-  dataset = evaluation.make_dataset("synthetic", seed=0)
+  dataset = runner.make_dataset("synthetic", seed=0)
   p = dataset.pairs[0]
   source, target = dataset.load_points(p.source_key), dataset.load_points(p.target_key)
   rng = np.random.default_rng(0)

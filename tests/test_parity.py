@@ -14,8 +14,8 @@ import pytest
 from flax import nnx
 
 import spinnet_jax
-from spinnet_jax import spatial_transformer as st
-from spinnet_jax.presets import get_preset
+from spinnet_jax.descriptor import spatial_transformer as st
+from spinnet_jax.descriptor.presets import get_preset
 
 SETTINGS = [("3dmatch", "3dmatch"), ("eth", "eth"), ("kitti", "kitti")]
 

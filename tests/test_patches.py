@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from helpers import small_preset, surface_cloud
-from spinnet_jax import patches
+from spinnet_jax.descriptor import patches
 
 
 def _brute_force_index_order(points, keypoint, radius, n):

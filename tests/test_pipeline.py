@@ -10,7 +10,9 @@ import sys
 import numpy as np
 import pytest
 
-from spinnet_jax import api, evaluation, pipeline, verdict
+from spinnet_jax import api
+from spinnet_jax.evaluation import runner
+from spinnet_jax.registration import pipeline, verdict
 
 # The issue's low-overlap pair: full-resolution 3DMatch redkitchen fragment 7 onto fragment 1,
 # the default random:1000 keypoints. Its RANSAC outcome depends on the RANSAC seed (open3d's
@@ -82,7 +84,7 @@ def test_a_clear_success_and_a_clear_failure():
 @pytest.fixture(scope="module")
 def room():
   """Three overlapping synthetic fragments of one room (exact ground truth)."""
-  dataset = evaluation.make_dataset("synthetic", seed=0)
+  dataset = runner.make_dataset("synthetic", seed=0)
   keys = dataset.fragments[:3]
   return dataset, keys, [dataset.load_points(k) for k in keys]
 
@@ -202,7 +204,7 @@ def test_table_and_correspondences_in_the_files_units(tmp_path):
 
 
 def test_register_cli_exits_3_when_the_result_is_likely_wrong(tmp_path, monkeypatch, capsys):
-  from spinnet_jax import presets  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import presets  # pylint: disable=g-import-not-at-top
   from spinnet_jax.cli import register as cli  # pylint: disable=g-import-not-at-top
   cloud = np.random.default_rng(0).uniform(0, 2, size=(500, 3))
   for name in ("a.npy", "b.npy"):
@@ -280,7 +282,7 @@ def test_register_reads_spinnet_describe_output(tmp_path, monkeypatch):
   clouds = [np.load(tmp_path / f"{n}.npy") for n in ("a", "b")]
   files = (tmp_path / "desc" / "a.npz", tmp_path / "desc" / "b.npz")
   assert pipeline.register(*clouds, model=model, descriptors=files) is aligned
-  from spinnet_jax import describe_many  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.storage import describe_many  # pylint: disable=g-import-not-at-top
   stored = describe_many.read_descriptors(files[0])
   np.testing.assert_array_equal(seen[0][0].keypoints, stored["keypoints"])
   np.testing.assert_array_equal(seen[0][0].descriptors, stored["descriptors"])

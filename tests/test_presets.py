@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 
-from spinnet_jax import presets
+from spinnet_jax.descriptor import presets
 
 
 @pytest.mark.parametrize("name,radius,voxel_radius,rings,sectors,axis,weights", [

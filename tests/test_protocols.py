@@ -7,7 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from spinnet_jax import evaluation, metrics, protocols, ransac, registration, report
+from spinnet_jax.evaluation import protocols, report, runner
+from spinnet_jax.registration import alignment, metrics, ransac
 from spinnet_jax.datasets import FragmentPair, RegistrationDataset
 
 
@@ -74,8 +75,8 @@ def test_no_claim_of_exactness_where_differences_remain():
   import pathlib  # pylint: disable=g-import-not-at-top
   assert protocols.DIFFERENCES  # so no text may claim it
   root = pathlib.Path(__file__).resolve().parent.parent
-  for path in ("README.md", "evaluate.py", "spinnet_jax/protocols.py",
-               "spinnet_jax/evaluation.py", "spinnet_jax/ransac.py"):
+  for path in ("README.md", "evaluate.py", "spinnet_jax/evaluation/protocols.py",
+               "spinnet_jax/evaluation/runner.py", "spinnet_jax/registration/ransac.py"):
     text = (root / path).read_text()
     for sentence in text.replace("\n", " ").split(". "):
       if "published" in sentence and "exactly" in sentence:
@@ -105,12 +106,12 @@ def test_feature_matching_ransac_recovers_the_transform_from_nearest_descriptors
   # 20 source keypoints get the descriptor of a wrong target point: outliers RANSAC must reject.
   wrong = descriptors.copy()
   wrong[:20] = descriptors[rng.permutation(60)[:20]] + 1e-3
-  result = registration.ransac_on_features(source, target, wrong, descriptors,
+  result = alignment.ransac_on_features(source, target, wrong, descriptors,
                                            distance_threshold=0.3, max_iterations=5000)
   np.testing.assert_allclose(result.transform, truth, atol=1e-6)
   assert result.num_correspondences == 60
   with pytest.raises(ValueError, match="rows of their keypoints"):
-    registration.ransac_on_features(source, target, descriptors[:5], descriptors,
+    alignment.ransac_on_features(source, target, descriptors[:5], descriptors,
                                     distance_threshold=0.3)
 
 
@@ -143,13 +144,13 @@ def _identity_backend():
   def describe(points, keypoints, seed):
     del points, seed
     return np.eye(len(keypoints), 64)
-  return evaluation.DescriptorBackend(identity="one-hot", describe=describe, name="onehot")
+  return runner.DescriptorBackend(identity="one-hot", describe=describe, name="onehot")
 
 
 def test_published_kitti_protocol_end_to_end_on_hand_scans():
   dataset = _KittiLike()
   protocol = protocols.make_protocol("published", dataset, num_keypoints=40)
-  results = evaluation.evaluate(dataset, _identity_backend(), protocol)
+  results = runner.evaluate(dataset, _identity_backend(), protocol)
   assert dataset.calls == [True] * 4  # keypoints drawn with replacement, as the script does
   assert all(row["registered"] for row in results["pairs"])
   assert results["overall"]["RR"] == 1.0 and results["overall"]["RTE_cm"] < 1e-4
@@ -184,11 +185,11 @@ def test_published_keypoint_subsets_share_one_index_set_per_pair():
   dataset = _WithKeypointFiles()
   protocol = protocols.Protocol(name="published", num_keypoints=4, shared_subsets=True,
                                 register=False)
-  row = evaluation.evaluate(dataset, _identity_backend(), protocol)["pairs"][0]
+  row = runner.evaluate(dataset, _identity_backend(), protocol)["pairs"][0]
   # Same rows on both sides: every one of the 4 subset keypoints matches its counterpart.
   assert row["num_matches"] == 4 and row["inlier_ratio"] == 1.0
   per_fragment = dataclasses.replace(protocol, shared_subsets=False)
-  row = evaluation.evaluate(dataset, _identity_backend(), per_fragment)["pairs"][0]
+  row = runner.evaluate(dataset, _identity_backend(), per_fragment)["pairs"][0]
   assert row["num_matches"] == 4  # the first 4 rows of each "file"
 
 
@@ -196,9 +197,9 @@ def test_published_ir_of_a_scene_without_matched_pairs_is_nan_as_the_script_prin
   rows = [dict(inlier_ratio=r, matched=False, num_matches=10, num_inliers=0) for r in (0.0, 0.01)]
   residuals = [np.full(10, 1.0), np.full(10, 1.0)]
   published = protocols.make_protocol("published", _Named("3dmatch", "rmse"))
-  summary = evaluation._summary(rows, residuals, published)  # pylint: disable=protected-access
+  summary = runner._summary(rows, residuals, published)  # pylint: disable=protected-access
   assert np.isnan(summary["IR"]) and summary["FMR"] == 0.0
-  default = evaluation._summary(rows, residuals,  # pylint: disable=protected-access
+  default = runner._summary(rows, residuals,  # pylint: disable=protected-access
                                 protocols.make_protocol("default", _Named("3dmatch", "rmse")))
   assert default["IR"] == pytest.approx(0.005)
 
@@ -231,16 +232,16 @@ def test_published_json_mean_ir_is_nan_when_a_scene_has_no_matched_pair():
   published = dataclasses.replace(
       protocols.make_protocol("published", _Named("3dmatch", "rmse"), num_keypoints=12),
       register=False, shared_subsets=False)
-  result = evaluation.evaluate(dataset, _identity_backend(), published)
+  result = runner.evaluate(dataset, _identity_backend(), published)
   assert np.isnan(result["scenes"]["bad"]["IR"]) and result["scenes"]["good"]["IR"] == 1.0
   assert np.isnan(result["mean"]["IR"])  # sum / count over the scenes, as the script divides
   assert result["mean_of_scenes_with_a_value"]["IR"] == 1.0
   table = report.format_table(result)
   assert "IR mean nan, as the script prints it" in table and "100.0 %" in table
   dataset.pairs = dataset.pairs[:1]  # the "bad" scene alone: no scene has an IR to average
-  alone = evaluation.evaluate(dataset, _identity_backend(), published)
+  alone = runner.evaluate(dataset, _identity_backend(), published)
   assert np.isnan(alone["mean"]["IR"]) and "no scene has a pair" in report.format_table(alone)
   dataset = _TwoScenes()
   default = dataclasses.replace(published, name="default", ir_pairs="all", script_means=False)
-  result = evaluation.evaluate(dataset, _identity_backend(), default)
+  result = runner.evaluate(dataset, _identity_backend(), default)
   assert result["mean"]["IR"] == pytest.approx(0.5 * (1.0 + result["scenes"]["bad"]["IR"]))

@@ -8,7 +8,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from spinnet_jax import evaluation, ground_truth, keypoints, metrics, protocols
+from spinnet_jax.evaluation import protocols, runner
+from spinnet_jax.registration import ground_truth, metrics
+from spinnet_jax import keypoints
 from spinnet_jax.datasets import FragmentPair, RegistrationDataset, ResampledDataset
 
 
@@ -16,7 +18,7 @@ def _onehot_backend():
   def describe(points, keypoints_, seed):
     del points, seed  # row i of every fragment gets the same code: rows are the true matches
     return np.eye(len(keypoints_), 64)
-  return evaluation.DescriptorBackend(identity="one-hot", describe=describe, name="onehot")
+  return runner.DescriptorBackend(identity="one-hot", describe=describe, name="onehot")
 
 
 @pytest.fixture(scope="module")
@@ -35,13 +37,13 @@ def test_published_synthetic_lidar_with_random_keypoints_runs(small_lidar, tmp_p
   key = dataset.fragments[0]
   drawn = dataset.keypoints(key, dataset.load_points(key), 20, replace=True)
   assert drawn.shape == (20, 3)  # the KITTI script's draw: with replacement, the spec's count
-  backend = evaluation.fpfh_backend(2.0)
-  result = evaluation.evaluate(dataset, backend, protocol, cache_dir=tmp_path)
+  backend = runner.fpfh_backend(2.0)
+  result = runner.evaluate(dataset, backend, protocol, cache_dir=tmp_path)
   assert len(result["pairs"]) == 1 and "rte" in result["pairs"][0]
   assert "1 computed" in result["protocol"]["ground_truth"]
   row = result["pairs"][0]
   assert row["icp_shift_m"] < 0.2 and "rte_given" in row  # the exact synthetic truth, unrefined
-  again = evaluation.evaluate(dataset, backend, protocol, cache_dir=tmp_path)
+  again = runner.evaluate(dataset, backend, protocol, cache_dir=tmp_path)
   assert "1 from the cache" in again["protocol"]["ground_truth"]
   assert again["pairs"][0]["estimated_transform"] == result["pairs"][0]["estimated_transform"]
 
@@ -57,8 +59,8 @@ def test_script_icp_composes_as_the_kitti_script(small_lidar):
   refined = ground_truth.script_icp(source, target, start)
   assert metrics.translation_error(refined, pair.transform) < \
       metrics.translation_error(start, pair.transform)
-  from spinnet_jax import registration  # pylint: disable=g-import-not-at-top
-  icp = registration.refine_with_icp(metrics.transform_points(start, source), target, np.eye(4),
+  from spinnet_jax.registration import alignment  # pylint: disable=g-import-not-at-top
+  icp = alignment.refine_with_icp(metrics.transform_points(start, source), target, np.eye(4),
                                      distance_threshold=0.10, max_iterations=400)
   np.testing.assert_allclose(refined, start @ icp.transform, atol=1e-9)
 
@@ -106,7 +108,7 @@ def test_keypoint_template_without_num_keypoints_uses_every_file_keypoint(small_
     protocol = dataclasses.replace(protocols.make_protocol(name, dataset, num_keypoints=count),
                                    register=False)
     assert "every keypoint of each file" in "\n".join(protocol.lines(dataset, _onehot_backend()))
-    result = evaluation.evaluate(dataset, _onehot_backend(), protocol)
+    result = runner.evaluate(dataset, _onehot_backend(), protocol)
     assert result["pairs"][0]["num_matches"] == 30  # all 30 rows of each file
   subset = dataset.keypoints(dataset.fragments[0], dataset.load_points(dataset.fragments[0]), 10)
   assert subset.shape == (10, 3)  # a count below the file's takes a seeded subset
@@ -137,12 +139,12 @@ class _Asymmetric(RegistrationDataset):
 def test_published_registers_gt_log_i_onto_j_and_scores_in_the_pair_direction():
   dataset = _Asymmetric()
   published = protocols.make_protocol("published", dataset, num_keypoints=40)
-  row = evaluation.evaluate(dataset, _onehot_backend(), published)["pairs"][0]
+  row = runner.evaluate(dataset, _onehot_backend(), published)["pairs"][0]
   assert row["ransac_source"] == "cloud_bin_0"  # the script's cloud_bin_s, i of "i j"
   assert row["registered"] and row["rte"] < 1e-5 and row["inlier_ratio"] == 1.0
   # Stored in the pair's direction (x_i = T x_j), comparable with gt.log's M.
   np.testing.assert_allclose(np.reshape(row["estimated_transform"], (4, 4)),
                              dataset.pairs[0].transform, atol=1e-5)
   default = protocols.make_protocol("default", dataset, num_keypoints=40)
-  row = evaluation.evaluate(dataset, _onehot_backend(), default)["pairs"][0]
+  row = runner.evaluate(dataset, _onehot_backend(), default)["pairs"][0]
   assert row["ransac_source"] == "cloud_bin_1" and row["registered"]

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from spinnet_jax import ransac
+from spinnet_jax.registration import ransac
 from spinnet_jax.datasets import random_rotation
 
 
@@ -22,11 +22,11 @@ def _umeyama(s, t):
 
 def oracle(source, target, corres, samples, distance, rules, ransac_n=3):
   """open3d's loop, serially, in float64, on the given samples: (hypothesis, fitness, drawn,
-  validated). Written from open3d's Registration.cpp, not from spinnet_jax.ransac: sample itr
-  runs while itr < est_k; est_k starts at max_iteration and, when a run improves the best, drops
-  to ceil(log(1 - confidence) / log(1 - x^n)) if that is smaller, where x is the new best's
-  fitness (0.12-0.14) or its share of correspondences within the distance (0.15+); a share of 0
-  leaves est_k alone (0.19's guard)."""
+  validated). Written from open3d's Registration.cpp, not from spinnet_jax.registration.ransac:
+  sample itr runs while itr < est_k; est_k starts at max_iteration and, when a run improves the
+  best, drops to ceil(log(1 - confidence) / log(1 - x^n)) if that is smaller, where x is the new
+  best's fitness (0.12-0.14) or its share of correspondences within the distance (0.15+); a share of
+  0 leaves est_k alone (0.19's guard)."""
   limit = min(rules.max_iteration, len(samples))
   cap = rules.max_validation or limit
   best_f, best_r, best_h = 0.0, 0.0, -1

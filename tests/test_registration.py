@@ -11,7 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-from spinnet_jax import io, metrics, pipeline, registration
+from spinnet_jax import io
+from spinnet_jax.registration import alignment, metrics, pipeline
 from spinnet_jax.cli import register as cli
 from spinnet_jax.datasets import random_rotation
 
@@ -37,18 +38,18 @@ def test_ransac_recovers_a_transform_among_outliers(cloud):
   matches = np.stack([np.arange(400), np.arange(400)], axis=1)
   wrong = rng.random(400) < 0.6  # 60 % outliers
   matches[wrong, 1] = rng.integers(0, 400, size=wrong.sum())
-  result = registration.ransac_on_correspondences(cloud, target, matches, distance_threshold=0.02)
+  result = alignment.ransac_on_correspondences(cloud, target, matches, distance_threshold=0.02)
   assert metrics.rotation_error_deg(result.transform, truth) < 1e-3
   assert metrics.translation_error(result.transform, truth) < 1e-4
   # open3d scores the estimate by nearest neighbours among the target keypoints, not by the
   # putative matches: every moved source keypoint lands on its target twin here.
   assert result.fitness == pytest.approx(1.0)
-  again = registration.ransac_on_correspondences(cloud, target, matches, distance_threshold=0.02)
+  again = alignment.ransac_on_correspondences(cloud, target, matches, distance_threshold=0.02)
   np.testing.assert_array_equal(result.transform, again.transform)  # seeded
 
 
 def test_ransac_with_too_few_matches_returns_identity(cloud):
-  result = registration.ransac_on_correspondences(cloud, cloud, np.array([[0, 0], [1, 1]]),
+  result = alignment.ransac_on_correspondences(cloud, cloud, np.array([[0, 0], [1, 1]]),
                                                   distance_threshold=0.05)
   np.testing.assert_array_equal(result.transform, np.eye(4))
   assert result.fitness == 0.0 and result.num_correspondences == 2
@@ -58,7 +59,7 @@ def test_icp_refines_a_close_estimate(shared_dir):
   points = io.read_point_cloud(shared_dir / REDKITCHEN / "cloud_bin_0.npz")[::4]
   truth = _transform(np.eye(3), (0.03, -0.02, 0.01))
   start = np.eye(4)
-  result = registration.refine_with_icp(points, metrics.transform_points(truth, points), start,
+  result = alignment.refine_with_icp(points, metrics.transform_points(truth, points), start,
                                         distance_threshold=0.1)
   assert metrics.translation_error(result.transform, truth) < 0.005
   assert result.fitness > 0.95
@@ -68,8 +69,8 @@ def test_fpfh_is_invariant_to_moving_the_cloud_and_sensor(shared_dir):
   points = io.read_point_cloud(shared_dir / REDKITCHEN / "cloud_bin_0.npz")
   keypoints = points[::800]
   motion = _transform(random_rotation(4), (0.5, 1.0, -0.3))
-  base = registration.fpfh_descriptors(points, keypoints, support_radius=0.3)
-  moved = registration.fpfh_descriptors(
+  base = alignment.fpfh_descriptors(points, keypoints, support_radius=0.3)
+  moved = alignment.fpfh_descriptors(
       metrics.transform_points(motion, points), metrics.transform_points(motion, keypoints),
       support_radius=0.3, sensor_origin=motion[:3, 3])
   assert base.shape == (len(keypoints), 33)
@@ -77,16 +78,18 @@ def test_fpfh_is_invariant_to_moving_the_cloud_and_sensor(shared_dir):
   # Float rounding moves a few neighbours across the search radius, so compare histograms.
   cosine = np.sum(moved * base, axis=1)
   assert cosine.min() > 0.98 and cosine.mean() > 0.995
-  assert registration.fpfh_descriptors(points, np.zeros((0, 3)), support_radius=0.3).shape == \
+  assert alignment.fpfh_descriptors(points, np.zeros((0, 3)), support_radius=0.3).shape == \
       (0, 33)
 
 
 def test_registration_is_the_only_open3d_pipelines_user():
   import pathlib  # pylint: disable=g-import-not-at-top
-  package = pathlib.Path(registration.__file__).parent
-  users = [str(p.relative_to(package)) for p in package.rglob("*.py")
-           if p.name != "registration.py" and "pipelines" in p.read_text()]
-  assert not users, f"open3d's registration pipelines are used outside registration.py: {users}"
+  package = pathlib.Path(alignment.__file__).parent.parent
+  users = [p.relative_to(package).as_posix() for p in package.rglob("*.py")
+           if p.relative_to(package).as_posix() != "registration/alignment.py"
+           and "pipelines" in p.read_text()]
+  assert not users, ("open3d's registration pipelines are used outside registration/alignment.py: "
+                     f"{users}")
 
 
 def test_scale_warning_names_the_likely_unit():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from spinnet_jax import report
+from spinnet_jax.evaluation import report
 
 
 # The identities evaluate.py gives the released 3DMatch weights and FPFH at 0.3 m.

@@ -1,11 +1,12 @@
-"""SC2-PCR (spinnet_jax.sc2) against a float64 NumPy oracle, on outliers, padding and offsets."""
+"""SC2-PCR (spinnet_jax.registration.sc2) against a float64 NumPy oracle, on outliers, padding and
+offsets."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from spinnet_jax import sc2
+from spinnet_jax.registration import sc2
 from spinnet_jax.datasets import random_rotation
 
 

@@ -24,11 +24,11 @@ import numpy as np
 import pytest
 
 import fault_injection as faults
-from spinnet_jax import checkpoints
-from spinnet_jax import model as model_lib
-from spinnet_jax import presets
+from spinnet_jax.descriptor import checkpoints
+from spinnet_jax.descriptor import model as model_lib
+from spinnet_jax.descriptor import presets
 from spinnet_jax.datasets import DatasetLayoutError
-from spinnet_jax.training import configs as base
+from spinnet_jax.training import defaults as base
 from spinnet_jax.training import data as data_lib
 from spinnet_jax.training import loop
 
@@ -361,7 +361,7 @@ def test_kitti_layout_batches_rotate_about_z_only(tmp_path):
 
 def test_init_from_a_saved_model_copies_its_weights(tmp_path):
   from flax import nnx  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import network  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import network  # pylint: disable=g-import-not-at-top
   source = network.SpinNet(rngs=nnx.Rngs(42))
   source.eval()
   path = checkpoints.save_model(model_lib.SpinNetModel(source, TINY_PRESET, "test"),

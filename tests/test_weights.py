@@ -1,4 +1,5 @@
-"""Tests of the torch-free checkpoint reader (spinnet_jax.torch_checkpoint) and the weights cache.
+"""Tests of the torch-free checkpoint reader (spinnet_jax.weights.torch_checkpoint) and the weights
+cache.
 
 No test reaches the internet: an autouse fixture points the download URL at a local port that
 refuses connections and disables proxies, and the download tests use a local http.server.
@@ -26,7 +27,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from spinnet_jax import torch_checkpoint, weights
+from spinnet_jax.weights import released, torch_checkpoint
 
 OFFICIAL_NPZ = {"3DMatch_best.pkl": "spinnet_3dmatch_official.npz",
                 "KITTI_best.pkl": "spinnet_kitti_official.npz"}
@@ -301,14 +302,14 @@ def refused_url():
 @pytest.fixture(autouse=True)
 def never_the_internet(monkeypatch, refused_url):
   """Every test downloads from a refusing local port unless it serves files itself."""
-  monkeypatch.setenv(weights.WEIGHTS_URL_ENV, refused_url)
+  monkeypatch.setenv(released.WEIGHTS_URL_ENV, refused_url)
   for name in ("no_proxy", "NO_PROXY"):  # a configured proxy must not see local requests either
     monkeypatch.setenv(name, "*")
 
 
 @pytest.fixture
 def urlopen_calls(monkeypatch):
-  """Records every URL weights.py opens (still opening it)."""
+  """Records every URL weights/released.py opens (still opening it)."""
   calls = []
   real = urllib.request.urlopen
 
@@ -316,7 +317,7 @@ def urlopen_calls(monkeypatch):
     calls.append(url)
     return real(url, *args, **kwargs)
 
-  monkeypatch.setattr(weights.urllib.request, "urlopen", spy)
+  monkeypatch.setattr(released.urllib.request, "urlopen", spy)
   return calls
 
 
@@ -335,7 +336,7 @@ def served(tmp_path, monkeypatch):
       ("127.0.0.1", 0), functools.partial(_QuietHandler, directory=str(folder)))
   thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05})
   thread.start()
-  monkeypatch.setenv(weights.WEIGHTS_URL_ENV, f"http://127.0.0.1:{server.server_address[1]}/")
+  monkeypatch.setenv(released.WEIGHTS_URL_ENV, f"http://127.0.0.1:{server.server_address[1]}/")
   yield folder
   server.shutdown()
   server.server_close()
@@ -345,71 +346,73 @@ def served(tmp_path, monkeypatch):
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
   home = tmp_path / "cache"  # not created: fetching must create it
-  monkeypatch.setenv(weights.HOME_ENV, str(home))
+  monkeypatch.setenv(released.HOME_ENV, str(home))
   return home
 
 
 def test_table_matches_the_shared_release_files(shared_dir):
-  for entry in weights.OFFICIAL_WEIGHTS.values():
-    assert weights.sha256_file(shared_dir / "weights" / entry.filename) == entry.sha256
-  assert weights.OFFICIAL_WEIGHTS["KITTI"].default_url == (
+  for entry in released.OFFICIAL_WEIGHTS.values():
+    assert released.sha256_file(shared_dir / "weights" / entry.filename) == entry.sha256
+  assert released.OFFICIAL_WEIGHTS["KITTI"].default_url == (
       "https://raw.githubusercontent.com/QingyongHu/SpinNet/"
       "5581e7d184bc3b4d525d5b5e58777ea04dfdc9ab/pre-trained_models/KITTI_best.pkl")
 
 
 def test_url_override_appends_the_file_name(monkeypatch):
-  monkeypatch.setenv(weights.WEIGHTS_URL_ENV, "http://mirror.invalid/spinnet/")
-  assert weights.OFFICIAL_WEIGHTS["3DMatch"].url == "http://mirror.invalid/spinnet/3DMatch_best.pkl"
-  monkeypatch.delenv(weights.WEIGHTS_URL_ENV)
-  assert weights.OFFICIAL_WEIGHTS["3DMatch"].url == weights.OFFICIAL_WEIGHTS["3DMatch"].default_url
+  monkeypatch.setenv(released.WEIGHTS_URL_ENV, "http://mirror.invalid/spinnet/")
+  assert (released.OFFICIAL_WEIGHTS["3DMatch"].url
+          == "http://mirror.invalid/spinnet/3DMatch_best.pkl")
+  monkeypatch.delenv(released.WEIGHTS_URL_ENV)
+  assert (released.OFFICIAL_WEIGHTS["3DMatch"].url
+          == released.OFFICIAL_WEIGHTS["3DMatch"].default_url)
 
 
 def test_cache_dir_default_and_override(monkeypatch, tmp_path):
-  monkeypatch.delenv(weights.HOME_ENV, raising=False)
+  monkeypatch.delenv(released.HOME_ENV, raising=False)
   monkeypatch.setenv("HOME", str(tmp_path))
-  assert weights.cache_dir() == tmp_path / ".cache" / "spinnet_jax"
-  monkeypatch.setenv(weights.HOME_ENV, "~/weights")
-  assert weights.cache_dir() == tmp_path / "weights"
+  assert released.cache_dir() == tmp_path / ".cache" / "spinnet_jax"
+  monkeypatch.setenv(released.HOME_ENV, "~/weights")
+  assert released.cache_dir() == tmp_path / "weights"
 
 
 def test_sha256_file(tmp_path):
   path = tmp_path / "f"
   path.write_bytes(b"x" * (3 << 20) + b"tail")  # spans several read chunks
-  assert weights.sha256_file(path) == hashlib.sha256(path.read_bytes()).hexdigest()
+  assert released.sha256_file(path) == hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def test_unknown_name_lists_the_choices():
   with pytest.raises(ValueError, match=r"'3DMatch' \(3DMatch_best.pkl\), 'KITTI'"):
-    weights.fetch_official_weights("ETH")
+    released.fetch_official_weights("ETH")
 
 
 def test_cache_hit_makes_no_request(weights_home, monkeypatch, urlopen_calls):
-  monkeypatch.setenv(weights.HOME_ENV, str(weights_home))
+  monkeypatch.setenv(released.HOME_ENV, str(weights_home))
   for name, filename in [("3DMatch", "3DMatch_best.pkl"), ("kitti", "KITTI_best.pkl"),
                          ("KITTI_best.pkl", "KITTI_best.pkl")]:
-    assert weights.fetch_official_weights(name) == weights_home / filename
-  assert len(weights.load_official_state_dict("3dmatch", download=False)) == 64
+    assert released.fetch_official_weights(name) == weights_home / filename
+  assert len(released.load_official_state_dict("3dmatch", download=False)) == 64
   assert urlopen_calls == []
 
 
 def test_missing_file_without_download_says_where_to_put_it(cache, urlopen_calls):
-  with pytest.raises(weights.WeightsUnavailableError) as info:
-    weights.fetch_official_weights("KITTI", download=False)
+  with pytest.raises(released.WeightsUnavailableError) as info:
+    released.fetch_official_weights("KITTI", download=False)
   message = str(info.value)
-  assert str(cache / "KITTI_best.pkl") in message and weights.HOME_ENV in message
-  assert weights.OFFICIAL_WEIGHTS["KITTI"].default_url in message
+  assert str(cache / "KITTI_best.pkl") in message and released.HOME_ENV in message
+  assert released.OFFICIAL_WEIGHTS["KITTI"].default_url in message
   assert urlopen_calls == []
 
 
 def test_download_verifies_and_caches(shared_dir, served, cache, caplog, urlopen_calls):
   shutil.copy(shared_dir / "weights" / "3DMatch_best.pkl", served)
-  caplog.set_level(logging.INFO, logger=weights.__name__)
-  path = weights.fetch_official_weights("3dmatch")
+  caplog.set_level(logging.INFO, logger=released.__name__)
+  path = released.fetch_official_weights("3dmatch")
   assert path == cache / "3DMatch_best.pkl"
-  assert weights.sha256_file(path) == weights.OFFICIAL_WEIGHTS["3DMatch"].sha256
+  assert released.sha256_file(path) == released.OFFICIAL_WEIGHTS["3DMatch"].sha256
   assert sorted(p.name for p in cache.iterdir()) == ["3DMatch_best.pkl"]  # no temp file left
   assert "Downloading" in caplog.text and "SHA-256 verified" in caplog.text
-  assert weights.fetch_official_weights("3DMatch") == path  # now a cache hit
+  assert released.fetch_official_weights("3DMatch") == path  # now a cache hit
   assert len(urlopen_calls) == 1
 
 
@@ -418,36 +421,36 @@ def test_cached_file_with_wrong_hash(shared_dir, served, cache, caplog):
   cache.mkdir()
   stale = cache / "KITTI_best.pkl"
   stale.write_bytes(b"half a download")
-  with pytest.raises(weights.WeightsUnavailableError, match="expected 9301fec4") as info:
-    weights.fetch_official_weights("KITTI", download=False)
+  with pytest.raises(released.WeightsUnavailableError, match="expected 9301fec4") as info:
+    released.fetch_official_weights("KITTI", download=False)
   assert str(stale) in str(info.value)
   assert stale.read_bytes() == b"half a download"  # download=False touches nothing
-  caplog.set_level(logging.WARNING, logger=weights.__name__)
-  assert weights.fetch_official_weights("KITTI") == stale
-  assert weights.sha256_file(stale) == weights.OFFICIAL_WEIGHTS["KITTI"].sha256
+  caplog.set_level(logging.WARNING, logger=released.__name__)
+  assert released.fetch_official_weights("KITTI") == stale
+  assert released.sha256_file(stale) == released.OFFICIAL_WEIGHTS["KITTI"].sha256
   assert "downloading it again" in caplog.text
 
 
 def test_corrupted_download_is_discarded(served, cache):
   (served / "3DMatch_best.pkl").write_bytes(b"not the released checkpoint")
-  with pytest.raises(weights.WeightsUnavailableError, match="has SHA-256") as info:
-    weights.fetch_official_weights("3DMatch")
+  with pytest.raises(released.WeightsUnavailableError, match="has SHA-256") as info:
+    released.fetch_official_weights("3DMatch")
   assert str(cache / "3DMatch_best.pkl") in str(info.value)
   assert list(cache.iterdir()) == []
 
 
 def test_http_404_says_which_url_failed(served, cache):
-  with pytest.raises(weights.WeightsUnavailableError) as info:
-    weights.fetch_official_weights("KITTI")
+  with pytest.raises(released.WeightsUnavailableError) as info:
+    released.fetch_official_weights("KITTI")
   message = str(info.value)
-  assert weights.OFFICIAL_WEIGHTS["KITTI"].url in message and "404" in message
+  assert released.OFFICIAL_WEIGHTS["KITTI"].url in message and "404" in message
   assert str(cache / "KITTI_best.pkl") in message
   assert list(cache.iterdir()) == []
 
 
 def test_connection_refused(cache, refused_url):
-  with pytest.raises(weights.WeightsUnavailableError) as info:
-    weights.fetch_official_weights("3DMatch")
+  with pytest.raises(released.WeightsUnavailableError) as info:
+    released.fetch_official_weights("3DMatch")
   message = str(info.value)
   assert f"{refused_url}/3DMatch_best.pkl" in message and "refused" in message.lower()
   assert str(cache / "3DMatch_best.pkl") in message
@@ -455,32 +458,32 @@ def test_connection_refused(cache, refused_url):
 
 
 def test_server_that_never_answers_times_out(cache, monkeypatch):
-  monkeypatch.setattr(weights, "_TIMEOUT_S", 0.2)
+  monkeypatch.setattr(released, "_TIMEOUT_S", 0.2)
   with socket.socket() as sock:  # listens (the kernel completes the handshake) but never replies
     sock.bind(("127.0.0.1", 0))
     sock.listen()
-    monkeypatch.setenv(weights.WEIGHTS_URL_ENV, f"http://127.0.0.1:{sock.getsockname()[1]}")
-    with pytest.raises(weights.WeightsUnavailableError, match="timed out") as info:
-      weights.fetch_official_weights("3DMatch")
+    monkeypatch.setenv(released.WEIGHTS_URL_ENV, f"http://127.0.0.1:{sock.getsockname()[1]}")
+    with pytest.raises(released.WeightsUnavailableError, match="timed out") as info:
+      released.fetch_official_weights("3DMatch")
   assert str(cache / "3DMatch_best.pkl") in str(info.value)
   assert list(cache.iterdir()) == []
 
 
 def test_download_is_readable_by_every_user_of_a_shared_cache(shared_dir, served, cache):
   shutil.copy(shared_dir / "weights" / "KITTI_best.pkl", served)
-  path = weights.fetch_official_weights("KITTI")
+  path = released.fetch_official_weights("KITTI")
   assert path.stat().st_mode & 0o777 == 0o644
 
 
 def test_stale_part_files_are_removed(weights_home, tmp_path, monkeypatch):
   home = pathlib.Path(shutil.copytree(weights_home, tmp_path / "home"))
-  monkeypatch.setenv(weights.HOME_ENV, str(home))
+  monkeypatch.setenv(released.HOME_ENV, str(home))
   stale, fresh = home / ".KITTI_best.pkl.abc123.part", home / ".KITTI_best.pkl.def456.part"
   for part in (stale, fresh):
     part.write_bytes(b"half a download")
   old = time.time() - 2 * 3600
   os.utime(stale, (old, old))
-  assert weights.fetch_official_weights("KITTI", download=False) == home / "KITTI_best.pkl"
+  assert released.fetch_official_weights("KITTI", download=False) == home / "KITTI_best.pkl"
   assert not stale.exists()
   assert fresh.exists()  # may belong to a download running in another process
 
@@ -488,14 +491,14 @@ def test_stale_part_files_are_removed(weights_home, tmp_path, monkeypatch):
 def test_unwritable_cache_says_what_to_do(served, tmp_path, monkeypatch, urlopen_calls):
   blocker = tmp_path / "a_file"
   blocker.write_text("not a folder")
-  monkeypatch.setenv(weights.HOME_ENV, str(blocker / "cache"))  # cannot be created: a file
-  with pytest.raises(weights.WeightsUnavailableError) as info:
-    weights.fetch_official_weights("3DMatch")
+  monkeypatch.setenv(released.HOME_ENV, str(blocker / "cache"))  # cannot be created: a file
+  with pytest.raises(released.WeightsUnavailableError) as info:
+    released.fetch_official_weights("3DMatch")
   message = str(info.value)
   assert f"Cannot write the SpinNet 3DMatch weights into the cache folder {blocker / 'cache'}" \
       in message
-  assert f"set {weights.HOME_ENV} to a folder you can write" in message
-  assert weights.OFFICIAL_WEIGHTS["3DMatch"].default_url in message
+  assert f"set {released.HOME_ENV} to a folder you can write" in message
+  assert released.OFFICIAL_WEIGHTS["3DMatch"].default_url in message
   assert urlopen_calls == []
 
 
@@ -503,10 +506,10 @@ def test_unwritable_cache_says_what_to_do(served, tmp_path, monkeypatch, urlopen
 def test_read_only_cache_folder(served, tmp_path, monkeypatch):
   home = tmp_path / "ro"
   home.mkdir(mode=0o555)
-  monkeypatch.setenv(weights.HOME_ENV, str(home))
-  with pytest.raises(weights.WeightsUnavailableError,
+  monkeypatch.setenv(released.HOME_ENV, str(home))
+  with pytest.raises(released.WeightsUnavailableError,
                      match="PermissionError.*folder you can write"):
-    weights.fetch_official_weights("KITTI")
+    released.fetch_official_weights("KITTI")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -514,7 +517,7 @@ def test_read_only_cache_folder(served, tmp_path, monkeypatch):
 
 
 def test_official_file_under_another_name_gets_its_own_preset(shared_dir, tmp_path, caplog):
-  from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import model as model_lib  # pylint: disable=g-import-not-at-top
   disguised = tmp_path / "3DMatch_best.pkl"
   shutil.copy(shared_dir / "weights" / "KITTI_best.pkl", disguised)
   caplog.set_level(logging.INFO, logger=model_lib.__name__)
@@ -524,7 +527,7 @@ def test_official_file_under_another_name_gets_its_own_preset(shared_dir, tmp_pa
 
 
 def test_other_file_gets_the_preset_its_name_says_with_a_note(shared_dir, tmp_path, caplog):
-  from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import model as model_lib  # pylint: disable=g-import-not-at-top
   state = torch_checkpoint.read_torch_state_dict(shared_dir / "weights" / "KITTI_best.pkl")
   retrained = tmp_path / "my_kitti_finetune.pkl"
   shutil.copy(shared_dir / "weights" / "KITTI_best.pkl", retrained)

@@ -52,9 +52,9 @@ def user_errors() -> tuple[type[BaseException], ...]:
   file or folder, and weights that cannot be fetched. Not `ValueError` as such: one raised from
   inside the library is a bug, and shows its traceback.
   """
-  from spinnet_jax import weights  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.weights import released  # pylint: disable=g-import-not-at-top
   return (InputError, FileNotFoundError, PermissionError, IsADirectoryError,
-          NotADirectoryError, weights.WeightsUnavailableError)
+          NotADirectoryError, released.WeightsUnavailableError)
 
 
 # The log line entry points print: `12:10:33 INFO message` (absl's own format only with --verbose).

@@ -24,7 +24,7 @@ from typing import Optional, Sequence
 from spinnet_jax import distributed
 from spinnet_jax.cli import common as cli
 from spinnet_jax.errors import InputError
-from spinnet_jax.network import PRECISIONS
+from spinnet_jax.descriptor.network import PRECISIONS
 
 PROG = "spinnet-describe"
 
@@ -70,13 +70,13 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _inputs(args):
-  from spinnet_jax import describe_many  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.storage import describe_many  # pylint: disable=g-import-not-at-top
   if args.dataset:
     if args.inputs:
       raise InputError("give INPUT files or --dataset, not both.")
-    from spinnet_jax import evaluation  # pylint: disable=g-import-not-at-top
+    from spinnet_jax.evaluation import runner  # pylint: disable=g-import-not-at-top
     return describe_many.dataset_inputs(
-        evaluation.make_dataset(args.dataset, args.data_dir, seed=args.seed))
+        runner.make_dataset(args.dataset, args.data_dir, seed=args.seed))
   if not args.inputs:
     raise InputError("nothing to describe: give cloud files, globs or a list file, or "
                      "--dataset NAME --data_dir D.")
@@ -95,7 +95,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     # Joins the job before JAX does anything else (JAX's rule for jax.distributed).
     distributed.initialize_from_args(args)
     import spinnet_jax  # pylint: disable=g-import-not-at-top
-    from spinnet_jax import describe_many  # pylint: disable=g-import-not-at-top
+    from spinnet_jax.storage import describe_many  # pylint: disable=g-import-not-at-top
     spinnet_jax.enable_persistent_cache()
     inputs = _inputs(args)
     result = describe_many.describe_files(

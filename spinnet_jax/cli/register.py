@@ -1,9 +1,9 @@
 """`spinnet-register`: aligns point clouds, says how far to trust the result, writes it out.
 
 The command's user-facing text is USAGE (its --help). It registers one pair, a --pairs file or a
---sequence through `spinnet_jax.pipeline`, prints each transform with its verdict and writes what
-`register_output` knows how to write. Exit status: 0 registered and likely correct, 3 likely
-wrong (many pairs: any pair likely wrong or failed), 1 no transform, 2 bad input. Also
+--sequence through `spinnet_jax.registration.pipeline`, prints each transform with its verdict and
+writes what `register_output` knows how to write. Exit status: 0 registered and likely correct, 3
+likely wrong (many pairs: any pair likely wrong or failed), 1 no transform, 2 bad input. Also
 `python -m spinnet_jax.cli.register`. Nothing in this module acts at import.
 """
 
@@ -17,13 +17,15 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from spinnet_jax import input_checks, io, metrics
+from spinnet_jax.descriptor import input_checks
+from spinnet_jax.storage import io
+from spinnet_jax.registration import metrics
 from spinnet_jax.cli import register_output
 from spinnet_jax.cli.common import (PRECISION_HELP, plain_log_lines, quiet_startup_noise,
                                     report_user_error, user_errors)
 from spinnet_jax.cli.register_output import plot_before_after, unscale_transform, write_aligned
 from spinnet_jax.errors import InputError
-from spinnet_jax.network import PRECISIONS
+from spinnet_jax.descriptor.network import PRECISIONS
 
 
 def scale_warning(points: np.ndarray, support_radius: float, name: str = "cloud") -> Optional[str]:
@@ -210,7 +212,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     sensor = (src_sensor, src_sensor if args.target_sensor is None else args.target_sensor)
   scale = 1.0 if args.scale is None else args.scale
   icp = False if args.no_icp else args.icp
-  from spinnet_jax import pipeline, registration  # pylint: disable=g-import-not-at-top  (open3d)
+  from spinnet_jax.registration import alignment, pipeline  # pylint: disable=g-import-not-at-top  (open3d)
   try:
     if args.table and pathlib.Path(args.table).suffix.lower() not in (".csv", ".json"):
       raise InputError(f"--table {args.table}: use a .csv or .json file.")
@@ -231,7 +233,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         sensor=None if sensor is None else tuple(scale * p for p in sensor), seed=args.seed,
         icp=icp, precision=args.precision, cache_dir=args.cache_dir, estimator=args.estimator,
         descriptors=_stored(args, args.clouds).get("descriptors"))
-  except registration.RegistrationError as e:
+  except alignment.RegistrationError as e:
     report_user_error("spinnet-register", e, args.verbose)
     return 1
   except user_errors() as e:
@@ -285,7 +287,7 @@ def _load_model(args):
 
 def _register_many(args, keypoints, sensor, scale, icp) -> int:
   """--pairs and --sequence: every cloud described once; a table, and exit 3 if any pair fails."""
-  from spinnet_jax import pipeline  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.registration import pipeline  # pylint: disable=g-import-not-at-top
   pairs = _read_pairs(args.pairs) if args.pairs is not None else None
   names = list(dict.fromkeys(p for pair in pairs for p in pair)) if pairs else args.clouds
   for name in names:

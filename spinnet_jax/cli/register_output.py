@@ -1,8 +1,8 @@
 """What `spinnet-register` writes: the results table (CSV or JSON), matches, pictures, clouds.
 
-`write_table` stores one row per `spinnet_jax.pipeline.PairResult`: the pair, whether it
-registered, the verdict (probability, likely correct), the fit figures, the seconds per stage, the
-4x4 transform (and, for a sequence, the chained pose), row-major. `write_correspondences` stores
+`write_table` stores one row per `spinnet_jax.registration.pipeline.PairResult`: the pair, whether
+it registered, the verdict (probability, likely correct), the fit figures, the seconds per stage,
+the 4x4 transform (and, for a sequence, the chained pose), row-major. `write_correspondences` stores
 one pair's mutual matches as keypoint coordinates with their residual under the transform.
 `plot_before_after` draws both clouds before and after; `write_aligned` stores them, coloured, in
 the target frame.
@@ -16,7 +16,7 @@ import pathlib
 
 import numpy as np
 
-from spinnet_jax import metrics
+from spinnet_jax.registration import metrics
 from spinnet_jax.errors import InputError
 
 _STAGES = ("describe_source", "describe_target", "match", "estimate", "icp", "verdict")

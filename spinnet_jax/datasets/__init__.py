@@ -2,9 +2,9 @@
 
 Every data set (3DMatch/3DLoMatch and its rotated variant, ETH, KITTI odometry, the embedded
 synthetic scenes) exposes the same `RegistrationDataset` surface to the protocol runner in
-`spinnet_jax.evaluation`: a list of `FragmentPair`s whose `transform` maps the source fragment into
-the target fragment's frame (x_tgt = T x_src), a loader for a fragment's points, and a keypoint
-source (the benchmark's own files, or a seeded random draw that says so).
+`spinnet_jax.evaluation.runner`: a list of `FragmentPair`s whose `transform` maps the source
+fragment into the target fragment's frame (x_tgt = T x_src), a loader for a fragment's points, and a
+keypoint source (the benchmark's own files, or a seeded random draw that says so).
 """
 
 from __future__ import annotations

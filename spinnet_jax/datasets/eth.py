@@ -19,7 +19,7 @@ from typing import Iterable, Optional
 
 import numpy as np
 
-from spinnet_jax import io
+from spinnet_jax.storage import io
 from spinnet_jax.datasets import (DatasetLayoutError, FragmentPair, RegistrationDataset,
                                   fragment_seed, sample_keypoints, subsample_keypoints)
 from spinnet_jax.datasets.threedmatch import read_gt_log

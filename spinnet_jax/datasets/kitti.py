@@ -8,7 +8,8 @@ before the first one (within the next 100) whose camera is more than 10 m away; 
 starts after it; pair (8, 15, 58) is dropped as known-bad. Ground truth comes from the poses, or
 from an `icp/<seq>_<t0>_<t1>.npy` cache of ICP-refined transforms where one is present (the poses
 alone are off by decimetres); `--protocol published` computes the refinement where it is not
-(`spinnet_jax.ground_truth`). Pair transforms map the first frame's scan into the second's.
+(`spinnet_jax.registration.ground_truth`). Pair transforms map the first frame's scan into the
+second's.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from spinnet_jax import io
+from spinnet_jax.storage import io
 from spinnet_jax.datasets import DatasetLayoutError, FragmentPair, RegistrationDataset
 from spinnet_jax.errors import InputError
 

@@ -18,7 +18,7 @@ import logging
 import numpy as np
 import open3d as o3d
 
-from spinnet_jax import metrics
+from spinnet_jax.registration import metrics
 from spinnet_jax.datasets import FragmentPair, RegistrationDataset
 
 logger = logging.getLogger(__name__)

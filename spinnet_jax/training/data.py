@@ -32,9 +32,9 @@ import numpy as np
 import open3d as o3d
 import tqdm
 
-from spinnet_jax import io
-from spinnet_jax import patches as patches_lib
-from spinnet_jax import presets
+from spinnet_jax.storage import io
+from spinnet_jax.descriptor import patches as patches_lib
+from spinnet_jax.descriptor import presets
 from spinnet_jax.datasets import DatasetLayoutError, FragmentPair, RegistrationDataset, random_rotation
 from spinnet_jax.datasets.threedmatch import read_fragment_pose, scene_fragments
 from spinnet_jax.errors import InputError

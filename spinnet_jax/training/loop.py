@@ -28,10 +28,10 @@ import optax
 from flax import nnx
 from jax.sharding import NamedSharding, PartitionSpec
 
-from spinnet_jax import checkpoints
-from spinnet_jax import network as network_lib
-from spinnet_jax import presets
-from spinnet_jax import spatial_transformer
+from spinnet_jax.descriptor import checkpoints
+from spinnet_jax.descriptor import network as network_lib
+from spinnet_jax.descriptor import presets
+from spinnet_jax.descriptor import spatial_transformer
 from spinnet_jax.errors import InputError
 from spinnet_jax.training import data as data_lib
 from spinnet_jax.training import losses, optim
@@ -154,7 +154,7 @@ def initial_network(config: ml_collections.ConfigDict) -> network_lib.SpinNet:
   """A random SpinNet (seeded), or the weights named by `config.init_from`."""
   network = network_lib.SpinNet(rngs=nnx.Rngs(config.seed))
   if config.init_from:
-    from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top
+    from spinnet_jax.descriptor import model as model_lib  # pylint: disable=g-import-not-at-top
     model = model_lib.load_pretrained(config.init_from)
     checkpoints.load_network_variables(network, checkpoints.network_variables(model.network))
     logger.info("Fine-tuning from %s.", model.source)
@@ -333,7 +333,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
   """Trains SpinNet as `config` says, checkpointing into `workdir` and resuming from it.
 
   Args:
-    config: a training config (see `spinnet_jax.training.configs.default_config`).
+    config: a training config (see `spinnet_jax.training.defaults.default_config`).
     workdir: the run's folder: `checkpoints/` (Orbax) and `metrics.jsonl`.
 
   Returns:

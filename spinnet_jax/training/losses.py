@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from spinnet_jax.model import normalize
+from spinnet_jax.descriptor.model import normalize
 
 POSITIVE_MARGIN = 0.1
 NEGATIVE_MARGIN = 1.4

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from spinnet_jax import io
+from spinnet_jax.storage import io
 from spinnet_jax.errors import InputError
 from spinnet_jax.training import pool as pool_lib
 

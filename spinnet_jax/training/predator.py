@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from spinnet_jax import io
+from spinnet_jax.storage import io
 from spinnet_jax.datasets import DatasetLayoutError, FragmentPair, RegistrationDataset
 from spinnet_jax.errors import InputError
 

@@ -16,7 +16,7 @@ import pathlib
 import tempfile
 from typing import Any
 
-from spinnet_jax import checkpoints
+from spinnet_jax.descriptor import checkpoints
 
 logger = logging.getLogger(__name__)
 

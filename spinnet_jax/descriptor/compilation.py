@@ -130,8 +130,8 @@ def enable_persistent_cache(directory: str | pathlib.Path | None = None) -> path
     The cache directory.
   """
   if directory is None:
-    from spinnet_jax import weights  # pylint: disable=g-import-not-at-top
-    directory = weights.cache_dir() / "xla_cache"
+    from spinnet_jax.weights import released  # pylint: disable=g-import-not-at-top
+    directory = released.cache_dir() / "xla_cache"
   directory = pathlib.Path(directory).expanduser()
   try:
     directory.mkdir(parents=True, exist_ok=True)

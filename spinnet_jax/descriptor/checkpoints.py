@@ -27,10 +27,10 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
-from spinnet_jax import presets
+from spinnet_jax.descriptor import presets
 from spinnet_jax.errors import InputError
 # CHECKSUMS_FILE, CheckpointIntegrityError and verify_checksums are part of this module's API too.
-from spinnet_jax.checkpoint_integrity import (CHECKSUMS_FILE, CheckpointIntegrityError,
+from spinnet_jax.weights.integrity import (CHECKSUMS_FILE, CheckpointIntegrityError,
                                              describe_checkpoint, record_checksums,
                                              verify_checksums)
 
@@ -75,12 +75,12 @@ def _metadata(preset: presets.Preset, source: str) -> dict[str, Any]:
 def _preset_from_metadata(metadata: Mapping[str, Any], where: pathlib.Path) -> presets.Preset:
   if metadata.get("format") != _FORMAT:
     raise InputError(f"{where} has metadata of format {metadata.get('format')!r}; expected "
-                     f"{_FORMAT!r} (written by spinnet_jax.checkpoints.save_model).")
+                     f"{_FORMAT!r} (written by spinnet_jax.descriptor.checkpoints.save_model).")
   try:
     return presets.Preset(**metadata["preset"])
   except TypeError as e:
     raise InputError(f"{where}: the stored preset {metadata['preset']} does not match "
-                     f"spinnet_jax.presets.Preset ({e}).") from e
+                     f"spinnet_jax.descriptor.presets.Preset ({e}).") from e
 
 
 class ConfigMismatchError(InputError):
@@ -91,7 +91,7 @@ def save_model(model, directory: PathLike, *, overwrite: bool = False) -> pathli
   """Saves a `SpinNetModel` (parameters, batch statistics and preset) as an Orbax checkpoint.
 
   Args:
-    model: a `spinnet_jax.model.SpinNetModel`.
+    model: a `spinnet_jax.descriptor.model.SpinNetModel`.
     directory: where to write; it must not exist yet unless `overwrite`.
     overwrite: replace an existing checkpoint at `directory`.
 
@@ -199,7 +199,7 @@ def restore_network(path: PathLike):
   """Reads a model directory (or a workdir's best step) after verifying its checksums.
 
   Args:
-    path: as for `spinnet_jax.model.restore_model`.
+    path: as for `spinnet_jax.descriptor.model.restore_model`.
 
   Returns:
     (network, preset, source): a `SpinNet` in inference mode, its `Preset` and a description of
@@ -208,7 +208,7 @@ def restore_network(path: PathLike):
   Raises:
     CheckpointIntegrityError: a file differs from its recorded checksum (names step, file, fix).
   """
-  from spinnet_jax import network as network_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import network as network_lib  # pylint: disable=g-import-not-at-top
 
   directory = resolve_model_directory(path)
   fix = _load_fix(directory)

@@ -4,10 +4,10 @@
 `register_many(clouds, pairs)` aligns many pairs (or
 a sequence, each scan onto the previous one, with the chained poses) and describes every cloud
 once, however many pairs it is in, optionally through the on-disk descriptor cache that
-`evaluate.py` uses. Every result carries a `spinnet_jax.verdict.Verdict`: the calibrated
-probability that the transform is within the benchmark's success thresholds. The geometry
-(RANSAC, ICP, FPFH, errors) lives in `spinnet_jax.registration`; this module sits above it and
-above the descriptor API.
+`evaluate.py` uses. Every result carries a `spinnet_jax.registration.verdict.Verdict`: the
+calibrated probability that the transform is within the benchmark's success thresholds. The geometry
+(RANSAC, ICP, FPFH, errors) lives in `spinnet_jax.registration.alignment`; this module sits above it
+and above the descriptor API.
 """
 
 from __future__ import annotations
@@ -21,8 +21,10 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from spinnet_jax import metrics, registration, sc2 as sc2_lib, verdict as verdict_lib
-from spinnet_jax.registration import RegistrationError
+# `registration` is also a field of PairResult below, so the module keeps its old name here.
+from spinnet_jax.registration import alignment as registration
+from spinnet_jax.registration import metrics, sc2 as sc2_lib, verdict as verdict_lib
+from spinnet_jax.registration.alignment import RegistrationError
 from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
@@ -163,8 +165,8 @@ class _Describer:
 
   def __init__(self, model, *, preset=None, batch_size=None, precision="float32",
                cache_dir=None):
-    from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top (imports JAX)
-    from spinnet_jax import network  # pylint: disable=g-import-not-at-top
+    from spinnet_jax.descriptor import model as model_lib  # pylint: disable=g-import-not-at-top (imports JAX)
+    from spinnet_jax.descriptor import network  # pylint: disable=g-import-not-at-top
     network.check_precision(precision)  # before any keypoint is drawn
     self.model = model_lib.load_pretrained(model, preset=preset)
     self.preset = self.model.preset
@@ -172,9 +174,10 @@ class _Describer:
     self.batch_size, self.precision = batch_size, precision
     self.cache, self._backend = None, None
     if cache_dir is not None:
-      from spinnet_jax import evaluation, evaluation_cache  # pylint: disable=g-import-not-at-top
-      self.cache = evaluation_cache.DescriptorCache(cache_dir)
-      self._backend = evaluation.spinnet_backend(self.model, batch_size=batch_size,
+      from spinnet_jax.evaluation import runner  # pylint: disable=g-import-not-at-top
+      from spinnet_jax.storage import descriptor_cache  # pylint: disable=g-import-not-at-top
+      self.cache = descriptor_cache.DescriptorCache(cache_dir)
+      self._backend = runner.spinnet_backend(self.model, batch_size=batch_size,
                                                  precision=precision)
 
   def __call__(self, points: np.ndarray, keypoints: np.ndarray, seed: int,
@@ -188,10 +191,10 @@ class _Describer:
     if self.cache is None:
       descriptors = describe(points, keypoints, seed)
     else:
-      from spinnet_jax import evaluation  # pylint: disable=g-import-not-at-top
+      from spinnet_jax.evaluation import runner  # pylint: disable=g-import-not-at-top
       # The sensor changes the descriptors, so it is part of the cache key (none: evaluate.py's).
       where = "" if not np.any(sensor) else "|sensor=" + ",".join(f"{v:.9g}" for v in sensor)
-      backend = evaluation.DescriptorBackend(
+      backend = runner.DescriptorBackend(
           identity=self._backend.identity + where, describe=describe, name="spinnet",
           preset=self.preset, precision=self.precision)
       hits = self.cache.hits
@@ -207,7 +210,7 @@ class _Describer:
 
   def stored(self, points: np.ndarray, path) -> DescribedCloud:
     """A cloud whose keypoints and descriptors `spinnet-describe` wrote to `path` (verified)."""
-    from spinnet_jax import describe_many  # pylint: disable=g-import-not-at-top
+    from spinnet_jax.storage import describe_many  # pylint: disable=g-import-not-at-top
     start = time.perf_counter()
     if not pathlib.Path(path).is_file():
       raise FileNotFoundError(f"{path}: no descriptor file (spinnet-describe CLOUD --output_dir "
@@ -235,10 +238,10 @@ def estimate_transform(estimator: str, source_keypoints: np.ndarray,
                        ransac_iterations: int = 50_000) -> np.ndarray:
   """The estimator's transform (source into target) from described keypoints.
 
-  "ransac": today's open3d-style RANSAC (`spinnet_jax.ransac.CURRENT`) on the mutual matches,
-  inlier distance radius / 6. "sc2": SC2-PCR (`spinnet_jax.sc2`) on the nearest descriptors both
-  ways (`metrics.nearest_correspondences`), its distances scaled from 3DMatch's 0.10 m
-  at radius 0.30 m. Coordinates are used as given; `_align` centres them first.
+  "ransac": today's open3d-style RANSAC (`spinnet_jax.registration.ransac.CURRENT`) on the mutual
+  matches, inlier distance radius / 6. "sc2": SC2-PCR (`spinnet_jax.registration.sc2`) on the
+  nearest descriptors both ways (`metrics.nearest_correspondences`), its distances scaled from
+  3DMatch's 0.10 m at radius 0.30 m. Coordinates are used as given; `_align` centres them first.
 
   Raises:
     RegistrationError: no consensus (RANSAC scored nothing, or SC2 found fewer than 3 inliers).
@@ -339,8 +342,9 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
     precision: the network's arithmetic, "float32" (default, parity with the published model)
       or "bfloat16" (opt-in, for GPUs; see `spinnet_jax.describe`).
     cache_dir: a descriptor cache folder (as `evaluate.py --cache_dir`); None describes anew.
-    estimator: "sc2" (default: second-order spatial compatibility, `spinnet_jax.sc2`, on the
-      nearest descriptors both ways) or "ransac" (`spinnet_jax.ransac.CURRENT` on
+    estimator: "sc2" (default: second-order spatial compatibility, `spinnet_jax.registration.sc2`,
+    on the
+      nearest descriptors both ways) or "ransac" (`spinnet_jax.registration.ransac.CURRENT` on
       the mutual matches); docs/evaluation.md compares them.
     descriptors: (source file, target file) written by `spinnet_jax.describe_files` /
       `spinnet-describe` with this model: their keypoints and descriptors are used instead of
@@ -420,7 +424,7 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
     One `PairResult` per pair, in order; a pair that fails carries its error instead of
     stopping the others.
   """
-  from spinnet_jax import io  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.storage import io  # pylint: disable=g-import-not-at-top
   named = dict(clouds) if isinstance(clouds, dict) else {
       (str(c) if isinstance(c, (str, bytes)) or hasattr(c, "__fspath__") else str(n)): c
       for n, c in enumerate(clouds)}

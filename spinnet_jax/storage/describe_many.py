@@ -30,7 +30,8 @@ from typing import Callable, Iterable, Optional, Sequence
 
 import numpy as np
 
-from spinnet_jax import distributed, io
+from spinnet_jax import distributed
+from spinnet_jax.storage import io
 from spinnet_jax import keypoints as keypoints_lib
 from spinnet_jax.errors import InputError
 from spinnet_jax.progress import progress_bar
@@ -212,8 +213,8 @@ def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir,
   """
   from spinnet_jax import api  # pylint: disable=g-import-not-at-top
   from spinnet_jax.version import __version__  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import model as model_lib  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.network import check_precision  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import model as model_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor.network import check_precision  # pylint: disable=g-import-not-at-top
   check_precision(precision)
   if "{" not in keypoints:
     keypoints_lib.parse_spec(keypoints)  # a bad spec fails before any cloud is read

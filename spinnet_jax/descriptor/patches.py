@@ -25,9 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from spinnet_jax.ball_query import WORD_BITS, first_hits, pack_hits
+from spinnet_jax.descriptor.ball_query import WORD_BITS, first_hits, pack_hits
 from spinnet_jax.errors import InputError
-from spinnet_jax.presets import Preset
+from spinnet_jax.descriptor.presets import Preset
 
 KEYPOINT_ROW = -1  # index meaning "the keypoint itself" in neighbour index arrays
 # Clouds are padded to a multiple of this many rows, so that clouds of similar sizes share one

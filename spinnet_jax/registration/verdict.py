@@ -96,7 +96,7 @@ def measure(source_down: np.ndarray, target_down: np.ndarray, source_keypoints: 
     voxel: the preset's voxel (support radius / 12).
     inlier_distance: the inlier distance on keypoints (support radius / 6).
   """
-  from spinnet_jax import metrics, registration  # pylint: disable=g-import-not-at-top  (open3d)
+  from spinnet_jax.registration import alignment, metrics  # pylint: disable=g-import-not-at-top  (open3d)
   matches = np.asarray(matches, np.int64).reshape(-1, 2)
   source_keypoints = np.asarray(source_keypoints, np.float64).reshape(-1, 3)
   target_keypoints = np.asarray(target_keypoints, np.float64).reshape(-1, 3)
@@ -107,11 +107,11 @@ def measure(source_down: np.ndarray, target_down: np.ndarray, source_keypoints: 
   else:
     num_inliers = 0
   # The share of source keypoints with a target keypoint within the inlier distance.
-  keypoint_fit = registration.evaluate_alignment(source_keypoints, target_keypoints, estimate,
+  keypoint_fit = alignment.evaluate_alignment(source_keypoints, target_keypoints, estimate,
                                                  distance_threshold=inlier_distance)
-  check = registration.evaluate_alignment(source_down, target_down, transform,
+  check = alignment.evaluate_alignment(source_down, target_down, transform,
                                           distance_threshold=2 * voxel)
-  seen_from_target = registration.evaluate_alignment(
+  seen_from_target = alignment.evaluate_alignment(
       target_down, source_down, np.linalg.inv(transform), distance_threshold=2 * voxel)
   return {"num_keypoints": int(min(len(source_keypoints), len(target_keypoints))),
           "num_matches": int(len(matches)), "num_inliers": num_inliers,
@@ -138,7 +138,7 @@ def feature_vector(figures: dict) -> np.ndarray:
 @functools.lru_cache(maxsize=1)
 def fitted_model() -> dict:
   """The committed coefficients: {"features", "mean", "scale", "weights", "bias", "fitted_on"}."""
-  path = importlib.resources.files("spinnet_jax") / "verdict_model.json"
+  path = importlib.resources.files("spinnet_jax.registration") / "verdict_model.json"
   model = json.loads(path.read_text())
   if tuple(model["features"]) != FEATURES:
     raise RuntimeError(f"verdict_model.json was fitted on features {model['features']}, this "
@@ -212,10 +212,10 @@ def judge_estimate(source_down: np.ndarray, target_down: np.ndarray,
   downsampled points' mean first, as `register` does, so the figures do not depend on where the
   clouds lie.
   """
-  from spinnet_jax import registration  # pylint: disable=g-import-not-at-top  (open3d)
+  from spinnet_jax.registration import alignment  # pylint: disable=g-import-not-at-top  (open3d)
   frame = centred_frame(source_down, target_down, source_keypoints, target_keypoints, estimate)
   voxel = preset.support_radius / 12
-  refined = registration.refine_with_icp(frame.source_down, frame.target_down, frame.estimate,
+  refined = alignment.refine_with_icp(frame.source_down, frame.target_down, frame.estimate,
                                          distance_threshold=2 * voxel).transform
   figures = measure(frame.source_down, frame.target_down, frame.source_keypoints,
                     frame.target_keypoints, matches, frame.estimate, refined, voxel=voxel,

@@ -1,12 +1,12 @@
 """Rigid registration geometry: RANSAC, ICP refinement, alignment checks, the FPFH baseline.
 
-RANSAC is the project's own (`spinnet_jax.ransac`, JAX), so results do not depend on the
-installed open3d's loop or its global random generator; ICP, alignment checks and FPFH are
+RANSAC is the project's own (`spinnet_jax.registration.ransac`, JAX), so results do not depend on
+the installed open3d's loop or its global random generator; ICP, alignment checks and FPFH are
 open3d's. This is the one module that touches open3d's registration pipelines; every open3d call
 passes its arguments by keyword, because the positional signatures changed between open3d
 releases. Transforms follow the project convention: the result maps the source into the target
 frame, x_tgt = T x_src. The end-to-end `register` (describe, match, RANSAC, ICP,
-verdict) is `spinnet_jax.pipeline`'s.
+verdict) is `spinnet_jax.registration.pipeline`'s.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from typing import Optional
 import numpy as np
 import open3d as o3d
 
-from spinnet_jax import metrics
-from spinnet_jax import ransac as ransac_lib
+from spinnet_jax.registration import metrics
+from spinnet_jax.registration import ransac as ransac_lib
 from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
@@ -56,7 +56,8 @@ def ransac_on_correspondences(source_keypoints: np.ndarray, target_keypoints: np
                               checkers: bool = True, seed: int = 0,
                               rules: Optional[ransac_lib.RansacRules] = None
                               ) -> RegistrationResult:
-  """Estimates the transform from putative matches by RANSAC (`spinnet_jax.ransac`, in JAX).
+  """Estimates the transform from putative matches by RANSAC (`spinnet_jax.registration.ransac`, in
+  JAX).
 
   The loop is today's open3d correspondence RANSAC (`ransac.CURRENT`: checkers after the fit,
   scoring by the share of source keypoints with a target keypoint within the distance, early
@@ -105,8 +106,8 @@ def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarra
   Every source keypoint is paired with its nearest target descriptor (no mutual filter), and
   RANSAC samples `ransac_n` of those pairs, stops after `max_validation` samples passed the
   checkers (or `max_iterations` samples) and scores a hypothesis by the share of source keypoints
-  with a target keypoint within the distance (`spinnet_jax.ransac.PUBLISHED_FEATURES`). The
-  defaults are the KITTI script's: 4-point samples, edge-length 0.9 and distance checkers,
+  with a target keypoint within the distance (`spinnet_jax.registration.ransac.PUBLISHED_FEATURES`).
+  The defaults are the KITTI script's: 4-point samples, edge-length 0.9 and distance checkers,
   `RANSACConvergenceCriteria(50000, 1000)`.
 
   Args:

@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from spinnet_jax.ball_query import WORD_BITS, first_hits_few_words, pack_hits
-from spinnet_jax.presets import Preset
+from spinnet_jax.descriptor.ball_query import WORD_BITS, first_hits_few_words, pack_hits
+from spinnet_jax.descriptor.presets import Preset
 
 # Voxels per step of the dense query's loop (bounds its temporaries; see voxel_query_dense).
 _DENSE_VOXEL_BLOCK = 2048

@@ -1,6 +1,6 @@
 """What a run of the evaluation protocols shows: the side-by-side table, its legend, JSON, plots.
 
-`format_table` prints one or more `spinnet_jax.evaluation.evaluate` results on the same pairs
+`format_table` prints one or more `spinnet_jax.evaluation.runner.evaluate` results on the same pairs
 side by side (per scene, the mean, and the std over scenes where there are enough of them), says
 whether the descriptors were computed or read from the cache, explains each column with this
 run's thresholds, and, for the default synthetic benchmark, the range a correct installation gets.

@@ -21,7 +21,7 @@ from typing import Optional
 
 import numpy as np
 
-from spinnet_jax import metrics
+from spinnet_jax.registration import metrics
 
 logger = logging.getLogger(__name__)
 
@@ -33,9 +33,9 @@ _SETTINGS = f"test_kitti.py-icp|point-to-point|{ICP_DISTANCE}|{ICP_ITERATIONS}|M
 def script_icp(source_points: np.ndarray, target_points: np.ndarray,
                transform: np.ndarray) -> np.ndarray:
   """M2 = M @ T_icp, with T_icp the ICP of M-moved `source_points` onto `target_points`."""
-  from spinnet_jax import registration  # pylint: disable=g-import-not-at-top  (open3d)
+  from spinnet_jax.registration import alignment  # pylint: disable=g-import-not-at-top  (open3d)
   moved = metrics.transform_points(transform, np.asarray(source_points, np.float64))
-  icp = registration.refine_with_icp(moved, target_points, np.eye(4),
+  icp = alignment.refine_with_icp(moved, target_points, np.eye(4),
                                      distance_threshold=ICP_DISTANCE,
                                      max_iterations=ICP_ITERATIONS)
   return np.asarray(transform, np.float64) @ icp.transform

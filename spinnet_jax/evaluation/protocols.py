@@ -8,9 +8,9 @@ stored in its JSON. `make_protocol(name, dataset, preset)` builds either protoco
 evaluate.py` with `3dmatch/evaluate.m`, `generalization/ThreeDMatch-to-ETH/evaluate.py`,
 `KITTI/Test/test_kitti.py`) rule by rule, with the RANSAC loops of the open3d they ran on
 (0.10/0.11, where `RANSACConvergenceCriteria(50000, 1000)` meant 50,000 samples at most and a cap
-of 1,000 hypotheses that pass the checkers), implemented in `spinnet_jax.ransac` so that the
-installed open3d does not change them. `DIFFERENCES` lists every difference that remains between
-`published` and the scripts, with why; `DEFAULT_DIFFERENCES` where `default` departs from
+of 1,000 hypotheses that pass the checkers), implemented in `spinnet_jax.registration.ransac` so
+that the installed open3d does not change them. `DIFFERENCES` lists every difference that remains
+between `published` and the scripts, with why; `DEFAULT_DIFFERENCES` where `default` departs from
 `published`, and why. `--help` and the README show both.
 """
 
@@ -19,16 +19,17 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional
 
-from spinnet_jax import metrics, ransac
+from spinnet_jax.registration import metrics, ransac
 from spinnet_jax.errors import InputError
 
 PROTOCOLS = ("default", "published")
 
 # Where `published` still differs from the official scripts, and why.
 DIFFERENCES = (
-    ("RANSAC sampling", "the loops of open3d 0.10/0.11 are reimplemented (spinnet_jax.ransac: "
-     "same sampling with replacement, checkers, validation cap, scoring and tie rule), but the "
-     "samples come from a seeded jax.random key, not C++ std::rand() seeded by the clock, so one "
+    ("RANSAC sampling", "the loops of open3d 0.10/0.11 are reimplemented "
+     "(spinnet_jax.registration.ransac: same sampling with replacement, checkers, validation "
+     "cap, scoring and tie rule), but the samples come from a seeded jax.random key, not C++ "
+     "std::rand() seeded by the clock, so one "
      "run cannot match a run of the script sample for sample (the script itself is not "
      "reproducible); the loop is serial where open3d's feature-matching loop ran OpenMP threads "
      "that kept one best each, so among equally good hypotheses the first drawn wins; its "
@@ -121,12 +122,13 @@ class Protocol:
     max_rre: KITTI success: RRE below this (degrees).
     kitti_errors: "successful" (mean RTE and RRE over successful pairs) or "per_criterion"
       (mean RTE over pairs with RTE < max_rte, RRE over pairs with RRE < max_rre, published).
-    estimator: "ransac" (the rules above) or "sc2" (SC2-PCR, `spinnet_jax.sc2`, on each source
+    estimator: "ransac" (the rules above) or "sc2" (SC2-PCR, `spinnet_jax.registration.sc2`, on each
+    source
       keypoint's nearest target descriptor and each target keypoint's nearest source one, its
       distances scaled from 0.10 m at radius 0.30 m;
       the default protocol only).
     refine_ground_truth: refine KITTI-style ground truth with the KITTI script's ICP where the
-      data set has no refined transform of its own (`spinnet_jax.ground_truth`).
+      data set has no refined transform of its own (`spinnet_jax.registration.ground_truth`).
     keypoints_with_replacement: draw sampled keypoints with replacement (KITTI script; data
       sets with keypoint files keep theirs).
     shared_subsets: subsample keypoint files per pair with one index set for both fragments.
@@ -176,7 +178,7 @@ class Protocol:
     self.ransac_rules()  # checks the iteration and validation counts
 
   def ransac_rules(self) -> ransac.RansacRules:
-    """The `spinnet_jax.ransac` loop this protocol runs."""
+    """The `spinnet_jax.registration.ransac` loop this protocol runs."""
     return ransac.RansacRules(scoring=self.ransac_scoring, checkers=self.ransac_checkers,
                               max_iteration=self.ransac_iterations,
                               max_validation=self.ransac_validations,
@@ -211,14 +213,15 @@ class Protocol:
                 else "the share of source keypoints with a target keypoint within it")
       cap = ("" if self.ransac_validations is None else
              f" or {self.ransac_validations} that pass the checkers")
-      ransac_line = (f"  registration: RANSAC (spinnet_jax.ransac) on {on}, {self.ransac_n}-point "
-                     f"samples, {self.ransac_distance:.3f} m, scored by {scored}, {checkers}, "
+      ransac_line = (f"  registration: RANSAC (spinnet_jax.registration.ransac) on {on}, "
+                     f"{self.ransac_n}-point samples, {self.ransac_distance:.3f} m, scored by "
+                     f"{scored}, {checkers}, "
                      f"at most {self.ransac_iterations} samples{cap}, confidence "
                      f"{self.ransac_confidence:g}; ")
       if self.estimator == "sc2":
         scale = self.ransac_distance * 6 / 0.30
-        ransac_line = ("  registration: SC2-PCR (spinnet_jax.sc2) on the nearest descriptors "
-                       f"both ways, inlier and compatibility distance "
+        ransac_line = ("  registration: SC2-PCR (spinnet_jax.registration.sc2) on the nearest "
+                       f"descriptors both ways, inlier and compatibility distance "
                        f"{0.10 * scale:.3f} m, 20 % seeds, k1 30, k2 20; ")
       if dataset.success_criterion == "rmse":
         out.append(ransac_line + f"success when the gt.info RMSE < {self.rmse_threshold:.2f} m")

@@ -12,10 +12,10 @@ import flax.nnx as nnx
 import jax
 import numpy as np
 
-from spinnet_jax import compilation
-from spinnet_jax import network as network_lib
-from spinnet_jax import presets as presets_lib
-from spinnet_jax import spatial_transformer
+from spinnet_jax.descriptor import compilation
+from spinnet_jax.descriptor import network as network_lib
+from spinnet_jax.descriptor import presets as presets_lib
+from spinnet_jax.descriptor import spatial_transformer
 
 
 def batch_coordinates_descriptors(graphdef: nnx.GraphDef, params: nnx.State,

@@ -13,7 +13,7 @@ import dataclasses
 
 import ml_collections
 
-from spinnet_jax import presets
+from spinnet_jax.descriptor import presets
 
 
 def preset_config(preset: presets.Preset) -> ml_collections.ConfigDict:

@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from spinnet_jax import ransac
+from spinnet_jax.registration import ransac
 from spinnet_jax.errors import InputError
 
 

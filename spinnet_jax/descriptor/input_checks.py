@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from spinnet_jax.errors import OptionError, ScaleError, ShapeError
-from spinnet_jax.presets import Preset
+from spinnet_jax.descriptor.presets import Preset
 
 logger = logging.getLogger(__name__)
 

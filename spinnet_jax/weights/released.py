@@ -5,7 +5,8 @@ checks its SHA-256 before it is used, and tells the user how to place the file b
 is no network or the cache folder cannot be written. Downloads go to a uniquely named `.part`
 file beside the target and are renamed into place only once verified, so concurrent processes
 sharing a cache never see a partial file; `.part` files left by a killed download are removed
-later. The files are PyTorch checkpoints, read without torch by `spinnet_jax.torch_checkpoint`.
+later. The files are PyTorch checkpoints, read without torch by
+`spinnet_jax.weights.torch_checkpoint`.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import numpy as np
 
 # Also importable from here (public names), where they lived before the reader got its module.
 from spinnet_jax.errors import InputError
-from spinnet_jax.torch_checkpoint import read_torch_state_dict
+from spinnet_jax.weights.torch_checkpoint import read_torch_state_dict
 
 logger = logging.getLogger(__name__)
 

@@ -17,12 +17,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from spinnet_jax import compilation
-from spinnet_jax import network as network_lib
-from spinnet_jax import presets as presets_lib
-from spinnet_jax import programs
-from spinnet_jax import torch_checkpoint
-from spinnet_jax import weights as weights_lib
+from spinnet_jax.descriptor import compilation
+from spinnet_jax.descriptor import network as network_lib
+from spinnet_jax.descriptor import presets as presets_lib
+from spinnet_jax.descriptor import programs
+from spinnet_jax.weights import torch_checkpoint
+from spinnet_jax.weights import released as weights_lib
 from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
@@ -154,7 +154,8 @@ def load_pretrained(name_or_path: "str | os.PathLike | SpinNetModel", *,
     name_or_path: a preset name ("3dmatch", "eth", "kitti", "kitti_to_3dmatch",
       "3dmatch_to_kitti": the released weights it goes with, from `$SPINNET_JAX_HOME` or
       downloaded once), an official checkpoint file (`3DMatch_best.pkl`), a directory written by
-      `spinnet_jax.checkpoints.save_model`, a training workdir (its best checkpoint), or a model.
+      `spinnet_jax.descriptor.checkpoints.save_model`, a training workdir (its best checkpoint), or
+      a model.
     preset: use the weights with this geometry instead of their own.
     download: allow downloading official weights that are not in the cache.
 
@@ -200,7 +201,7 @@ def restore_model(path: "str | os.PathLike") -> SpinNetModel:
   """
   # Imported here, not at the top: orbax is heavy and only checkpoint directories need it.
   # checkpoints.py never imports this module, so there is no import cycle.
-  from spinnet_jax import checkpoints  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import checkpoints  # pylint: disable=g-import-not-at-top
   network, preset, source = checkpoints.restore_network(path)
   return SpinNetModel(network=network, preset=preset, source=source)
 

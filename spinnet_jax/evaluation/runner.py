@@ -6,10 +6,10 @@ other protocol, is matching only), matches each pair by mutual nearest neighbour
 inlier ratio and feature matching recall at (tau_1, tau_2), registration by RANSAC with the
 3DMatch RMSE criterion (gt.info) or KITTI's RTE/RRE thresholds. The rules (which RANSAC, how IR
 and the KITTI errors are averaged) are the `Protocol`'s, `default` or `published`
-(`spinnet_jax.protocols`). The result is one JSON-able dict holding the protocol, per-pair
-numbers, per-scene summaries with mean and std over scenes, and FMR curves over tau_1 and tau_2;
-`format_table` and `plot_curves` (in `spinnet_jax.report`) turn it into the paper's table and
-Figure 4.
+(`spinnet_jax.evaluation.protocols`). The result is one JSON-able dict holding the protocol,
+per-pair numbers, per-scene summaries with mean and std over scenes, and FMR curves over tau_1 and
+tau_2; `format_table` and `plot_curves` (in `spinnet_jax.evaluation.report`) turn it into the
+paper's table and Figure 4.
 """
 
 from __future__ import annotations
@@ -23,13 +23,13 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from spinnet_jax import metrics, ransac, registration, sc2
-from spinnet_jax import verdict as verdict_lib
+from spinnet_jax.registration import alignment, metrics, ransac, sc2
+from spinnet_jax.registration import verdict as verdict_lib
 from spinnet_jax.datasets import RegistrationDataset, fragment_seed
 from spinnet_jax.errors import InputError
-from spinnet_jax.evaluation_cache import DescriptorCache
+from spinnet_jax.storage.descriptor_cache import DescriptorCache
 from spinnet_jax.progress import progress
-from spinnet_jax.protocols import Protocol
+from spinnet_jax.evaluation.protocols import Protocol
 
 logger = logging.getLogger(__name__)
 
@@ -61,8 +61,9 @@ def spinnet_backend(model="3dmatch", *, batch_size: Optional[int] = None,
   The model is loaded once here, so fragments do not reload it. `precision` is the network's
   arithmetic ("float32", the parity default, or "bfloat16"; see `spinnet_jax.describe`).
   """
-  from spinnet_jax import api, model as model_lib  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import network  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import api  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import model as model_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import network  # pylint: disable=g-import-not-at-top
   network.check_precision(precision)
   loaded = model_lib.load_pretrained(model, preset=preset)
   identity = (f"spinnet:{loaded.source}|{loaded.preset.name}|{_weights_digest(loaded)}|"
@@ -83,7 +84,7 @@ def fpfh_backend(support_radius: float) -> DescriptorBackend:
 
   def describe(points, keypoints, seed):
     del seed  # FPFH is deterministic
-    return registration.fpfh_descriptors(points, keypoints, support_radius=support_radius)
+    return alignment.fpfh_descriptors(points, keypoints, support_radius=support_radius)
 
   return DescriptorBackend(identity=f"fpfh:r={support_radius:g}", describe=describe, name="fpfh",
                            label=f"FPFH (r = {support_radius:g} m)")
@@ -165,8 +166,9 @@ def evaluate_pair(pair, described: dict, protocol: Protocol, criterion: str,
   """Every per-pair number of the protocol, plus the match residuals (for the curves).
 
   With `clouds` ({fragment key: voxel-downsampled points}) and the descriptor's `preset`, a
-  registered pair also carries the verdict on RANSAC's estimate (`spinnet_jax.verdict`): its
-  probability of being within the success thresholds, from what the registration itself sees.
+  registered pair also carries the verdict on RANSAC's estimate
+  (`spinnet_jax.registration.verdict`): its probability of being within the success thresholds, from
+  what the registration itself sees.
   """
   src_kp, src_desc, tgt_kp, tgt_desc, truth, moved = _pair_keypoints(pair, described, protocol)
   matches = metrics.mutual_nearest_neighbours(src_desc, tgt_desc)
@@ -224,7 +226,7 @@ def _verdict_inputs(dataset, backend, protocol, described) -> tuple:
   if not protocol.register:
     return None, None
   from spinnet_jax import keypoints as keypoints_lib  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.presets import get_preset  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor.presets import get_preset  # pylint: disable=g-import-not-at-top
   preset = backend.preset or get_preset(dataset.default_preset)
   clouds = {}
   for key in described:
@@ -296,7 +298,7 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
   describe_seconds = time.perf_counter() - start
   pairs, ground_truth = dataset.pairs, None
   if protocol.refine_ground_truth and dataset.success_criterion == "rte_rre":
-    from spinnet_jax import ground_truth as ground_truth_lib  # pylint: disable=g-import-not-at-top
+    from spinnet_jax.registration import ground_truth as ground_truth_lib  # pylint: disable=g-import-not-at-top
     pairs, ground_truth = ground_truth_lib.refine_pairs(
         dataset, None if cache_dir is None else pathlib.Path(cache_dir) / "icp_ground_truth")
   rows, residuals = [], []

@@ -29,14 +29,16 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 _FORMAT = "spinnet_jax.descriptor_cache/2"
-_PACKAGE = pathlib.Path(__file__).resolve().parent
+_PACKAGE = pathlib.Path(__file__).resolve().parent.parent  # spinnet_jax/, this file is in storage/
 # The modules whose code decides a backend's descriptors; any other backend name fingerprints
 # the whole package (safe, if it invalidates more often).
 _CODE_FOR_BACKEND = {
     # compilation.py: the XLA options of each precision change how the arithmetic is rounded.
-    "spinnet": ("api.py", "ball_query.py", "compilation.py", "model.py", "network.py", "patches.py",
-                "presets.py", "programs.py", "spatial_transformer.py", "torch_checkpoint.py"),
-    "fpfh": ("registration.py",),
+    "spinnet": ("api.py", "descriptor/ball_query.py", "descriptor/compilation.py",
+                "descriptor/model.py", "descriptor/network.py", "descriptor/patches.py",
+                "descriptor/presets.py", "descriptor/programs.py",
+                "descriptor/spatial_transformer.py", "weights/torch_checkpoint.py"),
+    "fpfh": ("registration/alignment.py",),
 }
 
 

@@ -85,7 +85,7 @@ def network_batch_size(model, precision: str = "float32") -> int:
   """The accelerator batch of `model`'s network program on the local devices (cached)."""
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-  from spinnet_jax import programs  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import programs  # pylint: disable=g-import-not-at-top
   devices = tuple(jax.local_devices())
   key = (model.graphdef, model.preset, precision, devices)
   if key not in _CHOSEN:
