@@ -94,6 +94,13 @@ def test_key_covers_version_and_code(setup, monkeypatch):
   assert cache.key(backend, *args) != key
 
 
+def test_code_fingerprint_files_exist():
+  """The fingerprint hashes "(missing)" for a file it cannot find: a moved module must be named."""
+  for names in descriptor_cache._CODE_FOR_BACKEND.values():  # pylint: disable=protected-access
+    for name in names:
+      assert (descriptor_cache._PACKAGE / name).is_file(), name  # pylint: disable=protected-access
+
+
 def test_code_fingerprint_follows_the_source(tmp_path, monkeypatch):
   source = descriptor_cache._PACKAGE / "registration" / "alignment.py"  # pylint: disable=protected-access
   (tmp_path / "registration").mkdir()
