@@ -108,8 +108,8 @@ def _backends(dataset):
   backends, preset = [], None
   if "spinnet" in FLAGS.descriptor:
     spinnet = runner.spinnet_backend(FLAGS.model or dataset.default_preset,
-                                         preset=FLAGS.preset, batch_size=FLAGS.batch_size,
-                                         precision=FLAGS.precision)
+                                     preset=FLAGS.preset, batch_size=FLAGS.batch_size,
+                                     precision=FLAGS.precision)
     preset = spinnet.preset
   preset = preset or get_preset(FLAGS.preset or dataset.default_preset)
   for name in dict.fromkeys(FLAGS.descriptor):
@@ -120,15 +120,15 @@ def _backends(dataset):
 
 def _keypoints(dataset):
   """The data set with --keypoints applied, and the keypoint count of the protocol."""
-  from spinnet_jax import datasets, keypoints  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import keypoints  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.datasets.base import ResampledDataset  # pylint: disable=g-import-not-at-top
   default = 250 if FLAGS.dataset.startswith("synthetic") else 5000
   if not FLAGS.keypoints:
     return dataset, default if FLAGS.num_keypoints is None else FLAGS.num_keypoints
   if "{" in FLAGS.keypoints:
     spec = keypoints.KeypointSpec("file", path=FLAGS.keypoints)
     # Without --num_keypoints every keypoint of each file is used (None).
-    return (datasets.ResampledDataset(dataset, spec, template=FLAGS.keypoints),
-            FLAGS.num_keypoints)
+    return (ResampledDataset(dataset, spec, template=FLAGS.keypoints), FLAGS.num_keypoints)
   spec = keypoints.parse_spec(FLAGS.keypoints)
   if spec.method == "file":
     raise InputError(f"--keypoints {FLAGS.keypoints}: evaluate.py needs a file per fragment; "
@@ -137,7 +137,7 @@ def _keypoints(dataset):
   if FLAGS.num_keypoints is not None and FLAGS.num_keypoints != spec.count:
     raise InputError(f"--keypoints {FLAGS.keypoints} and --num_keypoints {FLAGS.num_keypoints} "
                      "disagree; give one of them.")
-  return datasets.ResampledDataset(dataset, spec), spec.count
+  return ResampledDataset(dataset, spec), spec.count
 
 
 def _outputs(dataset_name: str):
@@ -164,12 +164,12 @@ def _check_precision() -> None:
 def run() -> pathlib.Path:
   _check_precision()  # before any data is read
   dataset = runner.make_dataset(FLAGS.dataset, FLAGS.data_dir, seed=FLAGS.seed,
-                                    scenes=FLAGS.scenes)
+                                scenes=FLAGS.scenes)
   if FLAGS.max_pairs is not None:
     dataset.pairs = dataset.pairs[:FLAGS.max_pairs]
   if FLAGS.scale is not None:
-    from spinnet_jax import datasets  # pylint: disable=g-import-not-at-top
-    dataset = datasets.ScaledDataset(dataset, FLAGS.scale)
+    from spinnet_jax.datasets.base import ScaledDataset  # pylint: disable=g-import-not-at-top
+    dataset = ScaledDataset(dataset, FLAGS.scale)
   dataset, num_keypoints = _keypoints(dataset)
   backends, preset = _backends(dataset)
   protocol = protocols.make_protocol(

@@ -22,7 +22,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 
 def make_pair(rng, num_keypoints: int, num_matches: int, inlier_share: float):
-  from spinnet_jax.datasets import random_rotation  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.datasets.base import random_rotation  # pylint: disable=g-import-not-at-top
   source = rng.uniform(-1.5, 1.5, (num_keypoints, 3))
   rotation = random_rotation(int(rng.integers(1 << 30)))
   target = source @ rotation.T + rng.uniform(-1, 1, 3) + rng.normal(0, 0.01, source.shape)

@@ -42,7 +42,7 @@ def main() -> None:
   protocol = protocols.make_protocol("default", dataset, backend.preset,
                                      num_keypoints=args.num_keypoints)
   described = runner.describe_fragments(dataset, backend, protocol,
-                                            descriptor_cache.DescriptorCache(args.cache_dir))
+                                        descriptor_cache.DescriptorCache(args.cache_dir))
   reg = o3d.pipelines.registration
   cloud = lambda p: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))  # noqa: E731
   inputs = []

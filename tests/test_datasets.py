@@ -7,8 +7,8 @@ import pytest
 
 from spinnet_jax import io
 from spinnet_jax.registration import metrics
-from spinnet_jax.datasets import (DatasetLayoutError, RotatedDataset, eth, kitti, synthetic,
-                                  threedmatch)
+from spinnet_jax.datasets.base import DatasetLayoutError, RotatedDataset
+from spinnet_jax.datasets import eth, kitti, synthetic, threedmatch
 
 REDKITCHEN = "7-scenes-redkitchen"
 

@@ -148,10 +148,10 @@ def test_unscale_transform_returns_the_files_units():
 
 
 def test_scaled_dataset_scales_points_truth_and_the_rmse():
-  from spinnet_jax import datasets  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.datasets.base import ScaledDataset  # pylint: disable=g-import-not-at-top
   from spinnet_jax.evaluation import runner  # pylint: disable=g-import-not-at-top
   base = runner.make_dataset("synthetic", seed=0)
-  scaled = datasets.ScaledDataset(base, 1000.0)  # metres -> millimetres
+  scaled = ScaledDataset(base, 1000.0)  # metres -> millimetres
   key = base.pairs[0].source_key
   np.testing.assert_allclose(scaled.load_points(key), base.load_points(key) * 1000, rtol=1e-6)
   pair, big = base.pairs[0], scaled.pairs[0]
@@ -169,7 +169,7 @@ def test_scaled_dataset_scales_points_truth_and_the_rmse():
   large = metrics.registration_rmse(big_estimate, big.transform, blocks @ info @ blocks)
   assert large == pytest.approx(1000 * small, rel=1e-6)
   with pytest.raises(ValueError, match="positive factor"):
-    datasets.ScaledDataset(base, 0.0)
+    ScaledDataset(base, 0.0)
 
 
 def test_results_and_runs_are_ignored():

@@ -14,7 +14,8 @@ import pytest
 
 from spinnet_jax.evaluation import protocols, report, runner
 from spinnet_jax.registration import metrics, verdict
-from spinnet_jax.datasets import FragmentPair, RegistrationDataset, RotatedDataset, synthetic
+from spinnet_jax.datasets.base import FragmentPair, RegistrationDataset, RotatedDataset
+from spinnet_jax.datasets import synthetic
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 
@@ -79,7 +80,7 @@ def _hand_backend(calls):
 
 def test_fmr_ir_rr_match_the_hand_computation(tmp_path):
   results = runner.evaluate(HandDataset(), _hand_backend([]),
-                                protocols.Protocol(num_keypoints=10, ransac_distance=0.05))
+                            protocols.Protocol(num_keypoints=10, ransac_distance=0.05))
   pairs = {(r["source"], r["target"]): r for r in results["pairs"]}
   # a->b: all 8 descriptors are mutual neighbours; 7 residuals are 0, one is 0.3 m: IR = 7/8.
   # RANSAC on 7 exact matches recovers the shift: RMSE 0, registered.

@@ -48,10 +48,8 @@ UPWARD_EXCEPTIONS = {
 FREE_TOP_LEVEL = {"__init__", "version", "errors"}
 MAX_OTHER_TOP_LEVEL = 8
 
-# Subpackage __init__ files that still hold code (and so imports): the data sets' shared
-# interface (FragmentPair, RegistrationDataset, ...) lives in datasets/__init__.py, imported as
-# `spinnet_jax.datasets.FragmentPair` everywhere; moving it to its own module is a later phase.
-INIT_WITH_CODE = {"spinnet_jax.datasets"}
+# Subpackage __init__ files that may hold code (and so imports): none.
+INIT_WITH_CODE: set[str] = set()
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from spinnet_jax.registration import metrics
-from spinnet_jax.datasets import random_rotation
+from spinnet_jax.datasets.base import random_rotation
 
 
 def _transform(rotation=np.eye(3), translation=(0.0, 0.0, 0.0)):

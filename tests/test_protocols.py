@@ -9,7 +9,7 @@ import pytest
 
 from spinnet_jax.evaluation import protocols, report, runner
 from spinnet_jax.registration import alignment, metrics, ransac
-from spinnet_jax.datasets import FragmentPair, RegistrationDataset
+from spinnet_jax.datasets.base import FragmentPair, RegistrationDataset
 
 
 def _rigid(yaw: float, translation) -> np.ndarray:
@@ -107,12 +107,12 @@ def test_feature_matching_ransac_recovers_the_transform_from_nearest_descriptors
   wrong = descriptors.copy()
   wrong[:20] = descriptors[rng.permutation(60)[:20]] + 1e-3
   result = alignment.ransac_on_features(source, target, wrong, descriptors,
-                                           distance_threshold=0.3, max_iterations=5000)
+                                        distance_threshold=0.3, max_iterations=5000)
   np.testing.assert_allclose(result.transform, truth, atol=1e-6)
   assert result.num_correspondences == 60
   with pytest.raises(ValueError, match="rows of their keypoints"):
     alignment.ransac_on_features(source, target, descriptors[:5], descriptors,
-                                    distance_threshold=0.3)
+                                 distance_threshold=0.3)
 
 
 class _KittiLike(RegistrationDataset):
@@ -200,7 +200,7 @@ def test_published_ir_of_a_scene_without_matched_pairs_is_nan_as_the_script_prin
   summary = runner._summary(rows, residuals, published)  # pylint: disable=protected-access
   assert np.isnan(summary["IR"]) and summary["FMR"] == 0.0
   default = runner._summary(rows, residuals,  # pylint: disable=protected-access
-                                protocols.make_protocol("default", _Named("3dmatch", "rmse")))
+                            protocols.make_protocol("default", _Named("3dmatch", "rmse")))
   assert default["IR"] == pytest.approx(0.005)
 
 

@@ -11,7 +11,7 @@ import pytest
 from spinnet_jax.evaluation import protocols, runner
 from spinnet_jax.registration import ground_truth, metrics
 from spinnet_jax import keypoints
-from spinnet_jax.datasets import FragmentPair, RegistrationDataset, ResampledDataset
+from spinnet_jax.datasets.base import FragmentPair, RegistrationDataset, ResampledDataset
 
 
 def _onehot_backend():
@@ -61,7 +61,7 @@ def test_script_icp_composes_as_the_kitti_script(small_lidar):
       metrics.translation_error(start, pair.transform)
   from spinnet_jax.registration import alignment  # pylint: disable=g-import-not-at-top
   icp = alignment.refine_with_icp(metrics.transform_points(start, source), target, np.eye(4),
-                                     distance_threshold=0.10, max_iterations=400)
+                                  distance_threshold=0.10, max_iterations=400)
   np.testing.assert_allclose(refined, start @ icp.transform, atol=1e-9)
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from spinnet_jax.registration import ransac
-from spinnet_jax.datasets import random_rotation
+from spinnet_jax.datasets.base import random_rotation
 
 
 def _umeyama(s, t):

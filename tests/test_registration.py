@@ -14,7 +14,7 @@ import pytest
 from spinnet_jax import io
 from spinnet_jax.registration import alignment, metrics, pipeline
 from spinnet_jax.cli import register as cli
-from spinnet_jax.datasets import random_rotation
+from spinnet_jax.datasets.base import random_rotation
 
 REDKITCHEN = "data/3dmatch/fragments_2p5cm/7-scenes-redkitchen"
 
@@ -50,7 +50,7 @@ def test_ransac_recovers_a_transform_among_outliers(cloud):
 
 def test_ransac_with_too_few_matches_returns_identity(cloud):
   result = alignment.ransac_on_correspondences(cloud, cloud, np.array([[0, 0], [1, 1]]),
-                                                  distance_threshold=0.05)
+                                               distance_threshold=0.05)
   np.testing.assert_array_equal(result.transform, np.eye(4))
   assert result.fitness == 0.0 and result.num_correspondences == 2
 
@@ -60,7 +60,7 @@ def test_icp_refines_a_close_estimate(shared_dir):
   truth = _transform(np.eye(3), (0.03, -0.02, 0.01))
   start = np.eye(4)
   result = alignment.refine_with_icp(points, metrics.transform_points(truth, points), start,
-                                        distance_threshold=0.1)
+                                     distance_threshold=0.1)
   assert metrics.translation_error(result.transform, truth) < 0.005
   assert result.fitness > 0.95
 

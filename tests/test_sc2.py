@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from spinnet_jax.registration import sc2
-from spinnet_jax.datasets import random_rotation
+from spinnet_jax.datasets.base import random_rotation
 
 
 def _problem(m=200, inlier_share=0.15, seed=0, noise=0.01):

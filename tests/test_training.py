@@ -27,7 +27,7 @@ import fault_injection as faults
 from spinnet_jax.descriptor import checkpoints
 from spinnet_jax.descriptor import model as model_lib
 from spinnet_jax.descriptor import presets
-from spinnet_jax.datasets import DatasetLayoutError
+from spinnet_jax.datasets.base import DatasetLayoutError
 from spinnet_jax.training import defaults as base
 from spinnet_jax.training import data as data_lib
 from spinnet_jax.training import loop

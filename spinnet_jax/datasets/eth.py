@@ -20,8 +20,8 @@ from typing import Iterable, Optional
 import numpy as np
 
 from spinnet_jax.storage import io
-from spinnet_jax.datasets import (DatasetLayoutError, FragmentPair, RegistrationDataset,
-                                  fragment_seed, sample_keypoints, subsample_keypoints)
+from spinnet_jax.datasets.base import (DatasetLayoutError, FragmentPair, RegistrationDataset,
+                                       fragment_seed, sample_keypoints, subsample_keypoints)
 from spinnet_jax.datasets.threedmatch import read_gt_log
 from spinnet_jax.errors import InputError
 

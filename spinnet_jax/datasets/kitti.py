@@ -21,7 +21,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from spinnet_jax.storage import io
-from spinnet_jax.datasets import DatasetLayoutError, FragmentPair, RegistrationDataset
+from spinnet_jax.datasets.base import DatasetLayoutError, FragmentPair, RegistrationDataset
 from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)

@@ -19,7 +19,7 @@ import numpy as np
 import open3d as o3d
 
 from spinnet_jax.registration import metrics
-from spinnet_jax.datasets import FragmentPair, RegistrationDataset
+from spinnet_jax.datasets.base import FragmentPair, RegistrationDataset
 
 logger = logging.getLogger(__name__)
 

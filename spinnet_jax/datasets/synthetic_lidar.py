@@ -26,7 +26,7 @@ import logging
 import numpy as np
 import open3d as o3d
 
-from spinnet_jax.datasets import FragmentPair, RegistrationDataset
+from spinnet_jax.datasets.base import FragmentPair, RegistrationDataset
 from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)

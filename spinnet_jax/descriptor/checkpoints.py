@@ -31,8 +31,8 @@ from spinnet_jax.descriptor import presets
 from spinnet_jax.errors import InputError
 # CHECKSUMS_FILE, CheckpointIntegrityError and verify_checksums are part of this module's API too.
 from spinnet_jax.weights.integrity import (CHECKSUMS_FILE, CheckpointIntegrityError,
-                                             describe_checkpoint, record_checksums,
-                                             verify_checksums)
+                                           describe_checkpoint, record_checksums,
+                                           verify_checksums)
 
 MODEL_ITEM = "model"
 METADATA_ITEM = "metadata"

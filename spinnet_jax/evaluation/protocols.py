@@ -44,7 +44,7 @@ DIFFERENCES = (
      "model: README, Fidelity), and its patches are drawn with our generator, not numpy's."),
     ("3dmatch_rotated", "the official code has no rotated-3DMatch script: every fragment is "
      "rotated about its origin by the project's seeded uniform SO(3) rotation "
-     "(spinnet_jax.datasets.random_rotation with fragment_seed(seed + 7919, fragment)); the "
+     "(spinnet_jax.datasets.base.random_rotation with fragment_seed(seed + 7919, fragment)); the "
      "3DMatch script's rules apply to the rotated pairs."),
     ("KITTI ground truth", "computed here when the data has no icp/ folder, with the script's "
      "ICP (point-to-point, 0.10 m, 400 iterations, from the pose-derived transform, composed as "

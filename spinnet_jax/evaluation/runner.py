@@ -25,7 +25,7 @@ import numpy as np
 
 from spinnet_jax.registration import alignment, metrics, ransac, sc2
 from spinnet_jax.registration import verdict as verdict_lib
-from spinnet_jax.datasets import RegistrationDataset, fragment_seed
+from spinnet_jax.datasets.base import RegistrationDataset, fragment_seed
 from spinnet_jax.errors import InputError
 from spinnet_jax.storage.descriptor_cache import DescriptorCache
 from spinnet_jax.progress import progress
@@ -384,7 +384,7 @@ def make_dataset(name: str, data_dir=None, *, seed: int = 0, scenes=None,
                  synthetic_config=None) -> RegistrationDataset:
   """The data set `evaluate.py --dataset` names, read from `data_dir` (none for the synthetic
   ones; `synthetic_config` sizes them)."""
-  from spinnet_jax.datasets import RotatedDataset  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.datasets.base import RotatedDataset  # pylint: disable=g-import-not-at-top
   if name not in DATASETS:
     raise InputError(f"Unknown dataset {name!r}; choose one of {', '.join(DATASETS)}.")
   if name == "synthetic":

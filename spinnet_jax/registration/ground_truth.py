@@ -36,8 +36,8 @@ def script_icp(source_points: np.ndarray, target_points: np.ndarray,
   from spinnet_jax.registration import alignment  # pylint: disable=g-import-not-at-top  (open3d)
   moved = metrics.transform_points(transform, np.asarray(source_points, np.float64))
   icp = alignment.refine_with_icp(moved, target_points, np.eye(4),
-                                     distance_threshold=ICP_DISTANCE,
-                                     max_iterations=ICP_ITERATIONS)
+                                  distance_threshold=ICP_DISTANCE,
+                                  max_iterations=ICP_ITERATIONS)
   return np.asarray(transform, np.float64) @ icp.transform
 
 

@@ -178,7 +178,7 @@ class _Describer:
       from spinnet_jax.storage import descriptor_cache  # pylint: disable=g-import-not-at-top
       self.cache = descriptor_cache.DescriptorCache(cache_dir)
       self._backend = runner.spinnet_backend(self.model, batch_size=batch_size,
-                                                 precision=precision)
+                                             precision=precision)
 
   def __call__(self, points: np.ndarray, keypoints: np.ndarray, seed: int,
                sensor: np.ndarray) -> DescribedCloud:

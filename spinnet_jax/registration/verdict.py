@@ -108,9 +108,9 @@ def measure(source_down: np.ndarray, target_down: np.ndarray, source_keypoints: 
     num_inliers = 0
   # The share of source keypoints with a target keypoint within the inlier distance.
   keypoint_fit = alignment.evaluate_alignment(source_keypoints, target_keypoints, estimate,
-                                                 distance_threshold=inlier_distance)
+                                              distance_threshold=inlier_distance)
   check = alignment.evaluate_alignment(source_down, target_down, transform,
-                                          distance_threshold=2 * voxel)
+                                       distance_threshold=2 * voxel)
   seen_from_target = alignment.evaluate_alignment(
       target_down, source_down, np.linalg.inv(transform), distance_threshold=2 * voxel)
   return {"num_keypoints": int(min(len(source_keypoints), len(target_keypoints))),
@@ -216,7 +216,7 @@ def judge_estimate(source_down: np.ndarray, target_down: np.ndarray,
   frame = centred_frame(source_down, target_down, source_keypoints, target_keypoints, estimate)
   voxel = preset.support_radius / 12
   refined = alignment.refine_with_icp(frame.source_down, frame.target_down, frame.estimate,
-                                         distance_threshold=2 * voxel).transform
+                                      distance_threshold=2 * voxel).transform
   figures = measure(frame.source_down, frame.target_down, frame.source_keypoints,
                     frame.target_keypoints, matches, frame.estimate, refined, voxel=voxel,
                     inlier_distance=preset.support_radius / 6)

@@ -35,7 +35,8 @@ import tqdm
 from spinnet_jax.storage import io
 from spinnet_jax.descriptor import patches as patches_lib
 from spinnet_jax.descriptor import presets
-from spinnet_jax.datasets import DatasetLayoutError, FragmentPair, RegistrationDataset, random_rotation
+from spinnet_jax.datasets.base import (DatasetLayoutError, FragmentPair, RegistrationDataset,
+                                       random_rotation)
 from spinnet_jax.datasets.threedmatch import read_fragment_pose, scene_fragments
 from spinnet_jax.errors import InputError
 from spinnet_jax.training import pool as pool_lib

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from spinnet_jax.storage import io
-from spinnet_jax.datasets import DatasetLayoutError, FragmentPair, RegistrationDataset
+from spinnet_jax.datasets.base import DatasetLayoutError, FragmentPair, RegistrationDataset
 from spinnet_jax.errors import InputError
 
 
