@@ -1,4 +1,5 @@
-"""Time per pair of the JAX RANSAC (spinnet_jax.ransac) against open3d's, on 3DMatch-like inputs.
+"""Time per pair of the JAX RANSAC (spinnet_jax.registration.ransac) against open3d's, on
+3DMatch-like inputs.
 
 Synthetic pairs shaped like the 62-pair benchmark at 250 keypoints: 250 keypoints per side, M
 mutual matches of which a share are inliers (the rest random), 0.05 m threshold. Each rule set
@@ -21,7 +22,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 
 def make_pair(rng, num_keypoints: int, num_matches: int, inlier_share: float):
-  from spinnet_jax.datasets import random_rotation  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.datasets.base import random_rotation  # pylint: disable=g-import-not-at-top
   source = rng.uniform(-1.5, 1.5, (num_keypoints, 3))
   rotation = random_rotation(int(rng.integers(1 << 30)))
   target = source @ rotation.T + rng.uniform(-1, 1, 3) + rng.normal(0, 0.01, source.shape)
@@ -39,7 +40,7 @@ def main() -> None:
   parser.add_argument("--matches", type=int, default=80)
   parser.add_argument("--inliers", default="0.05,0.3")
   args = parser.parse_args()
-  from spinnet_jax import ransac  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.registration import ransac  # pylint: disable=g-import-not-at-top
   print(f"load average: {open('/proc/loadavg').read().split()[:3]}")
   rules = {"published 3DMatch (1,000 samples, correspondence score)":
            ransac.PUBLISHED_CORRESPONDENCE,

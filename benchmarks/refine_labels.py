@@ -3,7 +3,7 @@
   python benchmarks/refine_labels.py --rows 'results/six_scenes/*/*_250.json'
 
 The verdict's probability is about the transform `spinnet_jax.register` returns: the estimate
-refined by ICP (`spinnet_jax.verdict.refine`). `spinnet_jax.evaluation` now writes the errors of
+refined by ICP (`spinnet_jax.registration.verdict.refine`). `spinnet_jax.evaluation.runner` now writes the errors of
 that refined transform into every judged row; results files written before it carry only the
 estimate's errors. This script computes the same refinement for each judged row that lacks them
 (the clouds voxel-downsampled at support radius / 12 as the evaluation does, in the direction the
@@ -31,9 +31,10 @@ sys.path.insert(0, str(REPO))
 def refine_file(path: pathlib.Path, layout: pathlib.Path, clouds: dict) -> int:
   """Adds refined errors to the judged rows of one results file; returns how many it added."""
   # pylint: disable=g-import-not-at-top
-  from spinnet_jax import evaluation, metrics, verdict
   from spinnet_jax import keypoints as keypoints_lib
-  from spinnet_jax.presets import get_preset
+  from spinnet_jax.descriptor.presets import get_preset
+  from spinnet_jax.evaluation import runner
+  from spinnet_jax.registration import metrics, verdict
   results = json.loads(path.read_text())
   protocol = results["protocol"]
   benchmark = "3dlomatch" if protocol.get("benchmark") == "3DLoMatch" else "3dmatch"
@@ -45,7 +46,7 @@ def refine_file(path: pathlib.Path, layout: pathlib.Path, clouds: dict) -> int:
   for row in todo:
     scene = row["scene"]
     if scene not in datasets:
-      datasets[scene] = evaluation.make_dataset(benchmark, layout, scenes=[scene])
+      datasets[scene] = runner.make_dataset(benchmark, layout, scenes=[scene])
     dataset = datasets[scene]
     pair = next(p for p in dataset.pairs
                 if p.source == row["source"] and p.target == row["target"])

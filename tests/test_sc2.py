@@ -1,12 +1,13 @@
-"""SC2-PCR (spinnet_jax.sc2) against a float64 NumPy oracle, on outliers, padding and offsets."""
+"""SC2-PCR (spinnet_jax.registration.sc2) against a float64 NumPy oracle, on outliers, padding and
+offsets."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from spinnet_jax import sc2
-from spinnet_jax.datasets import random_rotation
+from spinnet_jax.registration import sc2
+from spinnet_jax.datasets.base import random_rotation
 
 
 def _problem(m=200, inlier_share=0.15, seed=0, noise=0.01):
