@@ -3,9 +3,9 @@
   python benchmarks/refine_labels.py --rows 'results/six_scenes/*/*_250.json'
 
 The verdict's probability is about the transform `spinnet_jax.register` returns: the estimate
-refined by ICP (`spinnet_jax.registration.verdict.refine`). `spinnet_jax.evaluation.runner` now writes the errors of
-that refined transform into every judged row; results files written before it carry only the
-estimate's errors. This script computes the same refinement for each judged row that lacks them
+refined by ICP (`spinnet_jax.registration.verdict.refine`). `spinnet_jax.evaluation.runner` now
+writes the errors of that refined transform into every judged row; results files written before
+it carry only the estimate's errors. This script computes the same refinement for each judged row that lacks them
 (the clouds voxel-downsampled at support radius / 12 as the evaluation does, in the direction the
 estimator registered, scored in the pair's direction) and writes the file back in place
 (write-then-rename). About 0.35 s per row on one core; a stopped run goes on where it stopped

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from spinnet_jax.storage import descriptor_cache
-from spinnet_jax.evaluation.runner import DescriptorBackend
+from spinnet_jax.storage.backends import DescriptorBackend
 
 
 class _Counting:
@@ -142,15 +142,15 @@ def test_concurrent_writers_of_one_entry(setup):
 
 def test_float32_and_bfloat16_descriptors_never_share_an_entry(tmp_path, monkeypatch):
   import types  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.evaluation import runner  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.storage import backends  # pylint: disable=g-import-not-at-top
   from spinnet_jax.descriptor import model as model_lib  # pylint: disable=g-import-not-at-top
   from spinnet_jax.descriptor.presets import get_preset  # pylint: disable=g-import-not-at-top
   # The identity's parts other than the precision come from the model; a stand-in spares the
   # test building a network (tens of seconds of initialisation on a busy CPU).
   stand_in = types.SimpleNamespace(source="weights.pkl", preset=get_preset("3dmatch"))
   monkeypatch.setattr(model_lib, "load_pretrained", lambda model, preset=None: stand_in)
-  monkeypatch.setattr(runner, "_weights_digest", lambda loaded: "d1g35t")
-  full, half = (runner.spinnet_backend("3dmatch", precision=p)
+  monkeypatch.setattr(backends, "_weights_digest", lambda loaded: "d1g35t")
+  full, half = (backends.spinnet_backend("3dmatch", precision=p)
                 for p in ("float32", "bfloat16"))
   assert full.identity == "spinnet:weights.pkl|3dmatch|d1g35t|float32"
   assert half.identity == "spinnet:weights.pkl|3dmatch|d1g35t|bfloat16"
@@ -164,7 +164,7 @@ def test_float32_and_bfloat16_descriptors_never_share_an_entry(tmp_path, monkeyp
                                  precision="bfloat16")
   assert cache.key(relabelled, *args) != cache.key(full, *args)
   with pytest.raises(ValueError, match="precision must be one of"):
-    runner.spinnet_backend("3dmatch", precision="float16")
+    backends.spinnet_backend("3dmatch", precision="float16")
 
 
 @pytest.mark.parametrize("change", ["jax_version", "jaxlib_version", "backend", "device_kind"])

@@ -20,7 +20,7 @@ PACKAGE = REPO / "spinnet_jax"
 
 # Lowest first. A unit may import its own modules and any unit of a lower layer, nothing else.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("errors", "version", "progress"),
+    ("errors", "version", "progress", "files"),
     ("keypoints", "distributed", "weights"),
     ("descriptor",),
     ("api",),
@@ -38,11 +38,7 @@ ALLOWED: dict[str, frozenset[str]] = {
 
 # (importing module, imported module): imports that go to a higher layer. Each must be lazy (inside
 # a function), so importing the lower module never imports the higher one.
-UPWARD_EXCEPTIONS = {
-    # spinnet-register's --cache_dir reuses evaluate.py's cache key (DescriptorBackend,
-    # spinnet_backend) from the evaluation runner: moving those into storage/ is for a later phase.
-    ("spinnet_jax.registration.pipeline", "spinnet_jax.evaluation.runner"),
-}
+UPWARD_EXCEPTIONS: set[tuple[str, str]] = set()
 
 # Top-level modules that do not count against the limit (the package's own plumbing).
 FREE_TOP_LEVEL = {"__init__", "version", "errors"}

@@ -14,13 +14,12 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import logging
-import os
 import pathlib
-import tempfile
 from typing import Optional
 
 import numpy as np
 
+from spinnet_jax import files
 from spinnet_jax.registration import metrics
 
 logger = logging.getLogger(__name__)
@@ -95,12 +94,4 @@ def _read(path: Optional[pathlib.Path]) -> Optional[np.ndarray]:
 def _write(path: Optional[pathlib.Path], value: np.ndarray) -> None:
   if path is None:
     return
-  path.parent.mkdir(parents=True, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.npy")
-  try:
-    with os.fdopen(fd, "wb") as f:
-      np.save(f, value)
-    os.replace(tmp, path)  # atomic, so evaluations can share the folder
-  except BaseException:
-    pathlib.Path(tmp).unlink(missing_ok=True)
-    raise
+  files.write_npy(path, value)  # atomic, so evaluations can share the folder

@@ -174,10 +174,10 @@ class _Describer:
     self.batch_size, self.precision = batch_size, precision
     self.cache, self._backend = None, None
     if cache_dir is not None:
-      from spinnet_jax.evaluation import runner  # pylint: disable=g-import-not-at-top
+      from spinnet_jax.storage import backends  # pylint: disable=g-import-not-at-top
       from spinnet_jax.storage import descriptor_cache  # pylint: disable=g-import-not-at-top
       self.cache = descriptor_cache.DescriptorCache(cache_dir)
-      self._backend = runner.spinnet_backend(self.model, batch_size=batch_size,
+      self._backend = backends.spinnet_backend(self.model, batch_size=batch_size,
                                              precision=precision)
 
   def __call__(self, points: np.ndarray, keypoints: np.ndarray, seed: int,
@@ -191,10 +191,10 @@ class _Describer:
     if self.cache is None:
       descriptors = describe(points, keypoints, seed)
     else:
-      from spinnet_jax.evaluation import runner  # pylint: disable=g-import-not-at-top
+      from spinnet_jax.storage import backends  # pylint: disable=g-import-not-at-top
       # The sensor changes the descriptors, so it is part of the cache key (none: evaluate.py's).
       where = "" if not np.any(sensor) else "|sensor=" + ",".join(f"{v:.9g}" for v in sensor)
-      backend = runner.DescriptorBackend(
+      backend = backends.DescriptorBackend(
           identity=self._backend.identity + where, describe=describe, name="spinnet",
           preset=self.preset, precision=self.precision)
       hits = self.cache.hits

@@ -24,12 +24,12 @@ import hashlib
 import logging
 import os
 import pathlib
-import secrets
 import time
 from typing import Callable, Iterable, Optional, Sequence
 
 import numpy as np
 
+from spinnet_jax import files
 from spinnet_jax import distributed
 from spinnet_jax.storage import io
 from spinnet_jax import keypoints as keypoints_lib
@@ -157,30 +157,11 @@ def _metadata_value(value) -> np.ndarray:
   return np.asarray(str(value))
 
 
-def _open_new(directory: pathlib.Path, stem: str):
-  """A new temporary file beside the output, created with the mode the umask gives (as any
-  file the user writes: 0644 under the usual umask), not mkstemp's 0600."""
-  for _ in range(100):
-    tmp = directory / f".{stem}.{secrets.token_hex(6)}.npz.tmp"
-    try:
-      return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), tmp
-    except FileExistsError:
-      continue
-  raise FileExistsError(f"{directory}: could not create a temporary file for {stem}.npz.")
-
-
 def _write(path: pathlib.Path, keypoints: np.ndarray, descriptors: np.ndarray,
            metadata: dict) -> None:
-  fd, tmp = _open_new(path.parent, path.stem)
-  try:
-    with os.fdopen(fd, "wb") as f:
-      np.savez(f, keypoints=keypoints, descriptors=descriptors,
-               checksum=_checksum(keypoints, descriptors),
-               **{k: _metadata_value(v) for k, v in metadata.items()})
-    os.replace(tmp, path)
-  except BaseException:
-    pathlib.Path(tmp).unlink(missing_ok=True)
-    raise
+  files.write_npz(path, keypoints=keypoints, descriptors=descriptors,
+                  checksum=_checksum(keypoints, descriptors),
+                  **{k: _metadata_value(v) for k, v in metadata.items()})
 
 
 def _keypoints_of(spec: str, cloud: CloudInput, points: np.ndarray, seed: int) -> np.ndarray:

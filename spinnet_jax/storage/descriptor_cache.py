@@ -18,13 +18,13 @@ import functools
 import hashlib
 import importlib.metadata
 import logging
-import os
 import pathlib
-import tempfile
 import zipfile
 from typing import Optional
 
 import numpy as np
+from spinnet_jax import files
+
 
 logger = logging.getLogger(__name__)
 
@@ -53,10 +53,10 @@ def package_version() -> str:
 def code_fingerprint(backend_name: str) -> str:
   """A hash of the source files that compute `backend_name`'s descriptors."""
   names = _CODE_FOR_BACKEND.get(backend_name)
-  files = ([_PACKAGE / n for n in names] if names is not None
-           else sorted(_PACKAGE.rglob("*.py")))
+  sources = ([_PACKAGE / n for n in names] if names is not None
+             else sorted(_PACKAGE.rglob("*.py")))
   digest = hashlib.sha256()
-  for path in files:
+  for path in sources:
     digest.update(path.relative_to(_PACKAGE).as_posix().encode() + b"\0")
     digest.update(path.read_bytes() if path.exists() else b"(missing)")
   return digest.hexdigest()[:16]
@@ -128,17 +128,10 @@ class DescriptorCache:
     return descriptors
 
   def _write(self, path: pathlib.Path, descriptors: np.ndarray, keypoints) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.npz")
-    try:
-      with os.fdopen(fd, "wb") as f:
-        np.savez(f, descriptors=descriptors, keypoints=np.asarray(keypoints, np.float32),
-                 shape=np.asarray(descriptors.shape, np.int64),
-                 sha256=np.asarray(_array_sha256(descriptors)))
-      os.replace(tmp, path)  # atomic: readers see the old entry or the whole new one
-    except BaseException:
-      pathlib.Path(tmp).unlink(missing_ok=True)
-      raise
+    # Atomic: readers see the old entry or the whole new one.
+    files.write_npz(path, descriptors=descriptors, keypoints=np.asarray(keypoints, np.float32),
+                    shape=np.asarray(descriptors.shape, np.int64),
+                    sha256=np.asarray(_array_sha256(descriptors)))
 
   def get_or_compute(self, backend, points, keypoints, seed) -> np.ndarray:
     if self.root is None:

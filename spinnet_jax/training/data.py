@@ -32,6 +32,7 @@ import numpy as np
 import open3d as o3d
 import tqdm
 
+from spinnet_jax import files
 from spinnet_jax.storage import io
 from spinnet_jax.descriptor import patches as patches_lib
 from spinnet_jax.descriptor import presets
@@ -138,9 +139,10 @@ class ThreeDMatchFragments(RegistrationDataset):
     logger.info("%s: %d fragments, %d of %d pairs above %.0f%% overlap (cached in %s).", scene,
                  len(names), sum(v > self.min_overlap for v in overlaps.values()),
                  len(names) * (len(names) - 1) // 2, 100 * self.min_overlap, cache)
-    _atomic_write_json(cache, {"version": _OVERLAP_CACHE_VERSION, "scene": scene,
-                               "overlap_radius": self.overlap_radius,
-                               "overlaps": {f"{a}|{b}": v for (a, b), v in overlaps.items()}})
+    files.write_json(cache, {"version": _OVERLAP_CACHE_VERSION, "scene": scene,
+                             "overlap_radius": self.overlap_radius,
+                             "overlaps": {f"{a}|{b}": v for (a, b), v in overlaps.items()}},
+                     indent=1)
     return overlaps
 
   def describe(self) -> dict[str, Any]:
@@ -152,13 +154,6 @@ class ThreeDMatchFragments(RegistrationDataset):
 def _default_cache_dir() -> pathlib.Path:
   home = os.environ.get("SPINNET_JAX_HOME") or "~/.cache/spinnet_jax"
   return pathlib.Path(home).expanduser() / "overlap"
-
-
-def _atomic_write_json(path: pathlib.Path, payload: Any) -> None:
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-  tmp.write_text(json.dumps(payload, indent=1))
-  os.replace(tmp, path)
 
 
 def pairs_manifest(dataset: RegistrationDataset) -> dict[str, Any]:

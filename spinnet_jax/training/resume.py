@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import pathlib
-import tempfile
 from typing import Any
 
+from spinnet_jax import files
 from spinnet_jax.descriptor import checkpoints
 
 logger = logging.getLogger(__name__)
@@ -95,7 +94,4 @@ def trim_metrics(path: pathlib.Path, last_step: int) -> None:
   if broken:
     logger.warning("%s: dropped %d unreadable line(s) (a run killed while writing it).", path,
                     broken)
-  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-  with os.fdopen(fd, "w") as f:
-    f.write("".join(line + "\n" for line in kept))
-  os.replace(tmp, path)
+  files.write_text(path, "".join(line + "\n" for line in kept))

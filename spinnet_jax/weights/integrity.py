@@ -13,9 +13,9 @@ import json
 import logging
 import os
 import pathlib
-import tempfile
 from typing import Iterable
 
+from spinnet_jax import files
 from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
@@ -53,17 +53,10 @@ def record_checksums(directory: PathLike) -> pathlib.Path:
   no record or a whole one.
   """
   directory = pathlib.Path(directory)
-  files = {p.relative_to(directory).as_posix(): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
+  sizes = {p.relative_to(directory).as_posix(): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
            for p in _checkpoint_files(directory)}
-  record = {"format": _FORMAT, "files": files}
-  fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{CHECKSUMS_FILE}.", suffix=".tmp")
-  try:
-    with os.fdopen(fd, "w") as f:
-      json.dump(record, f, indent=1, sort_keys=True)
-    os.replace(tmp, directory / CHECKSUMS_FILE)
-  except BaseException:
-    pathlib.Path(tmp).unlink(missing_ok=True)
-    raise
+  record = {"format": _FORMAT, "files": sizes}
+  files.write_json(directory / CHECKSUMS_FILE, record, indent=1, sort_keys=True)
   return directory / CHECKSUMS_FILE
 
 
@@ -100,15 +93,15 @@ def verify_checksums(directory: PathLike, items: Iterable[str] | None = None, *,
     return False
   try:
     record = json.loads(record_path.read_text())
-    files = record["files"]
-    if record.get("format") != _FORMAT or not isinstance(files, dict):
+    recorded = record["files"]
+    if record.get("format") != _FORMAT or not isinstance(recorded, dict):
       raise ValueError(f"format {record.get('format')!r}")
   except (ValueError, KeyError, TypeError, AttributeError) as e:
     raise CheckpointIntegrityError(f"{what} is damaged: its checksum record {record_path} is "
                                    f"unreadable ({e}). {fix}".rstrip()) from e
   wanted = None if items is None else set(items)
   problems = []
-  for name, entry in files.items():
+  for name, entry in recorded.items():
     parts = name.split("/")
     if wanted is not None and len(parts) > 1 and parts[0] not in wanted:
       continue

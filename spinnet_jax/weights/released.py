@@ -2,10 +2,10 @@
 
 `fetch_official_weights` downloads a release file once into `cache_dir()` (`$SPINNET_JAX_HOME`),
 checks its SHA-256 before it is used, and tells the user how to place the file by hand when there
-is no network or the cache folder cannot be written. Downloads go to a uniquely named `.part`
-file beside the target and are renamed into place only once verified, so concurrent processes
-sharing a cache never see a partial file; `.part` files left by a killed download are removed
-later. The files are PyTorch checkpoints, read without torch by
+is no network or the cache folder cannot be written. Downloads go to a uniquely named temporary file
+beside the target (`spinnet_jax.files.atomic_write`) and are renamed into place only once
+verified, so concurrent processes sharing a cache never see a partial file; temporary files left
+by a killed download are removed later. The files are PyTorch checkpoints, read without torch by
 `spinnet_jax.weights.torch_checkpoint`.
 """
 
@@ -17,7 +17,6 @@ import http.client
 import logging
 import os
 import pathlib
-import tempfile
 import time
 import urllib.error
 import urllib.request
@@ -25,6 +24,7 @@ import urllib.request
 import numpy as np
 
 # Also importable from here (public names), where they lived before the reader got its module.
+from spinnet_jax import files
 from spinnet_jax.errors import InputError
 from spinnet_jax.weights.torch_checkpoint import read_torch_state_dict
 
@@ -40,7 +40,7 @@ _CHUNK_BYTES = 1 << 20
 _TIMEOUT_S = 60.0
 # A .part file this old belongs to no running download (one takes seconds): it is left over.
 _STALE_PART_S = 3600.0
-# Shared caches: every user may read the weights (mkstemp creates files 0600).
+# Shared caches: every user may read the weights, whatever the downloader's umask.
 _FILE_MODE = 0o644
 
 
@@ -123,9 +123,13 @@ def _unwritable(entry: OfficialWeights, target: pathlib.Path, error: OSError) ->
 
 
 def _remove_stale_parts(entry: OfficialWeights, folder: pathlib.Path) -> None:
-  """Deletes `.part` files of `entry` that no running download can still own (killed ones)."""
+  """Deletes temporary files of `entry` that no running download can still own (killed ones).
+
+  `files.atomic_write` names them `.<file>.<random>.tmp`; versions before it, `.<file>.<random>.part`.
+  """
   now = time.time()
-  for part in folder.glob(f".{entry.filename}.*.part"):
+  leftovers = [*folder.glob(f".{entry.filename}.*.tmp"), *folder.glob(f".{entry.filename}.*.part")]
+  for part in leftovers:
     try:
       if now - part.stat().st_mtime > _STALE_PART_S:
         part.unlink()
@@ -137,19 +141,13 @@ def _remove_stale_parts(entry: OfficialWeights, folder: pathlib.Path) -> None:
 def _download(entry: OfficialWeights, target: pathlib.Path) -> None:
   """Streams `entry.url` into `target`, verifying its SHA-256; leaves nothing behind on failure."""
   url = entry.url
+  # `files.atomic_write`: a reader sees either no file or the whole verified file, never a partial
+  # download, and two processes downloading at once do not write into each other's file.
   try:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    # The temporary file sits next to the target so os.replace is an atomic rename: a reader sees
-    # either no file or the whole verified file, never a partial download. Its name is unique,
-    # so two processes downloading at once do not write into each other's file.
-    fd, tmp_name = tempfile.mkstemp(dir=target.parent, prefix=f".{entry.filename}.",
-                                    suffix=".part")
-  except OSError as e:
-    raise WeightsUnavailableError(_unwritable(entry, target, e)) from e
-  logger.info("Downloading the official SpinNet %s weights from %s to %s", entry.name, url, target)
-  try:
-    digest = hashlib.sha256()
-    with os.fdopen(fd, "wb") as out:
+    with files.atomic_write(target, durable=True) as out:
+      logger.info("Downloading the official SpinNet %s weights from %s to %s", entry.name, url,
+                  target)
+      digest = hashlib.sha256()
       try:
         with urllib.request.urlopen(url, timeout=_TIMEOUT_S) as response:
           for chunk in iter(lambda: response.read(_CHUNK_BYTES), b""):
@@ -160,17 +158,15 @@ def _download(entry: OfficialWeights, target: pathlib.Path) -> None:
         reason = e if isinstance(e, urllib.error.HTTPError) else getattr(e, "reason", None) or e
         raise WeightsUnavailableError(
             _unavailable(entry, target, f"Could not download {url} ({reason})")) from e
-      out.flush()
-      os.fsync(out.fileno())
-    if digest.hexdigest() != entry.sha256:
-      raise WeightsUnavailableError(_unavailable(
-          entry, target, f"The file downloaded from {url} has SHA-256 {digest.hexdigest()}, "
-          f"expected {entry.sha256} (a corrupted or wrong file; it was discarded)"))
-    os.chmod(tmp_name, _FILE_MODE)
-    os.replace(tmp_name, target)
-  except BaseException:
-    pathlib.Path(tmp_name).unlink(missing_ok=True)
+      if digest.hexdigest() != entry.sha256:
+        raise WeightsUnavailableError(_unavailable(
+            entry, target, f"The file downloaded from {url} has SHA-256 {digest.hexdigest()}, "
+            f"expected {entry.sha256} (a corrupted or wrong file; it was discarded)"))
+      os.fchmod(out.fileno(), _FILE_MODE)
+  except WeightsUnavailableError:
     raise
+  except OSError as e:  # the folder or the temporary file could not be created
+    raise WeightsUnavailableError(_unwritable(entry, target, e)) from e
   logger.info("Saved %s (SHA-256 verified)", target)
 
 
