@@ -33,6 +33,7 @@ def main() -> None:
   sys.path.insert(0, str(ROOT))
   sys.path.insert(0, str(ROOT / "tests"))
   from spinnet_jax.training import data as data_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.training import fragments as fragments_lib
   from spinnet_jax.training import pool  # pylint: disable=g-import-not-at-top
   fixture = _load(ROOT / "tests" / "test_training.py", "fixture")
   config = _load(ROOT / "configs" / "3dmatch.py", "config_3dmatch").get_config()
@@ -42,7 +43,7 @@ def main() -> None:
     centres = [(0.9, 0.9), (1.3, 0.9), (1.3, 1.3), (0.9, 1.4)]
     fixture.write_scene(root, "scene_a", 1, centres)
     fixture.write_scene(root, "scene_b", 2, centres)
-    dataset = data_lib.ThreeDMatchFragments(root, ["scene_a", "scene_b"],
+    dataset = fragments_lib.ThreeDMatchFragments(root, ["scene_a", "scene_b"],
                                             cache_dir=pathlib.Path(tmp) / "cache")
     for mode in ("pool", "pairs"):
       batches = data_lib.PatchBatches(

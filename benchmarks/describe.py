@@ -75,6 +75,7 @@ def measure(batch: int, precision: str, repeats: int) -> dict:
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   from flax import nnx  # pylint: disable=g-import-not-at-top
   from spinnet_jax.descriptor import spatial_transformer as st  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import voxel_query
   from spinnet_jax.descriptor.presets import get_preset  # pylint: disable=g-import-not-at-top
 
   preset = get_preset("3dmatch")
@@ -89,7 +90,7 @@ def measure(batch: int, precision: str, repeats: int) -> dict:
   def transformer_vmap(o, k):
     # What a user's jax.vmap over patches makes of the per-patch query.
     aligned = jax.vmap(lambda a, b: st.aligned_patch(a, b, preset.use_reference_axis))(o, k)
-    indices, counts = jax.vmap(lambda a: st.voxel_query(a, preset))(aligned)
+    indices, counts = jax.vmap(lambda a: voxel_query.voxel_query(a, preset))(aligned)
     return st.spun_coordinates(aligned, indices, counts, preset)
 
   def network(s, x, y, z):

@@ -27,6 +27,7 @@ import numpy as np
 import spinnet_jax
 from spinnet_jax.descriptor import device_memory
 from spinnet_jax.descriptor import spatial_transformer as st
+from spinnet_jax.descriptor import voxel_query
 
 GOLDEN = pathlib.Path(__file__).resolve().parent.parent.parent / "shared" / "golden"
 
@@ -42,7 +43,7 @@ def parity(name: str, precision: str) -> str:
   with np.load(GOLDEN / f"spinnet_{name}_golden.npz") as f:
     g = {k: f[k] for k in ("patches", "aligned_points", "voxel_hit_count", "descriptor")}
   model = spinnet_jax.load_pretrained(name)
-  counts = np.asarray(jax.jit(jax.vmap(lambda a: st.voxel_query(a, model.preset)[1]))(
+  counts = np.asarray(jax.jit(jax.vmap(lambda a: voxel_query.voxel_query(a, model.preset)[1]))(
       g["aligned_points"]))
   same = int(np.all(counts == g["voxel_hit_count"], axis=1).sum())
   raw = spinnet_jax.describe_patches(g["patches"], model=model, normalize=False,

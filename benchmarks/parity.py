@@ -18,6 +18,7 @@ import numpy as np
 
 import spinnet_jax
 from spinnet_jax.descriptor import spatial_transformer as st
+from spinnet_jax.descriptor import voxel_query
 
 GOLDEN = pathlib.Path(__file__).resolve().parent.parent.parent / "shared" / "golden"
 
@@ -28,7 +29,7 @@ def main() -> None:
       g = {k: f[k] for k in f.files}
     model = spinnet_jax.load_pretrained(name)
     preset = model.preset
-    counts = np.asarray(jax.jit(jax.vmap(lambda a: st.voxel_query(a, preset)[1]))(
+    counts = np.asarray(jax.jit(jax.vmap(lambda a: voxel_query.voxel_query(a, preset)[1]))(
         g["aligned_points"]))
     same_counts = int(np.all(counts == g["voxel_hit_count"], axis=1).sum())
     volumes = jax.jit(jax.vmap(lambda a: st.spun_voxels(a, preset).reshape(preset.volume_shape)))(

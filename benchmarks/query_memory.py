@@ -20,9 +20,10 @@ def main() -> None:
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   from spinnet_jax.descriptor import presets, spatial_transformer  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import voxel_query
   preset = presets.get_preset("3dmatch")
-  for name, query in (("dense (GPU path)", spatial_transformer.voxel_query_dense),
-                      ("pruned (CPU path)", spatial_transformer.voxel_query_pruned)):
+  for name, query in (("dense (GPU path)", voxel_query.voxel_query_dense),
+                      ("pruned (CPU path)", voxel_query.voxel_query_pruned)):
     total = {}
     for batch in (2, 4):
       fn = jax.jit(jax.vmap(functools.partial(query, preset=preset, index_dtype=jnp.int16)))

@@ -62,11 +62,11 @@ def _torch_to_ours(state_dict: dict, like: dict) -> dict:
   """
   # pylint: disable=g-import-not-at-top
   from flax import nnx
-  from spinnet_jax.descriptor import checkpoints, network as network_lib
+  from spinnet_jax.descriptor import checkpoints, network as network_lib, torch_layout
   full = {k: np.asarray(state_dict.get(k, np.zeros_like(v)), np.float32) for k, v in like.items()}
   net = network_lib.unfilled_spinnet()
   state = nnx.state(net)
-  nnx.replace_by_pure_dict(state, network_lib.torch_state_dict_to_variables(full))
+  nnx.replace_by_pure_dict(state, torch_layout.torch_state_dict_to_variables(full))
   nnx.update(net, state)
   variables = checkpoints.network_variables(net)
   return {"params": _flat(variables["params"]), "batch_stats": _flat(variables["batch_stats"])}

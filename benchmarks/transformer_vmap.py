@@ -30,6 +30,7 @@ def main() -> None:
   import numpy as np  # pylint: disable=g-import-not-at-top
   from describe import OPTIONS, _patches, best_times  # pylint: disable=g-import-not-at-top
   from spinnet_jax.descriptor import spatial_transformer as st  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import voxel_query
   from spinnet_jax.descriptor.presets import get_preset  # pylint: disable=g-import-not-at-top
 
   preset = get_preset("3dmatch")
@@ -37,15 +38,15 @@ def main() -> None:
   keypoints = patches[:, -1]
   aligned = jax.jit(jax.vmap(lambda o, k: st.aligned_patch(o, k, True)))(
       patches - keypoints[:, None], keypoints)
-  kept = st._switch_keeping_pruning  # pylint: disable=protected-access
+  kept = voxel_query._switch_keeping_pruning  # pylint: disable=protected-access
   compiled = {}
   for name, switch in (("pruning kept", kept),
                        ("plain lax.switch", lambda i, b, *o: jax.lax.switch(i, b, *o))):
-    st._switch_keeping_pruning = switch  # pylint: disable=protected-access
-    fn = jax.jit(jax.vmap(lambda a: st.voxel_query_pruned(a, preset)),
+    voxel_query._switch_keeping_pruning = switch  # pylint: disable=protected-access
+    fn = jax.jit(jax.vmap(lambda a: voxel_query.voxel_query_pruned(a, preset)),
                  compiler_options=OPTIONS["ynn_off"])
     compiled[name] = fn.lower(aligned).compile()
-  st._switch_keeping_pruning = kept  # pylint: disable=protected-access
+  voxel_query._switch_keeping_pruning = kept  # pylint: disable=protected-access
   results = {name: c(aligned) for name, c in compiled.items()}
   for a, b in zip(*results.values()):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -12,14 +12,14 @@ network's `precision`: "float32" (the default, parity with the published model) 
 from __future__ import annotations
 
 import logging
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from spinnet_jax.descriptor import batching
 from spinnet_jax.descriptor import compilation
-from spinnet_jax.descriptor import device_memory
 from spinnet_jax.descriptor import input_checks
 from spinnet_jax.descriptor import model as model_lib
 from spinnet_jax.descriptor import network as network_lib
@@ -29,23 +29,13 @@ from spinnet_jax.descriptor import spatial_transformer
 from spinnet_jax.errors import InputError
 from spinnet_jax.descriptor.presets import Preset, get_preset
 from spinnet_jax.progress import progress_bar
+# The batching rules are part of the API's contract (tests and benchmarks read them here too).
+from spinnet_jax.descriptor.batching import (  # noqa: F401
+    DEFAULT_CPU_BATCH, cloud_rows, network_batch, neighbour_search)
 
 logger = logging.getLogger(__name__)
 
 ModelLike = Any  # a preset name, a checkpoint path, or a `SpinNetModel`
-# Peak memory per patch of the jitted pipeline is ~30 MB (3dmatch grid); this default keeps a
-# chunk within a few hundred MB on CPU. Accelerators get what their memory holds
-# (`device_memory.network_batch_size`).
-DEFAULT_CPU_BATCH = 8
-# Keypoints whose neighbour search runs at once (bit masks of N/8 bytes each).
-_SEARCH_CHUNK = 256
-
-
-def _default_batch_size(model: model_lib.SpinNetModel, precision: str) -> int:
-  """8 on CPU; on accelerators what the device's memory holds (`device_memory`)."""
-  if jax.default_backend() == "cpu":
-    return DEFAULT_CPU_BATCH
-  return device_memory.network_batch_size(model, precision)
 
 
 def _is_jax(x) -> bool:
@@ -56,94 +46,12 @@ def _is_traced(*xs) -> bool:
   return any(isinstance(leaf, jax.core.Tracer) for x in xs for leaf in jax.tree.leaves(x))
 
 
-def _round_up(value: int, multiple: int) -> int:
-  return -(-value // multiple) * multiple
-
-
-def network_batch(total: int, batch_size: int, num_devices: int = 1) -> int:
-  """Patches per network call for `total` patches: one compiled shape serves every chunk.
-
-  A call with more patches than `batch_size` runs full batches, its last one padded; a smaller
-  call pads only to the next power of two, so 24 patches at batch_size=300 run as 32 (a few
-  compiled sizes in all, not one per count). Sizes are multiples of the device count.
-  """
-  full = _round_up(batch_size, num_devices)
-  if total >= batch_size:
-    return full
-  return min(full, _round_up(1 << max(total - 1, 0).bit_length(), num_devices))
-
-
-def cloud_rows(num_points: int) -> int:
-  """Padded row count of a cloud for the neighbour search (a few compiled sizes in all)."""
-  if num_points <= patches_lib.CLOUD_BUCKET:
-    return max(32, 1 << (num_points - 1).bit_length())
-  return _round_up(num_points, patches_lib.CLOUD_BUCKET)
-
-
-def _run_network(model: model_lib.SpinNetModel, offsets_of: Callable[[int, int], np.ndarray],
-                 keypoints: np.ndarray, batch_size: int, progress,
-                 precision: compilation.Precision) -> np.ndarray:
-  """Raw descriptors of `keypoints.shape[0]` centred patches, in batches of one compiled shape.
-
-  `offsets_of(start, stop)` gives the (stop - start, n, 3) float32 offsets of those patches, so
-  only one batch of patches is held at a time.
-  """
-  total = keypoints.shape[0]
-  batch = network_batch(total, batch_size, len(jax.local_devices()))
-  out = np.empty((total, 32), np.float32)
-  for start in range(0, total, batch):
-    stop = min(start + batch, total)
-    chunk_offsets, chunk_keypoints = offsets_of(start, stop), keypoints[start:stop]
-    if stop - start < batch:  # pad the last chunk so its shape, and the program, stay fixed
-      pad = batch - (stop - start)
-      chunk_offsets = np.concatenate([chunk_offsets, np.repeat(chunk_offsets[:1], pad, 0)])
-      chunk_keypoints = np.concatenate([chunk_keypoints, np.repeat(chunk_keypoints[:1], pad, 0)])
-    out[start:stop] = np.asarray(model.describe_offsets(chunk_offsets, chunk_keypoints,
-                                                        precision=precision))[:stop - start]
-    progress.update(stop - start)
-  return out
-
-
 def _finish(raw: np.ndarray, normalize: bool, where: str) -> np.ndarray:
   bad = ~np.isfinite(raw).all(axis=1)
   if bad.any():
     raise FloatingPointError(f"Non-finite descriptors for {where} {np.flatnonzero(bad)[:5].tolist()}"
                              "; please report this with the input that caused it.")
   return np.asarray(model_lib.normalize(raw)) if normalize else raw
-
-
-_SEARCHES: dict = {}
-
-
-def neighbour_search(preset: Preset) -> compilation.Program:
-  """`(scanned, num_points, keypoints) -> (rows, counts)`, one program per preset and shape."""
-  if preset not in _SEARCHES:
-    _SEARCHES[preset] = compilation.Program(
-        lambda scanned, num, k: patches_lib.neighbour_rows(scanned, k, preset, num),
-        f"the neighbour search ({preset.name} preset)")
-  return _SEARCHES[preset]
-
-
-def _neighbours(cloud32: jax.Array, order: np.ndarray, local: np.ndarray, preset: Preset
-                ) -> tuple[np.ndarray, np.ndarray]:
-  """Cloud row indices (K, n) of every keypoint's patch (-1: the keypoint) and counts (K,)."""
-  num = local.shape[0]
-  scanned, num_points = patches_lib.pad_cloud(cloud32[order], cloud_rows(order.shape[0]))
-  search = neighbour_search(preset)
-  chunk = min(_SEARCH_CHUNK, 1 << max(num - 1, 0).bit_length())
-  indices = np.empty((num, preset.points_per_patch), np.int32)
-  counts = np.empty(num, np.int32)
-  for start in range(0, num, chunk):
-    stop = min(start + chunk, num)
-    queries = local[start:stop]
-    if stop - start < chunk:
-      queries = np.concatenate([queries, np.repeat(queries[:1], chunk - (stop - start), 0)])
-    rows, found = search(scanned, num_points, queries)
-    rows, found = np.asarray(rows)[:stop - start], np.asarray(found)[:stop - start]
-    indices[start:stop] = np.where(rows == patches_lib.KEYPOINT_ROW, -1,
-                                   order[np.maximum(rows, 0)])
-    counts[start:stop] = found
-  return indices, counts
 
 
 def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, *,
@@ -194,7 +102,7 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
   if batch_size is not None:
     input_checks.check_batch_size(batch_size)
   loaded = model_lib.load_pretrained(model)
-  batch_size = batch_size or _default_batch_size(loaded, precision)
+  batch_size = batch_size or batching.default_batch_size(loaded, precision)
   if _is_traced(points, keypoints, key, sensor):
     return pure_describe(loaded.graphdef, loaded.params, loaded.preset, points, keypoints,
                          jax.random.key(seed) if key is None else key, sensor=sensor,
@@ -219,7 +127,7 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
   cloud32 = jnp.asarray((cloud64 - origin).astype(np.float32))
   order = np.asarray(patches_lib.scan_order(
       cloud.shape[0], preset, jax.random.key(seed) if key is None else key))
-  indices, counts = _neighbours(cloud32, order, (queries64 - origin).astype(np.float32), preset)
+  indices, counts = batching.neighbours(cloud32, order, (queries64 - origin).astype(np.float32), preset)
   # Every keypoint's count is known before the network runs: the warnings cover all of them and
   # the error comes before any expensive work.
   input_checks.check_scale(cloud64, counts, preset)
@@ -232,7 +140,7 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
   progress = progress_bar(queries.shape[0], f"SpinNet ({preset.name})", "patch")
   try:
     # The network sees keypoints only through the axis orientation: relative to the sensor.
-    raw = _run_network(loaded, offsets_of, (queries64 - sensor64).astype(np.float32), batch_size,
+    raw = batching.run_network(loaded, offsets_of, (queries64 - sensor64).astype(np.float32), batch_size,
                        progress, precision)
   finally:
     progress.close()
@@ -277,8 +185,8 @@ def describe_patches(patches: np.ndarray | jax.Array, *, model: ModelLike = "3dm
   offsets = arr - keypoints[:, None, :]  # float32 subtraction, as the published model centres
   progress = progress_bar(arr.shape[0], f"SpinNet ({loaded.preset.name})", "patch")
   try:
-    raw = _run_network(loaded, lambda start, stop: offsets[start:stop], keypoints,
-                       batch_size or _default_batch_size(loaded, precision), progress,
+    raw = batching.run_network(loaded, lambda start, stop: offsets[start:stop], keypoints,
+                       batch_size or batching.default_batch_size(loaded, precision), progress,
                        precision)
   finally:
     progress.close()
@@ -413,6 +321,6 @@ def make_describe_fn(model: ModelLike = "3dmatch", *, normalize: bool = True,
   if batch_size is not None:
     input_checks.check_batch_size(batch_size)
   loaded = model_lib.load_pretrained(model)
-  return DescribeFn(loaded, normalize, batch_size or _default_batch_size(loaded, precision),
+  return DescribeFn(loaded, normalize, batch_size or batching.default_batch_size(loaded, precision),
                     precision)
 

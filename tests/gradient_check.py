@@ -42,6 +42,7 @@ import numpy as np
 import spinnet_jax
 from spinnet_jax.descriptor import patches as patches_lib
 from spinnet_jax.descriptor import spatial_transformer
+from spinnet_jax.descriptor import voxel_query
 
 STEPS = np.linspace(-1.0, 1.0, 21)  # finite differences w.r.t. the weights (test_gradients.py)
 _OTHERS_MOVE = 1e-7  # m: how far the turning reference axis may move the other points
@@ -171,7 +172,7 @@ class PointGradientCheck:
     self.rows = rows = np.asarray(rows[0])
     self.offsets = np.asarray(offsets[0], np.float64)
     self.aligned = aligned = np.asarray(aligned, np.float64)
-    self.centres = centres = spatial_transformer.voxel_centres(preset).astype(np.float64)
+    self.centres = centres = voxel_query.voxel_centres(preset).astype(np.float64)
     row_margin = np.empty(len(rows))
     near_rows, near_centres = [], []
     for start in range(0, len(rows), 128):

@@ -21,6 +21,7 @@ from helpers import random_model, small_preset, surface_cloud
 from spinnet_jax.descriptor import ball_query
 from spinnet_jax.descriptor import network as network_lib
 from spinnet_jax.descriptor import spatial_transformer as st
+from spinnet_jax.descriptor import voxel_query
 from spinnet_jax.descriptor.presets import get_preset
 
 
@@ -44,12 +45,12 @@ def _primitives(jaxpr) -> set[str]:
 def test_pruned_query_keeps_its_switch_under_vmap():
   preset = small_preset()
   aligned = _aligned_patches(preset, 3)
-  batched = jax.vmap(lambda a: st.voxel_query_pruned(a, preset))
+  batched = jax.vmap(lambda a: voxel_query.voxel_query_pruned(a, preset))
   # A batched lax.switch would become select_n over every branch; ours stays a conditional.
   assert "cond" in _primitives(jax.make_jaxpr(batched)(aligned).jaxpr)
   indices, counts = jax.jit(batched)(aligned)
   for i in range(aligned.shape[0]):
-    one_indices, one_counts = jax.jit(lambda a: st.voxel_query_pruned(a, preset))(aligned[i])
+    one_indices, one_counts = jax.jit(lambda a: voxel_query.voxel_query_pruned(a, preset))(aligned[i])
     np.testing.assert_array_equal(counts[i], one_counts)
     np.testing.assert_array_equal(indices[i], one_indices)
 
@@ -57,9 +58,9 @@ def test_pruned_query_keeps_its_switch_under_vmap():
 def test_pruned_query_survives_nested_vmap():
   preset = small_preset()
   aligned = _aligned_patches(preset, 4).reshape(2, 2, preset.points_per_patch, 3)
-  nested = jax.jit(jax.vmap(jax.vmap(lambda a: st.voxel_query_pruned(a, preset))))
+  nested = jax.jit(jax.vmap(jax.vmap(lambda a: voxel_query.voxel_query_pruned(a, preset))))
   _, counts = nested(aligned)
-  flat = jax.jit(jax.vmap(lambda a: st.voxel_query_pruned(a, preset)))
+  flat = jax.jit(jax.vmap(lambda a: voxel_query.voxel_query_pruned(a, preset)))
   np.testing.assert_array_equal(counts.reshape(4, -1), flat(aligned.reshape(4, -1, 3))[1])
 
 
@@ -68,8 +69,8 @@ def test_dense_query_equals_pruned_on_golden_patches(golden):
   g = golden("3dmatch")
   preset = get_preset("3dmatch")
   aligned = jnp.asarray(g["aligned_points"][:2])
-  dense = jax.jit(jax.vmap(lambda a: st.voxel_query_dense(a, preset)))(aligned)
-  pruned = jax.jit(jax.vmap(lambda a: st.voxel_query_pruned(a, preset)))(aligned)
+  dense = jax.jit(jax.vmap(lambda a: voxel_query.voxel_query_dense(a, preset)))(aligned)
+  pruned = jax.jit(jax.vmap(lambda a: voxel_query.voxel_query_pruned(a, preset)))(aligned)
   np.testing.assert_array_equal(dense[1], g["voxel_hit_count"][:2].astype(np.int32))
   np.testing.assert_array_equal(dense[1], pruned[1])
   np.testing.assert_array_equal(dense[0], pruned[0])
@@ -108,7 +109,7 @@ def test_voxel_lookup_int16_indices_equal_the_int32_query():
   assert indices.dtype == jnp.int16
   aligned_again = jax.vmap(lambda o, k: st.aligned_patch(o, k, preset.use_reference_axis))(
       aligned, keypoints)
-  wide = jax.jit(jax.vmap(lambda a: st.voxel_query(a, preset)))(aligned_again)
+  wide = jax.jit(jax.vmap(lambda a: voxel_query.voxel_query(a, preset)))(aligned_again)
   assert wide[0].dtype == jnp.int32
   np.testing.assert_array_equal(indices, wide[0])
   np.testing.assert_array_equal(counts, wide[1])

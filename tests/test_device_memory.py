@@ -11,6 +11,7 @@ from helpers import random_model, small_preset
 from spinnet_jax.descriptor import device_memory
 from spinnet_jax.descriptor import programs
 from spinnet_jax.descriptor import spatial_transformer
+from spinnet_jax.descriptor import voxel_query
 from spinnet_jax.descriptor.presets import get_preset
 
 GiB, MiB = 2**30, 2**20
@@ -78,7 +79,7 @@ def test_measured_cost_predicts_a_larger_batch():
 
 def test_the_dense_query_keeps_its_temporaries_per_patch_small():
   preset = get_preset("3dmatch")
-  query = jax.jit(jax.vmap(lambda a: spatial_transformer.voxel_query_dense(a, preset, jnp.int16)))
+  query = jax.jit(jax.vmap(lambda a: voxel_query.voxel_query_dense(a, preset, jnp.int16)))
   temps = [query.lower(jax.ShapeDtypeStruct((b, preset.points_per_patch, 3), jnp.float32))
            .compile().memory_analysis().temp_size_in_bytes for b in (1, 2)]
   assert temps[1] - temps[0] < 32 * MiB, temps  # was 239 MiB before the voxel blocks

@@ -15,6 +15,7 @@ from flax import nnx
 
 import spinnet_jax
 from spinnet_jax.descriptor import spatial_transformer as st
+from spinnet_jax.descriptor import voxel_query
 from spinnet_jax.descriptor.presets import get_preset
 
 SETTINGS = [("3dmatch", "3dmatch"), ("eth", "eth"), ("kitti", "kitti")]
@@ -53,13 +54,13 @@ def _descriptors_from_aligned(model, aligned: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("name,preset", SETTINGS)
 def test_voxel_centres_are_bit_exact(golden, name, preset):
-  np.testing.assert_array_equal(st.voxel_centres(get_preset(preset)), golden(name)["voxel_centers"])
+  np.testing.assert_array_equal(voxel_query.voxel_centres(get_preset(preset)), golden(name)["voxel_centers"])
 
 
 @pytest.mark.parametrize("name,preset", SETTINGS)
 def test_voxel_query_reproduces_every_hit_count_and_index(golden, name, preset):
   g = golden(name)
-  query = jax.jit(jax.vmap(lambda a: st.voxel_query(a, get_preset(preset))))
+  query = jax.jit(jax.vmap(lambda a: voxel_query.voxel_query(a, get_preset(preset))))
   indices, counts = query(jnp.asarray(g["aligned_points"]))
   # Uncapped hit counts of all 48 patches: ball membership is reproduced exactly.
   np.testing.assert_array_equal(np.asarray(counts), g["voxel_hit_count"].astype(np.int32))

@@ -13,6 +13,7 @@ import pytest
 
 from spinnet_jax import io
 from spinnet_jax.registration import alignment, metrics, pipeline
+from spinnet_jax.registration import clouds as clouds_lib
 from spinnet_jax.cli import register as cli
 from spinnet_jax.datasets.base import random_rotation
 
@@ -211,12 +212,12 @@ def test_register_failure_exits_1_with_advice(tmp_path, shared_dir, weights_home
 
 def test_register_function_errors(cloud):
   with pytest.raises(ValueError, match="one file cannot hold"):
-    pipeline._keypoint_pair(__file__, cloud, cloud, 0)  # pylint: disable=protected-access
+    clouds_lib.keypoint_pair(__file__, cloud, cloud, 0)
   with pytest.raises(ValueError, match="spec string"):
-    pipeline._keypoint_pair(5, cloud, cloud, 0)  # pylint: disable=protected-access
+    clouds_lib.keypoint_pair(5, cloud, cloud, 0)
   with pytest.raises(ValueError, match="sensor must be"):
-    pipeline._sensors([1.0, 2.0])  # pylint: disable=protected-access
-  both = pipeline._sensors([1.0, 2.0, 3.0])  # pylint: disable=protected-access
+    clouds_lib.sensors([1.0, 2.0])
+  both = clouds_lib.sensors([1.0, 2.0, 3.0])
   np.testing.assert_array_equal(both[0], both[1])
 
 

@@ -30,7 +30,9 @@ from spinnet_jax.descriptor import presets
 from spinnet_jax.datasets.base import DatasetLayoutError
 from spinnet_jax.training import defaults as base
 from spinnet_jax.training import data as data_lib
+from spinnet_jax.training import fragments as fragments_lib
 from spinnet_jax.training import loop
+from spinnet_jax.training import inputs
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 # Elevation > 8 rings: the last (dilation 16) convolution must see more than zero padding.
@@ -118,7 +120,7 @@ def tiny_config(root: pathlib.Path, cache: pathlib.Path, **overrides) -> ml_coll
 
 
 def test_pairs_overlap_and_cache(dataset_root, tmp_path):
-  dataset = data_lib.ThreeDMatchFragments(dataset_root, ["scene_a"], cache_dir=tmp_path)
+  dataset = fragments_lib.ThreeDMatchFragments(dataset_root, ["scene_a"], cache_dir=tmp_path)
   assert dataset.pairs and all(p.overlap > 0.3 for p in dataset.pairs)
   assert len(list(tmp_path.glob("scene_a-*.json"))) == 1
   pair = dataset.pairs[0]
@@ -127,12 +129,12 @@ def test_pairs_overlap_and_cache(dataset_root, tmp_path):
   moved = source @ pair.transform[:3, :3].T + pair.transform[:3, 3]
   near = np.min(np.linalg.norm(moved[:200, None] - target[None], axis=-1), axis=1)
   assert np.mean(near < 0.03) > 0.3  # the ground truth aligns the fragments
-  again = data_lib.ThreeDMatchFragments(dataset_root, ["scene_a"], cache_dir=tmp_path)
+  again = fragments_lib.ThreeDMatchFragments(dataset_root, ["scene_a"], cache_dir=tmp_path)
   assert [p.name for p in again.pairs] == [p.name for p in dataset.pairs]
 
 
 def test_batches_are_deterministic_and_positives_correspond(dataset_root, tmp_path):
-  dataset = data_lib.ThreeDMatchFragments(dataset_root, ["scene_a"], cache_dir=tmp_path)
+  dataset = fragments_lib.ThreeDMatchFragments(dataset_root, ["scene_a"], cache_dir=tmp_path)
   batches = data_lib.PatchBatches(dataset, TINY_PRESET, batch_size=4, pairs_per_batch=2, seed=5)
   first, again = batches.batch(3), batches.batch(3)
   chex.assert_trees_all_equal(first, again)
@@ -228,7 +230,7 @@ def test_wrong_layout_names_what_is_missing(tmp_path):
     loop.train_and_evaluate(tiny_config(tmp_path / "nowhere", tmp_path / "cache"),
                             tmp_path / "run")
   with pytest.raises(DatasetLayoutError, match="holds 0 fragment files"):
-    data_lib.ThreeDMatchFragments(tmp_path / "data", ["scene_a"], cache_dir=tmp_path)
+    fragments_lib.ThreeDMatchFragments(tmp_path / "data", ["scene_a"], cache_dir=tmp_path)
 
 
 def test_missing_pose_and_unreadable_fragment_name_the_file(dataset_root, tmp_path):
@@ -236,11 +238,11 @@ def test_missing_pose_and_unreadable_fragment_name_the_file(dataset_root, tmp_pa
   write_scene(root, "scene_a", 1, [(0.9, 0.9), (1.3, 0.9)])
   (root / "scene_a" / "cloud_bin_1.info.txt").unlink()
   with pytest.raises(DatasetLayoutError, match=r"No pose for fragment .*cloud_bin_1"):
-    data_lib.ThreeDMatchFragments(root, ["scene_a"], cache_dir=tmp_path)
+    fragments_lib.ThreeDMatchFragments(root, ["scene_a"], cache_dir=tmp_path)
   write_scene(root, "scene_b", 2, [(0.9, 0.9), (1.3, 0.9)])
   (root / "scene_b" / "cloud_bin_0.npz").write_bytes(b"not a zip archive")
   with pytest.raises(Exception, match=r"scene_b/cloud_bin_0\.npz"):
-    data_lib.ThreeDMatchFragments(root, ["scene_b"], cache_dir=tmp_path)
+    fragments_lib.ThreeDMatchFragments(root, ["scene_b"], cache_dir=tmp_path)
 
 
 def test_scene_without_overlapping_pairs_is_an_error(tmp_path):
@@ -340,7 +342,7 @@ def test_kitti_layout_batches_rotate_about_z_only(tmp_path):
   config = tiny_config(root, tmp_path / "cache", **{"data.dataset": "kitti",
                                                      "data.train_sequences": (0,),
                                                      "data.val_sequences": (0,)})
-  train, _ = loop.build_datasets(config)
+  train, _ = inputs.build_datasets(config)
   assert [p.name for p in train.pairs] == ["00/000000->000010"]
   preset = presets.get_preset("kitti").replace(name="tiny_kitti", elevation_rings=10,
                                                azimuth_sectors=8, points_per_voxel=4,
@@ -410,7 +412,7 @@ def test_3dmatch_config_batches_span_the_pairs_as_published(dataset_root, tmp_pa
   d = config.data
   assert (config.batch_size, d.batch_mode, d.anchors_per_pair, d.pool_pairs) == (76, "pool", 20,
                                                                                  2000)
-  dataset = data_lib.ThreeDMatchFragments(dataset_root, ["scene_a", "scene_b"],
+  dataset = fragments_lib.ThreeDMatchFragments(dataset_root, ["scene_a", "scene_b"],
                                           cache_dir=tmp_path)
   batches = data_lib.PatchBatches(
       dataset, TINY_PRESET, batch_size=config.batch_size, pairs_per_batch=d.pairs_per_batch,
@@ -494,7 +496,7 @@ def test_validation_runs_once_per_epoch_and_snapshots_every_half_epoch(dataset_r
 
 
 def test_anchors_of_a_pair_are_distinct_even_when_it_has_few(dataset_root, tmp_path):
-  dataset = data_lib.ThreeDMatchFragments(dataset_root, ["scene_a"], cache_dir=tmp_path)
+  dataset = fragments_lib.ThreeDMatchFragments(dataset_root, ["scene_a"], cache_dir=tmp_path)
   batches = data_lib.PatchBatches(dataset, TINY_PRESET, batch_size=4, pairs_per_batch=2, seed=0)
   pair = min(dataset.pairs, key=lambda p: p.overlap)
   source = batches.fragment(pair.source_key)

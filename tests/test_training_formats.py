@@ -20,6 +20,7 @@ import pytest
 import helpers
 from spinnet_jax.errors import InputError
 from spinnet_jax.training import data as data_lib
+from spinnet_jax.training import fragments as fragments_lib
 from spinnet_jax.training import loop, patch_files, predator
 from test_training import REPO, TINY_PRESET, _step_variables, tiny_config, write_tiny_dataset
 
@@ -31,7 +32,7 @@ def raw(tmp_path_factory):
   """(raw fragment root, overlap cache, {split: ThreeDMatchFragments})."""
   root = write_tiny_dataset(tmp_path_factory.mktemp("raw"))
   cache = tmp_path_factory.mktemp("overlap")
-  return root, cache, {split: data_lib.ThreeDMatchFragments(root, scenes, cache_dir=cache)
+  return root, cache, {split: fragments_lib.ThreeDMatchFragments(root, scenes, cache_dir=cache)
                        for split, scenes in SCENES.items()}
 
 

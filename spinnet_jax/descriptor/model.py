@@ -21,6 +21,7 @@ from spinnet_jax.descriptor import compilation
 from spinnet_jax.descriptor import network as network_lib
 from spinnet_jax.descriptor import presets as presets_lib
 from spinnet_jax.descriptor import programs
+from spinnet_jax.descriptor import torch_layout
 from spinnet_jax.weights import torch_checkpoint
 from spinnet_jax.weights import released as weights_lib
 from spinnet_jax.errors import InputError
@@ -131,7 +132,7 @@ def network_from_state_dict(state_dict: dict) -> network_lib.SpinNet:
   """A SpinNet in inference mode holding the tensors of an official PyTorch state dict."""
   network = network_lib.unfilled_spinnet()
   state = nnx.state(network)
-  nnx.replace_by_pure_dict(state, network_lib.torch_state_dict_to_variables(state_dict))
+  nnx.replace_by_pure_dict(state, torch_layout.torch_state_dict_to_variables(state_dict))
   nnx.update(network, state)
   network.eval()
   return network

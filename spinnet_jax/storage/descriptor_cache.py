@@ -34,10 +34,11 @@ _PACKAGE = pathlib.Path(__file__).resolve().parent.parent  # spinnet_jax/, this 
 # the whole package (safe, if it invalidates more often).
 _CODE_FOR_BACKEND = {
     # compilation.py: the XLA options of each precision change how the arithmetic is rounded.
-    "spinnet": ("api.py", "descriptor/ball_query.py", "descriptor/compilation.py",
-                "descriptor/model.py", "descriptor/network.py", "descriptor/patches.py",
-                "descriptor/presets.py", "descriptor/programs.py",
-                "descriptor/spatial_transformer.py", "weights/torch_checkpoint.py"),
+    "spinnet": ("api.py", "descriptor/ball_query.py", "descriptor/batching.py",
+                "descriptor/compilation.py", "descriptor/model.py", "descriptor/network.py",
+                "descriptor/patches.py", "descriptor/presets.py", "descriptor/programs.py",
+                "descriptor/spatial_transformer.py", "descriptor/torch_layout.py",
+                "descriptor/voxel_query.py", "weights/torch_checkpoint.py"),
     "fpfh": ("registration/alignment.py",),
 }
 

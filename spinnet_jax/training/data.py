@@ -1,10 +1,8 @@
-"""Training batches from a raw data-set layout: pairs, overlap cache, anchors, patches, prefetch.
+"""Training batches from a list of pairs with ground truth: anchors, patches, prefetch.
 
-A training set is a list of `FragmentPair`s with ground truth (x_target = T x_source). For
-3DMatch they come from the raw fragment layout, `<root>/<scene>/cloud_bin_<i>.{ply,npz,...}` with
-a pose per fragment (`cloud_bin_<i>.info.txt` or `cloud_bin_<i>.pose.npy`, also under
-`<scene>/seq-XX/`): every pair of a scene whose overlap exceeds 30% (computed once with a progress
-bar and cached). KITTI uses the odometry layout and its pairs 10 m apart. Anchors are drawn from the overlap of
+A training set is a list of `FragmentPair`s with ground truth (x_target = T x_source): for 3DMatch
+from the raw fragment layout (`spinnet_jax.training.fragments`, every pair above 30 % overlap),
+for KITTI the odometry layout and its pairs 10 m apart. Anchors are drawn from the overlap of
 the source fragment, their positives at the ground-truth corresponding point of the target
 fragment, which is rotated about its origin by a random rotation (SO(3); KITTI: about Z). Batches
 come in two modes: "pool", the published trainer's (fixed anchors per pair, shuffled pools of
@@ -19,141 +17,21 @@ from __future__ import annotations
 import collections
 import functools
 import hashlib
-import json
-import logging
-import os
-import pathlib
 import queue
 import threading
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator
 
 import jax
 import numpy as np
 import open3d as o3d
-import tqdm
 
-from spinnet_jax import files
-from spinnet_jax.storage import io
 from spinnet_jax.descriptor import patches as patches_lib
 from spinnet_jax.descriptor import presets
-from spinnet_jax.datasets.base import (DatasetLayoutError, FragmentPair, RegistrationDataset,
-                                       random_rotation)
-from spinnet_jax.datasets.threedmatch import read_fragment_pose, scene_fragments
+from spinnet_jax.datasets.base import FragmentPair, RegistrationDataset, random_rotation
 from spinnet_jax.errors import InputError
 from spinnet_jax.training import pool as pool_lib
 
-logger = logging.getLogger(__name__)
-
-_OVERLAP_CACHE_VERSION = 1
 Batch = dict[str, np.ndarray]
-
-
-def _voxel_points(points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
-  cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-  return cloud.voxel_down_sample(voxel) if voxel > 0 else cloud
-
-
-class ThreeDMatchFragments(RegistrationDataset):
-  """3DMatch-style training pairs from raw fragments with per-fragment poses.
-
-  Pairs (i < j) of a scene whose overlap (the share of fragment i's points, voxel-downsampled at
-  `overlap_radius`, that have a point of fragment j within `overlap_radius` in the scene frame,
-  the published `cal_overlap.py` measure) exceeds `min_overlap`. Overlaps are cached in
-  `cache_dir`, keyed by the fragment files (names, sizes, modification times) and the settings.
-  """
-
-  name = "3dmatch_train"
-
-  def __init__(self, root, scenes: Sequence[str], *, min_overlap: float = 0.3,
-               overlap_radius: float = 0.03, cache_dir=None, seed: int = 0):
-    self.root = pathlib.Path(root)
-    if not self.root.is_dir():
-      raise DatasetLayoutError(f"3DMatch training data not found: {self.root} is not a folder. "
-                               "Expected <root>/<scene>/cloud_bin_<i>.ply (or .npz) with "
-                               "cloud_bin_<i>.info.txt or cloud_bin_<i>.pose.npy beside each.")
-    missing = [s for s in scenes if not (self.root / s).is_dir()]
-    if missing:
-      present = sorted(p.name for p in self.root.iterdir() if p.is_dir())[:12]
-      raise DatasetLayoutError(f"{self.root} lacks the scene folders {missing}; it has "
-                               f"{present}. Set --config.data.train_scenes/val_scenes to the "
-                               "scenes you have, or point --config.data.root at the 3DMatch "
-                               "training fragments (<root>/<scene>/cloud_bin_<i>.ply).")
-    self.min_overlap = float(min_overlap)
-    self.overlap_radius = float(overlap_radius)
-    self.cache_dir = pathlib.Path(cache_dir) if cache_dir else _default_cache_dir()
-    self.files: dict[tuple[str, str], pathlib.Path] = {}
-    self.poses: dict[tuple[str, str], np.ndarray] = {}
-    pairs = []
-    for scene in scenes:
-      fragments = scene_fragments(self.root / scene)
-      if len(fragments) < 2:
-        raise DatasetLayoutError(f"Scene {self.root / scene} holds {len(fragments)} fragment "
-                                 "files (cloud_bin_<i>.ply/.npz/...); a training scene needs at "
-                                 "least two.")
-      for name, path in fragments.items():
-        self.files[(scene, name)] = path
-        self.poses[(scene, name)] = read_fragment_pose(path.with_suffix(""))
-      overlaps = self._scene_overlaps(scene, fragments)
-      kept = [(key, ratio) for key, ratio in overlaps.items() if ratio > self.min_overlap]
-      if not kept:
-        best = max(overlaps.items(), key=lambda kv: kv[1], default=(("-", "-"), 0.0))
-        raise InputError(f"Scene {self.root / scene} has no fragment pair with overlap above "
-                         f"{self.min_overlap:.0%} (best: {best[0][0]} / {best[0][1]} at "
-                         f"{best[1]:.1%}); drop it from the scene list or check its poses.")
-      for (first, second), ratio in kept:
-        transform = np.linalg.inv(self.poses[(scene, second)]) @ self.poses[(scene, first)]
-        pairs.append(FragmentPair(scene=scene, source=first, target=second, transform=transform,
-                                  overlap=ratio))
-    super().__init__(pairs, seed=seed)
-
-  def load_points(self, key):
-    return io.read_point_cloud(self.files[key])
-
-  def _cache_path(self, scene: str, fragments: dict[str, pathlib.Path]) -> pathlib.Path:
-    digest = hashlib.sha256()
-    digest.update(json.dumps([_OVERLAP_CACHE_VERSION, str(self.root.resolve()), scene,
-                              self.overlap_radius]).encode())
-    for name, path in fragments.items():
-      stat = path.stat()
-      digest.update(f"{name}:{stat.st_size}:{stat.st_mtime_ns}".encode())
-    return self.cache_dir / f"{scene}-{digest.hexdigest()[:16]}.json"
-
-  def _scene_overlaps(self, scene, fragments) -> dict[tuple[str, str], float]:
-    cache = self._cache_path(scene, fragments)
-    if cache.exists():
-      stored = json.loads(cache.read_text())
-      return {tuple(k.split("|")): v for k, v in stored["overlaps"].items()}
-    clouds, boxes = {}, {}
-    for name, path in fragments.items():
-      pose = self.poses[(scene, name)]
-      world = io.read_point_cloud(path) @ pose[:3, :3].T + pose[:3, 3]
-      clouds[name] = _voxel_points(world, self.overlap_radius)
-      boxes[name] = (world.min(axis=0) - self.overlap_radius, world.max(axis=0) + self.overlap_radius)
-    names = list(fragments)
-    candidates = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]
-                  if np.all(boxes[a][0] <= boxes[b][1]) and np.all(boxes[b][0] <= boxes[a][1])]
-    overlaps = {}
-    for a, b in tqdm.tqdm(candidates, desc=f"overlap {scene}", disable=None, leave=False):
-      distances = np.asarray(clouds[a].compute_point_cloud_distance(clouds[b]))
-      overlaps[(a, b)] = float(np.mean(distances < self.overlap_radius))
-    logger.info("%s: %d fragments, %d of %d pairs above %.0f%% overlap (cached in %s).", scene,
-                 len(names), sum(v > self.min_overlap for v in overlaps.values()),
-                 len(names) * (len(names) - 1) // 2, 100 * self.min_overlap, cache)
-    files.write_json(cache, {"version": _OVERLAP_CACHE_VERSION, "scene": scene,
-                             "overlap_radius": self.overlap_radius,
-                             "overlaps": {f"{a}|{b}": v for (a, b), v in overlaps.items()}},
-                     indent=1)
-    return overlaps
-
-  def describe(self) -> dict[str, Any]:
-    return {"dataset": self.name, "root": str(self.root), "scenes": self.scenes,
-            "min_overlap": self.min_overlap, "overlap_radius": self.overlap_radius,
-            "num_pairs": len(self.pairs)}
-
-
-def _default_cache_dir() -> pathlib.Path:
-  home = os.environ.get("SPINNET_JAX_HOME") or "~/.cache/spinnet_jax"
-  return pathlib.Path(home).expanduser() / "overlap"
 
 
 def pairs_manifest(dataset: RegistrationDataset) -> dict[str, Any]:

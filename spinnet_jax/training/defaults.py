@@ -1,7 +1,7 @@
 """The default training configuration every `configs/*.py` file starts from.
 
 All durations are in epochs (or an explicit step count) and are turned into optimiser steps in
-one place, `loop.training_duration`. An epoch visits every training pair once. With
+one place, `inputs.training_duration`. An epoch visits every training pair once. With
 data.batch_mode 'pairs' it has ceil(num_train_pairs / data.pairs_per_batch) steps, each drawing
 batch_size / pairs_per_batch anchors from each of its pairs; with 'pool' (the published trainer)
 num_train_pairs * data.anchors_per_pair // batch_size steps of patches mixed across pairs.
