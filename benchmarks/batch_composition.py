@@ -1,11 +1,11 @@
 """How many fragment pairs a training batch spans, published 'pool' batches against 'pairs'.
 
 Prints (1) the spans of every batch of one epoch on the tiny raw-layout fixture of
-tests/test_training.py (scenes scene_a and scene_b), with configs/3dmatch.py's data settings and
-with `--config.data.batch_mode=pairs`; (2) the spans at the published 3DMatch size, from the
-schedule alone: 705,940 patches = 35,297 pairs x 20 (the released patch files: 17 of 40,000
-patches and one of 25,940, as reported in QingyongHu/SpinNet issues 11 and 30), pools of 2000
-pairs, batch 76, training (shuffled) and validation (not shuffled).
+tests/training/test_training.py (scenes scene_a and scene_b), with configs/3dmatch.py's data
+settings and with `--config.data.batch_mode=pairs`; (2) the spans at the published 3DMatch size,
+from the schedule alone: 705,940 patches = 35,297 pairs x 20 (the released patch files: 17 of 40,000
+patches and one of 25,940, as reported in QingyongHu/SpinNet issues 11 and 30), pools of 2000 pairs,
+batch 76, training (shuffled) and validation (not shuffled).
 
 Run:  python benchmarks/batch_composition.py
 """
@@ -34,7 +34,7 @@ def main() -> None:
   sys.path.insert(0, str(ROOT / "tests"))
   from spinnet_jax.training import data as data_lib  # pylint: disable=g-import-not-at-top
   from spinnet_jax.training import pool  # pylint: disable=g-import-not-at-top
-  fixture = _load(ROOT / "tests" / "test_training.py", "fixture")
+  fixture = _load(ROOT / "tests" / "training" / "test_training.py", "fixture")
   config = _load(ROOT / "configs" / "3dmatch.py", "config_3dmatch").get_config()
   d = config.data
   with tempfile.TemporaryDirectory() as tmp:

@@ -1,10 +1,10 @@
 """Fault injection: damages checkpoints, clouds, caches and the weights cache, and grades each.
 
-Trains a tiny run (the fixtures of tests/test_training.py: steps 2 and 4, a minute or two on 2
-cores), then injects every fault of issue 12 into copies of it, into a real 3DMatch fragment and
-a real KITTI scan (../shared/data), into an evaluation cache and into a weights cache, and prints
-one line per fault: `caught` (a clear error naming the file and the fix), `recovered` (handled:
-fell back, recomputed or cleaned up, with a warning, nothing lost) or `silent` (used as if
+Trains a tiny run (the fixtures of tests/training/test_training.py: steps 2 and 4, a minute or two
+on 2 cores), then injects every fault of issue 12 into copies of it, into a real 3DMatch fragment
+and a real KITTI scan (../shared/data), into an evaluation cache and into a weights cache, and
+prints one line per fault: `caught` (a clear error naming the file and the fix), `recovered`
+(handled: fell back, recomputed or cleaned up, with a warning, nothing lost) or `silent` (used as if
 nothing were wrong: a defect). Exits 1 if any line is silent.
 
 Run:  python benchmarks/faults.py [--shared ../shared] [--scratch /tmp/faults]
@@ -31,7 +31,7 @@ import traceback
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "tests" / "training")]
 
 # pylint: disable=g-import-not-at-top,wrong-import-position
 import fault_injection as faults

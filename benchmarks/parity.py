@@ -3,8 +3,8 @@
 For each golden file (3dmatch, eth, kitti) prints: voxel hit counts identical (patches), the
 largest descriptor difference from the golden aligned points, and from the raw patches (own
 reference axis) the axis difference, the minimum cosine similarity and how many of the 48
-descriptors are within 1e-4. The tests in tests/test_parity.py assert the acceptance bounds;
-this prints the figures.
+descriptors are within 1e-4. The tests in tests/descriptor/test_parity.py assert the acceptance
+bounds; this prints the figures.
 
 Run:  python benchmarks/parity.py
 """

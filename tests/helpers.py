@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pathlib
 import pickle
 
 import chex
@@ -13,6 +14,9 @@ from flax import nnx
 from spinnet_jax.descriptor import model as model_lib
 from spinnet_jax.descriptor import network as network_lib
 from spinnet_jax.descriptor.presets import Preset, get_preset
+
+# The repository's root, for test files in any folder under tests/ (helpers.py stays in tests/).
+REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
 def small_preset(base: str = "3dmatch", **changes) -> Preset:

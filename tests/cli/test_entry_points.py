@@ -4,7 +4,6 @@ plain log lines, --scale, and the checkout's ignores and README (issue 20's fric
 from __future__ import annotations
 
 import os
-import pathlib
 import re
 import subprocess
 import sys
@@ -14,8 +13,8 @@ import pytest
 
 from spinnet_jax.registration import metrics
 from spinnet_jax.cli import register as cli
+from helpers import REPO_ROOT as REPO
 
-REPO = pathlib.Path(__file__).resolve().parent.parent
 ABSL_LINE = re.compile(r"^[IWEF]\d{4} \d\d:\d\d:\d\d\.\d+ +\d+ \S+:\d+\]")
 PLAIN_LINE = re.compile(r"^\d\d:\d\d:\d\d (INFO|WARNING|ERROR|DEBUG) \S")
 

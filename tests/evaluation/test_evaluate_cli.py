@@ -11,7 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-REPO = pathlib.Path(__file__).resolve().parent.parent
+from helpers import REPO_ROOT as REPO
+
 NOISE = ("Traceback", "Unable to initialize backend", "font cache")
 
 

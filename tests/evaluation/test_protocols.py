@@ -10,6 +10,7 @@ import pytest
 from spinnet_jax.evaluation import protocols, report, runner
 from spinnet_jax.registration import alignment, metrics, ransac
 from spinnet_jax.datasets.base import FragmentPair, RegistrationDataset
+from helpers import REPO_ROOT
 
 
 def _rigid(yaw: float, translation) -> np.ndarray:
@@ -72,9 +73,8 @@ def test_published_rules_per_data_set():
 def test_no_claim_of_exactness_where_differences_remain():
   """README, --help and the protocol docstrings may say "exactly" of `published` only if
   DIFFERENCES were empty."""
-  import pathlib  # pylint: disable=g-import-not-at-top
   assert protocols.DIFFERENCES  # so no text may claim it
-  root = pathlib.Path(__file__).resolve().parent.parent
+  root = REPO_ROOT
   for path in ("README.md", "evaluate.py", "spinnet_jax/evaluation/protocols.py",
                "spinnet_jax/evaluation/runner.py", "spinnet_jax/registration/ransac.py"):
     text = (root / path).read_text()

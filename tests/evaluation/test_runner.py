@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import pathlib
 import subprocess
 import sys
 
@@ -16,8 +15,7 @@ from spinnet_jax.evaluation import protocols, report, runner
 from spinnet_jax.registration import metrics, verdict
 from spinnet_jax.datasets.base import FragmentPair, RegistrationDataset, RotatedDataset
 from spinnet_jax.datasets import synthetic
-
-REPO = pathlib.Path(__file__).resolve().parent.parent
+from helpers import REPO_ROOT as REPO
 
 
 def _transform(rotation=np.eye(3), translation=(0.0, 0.0, 0.0)):

@@ -15,7 +15,8 @@ import dataclasses
 import pathlib
 import re
 
-REPO = pathlib.Path(__file__).resolve().parent.parent
+from helpers import REPO_ROOT as REPO
+
 PACKAGE = REPO / "spinnet_jax"
 
 # Lowest first. A unit may import its own modules and any unit of a lower layer, nothing else.

@@ -23,13 +23,14 @@ import pytest
 import spinnet_jax
 from spinnet_jax.descriptor import compilation
 from helpers import random_model, small_preset, surface_cloud
+from helpers import REPO_ROOT as REPO
 
-REPO = pathlib.Path(__file__).resolve().parent.parent
 PRESET = small_preset("3dmatch", points_per_patch=256)
 
 
 def _run(script: str, **env) -> dict:
-  env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "tests")]), **env)
+  env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "tests"),
+                                                    str(REPO / "tests" / "training")]), **env)
   result = subprocess.run([sys.executable, "-c", textwrap.dedent(script)], env=env,
                           capture_output=True, text=True, timeout=900, check=False, cwd=REPO)
   assert result.returncode == 0, result.stderr[-3000:]

@@ -15,6 +15,7 @@ from spinnet_jax import io
 from spinnet_jax.registration import alignment, metrics, pipeline
 from spinnet_jax.cli import register as cli
 from spinnet_jax.datasets.base import random_rotation
+from helpers import REPO_ROOT
 
 REDKITCHEN = "data/3dmatch/fragments_2p5cm/7-scenes-redkitchen"
 
@@ -112,7 +113,7 @@ def _run_register(*args):
 def test_benchmarks_run_modules_that_exist():
   # benchmarks/faults.py once ran `-m spinnet_jax.register` after the command had moved
   # (spinnet_jax.register is now a function): the import error was graded as a silent fault.
-  benchmarks = pathlib.Path(__file__).resolve().parent.parent / "benchmarks"
+  benchmarks = REPO_ROOT / "benchmarks"
   modules = {m for path in benchmarks.glob("*.py")
              for m in re.findall(r'"-m",\s*"([\w.]+)"', path.read_text())}
   assert "spinnet_jax.cli.register" in modules

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import pathlib
-
 import ml_collections
 import numpy as np
 import optax
 import pytest
 
 from spinnet_jax.training import optim
+from helpers import REPO_ROOT
 
 
 def _optim_config(**overrides) -> ml_collections.ConfigDict:
@@ -87,7 +86,7 @@ def test_unknown_schedule_is_refused():
 
 def _config_file(name: str):
   import importlib.util  # pylint: disable=g-import-not-at-top
-  path = pathlib.Path(__file__).resolve().parent.parent / "configs" / f"{name}.py"
+  path = REPO_ROOT / "configs" / f"{name}.py"
   spec = importlib.util.spec_from_file_location(f"config_{name}", path)
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
@@ -110,7 +109,7 @@ def test_published_configs_print_the_spec_schedule():
 
 def test_train_py_rejects_a_misspelt_override():
   import subprocess, sys  # pylint: disable=g-import-not-at-top,multiple-imports
-  repo = pathlib.Path(__file__).resolve().parent.parent
+  repo = REPO_ROOT
   result = subprocess.run([sys.executable, "train.py", "--config", "configs/smoke.py",
                            "--config.batch_szie=3"], cwd=repo, capture_output=True, text=True,
                           timeout=120, check=False)

@@ -9,14 +9,14 @@ after the steps and the BatchNorm running statistics with issue 26's bounds.
 from __future__ import annotations
 
 import importlib.util
-import pathlib
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+from helpers import REPO_ROOT
 
-_SCRIPT = pathlib.Path(__file__).resolve().parent.parent / "benchmarks" / "train_step_parity.py"
+_SCRIPT = REPO_ROOT / "benchmarks" / "train_step_parity.py"
 
 
 def _module():

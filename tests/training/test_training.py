@@ -31,8 +31,8 @@ from spinnet_jax.datasets.base import DatasetLayoutError
 from spinnet_jax.training import defaults as base
 from spinnet_jax.training import data as data_lib
 from spinnet_jax.training import loop
+from helpers import REPO_ROOT as REPO
 
-REPO = pathlib.Path(__file__).resolve().parent.parent
 # Elevation > 8 rings: the last (dilation 16) convolution must see more than zero padding.
 TINY_PRESET = presets.get_preset("3dmatch").replace(
     name="tiny", elevation_rings=10, azimuth_sectors=8, points_per_voxel=4, points_per_patch=64,
@@ -255,7 +255,7 @@ def test_scene_without_overlapping_pairs_is_an_error(tmp_path):
 _TWO_DEVICES = textwrap.dedent("""
     import sys
     import jax, numpy as np
-    sys.path.insert(0, {tests!r})
+    sys.path[:0] = {tests!r}
     from test_training import TINY_PRESET, tiny_config
     from spinnet_jax.training import loop
     assert jax.device_count() == 2, jax.devices()
@@ -294,7 +294,8 @@ _TWO_DEVICES = textwrap.dedent("""
 def test_one_step_on_two_devices_matches_one_device(dataset_root, tmp_path):
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
              PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
-  script = _TWO_DEVICES.format(tests=str(REPO / "tests"), root=str(dataset_root),
+  script = _TWO_DEVICES.format(tests=[str(REPO / "tests" / "training"), str(REPO / "tests")],
+                               root=str(dataset_root),
                                cache=str(tmp_path / "cache"))
   result = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
                           text=True, timeout=600, check=False)
