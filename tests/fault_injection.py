@@ -1,4 +1,4 @@
-"""Faults injected into files on disk, shared by the integrity tests and benchmarks/faults.py.
+"""Faults injected into files on disk, for the integrity tests and benchmarks/storage/faults.py.
 
 Each function damages one file or folder the way real accidents do (a flipped bit, a cut-off
 copy, a lost file, garbage written over metadata) and returns the path it damaged.

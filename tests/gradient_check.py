@@ -1,5 +1,5 @@
 """Finite-difference checks of descriptor gradients, shared by tests/descriptor/test_gradients.py
-and benchmarks/gradient_check.py.
+and benchmarks/descriptor/gradient_check.py.
 
 With respect to one point, the descriptor is piecewise linear: the patch's rows and every voxel's
 hits are integers (read under stop_gradient), so it jumps where a point crosses a voxel ball's or

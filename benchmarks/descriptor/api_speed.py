@@ -9,7 +9,7 @@ Two measurements on a real 3DMatch fragment (../shared/data), 3dmatch preset, re
     `describe`. The user's own jit compiles with XLA's default options, not ours.
 Best of `--rounds` timed calls after one warm-up call each; the load average is printed too.
 
-Run:  python benchmarks/api_speed.py [--keypoints 32] [--rounds 3] [--skip_import_order]
+Run:  python benchmarks/descriptor/api_speed.py [--keypoints 32] [--rounds 3] [--skip_import_order]
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import subprocess
 import sys
 import time
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))  # this checkout's spinnet_jax, not an installed copy
 FRAGMENTS = ROOT.parent / "shared" / "data" / "3dmatch" / "fragments_2p5cm" / "7-scenes-redkitchen"
 

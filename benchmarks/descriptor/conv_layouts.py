@@ -12,7 +12,7 @@ pay). Each is compiled with XLA's default options and with YNNPACK fusions off, 
 `conv`, and timed interleaved, best of `--repeats`. Prints GFLOP/s per layer and the total time per
 variant, with the load average.
 
-Run:  python benchmarks/conv_layouts.py [--repeats 5]
+Run:  python benchmarks/descriptor/conv_layouts.py [--repeats 5]
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import os
 import pathlib
 import sys
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 BATCH = 8

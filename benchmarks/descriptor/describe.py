@@ -12,7 +12,8 @@ interleaved, best of `--repeats`, because the machine may be shared. Then the fl
 of the same run, the load average and the CPU model with its vector/matrix extensions (AVX-512,
 AMX: figures from different CPUs are not comparable).
 
-Run:  python benchmarks/describe.py [--repeats 5] [--batch_sizes 1,8,32] [--precisions ...]
+Run:  python benchmarks/descriptor/describe.py [--repeats 5] [--batch_sizes 1,8,32]
+          [--precisions ...]
 Uses the golden 3DMatch patches from ../shared when present, else random patches.
 """
 
@@ -28,7 +29,7 @@ import sys
 import time
 
 NETWORK_GFLOP_PER_PATCH = 5.65
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 OPTIONS = {"defaults": None, "ynn_off": {"xla_cpu_experimental_ynn_fusion_type": ""}}
 
 

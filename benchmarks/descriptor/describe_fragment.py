@@ -1,6 +1,6 @@
 """`spinnet_jax.describe` on a whole real 3DMatch fragment: time and peak memory.
 
-Run:  python benchmarks/describe_fragment.py [--num_keypoints 5000] [--fragment PATH]
+Run:  python benchmarks/descriptor/describe_fragment.py [--num_keypoints 5000] [--fragment PATH]
 Default fragment: ../shared/data/3dmatch/fullres/7-scenes-redkitchen/cloud_bin_0.ply (258,342
 points) with its 5,000 benchmark keypoints. Prints points, keypoints, seconds, patches/s and the
 process's peak resident memory.
@@ -18,7 +18,7 @@ import numpy as np
 import spinnet_jax
 from spinnet_jax import io
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 KITCHEN = ROOT.parent / "shared/data/3dmatch/fullres/7-scenes-redkitchen"
 
 

@@ -7,7 +7,7 @@ real 3DMatch fragment (the first call compiles the StableHLO for this machine). 
 export time, the artifact size, the fresh process's import / deserialise / first call / second
 call times, the cosine to `spinnet_jax.describe` on the same input, and the load average.
 
-Run:  python benchmarks/export_artifact.py [--num_points 20000] [--num_keypoints 64]
+Run:  python benchmarks/descriptor/export_artifact.py [--num_points 20000] [--num_keypoints 64]
                                            [--platforms cpu,cuda]
 """
 
@@ -22,7 +22,7 @@ import sys
 import tempfile
 import time
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 FRAGMENT = ROOT.parent / "shared/data/3dmatch/fragments_2p5cm/7-scenes-redkitchen/cloud_bin_0.npz"
 
 _FRESH = """

@@ -13,7 +13,7 @@ Both functions run on random words of a realistic density for each shape; the re
 to agree (on the slots below each row's count), and each is timed, best of --repeats, with the load
 average.
 
-Run:  python benchmarks/first_hits.py [--repeats 5]
+Run:  python benchmarks/descriptor/first_hits.py [--repeats 5]
 """
 
 from __future__ import annotations

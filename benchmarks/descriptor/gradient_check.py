@@ -6,8 +6,9 @@ finite-difference slope with jax.grad at the segment's centre (tests/gradient_ch
 how). Prints the relative error of each direction, and how many were drawn and why the others
 were left out.
 
-Run:  python benchmarks/gradient_check.py [--model 3dmatch|kitti] [--wanted 100] [--seed 0]
-          [--patch 0] [--min_change 2e-4] [--max_eps M] [--max_kink 2e-3] [--num_samples 11]
+Run:  python benchmarks/descriptor/gradient_check.py [--model 3dmatch|kitti] [--wanted 100]
+          [--seed 0] [--patch 0] [--min_change 2e-4] [--max_eps M] [--max_kink 2e-3]
+          [--num_samples 11]
 The CI test's settings: --model kitti --wanted 20 --max_eps 1e-4 --min_change 5e-5
           --max_kink 5e-3 --num_samples 7; and --model 3dmatch --wanted 3 --min_change 4e-4.
 """
@@ -19,7 +20,7 @@ import pathlib
 import sys
 import time
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 

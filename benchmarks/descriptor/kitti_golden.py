@@ -8,7 +8,7 @@ decides which) and for the sparse ones (every neighbour is used, so the order do
 The published KITTI test shuffles the scan once before its first-n ball query; without that
 shuffle a dense patch is a wedge of the first 2048 points in sweep order.
 
-Run:  python benchmarks/kitti_golden.py [--seeds 0,1,2]
+Run:  python benchmarks/descriptor/kitti_golden.py [--seeds 0,1,2]
 It measures the checkout it lives in (`--root` names another, e.g. an older commit's worktree).
 """
 
@@ -20,7 +20,7 @@ import sys
 
 import numpy as np
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 SHARED = ROOT.parent / "shared"
 
 

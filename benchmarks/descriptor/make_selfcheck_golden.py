@@ -1,6 +1,6 @@
 """Cuts the self-check's golden (spinnet_jax/selfcheck_data/selfcheck_golden.npz) from ../shared.
 
-  python benchmarks/make_selfcheck_golden.py [--shared ../shared]
+  python benchmarks/descriptor/make_selfcheck_golden.py [--shared ../shared]
 
 Takes a few patches of the official model's reference outputs (../shared/golden, whose README
 says how they were made: the official SpinNet code at QingyongHu/SpinNet@5581e7d, the released
@@ -19,7 +19,7 @@ import pathlib
 
 import numpy as np
 
-REPO = pathlib.Path(__file__).resolve().parent.parent
+REPO = pathlib.Path(__file__).resolve().parents[2]
 CHOSEN = {"3dmatch": [0, 1, 2, 3], "kitti": [0, 2, 5]}
 OUT = REPO / "spinnet_jax" / "selfcheck_data" / "selfcheck_golden.npz"
 

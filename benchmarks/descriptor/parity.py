@@ -6,7 +6,7 @@ reference axis) the axis difference, the minimum cosine similarity and how many 
 descriptors are within 1e-4. The tests in tests/descriptor/test_parity.py assert the acceptance
 bounds; this prints the figures.
 
-Run:  python benchmarks/parity.py
+Run:  python benchmarks/descriptor/parity.py
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import numpy as np
 import spinnet_jax
 from spinnet_jax.descriptor import spatial_transformer as st
 
-GOLDEN = pathlib.Path(__file__).resolve().parent.parent.parent / "shared" / "golden"
+GOLDEN = pathlib.Path(__file__).resolve().parents[3] / "shared" / "golden"
 
 
 def main() -> None:

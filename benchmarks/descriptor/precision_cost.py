@@ -4,7 +4,7 @@ For each golden set (3dmatch, eth, kitti: 48 raw patches each, described with th
 of its preset) prints the mean and minimum cosine between the bfloat16 and float32 descriptors of
 the same patches, and for reference the float32 descriptors' cosine to the published model's.
 
-Run:  python benchmarks/precision_cost.py
+Run:  python benchmarks/descriptor/precision_cost.py
 Needs ../shared (goldens) and the official weights in the cache.
 """
 
@@ -16,7 +16,7 @@ import sys
 
 import numpy as np
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 

@@ -4,7 +4,7 @@
 batches of 2 and 4 patches of 2048 points (3dmatch grid), compiled for this machine's backend;
 the per-patch figure is half the growth of temporaries + arguments + outputs from 2 to 4.
 
-Run:  python benchmarks/query_memory.py
+Run:  python benchmarks/descriptor/query_memory.py
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import functools
 import pathlib
 import sys
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))
 
 
 def main() -> None:

@@ -5,7 +5,7 @@ rule runs one size per block for the whole batch. Both are compiled in this proc
 fusions off, as `describe` compiles) and timed interleaved, best of `--repeats`, on the 3dmatch
 golden patches; the results are checked to be identical. Prints patches/s and the load average.
 
-Run:  python benchmarks/transformer_vmap.py [--batch 8] [--repeats 3]
+Run:  python benchmarks/descriptor/transformer_vmap.py [--batch 8] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ import os
 import pathlib
 import sys
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT / "benchmarks" / "descriptor"))  # describe.py
 
 
 def main() -> None:

@@ -1,12 +1,12 @@
 """What bfloat16 costs on real pairs: two results JSON of evaluate.py, set side by side.
 
-Reads a float32 and a bfloat16 run on the same pairs (as benchmarks/shared_3dmatch.py writes them:
-spinnet_3dmatch_<K>.json and spinnet_bf16_3dmatch_<K>.json) and prints FMR, IR and RR of both,
-the per-pair inlier-ratio differences, and how many pairs changed their FMR (and registration)
-verdict. Issue 10's rule for shipping bfloat16: at most one of the 62 pairs changes its FMR
-verdict (and a mean golden cosine >= 0.999, benchmarks/precision_cost.py).
+Reads a float32 and a bfloat16 run on the same pairs (as benchmarks/evaluation/shared_3dmatch.py
+writes them: spinnet_3dmatch_<K>.json and spinnet_bf16_3dmatch_<K>.json) and prints FMR, IR and RR
+of both, the per-pair inlier-ratio differences, and how many pairs changed their FMR (and
+registration) verdict. Issue 10's rule for shipping bfloat16: at most one of the 62 pairs changes
+its FMR verdict (and a mean golden cosine >= 0.999, benchmarks/descriptor/precision_cost.py).
 
-Run:  python benchmarks/precision_fmr.py /tmp/shared_3dmatch/spinnet_3dmatch_500.json \\
+Run:  python benchmarks/evaluation/precision_fmr.py /tmp/shared_3dmatch/spinnet_3dmatch_500.json \\
           /tmp/shared_3dmatch/spinnet_bf16_3dmatch_500.json [--top 10]
 Works for any two runs on the same pairs (other weights, another protocol option).
 """
@@ -18,7 +18,7 @@ import json
 import pathlib
 import sys
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def compare_files(reference: pathlib.Path, other: pathlib.Path, top: int = 5) -> str:

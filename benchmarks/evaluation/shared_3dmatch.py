@@ -1,16 +1,16 @@
 """The 3DMatch protocol on the real fragments staged in ../shared/data (62 official pairs).
 
 Lays the 37 staged 2.5 cm fragments out in SpinNet's layout (symbolic links, with the official
-gt.log/gt.info restricted to the staged fragments; 34 of them form the pairs) and runs
-`evaluate.py` on them, once per requested configuration, writing results JSON and plots under
---out. Keypoints are sampled (--num_keypoints, seeded), as the staged fragments have no keypoint
-files; the output says so. Each run is evaluated under every protocol of --protocols (default,
-published); the later protocols reuse the first one's cached descriptors, so they cost matching
-and RANSAC only. A descriptor may name the network's precision, `spinnet@bfloat16`: its results
-get their own names (spinnet_bf16_3dmatch_500.json) and, where the float32 run of the same data
-set is in the same call, the two are compared pair by pair at the end (benchmarks/precision_fmr.py).
+gt.log/gt.info restricted to the staged fragments; 34 of them form the pairs) and runs `evaluate.py`
+on them, once per requested configuration, writing results JSON and plots under --out. Keypoints are
+sampled (--num_keypoints, seeded), as the staged fragments have no keypoint files; the output says
+so. Each run is evaluated under every protocol of --protocols (default, published); the later
+protocols reuse the first one's cached descriptors, so they cost matching and RANSAC only. A
+descriptor may name the network's precision, `spinnet@bfloat16`: its results get their own names
+(spinnet_bf16_3dmatch_500.json) and, where the float32 run of the same data set is in the same call,
+the two are compared pair by pair at the end (benchmarks/evaluation/precision_fmr.py).
 
-Run:  python benchmarks/shared_3dmatch.py --out /tmp/shared_3dmatch \\
+Run:  python benchmarks/evaluation/shared_3dmatch.py --out /tmp/shared_3dmatch \\
           [--runs spinnet:3dmatch,spinnet@bfloat16:3dmatch,fpfh:3dmatch] [--num_keypoints 500] \\
           [--protocols default,published] [--scenes 7-scenes-redkitchen,...]
 About 17,000 patches per SpinNet run at 500 keypoints: 20-35 minutes on 2 CPU cores.
@@ -23,7 +23,7 @@ import pathlib
 import subprocess
 import sys
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 DATA = ROOT.parent / "shared" / "data" / "3dmatch"
 # Result-name suffix of each precision; float32 keeps the names runs have always had.
 _PRECISION_TAGS = {"float32": "", "bfloat16": "_bf16"}

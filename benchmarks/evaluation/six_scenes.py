@@ -1,19 +1,19 @@
 """The whole 3DMatch and 3DLoMatch benchmark of the six staged test scenes, per estimator.
 
-  python benchmarks/six_scenes.py --out results/six_scenes --num_keypoints 250 \\
+  python benchmarks/evaluation/six_scenes.py --out results/six_scenes --num_keypoints 250 \\
       [--runs default:ransac,default:sc2,published:ransac] [--benchmarks 3dmatch,3dlomatch] \\
       [--scenes 7-scenes-redkitchen,...] [--cache_dir CACHE] [--table_only]
 
 Lays `../shared/data/3dmatch/test_2p5cm/` (every fragment of six test scenes: 1,492 3DMatch and
-1,660 3DLoMatch pairs with `../shared/data/3dmatch/benchmarks/`) out in SpinNet's layout, and
-runs `spinnet_jax.evaluation.runner.evaluate` (what `evaluate.py` runs) once per scene, benchmark
-and run (PROTOCOL:ESTIMATOR), each fragment described once into the descriptor cache (250 seeded
-random keypoints per fragment: about 70 minutes on 2 CPU cores; the later runs are cache hits).
-Each run's results JSON (every pair's row, with its verdict figures) goes to
---out/<scene>/<benchmark>_<protocol>_<estimator>_<K>.json, and the table printed at the end (per scene:
-FMR, IR, RR, median seconds per pair of the estimator) is built from those files, so
---table_only reprints it without registering. benchmarks/fit_verdict.py --rows refits the
-verdict on the same files.
+1,660 3DLoMatch pairs with `../shared/data/3dmatch/benchmarks/`) out in SpinNet's layout, and runs
+`spinnet_jax.evaluation.runner.evaluate` (what `evaluate.py` runs) once per scene, benchmark and run
+(PROTOCOL:ESTIMATOR), each fragment described once into the descriptor cache (250 seeded random
+keypoints per fragment: about 70 minutes on 2 CPU cores; the later runs are cache hits). Each run's
+results JSON (every pair's row, with its verdict figures) goes to
+--out/<scene>/<benchmark>_<protocol>_<estimator>_<K>.json, and the table printed at the end (per
+scene: FMR, IR, RR, median seconds per pair of the estimator) is built from those files, so
+--table_only reprints it without registering. benchmarks/registration/fit_verdict.py --rows refits
+the verdict on the same files.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from typing import Optional
 
 import numpy as np
 
-REPO = pathlib.Path(__file__).resolve().parent.parent
+REPO = pathlib.Path(__file__).resolve().parents[2]
 DATA = REPO.parent / "shared" / "data" / "3dmatch"
 sys.path.insert(0, str(REPO))
 

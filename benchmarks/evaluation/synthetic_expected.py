@@ -8,7 +8,7 @@ folder, so the second thread count of a seed only matches and runs RANSAC. Print
 FMR, IR and RR, then the range per descriptor, written as the `SYNTHETIC_EXPECTED` literal of
 `spinnet_jax/evaluation/report.py`.
 
-Run:  python benchmarks/synthetic_expected.py --out /tmp/synthetic_expected \\
+Run:  python benchmarks/evaluation/synthetic_expected.py --out /tmp/synthetic_expected \\
           [--seeds 0,1,2,3,4] [--threads 1,2]
 About 3-6 minutes per seed on 2 cores (describing dominates; the second thread count is cheaper).
 """
@@ -22,7 +22,7 @@ import pathlib
 import subprocess
 import sys
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 COLUMNS = ("FMR", "IR", "RR")
 
 

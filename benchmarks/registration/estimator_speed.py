@@ -1,14 +1,14 @@
 """Seconds per pair of the two estimators on cached descriptors: SC2-PCR against RANSAC.
 
-  python benchmarks/estimator_speed.py --out results/six_scenes --cache_dir CACHE \\
+  python benchmarks/registration/estimator_speed.py --out results/six_scenes --cache_dir CACHE \\
       [--scene 7-scenes-redkitchen] [--pairs 100] [--num_keypoints 250]
 
 Takes the first --pairs 3DMatch and 3DLoMatch pairs of one scene from the layout and descriptor
-cache benchmarks/six_scenes.py filled, and times what `evaluate.py` times per pair under the
-default protocol: the correspondences and SC2-PCR (`--estimator sc2`), and RANSAC with the
-default rules (`ransac.CURRENT`: 50,000 samples at most, early exit at 0.999) on the mutual
-matches. Each estimator runs once on every pair before the timed pass, so compiling is not
-counted. Prints the median and mean per benchmark and estimator, with the machine's load.
+cache benchmarks/evaluation/six_scenes.py filled, and times what `evaluate.py` times per pair under
+the default protocol: the correspondences and SC2-PCR (`--estimator sc2`), and RANSAC with the
+default rules (`ransac.CURRENT`: 50,000 samples at most, early exit at 0.999) on the mutual matches.
+Each estimator runs once on every pair before the timed pass, so compiling is not counted. Prints
+the median and mean per benchmark and estimator, with the machine's load.
 """
 
 from __future__ import annotations
@@ -21,14 +21,14 @@ import time
 
 import numpy as np
 
-REPO = pathlib.Path(__file__).resolve().parent.parent
+REPO = pathlib.Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--out", type=pathlib.Path, required=True,
-                      help="benchmarks/six_scenes.py's --out (its layout/ is read)")
+                      help="benchmarks/evaluation/six_scenes.py's --out (its layout/ is read)")
   parser.add_argument("--cache_dir", type=pathlib.Path, default=None)
   parser.add_argument("--scene", default="7-scenes-redkitchen")
   parser.add_argument("--pairs", type=int, default=100)

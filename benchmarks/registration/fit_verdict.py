@@ -1,14 +1,13 @@
 """Fits the registration verdict (spinnet_jax/registration/verdict_model.json) and prints how well
 it holds.
 
-  python benchmarks/fit_verdict.py --rows 'results/six_scenes/*_250.json' [--write]
+  python benchmarks/registration/fit_verdict.py --rows 'results/six_scenes/*_250.json' [--write]
 
-Reads the results JSON files of benchmarks/six_scenes.py (every pair of the six staged 3DMatch
-test scenes, 3DMatch and 3DLoMatch, under each run PROTOCOL:ESTIMATOR): each registered pair
+Reads the results JSON files of benchmarks/evaluation/six_scenes.py (every pair of the six staged
+3DMatch test scenes, 3DMatch and 3DLoMatch, under each run PROTOCOL:ESTIMATOR): each registered pair
 carries the verdict's figures (`spinnet_jax.registration.verdict.measure`, computed the same way for
 every estimator and protocol) and its RRE and RTE against the ground truth; the label is RRE < 15
-deg
-and RTE < 30 cm. Then:
+deg and RTE < 30 cm. Then:
 
 * leave-one-scene-out: for each scene, the model is fitted on the other scenes (both benchmarks,
   every run) and judges this scene's pairs;
@@ -29,7 +28,7 @@ import sys
 
 import numpy as np
 
-REPO = pathlib.Path(__file__).resolve().parent.parent
+REPO = pathlib.Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 # pylint: disable=wrong-import-position
@@ -129,7 +128,7 @@ def report(samples, p, threshold: float = verdict.LIKELY_CORRECT) -> list[str]:
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--rows", nargs="+", required=True,
-                      help="results JSON files (or globs) of benchmarks/six_scenes.py")
+                      help="results JSON files (or globs) of benchmarks/evaluation/six_scenes.py")
   parser.add_argument("--l2", type=float, default=1.0)
   parser.add_argument("--threshold", type=float, default=verdict.LIKELY_CORRECT,
                       help="probability from which a registration is called likely correct, "
@@ -164,8 +163,8 @@ def main() -> None:
                "keypoints": sorted({s["keypoints"] for s in samples if s["keypoints"]}),
                "data": f"every 3DMatch and 3DLoMatch pair of {len(scenes)} staged 3DMatch test "
                        "scenes (shared/data/3dmatch/test_2p5cm, 2.5 cm), registered by "
-                       "benchmarks/six_scenes.py; labels RRE < 15 deg and RTE < 30 cm",
-               "scenes": scenes, "script": "benchmarks/fit_verdict.py"}}
+                       "benchmarks/evaluation/six_scenes.py; labels RRE < 15 deg and RTE < 30 cm",
+               "scenes": scenes, "script": "benchmarks/registration/fit_verdict.py"}}
   for name, w in zip(verdict.FEATURES, model["weights"]):
     print(f"  {name:>22}: {w:+.3f}")
   if args.write:

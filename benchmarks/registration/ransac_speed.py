@@ -6,7 +6,7 @@ mutual matches of which a share are inliers (the rest random), 0.05 m threshold.
 runs on the same pairs after one warm-up call (compilation is once per shape and is reported
 apart); open3d's loop (today's, the default protocol's settings) runs on the same matches.
 
-Run:  python benchmarks/ransac_speed.py [--pairs 10] [--matches 80] [--inliers 0.1,0.5]
+Run:  python benchmarks/registration/ransac_speed.py [--pairs 10] [--matches 80] [--inliers 0.1,0.5]
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))
 
 
 def make_pair(rng, num_keypoints: int, num_matches: int, inlier_share: float):

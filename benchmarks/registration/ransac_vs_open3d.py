@@ -7,9 +7,9 @@ benchmark's (gt.info RMSE < 0.2 m over the non-consecutive pairs, pooled over pa
 mean over scenes); each loop runs with several seeds (open3d: its global seed, which its OpenMP
 threads make only partly reproducible), and the time per pair is printed with the load average.
 
-Run:  python benchmarks/ransac_vs_open3d.py --layout OUT/layout --descriptor fpfh \\
+Run:  python benchmarks/registration/ransac_vs_open3d.py --layout OUT/layout --descriptor fpfh \\
           [--num_keypoints 250] [--seeds 0,1,2] [--cache_dir DIR]
-(`OUT/layout` is what benchmarks/shared_3dmatch.py lays out.)
+(`OUT/layout` is what benchmarks/evaluation/shared_3dmatch.py lays out.)
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))
 
 
 def main() -> None:

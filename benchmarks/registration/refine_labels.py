@@ -1,15 +1,16 @@
 """Adds the refined transform's errors (`refined_rre`, `refined_rte`) to existing results rows.
 
-  python benchmarks/refine_labels.py --rows 'results/six_scenes/*/*_250.json'
+  python benchmarks/registration/refine_labels.py --rows 'results/six_scenes/*/*_250.json'
 
 The verdict's probability is about the transform `spinnet_jax.register` returns: the estimate
-refined by ICP (`spinnet_jax.registration.verdict.refine`). `spinnet_jax.evaluation.runner` now writes the errors of
-that refined transform into every judged row; results files written before it carry only the
-estimate's errors. This script computes the same refinement for each judged row that lacks them
-(the clouds voxel-downsampled at support radius / 12 as the evaluation does, in the direction the
-estimator registered, scored in the pair's direction) and writes the file back in place
-(write-then-rename). About 0.35 s per row on one core; a stopped run goes on where it stopped
-(each file is written when it is done). benchmarks/fit_verdict.py then labels with these errors.
+refined by ICP (`spinnet_jax.registration.verdict.refine`). `spinnet_jax.evaluation.runner` now
+writes the errors of that refined transform into every judged row; results files written before it
+carry only the estimate's errors. This script computes the same refinement for each judged row that
+lacks them (the clouds voxel-downsampled at support radius / 12 as the evaluation does, in the
+direction the estimator registered, scored in the pair's direction) and writes the file back in
+place (write-then-rename). About 0.35 s per row on one core; a stopped run goes on where it stopped
+(each file is written when it is done). benchmarks/registration/fit_verdict.py then labels with
+these errors.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import time
 
 import numpy as np
 
-REPO = pathlib.Path(__file__).resolve().parent.parent
+REPO = pathlib.Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 
@@ -75,7 +76,7 @@ def refine_file(path: pathlib.Path, layout: pathlib.Path, clouds: dict) -> int:
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--rows", nargs="+", required=True,
-                      help="results JSON files (or globs) of benchmarks/six_scenes.py")
+                      help="results JSON files (or globs) of benchmarks/evaluation/six_scenes.py")
   parser.add_argument("--layout", type=pathlib.Path, default=None,
                       help="the SpinNet layout six_scenes.py wrote (default: <--out>/layout, "
                            "found as the results folder's parent's layout/)")

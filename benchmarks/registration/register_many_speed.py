@@ -1,6 +1,7 @@
 """`spinnet-register --pairs` on 10 shared 3DMatch pairs against 10 single `spinnet-register` runs.
 
-  nice -n 5 python benchmarks/register_many_speed.py [--shared ../shared] [--keypoints random:100]
+  nice -n 5 python benchmarks/registration/register_many_speed.py [--shared ../shared]
+      [--keypoints random:100]
 
 The first 10 3DMatch pairs of 7-scenes-redkitchen among the staged 2.5 cm fragments (6 clouds)
 are registered once as one `--pairs` run, in which each cloud is described once, and once as 10
@@ -19,7 +20,7 @@ import sys
 import tempfile
 import time
 
-REPO = pathlib.Path(__file__).resolve().parent.parent
+REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
 def _command(*args):

@@ -8,7 +8,7 @@ Runs, on the 34 fragments of the 62 staged pairs (or the first --max_fragments o
 and prints one table: wall time, clouds described / skipped, per-process peak RSS (from the
 kernel's rusage of each child), and whether the 2-process folder equals the 1-process one.
 
-Run:  python benchmarks/describe_scaling.py --out /tmp/describe_scaling [--keypoints 250]
+Run:  python benchmarks/storage/describe_scaling.py --out /tmp/describe_scaling [--keypoints 250]
           [--max_fragments 34] [--batch_size B]
 Record `cat /proc/loadavg` beside its figures: the timings mean little on a loaded machine.
 """
@@ -24,7 +24,7 @@ import subprocess
 import sys
 import time
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 DATA = ROOT.parent / "shared" / "data" / "3dmatch"
 
 

@@ -7,7 +7,7 @@ prints one line per fault: `caught` (a clear error naming the file and the fix),
 (handled: fell back, recomputed or cleaned up, with a warning, nothing lost) or `silent` (used as if
 nothing were wrong: a defect). Exits 1 if any line is silent.
 
-Run:  python benchmarks/faults.py [--shared ../shared] [--scratch /tmp/faults]
+Run:  python benchmarks/storage/faults.py [--shared ../shared] [--scratch /tmp/faults]
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import traceback
 
 import numpy as np
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "tests" / "training")]
 
 # pylint: disable=g-import-not-at-top,wrong-import-position

@@ -7,7 +7,7 @@ from the schedule alone: 705,940 patches = 35,297 pairs x 20 (the released patch
 patches and one of 25,940, as reported in QingyongHu/SpinNet issues 11 and 30), pools of 2000 pairs,
 batch 76, training (shuffled) and validation (not shuffled).
 
-Run:  python benchmarks/batch_composition.py
+Run:  python benchmarks/training/batch_composition.py
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import tempfile
 
 import numpy as np
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def _load(path: pathlib.Path, name: str):

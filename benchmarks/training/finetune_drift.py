@@ -9,7 +9,7 @@ between the descriptors of that checkpoint and those of the released weights. Th
   training BatchNorm, lr 1e-7 (batch statistics, running averages updated: the published trainer)
   training BatchNorm, lr 0    (no weight change at all: isolates the running-average drift)
 
-Run:  python benchmarks/finetune_drift.py [--steps 3] [--batch_size 8]
+Run:  python benchmarks/training/finetune_drift.py [--steps 3] [--batch_size 8]
 Needs ../shared (weights, golden patches, fragments) and a few minutes per run on 2 cores.
 """
 
@@ -20,7 +20,7 @@ import importlib.util
 import pathlib
 import tempfile
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 SHARED = ROOT.parent / "shared"
 
 

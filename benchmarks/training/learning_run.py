@@ -1,9 +1,10 @@
 """Learning shown on real scenes: train on four 3DMatch test scenes, select on a fifth, evaluate
 on the sixth (held out), against the random initialisation, FPFH and the released weights.
 
-  python benchmarks/learning_run.py --out /tmp/learning [--steps 1200] [--num_keypoints 250]
-      [--train_scenes A,B,C,D] [--val_scene E] [--held_out F] [--released_json SIX_SCENES_JSON]
-  python benchmarks/learning_run.py --out /tmp/learning --report_only   # table and PNG again
+  python benchmarks/training/learning_run.py --out /tmp/learning [--steps 1200]
+      [--num_keypoints 250] [--train_scenes A,B,C,D] [--val_scene E] [--held_out F]
+      [--released_json SIX_SCENES_JSON]
+  python benchmarks/training/learning_run.py --out /tmp/learning --report_only  # table, PNG again
 
 Data: `../shared/data/3dmatch/test_2p5cm/` (every fragment of six test scenes, 2.5 cm) staged as
 the raw training layout (`<scene>/cloud_bin_<i>.npz` with `cloud_bin_<i>.pose.npy`), and the
@@ -17,7 +18,7 @@ training scenes at the full grid on a GPU).
 2. the random initialisation of the same seed and geometry saved as a model directory;
 3. `evaluate.py --dataset 3dmatch --noregister` on the held-out scene's 3DMatch pairs for the
    trained model, the random initialisation and FPFH; the released weights' figures are read
-   from a `benchmarks/six_scenes.py` result of that scene (`--released_json`, the default
+   from a `benchmarks/evaluation/six_scenes.py` result of that scene (`--released_json`, the default
    protocol at the same keypoint count) or, without it, evaluated here (full grid: slow);
 4. `<out>/learning.md` (the table) and `<out>/loss_curve.png` (training loss per log window and
    validation loss per epoch against the step).
@@ -35,7 +36,7 @@ import zlib
 
 import numpy as np
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 DATA = ROOT.parent / "shared" / "data" / "3dmatch"
 TRAIN = ("7-scenes-redkitchen", "sun3d-home_at-home_at_scan1_2013_jan_1",
          "sun3d-home_md-home_md_scan9_2012_sep_30", "sun3d-mit_76_studyroom-76-1studyroom2")
@@ -175,8 +176,8 @@ def main() -> None:
   parser.add_argument("--val_scene", default=VAL)
   parser.add_argument("--held_out", default=HELD_OUT)
   parser.add_argument("--released_json", type=pathlib.Path, default=None,
-                      help="a benchmarks/six_scenes.py result of the held-out scene (default "
-                           "protocol, same keypoints): the released weights' FMR and IR")
+                      help="a benchmarks/evaluation/six_scenes.py result of the held-out scene "
+                           "(default protocol, same keypoints): the released weights' FMR and IR")
   parser.add_argument("--report_only", action="store_true")
   args = parser.parse_args()
   sys.path.insert(0, str(ROOT))

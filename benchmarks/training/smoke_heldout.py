@@ -6,7 +6,7 @@
 3. `evaluate.py --dataset 3dmatch` restricted to the held-out scene for both models (the staged
    fragments of ../shared/data laid out in SpinNet's layout): FMR and inlier ratio.
 
-Run:  python benchmarks/smoke_heldout.py --out /tmp/smoke_heldout [--num_keypoints 500]
+Run:  python benchmarks/training/smoke_heldout.py --out /tmp/smoke_heldout [--num_keypoints 500]
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import subprocess
 import sys
 import time
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 DATA = ROOT.parent / "shared" / "data" / "3dmatch"
 HELD_OUT = "sun3d-hotel_umd-maryland_hotel1"
 

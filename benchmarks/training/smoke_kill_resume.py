@@ -3,7 +3,7 @@
 Prints the step the rerun resumed from, its final step, and (with --compare, a workdir of an
 uninterrupted smoke run) the largest parameter difference between the two final checkpoints.
 
-Run:  python benchmarks/smoke_kill_resume.py --workdir /tmp/smoke_killed \\
+Run:  python benchmarks/training/smoke_kill_resume.py --workdir /tmp/smoke_killed \\
           [--compare /tmp/smoke_heldout/run]
 """
 
@@ -17,7 +17,7 @@ import subprocess
 import sys
 import time
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def main() -> None:

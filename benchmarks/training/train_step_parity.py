@@ -1,7 +1,7 @@
 r"""The package's training step against steps of the official trainer (a float64 golden).
 
-  python benchmarks/train_step_parity.py --golden ../shared/golden/spinnet_train_step_golden.npz \
-      [--weights 3dmatch] [--json OUT]
+  python benchmarks/training/train_step_parity.py \
+      --golden ../shared/golden/spinnet_train_step_golden.npz [--weights 3dmatch] [--json OUT]
 
 The golden holds, for S steps of `ThreeDMatch/Train/trainer.py` from the released weights:
 `anchors`/`positives` (S, B, n, 3) network inputs (keypoint in the last row), `loss` (S,), the
@@ -33,7 +33,7 @@ import sys
 
 import numpy as np
 
-REPO = pathlib.Path(__file__).resolve().parent.parent
+REPO = pathlib.Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 BOUNDS = {"loss": 1e-4, "gradient": 5e-3, "update": 5e-2, "statistics": 2e-3}

@@ -1,5 +1,6 @@
 """Gradients of descriptors with respect to the points and the weights, against finite differences
-(the method and its limits: tests/gradient_check.py; more directions: benchmarks/gradient_check.py)."""
+(the method and its limits: tests/gradient_check.py; more directions:
+benchmarks/descriptor/gradient_check.py)."""
 
 from __future__ import annotations
 
@@ -43,7 +44,7 @@ def test_gradient_with_respect_to_the_points_matches_finite_differences(kitti_ch
 def test_gradient_of_the_3dmatch_model_matches_finite_differences(check):
   # The same through the reference axis. Turning it, a moved point carries every other point
   # by ~1e-4 of its own step, and float32's eigh leaves ~1e-5 of noise in the scalar, so fewer,
-  # stronger directions fit a CI run (benchmarks/gradient_check.py: 20, and the figures).
+  # stronger directions fit a CI run (benchmarks/descriptor/gradient_check.py: 20, and the figures).
   assert np.isfinite(check.grad).all() and np.abs(check.grad).max() > 0
   found = check.search(wanted=3, max_tries=2000, min_change=4e-4)
   assert len(found.segments) == 3, found

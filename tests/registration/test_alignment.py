@@ -111,10 +111,10 @@ def _run_register(*args):
 
 
 def test_benchmarks_run_modules_that_exist():
-  # benchmarks/faults.py once ran `-m spinnet_jax.register` after the command had moved
+  # benchmarks/storage/faults.py once ran `-m spinnet_jax.register` after the command had moved
   # (spinnet_jax.register is now a function): the import error was graded as a silent fault.
   benchmarks = REPO_ROOT / "benchmarks"
-  modules = {m for path in benchmarks.glob("*.py")
+  modules = {m for path in benchmarks.rglob("*.py")
              for m in re.findall(r'"-m",\s*"([\w.]+)"', path.read_text())}
   assert "spinnet_jax.cli.register" in modules
   assert [m for m in sorted(modules) if importlib.util.find_spec(m) is None] == []

@@ -1,4 +1,5 @@
-"""The training step held to the official trainer's: benchmarks/train_step_parity.py on the golden.
+"""The training step held to the official trainer's: benchmarks/training/train_step_parity.py on
+the golden.
 
 The golden (../shared/golden/spinnet_train_step_golden.npz) is three steps of the published
 `ThreeDMatch/Train/trainer.py` in float64 from the released weights; the script runs the
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 from helpers import REPO_ROOT
 
-_SCRIPT = REPO_ROOT / "benchmarks" / "train_step_parity.py"
+_SCRIPT = REPO_ROOT / "benchmarks" / "training" / "train_step_parity.py"
 
 
 def _module():
