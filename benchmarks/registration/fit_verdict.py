@@ -34,7 +34,7 @@ sys.path.insert(0, str(REPO))
 # pylint: disable=wrong-import-position
 from spinnet_jax.registration import verdict  # noqa: E402
 
-OUT = REPO / "spinnet_jax" / "verdict_model.json"
+OUT = REPO / "spinnet_jax" / "registration" / "verdict_model.json"
 
 
 def load_samples(patterns: list[str]) -> list[dict]:
