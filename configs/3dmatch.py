@@ -25,7 +25,7 @@ schedule over 20 epochs: epoch 0: 1.000e-03; epochs 1-5: 5.000e-04; epochs 6-10:
 epochs 11-15: 1.250e-04; epochs 16-19: 6.250e-05". With format=spinnet_patches the patches are
 the released files themselves, served in the official loader's order (files by index, each a
 shuffled pool, leftovers carried); the pose stored with each patch is discarded, as the trainer
-discards it. `benchmarks/train_step_parity.py` holds the step to three official steps.
+discards it. `benchmarks/training/train_step_parity.py` holds the step to three official steps.
 
 Does not match: with format=fragments or predator, patches are cut from the fragments as training
 streams (seeded, so the same every time a pair is drawn) rather than read from the released
@@ -42,7 +42,7 @@ Expected: the best checkpoint should approach the published FMR of 97.6% on the 
 that needs the 3DMatch training set and a GPU).
 Fine-tune the released weights instead with --config.init_from=3dmatch, usually with
 --config.freeze_batch_stats=True: the released BatchNorm statistics then stay those of 3DMatch
-(`python benchmarks/finetune_drift.py` measures the difference: at lr 1e-7 on the staged 2.5 cm
+(`python benchmarks/training/finetune_drift.py` measures the difference: at lr 1e-7 on the staged 2.5 cm
 fragments the golden descriptors keep cosine 1.000000 for 3 steps when frozen, and 0.983, 0.973,
 0.974 when the running averages follow the new data, exactly as at lr 0).
 """

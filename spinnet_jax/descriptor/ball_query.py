@@ -7,7 +7,7 @@ every (ball, point) pair with the published float32 arithmetic and packs the ans
 word; the first-hit functions then pick the first k set bits of each row.
 
 Two first-hit algorithms, because the package meets rows of very different lengths
-(`python benchmarks/first_hits.py` times both on each shape, on CPU):
+(`python benchmarks/descriptor/first_hits.py` times both on each shape, on CPU):
   * `first_hits`: a binary search over the row's prefix counts, one gather per step. The patch
     query uses it: rows of hundreds of words and 2,048 slots per keypoint, where the other one's
     work (words x slots per row) is far larger.

@@ -57,7 +57,7 @@ def _convolve(x: jax.Array, kernel: jax.Array, dilation: int, pad: int,
   YNNPACK fusion (on by default in jaxlib 0.10) unless the output is larger than the input,
   and YNNPACK runs these convolutions slower than XLA's own (Eigen) one (docs/speed.md). With the
   extra row the network runs at Eigen speed under XLA's default options too, so it stays fast
-  inside a user's own `jax.jit` (benchmarks/api_speed.py; tests/test_backend_paths.py checks
+  inside a user's own `jax.jit` (benchmarks/descriptor/api_speed.py; tests/descriptor/test_backend_paths.py checks
   the compiled program). The extra row costs 1/40 of the work and is never read.
   """
   if precision == "bfloat16":

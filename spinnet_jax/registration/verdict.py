@@ -8,8 +8,8 @@ that the transform is within the benchmark's success thresholds (3DMatch presets
 and RTE < 30 cm; KITTI presets: RRE < 5 deg and RTE < 2 m). Distances enter in units of the
 preset's voxel (support radius / 12), so the figures mean the same at every preset's scale.
 
-The coefficients (`verdict_model.json`) were fitted by `benchmarks/fit_verdict.py` on the
-registrations `benchmarks/six_scenes.py` makes (every pair of staged 3DMatch test scenes, under
+The coefficients (`verdict_model.json`) were fitted by `benchmarks/registration/fit_verdict.py` on the
+registrations `benchmarks/evaluation/six_scenes.py` makes (every pair of staged 3DMatch test scenes, under
 SC2, the default RANSAC and the published protocol), and that script prints precision and recall
 on scenes it was not fitted on; docs/registration.md has the table. The model was fitted on
 indoor data only: on KITTI-like scans it has not been validated.
@@ -29,7 +29,7 @@ import numpy as np
 THRESHOLDS = {"indoor": (15.0, 0.30), "kitti": (5.0, 2.0)}
 # A transform is called likely wrong below this probability (spinnet-register exits 3), unless the
 # fitted model names its own threshold ("likely_correct_threshold" in verdict_model.json: the one
-# benchmarks/fit_verdict.py chose so that held-out "likely correct" calls are right 95 % of the
+# benchmarks/registration/fit_verdict.py chose so that held-out "likely correct" calls are right 95 % of the
 # time).
 LIKELY_CORRECT = 0.5
 FEATURES = ("match_share", "inlier_share", "inlier_ratio", "keypoint_fitness", "fitness",
@@ -142,7 +142,7 @@ def fitted_model() -> dict:
   model = json.loads(path.read_text())
   if tuple(model["features"]) != FEATURES:
     raise RuntimeError(f"verdict_model.json was fitted on features {model['features']}, this "
-                       f"code computes {FEATURES}; refit with benchmarks/fit_verdict.py.")
+                       f"code computes {FEATURES}; refit with benchmarks/registration/fit_verdict.py.")
   return model
 
 

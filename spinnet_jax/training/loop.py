@@ -80,7 +80,7 @@ def make_gradient_fn(graphdef, preset: presets.Preset, loss_config,
 
   What one training step computes before the optimiser: both forward calls (train-mode
   `graphdef`), the loss and its gradient. `make_train_step` applies the optimiser to it, and
-  `benchmarks/train_step_parity.py` reads the gradient from the same function.
+  `benchmarks/training/train_step_parity.py` reads the gradient from the same function.
   """
   margins = dict(positive_margin=loss_config.positive_margin,
                  negative_margin=loss_config.negative_margin)
@@ -175,7 +175,7 @@ class Trainer:
                         self.mesh),
         in_shardings=(self.replicated, self.sharded),
         out_shardings=(self.replicated, self.replicated), donate_argnums=(0,))
-    # The gradient the train step takes, without the update (benchmarks/train_step_parity.py).
+    # The gradient the train step takes, without the update (benchmarks/training/train_step_parity.py).
     self.gradients = jax.jit(make_gradient_fn(train_graphdef, self.preset, config.loss, self.mesh),
                              in_shardings=(self.replicated, self.replicated, self.sharded),
                              out_shardings=self.replicated)
