@@ -162,18 +162,11 @@ def _align(source: DescribedCloud, target: DescribedCloud, *, preset, seed: int,
     raise RegistrationError(f"{e}{advice}") from None
   timings["estimate"] = time.perf_counter() - start
   start = time.perf_counter()
-  transform = estimate
-  method = _icp_method(icp)
-  if method:
-    transform = registration.refine_with_icp(
-        frame.source_down, frame.target_down, estimate, distance_threshold=2 * voxel,
-        point_to_plane=method == "point_to_plane").transform
+  transform = verdict_lib.refine_in_frame(frame, estimate, preset, _icp_method(icp))
   timings["icp"] = time.perf_counter() - start
   start = time.perf_counter()
-  figures = verdict_lib.measure(frame.source_down, frame.target_down, frame.source_keypoints,
-                                frame.target_keypoints, matches, estimate, transform,
-                                voxel=voxel, inlier_distance=radius / 6)
-  judged = verdict_lib.judge(figures, preset)
+  judged = verdict_lib.judge_in_frame(frame, matches, estimate, transform, preset)
+  figures = judged.figures
   timings["verdict"] = time.perf_counter() - start
   logger.info("%d mutual matches; %s: %.3f of the keypoints fit.", len(matches), estimator,
               figures["keypoint_fitness"])

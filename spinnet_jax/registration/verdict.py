@@ -201,6 +201,35 @@ def fit_logistic(features: np.ndarray, labels: np.ndarray, *, l2: float = 1.0,
           "bias": float(w[-1])}
 
 
+def refine_in_frame(frame: "CentredFrame", estimate: np.ndarray, preset,
+                    method: Optional[str] = "point_to_point") -> np.ndarray:
+  """ICP from `estimate` between the frame's centred clouds, as `register` runs it (centred).
+
+  Within 2 voxels (support radius / 6), point to point or point to plane; `method=None` keeps
+  the estimate (`register(..., icp=False)`).
+  """
+  if method is None:
+    return np.asarray(estimate, np.float64)
+  from spinnet_jax.registration import alignment  # pylint: disable=g-import-not-at-top  (open3d)
+  return alignment.refine_with_icp(
+      frame.source_down, frame.target_down, estimate,
+      distance_threshold=2 * (preset.support_radius / 12),
+      point_to_plane=method == "point_to_plane").transform
+
+
+def judge_in_frame(frame: "CentredFrame", matches: np.ndarray, estimate: np.ndarray,
+                   refined: np.ndarray, preset) -> Verdict:
+  """The verdict on a registration between the frame's centred clouds (both transforms centred).
+
+  The one place the figures are measured at the preset's scale (voxel = support radius / 12,
+  keypoint inliers within support radius / 6), for `register` and the evaluation alike.
+  """
+  figures = measure(frame.source_down, frame.target_down, frame.source_keypoints,
+                    frame.target_keypoints, matches, estimate, refined,
+                    voxel=preset.support_radius / 12, inlier_distance=preset.support_radius / 6)
+  return judge(figures, preset)
+
+
 def refine(source_down: np.ndarray, target_down: np.ndarray, estimate: np.ndarray,
            preset) -> np.ndarray:
   """The ICP refinement the verdict reads, as `spinnet_jax.register` runs it, in the clouds' frame.
@@ -210,12 +239,8 @@ def refine(source_down: np.ndarray, target_down: np.ndarray, estimate: np.ndarra
   verdict's label is about this transform: `register` returns it, and the evaluation rows record
   its errors (`refined_rre`, `refined_rte`) beside the estimate's.
   """
-  from spinnet_jax.registration import alignment  # pylint: disable=g-import-not-at-top  (open3d)
   frame = centred_frame(source_down, target_down, source_down[:0], target_down[:0], estimate)
-  voxel = preset.support_radius / 12
-  refined = alignment.refine_with_icp(frame.source_down, frame.target_down, frame.estimate,
-                                      distance_threshold=2 * voxel).transform
-  return frame.to_user(refined)
+  return frame.to_user(refine_in_frame(frame, frame.estimate, preset))
 
 
 def judge_estimate(source_down: np.ndarray, target_down: np.ndarray,
@@ -224,19 +249,15 @@ def judge_estimate(source_down: np.ndarray, target_down: np.ndarray,
                    preset) -> tuple[Verdict, np.ndarray]:
   """The verdict on an estimate that was not refined (the evaluation protocols' case).
 
-  The figures are those `spinnet_jax.register` would see: ICP (`refine`) refines the estimate
-  for the verdict's sake only, so the verdict reads the figures it was fitted on, and its
+  The figures are those `spinnet_jax.register` would see: ICP (`refine_in_frame`) refines the
+  estimate for the verdict's sake only, so the verdict reads the figures it was fitted on, and its
   probability is about the refined transform, as it is in `register`. Returns the verdict and
   that refined transform (in the clouds' frame); the estimate being scored stays the
   estimator's.
   """
-  refined = refine(source_down, target_down, estimate, preset)
   frame = centred_frame(source_down, target_down, source_keypoints, target_keypoints, estimate)
-  figures = measure(frame.source_down, frame.target_down, frame.source_keypoints,
-                    frame.target_keypoints, matches, frame.estimate, frame.to_centred(refined),
-                    voxel=preset.support_radius / 12,
-                    inlier_distance=preset.support_radius / 6)
-  return judge(figures, preset), refined
+  refined = refine_in_frame(frame, frame.estimate, preset)
+  return judge_in_frame(frame, matches, frame.estimate, refined, preset), frame.to_user(refined)
 
 
 @dataclasses.dataclass(frozen=True)
