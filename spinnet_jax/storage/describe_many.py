@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import glob
-import hashlib
 import logging
 import os
 import pathlib
@@ -29,9 +28,8 @@ from typing import Callable, Iterable, Optional, Sequence
 
 import numpy as np
 
-from spinnet_jax import files
 from spinnet_jax import distributed
-from spinnet_jax.storage import io
+from spinnet_jax.storage import descriptor_files, io
 from spinnet_jax import keypoints as keypoints_lib
 from spinnet_jax.errors import InputError
 from spinnet_jax.progress import progress_bar
@@ -117,51 +115,18 @@ def dataset_inputs(dataset) -> list[CloudInput]:
           for scene, fragment in dataset.fragments]
 
 
-def _checksum(keypoints: np.ndarray, descriptors: np.ndarray) -> str:
-  h = hashlib.sha256()
-  for array in (keypoints, descriptors):
-    h.update(str(array.shape).encode() + str(array.dtype).encode())
-    h.update(np.ascontiguousarray(array).tobytes())
-  return h.hexdigest()
-
-
 def verify(path: pathlib.Path, expected: dict) -> Optional[str]:
   """None when `path` is a whole, matching output; else why it must be described again."""
   try:
-    with np.load(path, allow_pickle=False) as data:
-      missing = [f for f in _FIELDS if f not in data.files]
-      if missing:
-        return f"fields {missing} are missing"
-      stored = {k: data[k] for k in _FIELDS}
-  except Exception as e:  # pylint: disable=broad-except  (zip, pickle and OS errors alike)
-    return f"unreadable ({type(e).__name__}: {e})"
+    stored = descriptor_files.check(path, required=_FIELDS)
+  except descriptor_files.DescriptorFileError as e:
+    return str(e)
   for name, value in expected.items():
     if str(stored[name]) != str(value):
       return f"{name} is {stored[name]!s}, this run's is {value!s}"
-  kp, desc = stored["keypoints"], stored["descriptors"]
-  if kp.ndim != 2 or kp.shape[1] != 3 or desc.shape != (kp.shape[0], 32):
-    return f"shapes keypoints {kp.shape}, descriptors {desc.shape} do not agree"
-  if not (np.isfinite(kp).all() and np.isfinite(desc).all()):
-    return "non-finite values"
-  if _checksum(kp, desc) != str(stored["checksum"]):
-    return "the arrays differ from their recorded checksum"
+  if stored["descriptors"].shape[1] != 32:
+    return f"descriptors of dimension {stored['descriptors'].shape[1]}, not 32"
   return None
-
-
-def _metadata_value(value) -> np.ndarray:
-  """Numbers stay numbers (the seed is 0, not "0"); everything else is stored as text."""
-  if isinstance(value, (bool, np.bool_)):
-    return np.asarray(str(value))
-  if isinstance(value, (int, np.integer)):
-    return np.asarray(value, np.int64)
-  return np.asarray(str(value))
-
-
-def _write(path: pathlib.Path, keypoints: np.ndarray, descriptors: np.ndarray,
-           metadata: dict) -> None:
-  files.write_npz(path, keypoints=keypoints, descriptors=descriptors,
-                  checksum=_checksum(keypoints, descriptors),
-                  **{k: _metadata_value(v) for k, v in metadata.items()})
 
 
 def _keypoints_of(spec: str, cloud: CloudInput, points: np.ndarray, seed: int) -> np.ndarray:
@@ -238,7 +203,7 @@ def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir,
         kp = _keypoints_of(keypoints, cloud, points, seed)
         desc = api.describe(points, kp, model=loaded, seed=seed, precision=precision,
                             batch_size=batch_size)
-        _write(path, kp, desc, expected)
+        descriptor_files.write(path, kp, desc, **expected)
         result.written.append(path)
         logger.info("%s: %d points, %d keypoints in %.1f s -> %s", cloud.source, len(points),
                     len(kp), time.perf_counter() - tick, path)
@@ -255,13 +220,8 @@ def _process_label() -> str:
 
 
 def read_descriptors(path) -> dict:
-  """One output file as a dict (arrays, and metadata as str); raises if it does not verify."""
-  path = pathlib.Path(path)
-  with np.load(path, allow_pickle=False) as data:
-    out = {k: str(data[k]) if data[k].dtype.kind == "U" else
-           (int(data[k]) if data[k].ndim == 0 and data[k].dtype.kind == "i" else data[k])
-           for k in data.files}
-  if _checksum(out["keypoints"], out["descriptors"]) != out["checksum"]:
-    raise InputError(f"{path}: the arrays differ from their recorded checksum (a damaged file; "
-                     "delete it and rerun spinnet-describe).")
-  return out
+  """One output file as a dict (arrays, and metadata as str or int); raises if it does not verify."""
+  try:
+    return descriptor_files.check(path)
+  except descriptor_files.DescriptorFileError as e:
+    raise InputError(f"{path}: {e} (a damaged file; delete it and rerun spinnet-describe).") from e

@@ -6,7 +6,8 @@ compute them, the jax and jaxlib versions, the backend (cpu, gpu, tpu) and devic
 them (XLA's arithmetic can change with either; FPFH adds the open3d version), the points, the
 keypoints and the seed, so neither a fix to the code nor an upgrade or a move to another device
 reuses stale descriptors.
-Each entry stores the descriptors' shape and SHA-256; a read checks them and that every value is
+Each entry is a descriptor file (`spinnet_jax.storage.descriptor_files`: the keypoints, the
+descriptors and the SHA-256 over both); a read checks them and that every value is
 finite, and anything else (a damaged zip, a zero-byte file, NaN or overwritten values, another
 shape) is recomputed with a warning rather than fed to the metrics. Writes go to a uniquely named
 temporary file and are renamed into place, so several evaluations can share one cache folder.
@@ -19,16 +20,16 @@ import hashlib
 import importlib.metadata
 import logging
 import pathlib
-import zipfile
 from typing import Optional
 
 import numpy as np
-from spinnet_jax import files
+
+from spinnet_jax.storage import descriptor_files
 
 
 logger = logging.getLogger(__name__)
 
-_FORMAT = "spinnet_jax.descriptor_cache/2"
+_FORMAT = "spinnet_jax.descriptor_cache/3"  # 3: entries in descriptor_files' format
 _PACKAGE = pathlib.Path(__file__).resolve().parent.parent  # spinnet_jax/, this file is in storage/
 # The modules whose code decides a backend's descriptors; any other backend name fingerprints
 # the whole package (safe, if it invalidates more often).
@@ -86,10 +87,6 @@ def runtime_identity(backend_name: str) -> str:
   return "|".join(parts)
 
 
-def _array_sha256(array: np.ndarray) -> str:
-  return hashlib.sha256(np.ascontiguousarray(array).tobytes()).hexdigest()
-
-
 class DescriptorCache:
   """One .npz per fragment under `root`, keyed by descriptor, code, runtime, points, keypoints
   and seed."""
@@ -113,26 +110,11 @@ class DescriptorCache:
 
   def _read(self, path: pathlib.Path, num_keypoints: int) -> np.ndarray:
     """The verified descriptors of an entry; ValueError saying what is wrong otherwise."""
-    try:
-      with np.load(path, allow_pickle=False) as f:
-        descriptors = f["descriptors"]
-        shape, checksum = tuple(int(n) for n in f["shape"]), str(f["sha256"])
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-      raise ValueError(f"unreadable ({type(e).__name__}: {e})") from e
-    if descriptors.shape != shape or shape[:1] != (num_keypoints,):
-      raise ValueError(f"shape {descriptors.shape}, recorded {shape}, expected "
-                       f"({num_keypoints}, D)")
-    if _array_sha256(descriptors) != checksum:
-      raise ValueError("its descriptors differ from the SHA-256 recorded when it was written")
-    if not np.isfinite(descriptors).all():
-      raise ValueError(f"{int((~np.isfinite(descriptors)).sum())} non-finite values")
-    return descriptors
+    return descriptor_files.check(path, num_keypoints=num_keypoints)["descriptors"]
 
   def _write(self, path: pathlib.Path, descriptors: np.ndarray, keypoints) -> None:
     # Atomic: readers see the old entry or the whole new one.
-    files.write_npz(path, descriptors=descriptors, keypoints=np.asarray(keypoints, np.float32),
-                    shape=np.asarray(descriptors.shape, np.int64),
-                    sha256=np.asarray(_array_sha256(descriptors)))
+    descriptor_files.write(path, np.asarray(keypoints, np.float32), descriptors)
 
   def get_or_compute(self, backend, points, keypoints, seed) -> np.ndarray:
     if self.root is None:

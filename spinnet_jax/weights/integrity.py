@@ -8,7 +8,6 @@ state as a silently different trajectory). Errors name the checkpoint, the file 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -22,7 +21,6 @@ logger = logging.getLogger(__name__)
 
 CHECKSUMS_FILE = "checksums.json"
 _FORMAT = "spinnet_jax.checksums/1"
-_CHUNK_BYTES = 1 << 20
 # The name of a training workdir's checkpoint folder (checkpoints.CHECKPOINT_SUBDIR).
 _STEPS_FOLDER = "checkpoints"
 
@@ -31,14 +29,6 @@ PathLike = str | os.PathLike
 
 class CheckpointIntegrityError(InputError):
   """A checkpoint's files differ from the checksums recorded when it was saved, or are missing."""
-
-
-def _sha256(path: pathlib.Path) -> str:
-  digest = hashlib.sha256()
-  with open(path, "rb") as f:
-    for chunk in iter(lambda: f.read(_CHUNK_BYTES), b""):
-      digest.update(chunk)
-  return digest.hexdigest()
 
 
 def _checkpoint_files(directory: pathlib.Path) -> list[pathlib.Path]:
@@ -53,7 +43,7 @@ def record_checksums(directory: PathLike) -> pathlib.Path:
   no record or a whole one.
   """
   directory = pathlib.Path(directory)
-  sizes = {p.relative_to(directory).as_posix(): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
+  sizes = {p.relative_to(directory).as_posix(): {"bytes": p.stat().st_size, "sha256": files.sha256_of(p)}
            for p in _checkpoint_files(directory)}
   record = {"format": _FORMAT, "files": sizes}
   files.write_json(directory / CHECKSUMS_FILE, record, indent=1, sort_keys=True)
@@ -111,7 +101,7 @@ def verify_checksums(directory: PathLike, items: Iterable[str] | None = None, *,
     elif path.stat().st_size != entry["bytes"]:
       problems.append(f"{path} has {path.stat().st_size} bytes, {entry['bytes']} when saved "
                       "(truncated or overwritten)")
-    elif _sha256(path) != entry["sha256"]:
+    elif files.sha256_of(path) != entry["sha256"]:
       problems.append(f"{path} differs from its SHA-256 recorded at save time (the data is "
                       "corrupted)")
   if problems:

@@ -92,13 +92,8 @@ def cache_dir() -> pathlib.Path:
   return pathlib.Path(os.environ.get(HOME_ENV) or "~/.cache/spinnet_jax").expanduser()
 
 
-def sha256_file(path: str | os.PathLike) -> str:
-  """The hex SHA-256 of a file, read in chunks."""
-  digest = hashlib.sha256()
-  with open(path, "rb") as f:
-    for chunk in iter(lambda: f.read(_CHUNK_BYTES), b""):
-      digest.update(chunk)
-  return digest.hexdigest()
+# The hex SHA-256 of a file, read in chunks (the name model.py and the tests use).
+sha256_file = files.sha256_of
 
 
 def _lookup(name: str) -> OfficialWeights:
