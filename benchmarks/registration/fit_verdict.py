@@ -6,8 +6,11 @@ it holds.
 Reads the results JSON files of benchmarks/evaluation/six_scenes.py (every pair of the six staged
 3DMatch test scenes, 3DMatch and 3DLoMatch, under each run PROTOCOL:ESTIMATOR): each registered pair
 carries the verdict's figures (`spinnet_jax.registration.verdict.measure`, computed the same way for
-every estimator and protocol) and its RRE and RTE against the ground truth; the label is RRE < 15
-deg and RTE < 30 cm. Then:
+every estimator and protocol) and the errors against the ground truth of the transform the verdict
+is about: the estimate refined by ICP as `spinnet_jax.register` returns it (`refined_rre`,
+`refined_rte`; benchmarks/registration/refine_labels.py adds them to rows written before the
+evaluation recorded them). The label is RRE < 15 deg and RTE < 30 cm of that transform
+(`--labels estimate`: of the unrefined estimate, as the benchmark scores it). Then:
 
 * leave-one-scene-out: for each scene, the model is fitted on the other scenes (both benchmarks,
   every run) and judges this scene's pairs;
@@ -37,7 +40,7 @@ from spinnet_jax.registration import verdict  # noqa: E402
 OUT = REPO / "spinnet_jax" / "registration" / "verdict_model.json"
 
 
-def load_samples(patterns: list[str]) -> list[dict]:
+def load_samples(patterns: list[str], labels: str = "refined") -> list[dict]:
   """One sample per registered pair of the given results files: its figures, run and label."""
   samples = []
   for pattern in patterns:
@@ -54,10 +57,21 @@ def load_samples(patterns: list[str]) -> list[dict]:
         samples.append({"benchmark": benchmark, "scene": row["scene"], "run": run,
                         "keypoints": keypoints, "pair": f"{row['source']}-{row['target']}",
                         "rre": row["rre"], "rte": row["rte"],
-                        "correct": bool(row["rre"] < 15 and row["rte"] < 0.30),
+                        "correct": _label(row, labels, path),
                         # Rows written before the figures carried it: the protocol's count.
                         "num_keypoints": keypoints, **row["verdict_figures"]})
   return samples
+
+
+def _label(row: dict, labels: str, path) -> bool:
+  """RRE < 15 deg and RTE < 30 cm of the refined transform (or of the estimate)."""
+  if labels == "estimate":
+    return bool(row["rre"] < 15 and row["rte"] < 0.30)
+  if "refined_rre" not in row:
+    raise SystemExit(f"{path}: pair {row['source']}-{row['target']} has no refined errors; run "
+                     "benchmarks/registration/refine_labels.py --rows on it first, or fit with "
+                     "--labels estimate.")
+  return bool(row["refined_rre"] < 15 and row["refined_rte"] < 0.30)
 
 
 def _arrays(samples):
@@ -130,12 +144,15 @@ def main() -> None:
   parser.add_argument("--rows", nargs="+", required=True,
                       help="results JSON files (or globs) of benchmarks/evaluation/six_scenes.py")
   parser.add_argument("--l2", type=float, default=1.0)
+  parser.add_argument("--labels", choices=("refined", "estimate"), default="refined",
+                      help="label by the ICP-refined transform register returns (default) or by "
+                           "the unrefined estimate")
   parser.add_argument("--threshold", type=float, default=verdict.LIKELY_CORRECT,
                       help="probability from which a registration is called likely correct, "
                            "stored with the model (default 0.5)")
   parser.add_argument("--write", action="store_true", help=f"write {OUT.relative_to(REPO)}")
   args = parser.parse_args()
-  samples = load_samples(args.rows)
+  samples = load_samples(args.rows, args.labels)
   if not samples:
     raise SystemExit(f"no registered pairs with verdict figures in {args.rows}")
   scenes = sorted({s["scene"] for s in samples})
@@ -154,6 +171,7 @@ def main() -> None:
     print(f"\npublished-protocol successes: {len(published)}, held-out probability median "
           f"{np.median(shares):.3f}, {np.mean(shares > 0.5):.3f} of them above 0.5")
   x, y = _arrays(samples)
+  labelled = "ICP-refined transform" if args.labels == "refined" else "estimate"
   model = {"features": list(verdict.FEATURES), **verdict.fit_logistic(x, y, l2=args.l2),
            "likely_correct_threshold": threshold,
            "fitted_on": {
@@ -163,7 +181,8 @@ def main() -> None:
                "keypoints": sorted({s["keypoints"] for s in samples if s["keypoints"]}),
                "data": f"every 3DMatch and 3DLoMatch pair of {len(scenes)} staged 3DMatch test "
                        "scenes (shared/data/3dmatch/test_2p5cm, 2.5 cm), registered by "
-                       "benchmarks/evaluation/six_scenes.py; labels RRE < 15 deg and RTE < 30 cm",
+                       "benchmarks/evaluation/six_scenes.py; labels RRE < 15 deg and RTE < 30 cm "
+                       f"of the {labelled}",
                "scenes": scenes, "script": "benchmarks/registration/fit_verdict.py"}}
   for name, w in zip(verdict.FEATURES, model["weights"]):
     print(f"  {name:>22}: {w:+.3f}")

@@ -28,9 +28,11 @@ MIN_SCENES_FOR_STD = 3
 # What a correct installation gets on the default synthetic benchmark (`python evaluate.py`: two
 # rooms, 250 keypoints, 50,000 RANSAC iterations), printed under the table so that a first run
 # can be judged: {descriptor: {column: (low, high)}} with FMR, IR and RR in percent, the range
-# over the seeds below and 1 and 2 threads each (`python benchmarks/evaluation/synthetic_expected.py`,
-# 2026-12-17; each seed gave the same figures on both thread counts). Only measured figures go
-# here, and only for the seeds they were measured at.
+# over the seeds below and 1 and 2 threads each (`python
+# benchmarks/evaluation/synthetic_expected.py`, 2026-12-17). Re-measured 2026-12-21 on 1 thread
+# with the RANSAC exit rule of open3d 0.15+ (`ransac_rules.CURRENT`): the same RR ranges, and
+# FMR and IR (which RANSAC does not touch) inside these. Only measured figures go here, and only
+# for the seeds they were measured at.
 SYNTHETIC_EXPECTED_SEEDS: tuple[int, ...] = (0, 1, 2, 3, 4)
 SYNTHETIC_EXPECTED_THREADS = "1 and 2 threads"
 # Which descriptors those figures were measured with: the released 3DMatch weights (the digest of

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import spinnet_jax
+from spinnet_jax.descriptor import batching
 from spinnet_jax.descriptor import compilation
 from spinnet_jax.descriptor import programs
 from helpers import random_model, random_rotation, small_preset, surface_cloud
@@ -141,7 +142,7 @@ def test_a_lonely_keypoint_has_one_outcome_alone_mixed_and_in_any_chunk(model, c
   for name, descriptor in descriptors.items():
     np.testing.assert_allclose(descriptor, descriptors["alone"], atol=1e-6, err_msg=name)
   # The same list as one call of three search and network chunks, and through the traced path.
-  monkeypatch.setattr(spinnet_jax.api, "_SEARCH_CHUNK", 4)
+  monkeypatch.setattr(batching, "_SEARCH_CHUNK", 4)
   full = np.concatenate([far, ordinary[:7], far])  # rows 0 and 8: the first and third chunks
   whole = spinnet_jax.describe(cloud, full, model=model, batch_size=3)
   np.testing.assert_allclose(whole[[0, 8]], np.stack([descriptors["alone"]] * 2), atol=1e-6)
@@ -195,7 +196,7 @@ def test_real_fragment_describe_and_jit(weights_home, shared_dir):
 
 
 def test_every_chunk_is_checked_for_neighbours(model, cloud, monkeypatch, caplog):
-  monkeypatch.setattr(spinnet_jax.api, "_SEARCH_CHUNK", 4)  # three search chunks below
+  monkeypatch.setattr(batching, "_SEARCH_CHUNK", 4)  # three search chunks below
   far = cloud[:8] + 100.0
   with caplog.at_level(logging.WARNING):
     out = spinnet_jax.describe(cloud, np.concatenate([far, cloud[:2]]), model=model)
