@@ -28,8 +28,11 @@ def free_port() -> int:
 
 def child_env(devices: int = 1, **extra: str) -> dict[str, str]:
   """The test's environment for a child: this checkout first, `devices` CPU devices."""
-  env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "tests"),
-                                                      os.environ.get("PYTHONPATH", "")]),
+  # tests/ for the helpers, tests/training/ for test_training's tiny data set and configs (as
+  # pyproject.toml's pytest `pythonpath` gives this process).
+  env = dict(os.environ, PYTHONPATH=os.pathsep.join([
+      str(REPO), str(REPO / "tests"), str(REPO / "tests" / "training"),
+      os.environ.get("PYTHONPATH", "")]),
              JAX_PLATFORMS="cpu")
   flags = [f for f in env.get("XLA_FLAGS", "").split()
            if not f.startswith("--xla_force_host_platform_device_count")]
