@@ -1,17 +1,19 @@
 """How far to trust a registration: a calibrated probability that the transform is right.
 
 From what a registration itself sees (no ground truth): the mutual matches, how many of them
-RANSAC's transform explains, RANSAC's fitness on the keypoints, the fitness and inlier RMSE of
-the final transform on the voxel-downsampled clouds, the overlap seen from the target, and how
-far ICP had to move RANSAC's estimate. A logistic model of those figures gives the probability
-that the transform is within the benchmark's success thresholds (3DMatch presets: RRE < 15 deg
-and RTE < 30 cm; KITTI presets: RRE < 5 deg and RTE < 2 m). Distances enter in units of the
+the estimate explains, its fitness on the keypoints, the fitness and inlier RMSE of the
+ICP-refined transform on the voxel-downsampled clouds, the overlap seen from the target, and how
+far ICP had to move the estimate. A logistic model of those figures gives the probability that
+the refined transform (what `spinnet_jax.register` returns) is within the benchmark's success
+thresholds (3DMatch presets: RRE < 15 deg and RTE < 30 cm; KITTI presets: RRE < 5 deg and RTE <
+2 m). Distances enter in units of the
 preset's voxel (support radius / 12), so the figures mean the same at every preset's scale.
 
-The coefficients (`verdict_model.json`) were fitted by `benchmarks/registration/fit_verdict.py` on the
-registrations `benchmarks/evaluation/six_scenes.py` makes (every pair of staged 3DMatch test scenes, under
-SC2, the default RANSAC and the published protocol), and that script prints precision and recall
-on scenes it was not fitted on; docs/registration.md has the table. The model was fitted on
+The coefficients (`verdict_model.json`) were fitted by `benchmarks/registration/fit_verdict.py`
+on the registrations `benchmarks/evaluation/six_scenes.py` makes (every pair of the six staged
+3DMatch test scenes, under SC2, the default RANSAC and the published protocol), labelled by the
+refined transform's errors, and that script prints precision and recall on scenes it was not
+fitted on; docs/registration.md has the table. The model was fitted on
 indoor data only: on KITTI-like scans it has not been validated.
 """
 
