@@ -53,7 +53,8 @@ def main() -> None:
       ransac.ransac(*pairs[0], distance=0.05, rules=rule, seed=0)
       first = time.perf_counter() - start
       start = time.perf_counter()
-      samples = [ransac.ransac(*p, distance=0.05, rules=rule, seed=0).num_samples for p in pairs]
+      samples = [ransac.ransac(*p, distance=0.05, rules=rule, seed=0).search["num_samples"]
+                 for p in pairs]
       per_pair = (time.perf_counter() - start) / len(pairs)
       print(f"inliers {share:.2f}, JAX {name}: {1000 * per_pair:.0f} ms per pair "
             f"({np.mean(samples):.0f} samples on average; first call {first:.1f} s)", flush=True)

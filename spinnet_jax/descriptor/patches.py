@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from spinnet_jax.descriptor import padding
 from spinnet_jax.descriptor.ball_query import WORD_BITS, first_hits, pack_hits
 from spinnet_jax.errors import InputError
 from spinnet_jax.descriptor.presets import Preset
@@ -121,11 +122,7 @@ def neighbour_rows(scanned: jax.Array, keypoints: jax.Array, preset: Preset,
   scanned, keypoints = jax.lax.stop_gradient(scanned), jax.lax.stop_gradient(keypoints)
   words = pack_hits(keypoints, scanned, preset.support_radius)
   if num_points is not None:
-    bit = jnp.arange(scanned.shape[0], dtype=jnp.int32).reshape(-1, WORD_BITS)
-    valid = jnp.sum(jnp.where(bit < num_points, jnp.left_shift(
-        jnp.uint32(1), jnp.arange(WORD_BITS, dtype=jnp.uint32)), jnp.uint32(0)),
-                    axis=-1, dtype=jnp.uint32)
-    words = words & valid[None, :]
+    words = words & padding.word_mask(scanned.shape[0], num_points)[None, :]
   hits, counts = first_hits(words, n)
   row = jnp.arange(n, dtype=jnp.int32)[None, :]
   m = counts[:, None]
@@ -146,8 +143,8 @@ def neighbour_rows(scanned: jax.Array, keypoints: jax.Array, preset: Preset,
 def pad_cloud(points: jax.Array, size: int | None = None) -> tuple[jax.Array, jax.Array]:
   """Pads the cloud with zero rows to `size` rows (default: the next multiple of 32).
 
-  The padding is marked by the returned count rather than by a far-away coordinate, so no
-  keypoint, however far out, can ever collide with it.
+  The package's one padding convention (`spinnet_jax.descriptor.padding`): the padding is marked
+  by the returned count, never by a far-away coordinate that a keypoint could reach.
 
   Args:
     points: (N, 3) cloud rows.
@@ -163,8 +160,7 @@ def pad_cloud(points: jax.Array, size: int | None = None) -> tuple[jax.Array, ja
   if size % WORD_BITS or size < num:
     raise ValueError(f"pad_cloud: size must be a multiple of {WORD_BITS} and at least {num}, "
                      f"got {size}.")
-  padded = jnp.concatenate([points, jnp.zeros((size - num, 3), points.dtype)]) if size > num \
-      else points
+  padded = padding.pad_rows(points, size)
   return padded, jnp.asarray(num, jnp.int32)
 
 

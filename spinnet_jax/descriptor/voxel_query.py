@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from spinnet_jax.descriptor import padding
 from spinnet_jax.descriptor.ball_query import WORD_BITS, first_hits_few_words, pack_hits
 from spinnet_jax.descriptor.presets import Preset
 
@@ -135,17 +136,16 @@ def voxel_query_dense(aligned: jax.Array, preset: Preset, index_dtype=jnp.int32
   independent, so the indices and counts are the same.
   """
   n = aligned.shape[0]
-  padded = jnp.concatenate([aligned, jnp.full(((-n) % WORD_BITS, 3), np.float32(1e30),
-                                              aligned.dtype)])
+  padded = padding.pad_rows(aligned, n + (-n) % WORD_BITS)
+  valid = padding.word_mask(padded.shape[0], n)
   centres = voxel_centres(preset)
   num_voxels = centres.shape[0]
   blocks = -(-num_voxels // _DENSE_VOXEL_BLOCK)
-  # Padding centres far away hit nothing; their rows are dropped below.
-  centres = np.concatenate([centres, np.full((blocks * _DENSE_VOXEL_BLOCK - num_voxels, 3),
-                                             1e30, np.float32)])
+  # The last block is filled up with copies of the origin; their rows are dropped below.
+  centres = padding.pad_rows(centres, blocks * _DENSE_VOXEL_BLOCK)
 
   def block(block_centres):
-    words = pack_hits(block_centres, padded, preset.voxel_radius)
+    words = pack_hits(block_centres, padded, preset.voxel_radius) & valid[None, :]
     return first_hits_few_words(words, preset.points_per_voxel)
 
   indices, counts = jax.lax.map(
@@ -173,7 +173,10 @@ def voxel_query_pruned(aligned: jax.Array, preset: Preset, index_dtype=jnp.int32
   distance = jnp.sqrt(jnp.sum(aligned * aligned, axis=1))
   polar = jnp.arctan2(jnp.sqrt(aligned[:, 0] * aligned[:, 0] + aligned[:, 1] * aligned[:, 1]),
                       aligned[:, 2])
-  # The row past the end is a point far outside every ball: candidate lists are padded with it.
+  # Candidate lists are filled up with the index of one extra row outside every voxel ball: a
+  # gather's fill, not a padded cloud (`padding`), and safe here because a patch lies within the
+  # support radius of its origin, so no point or voxel centre comes near 1e30. Masking the fill by
+  # the candidate count instead would add an AND to every word of the hottest loop.
   padded = jnp.concatenate([aligned, jnp.full((1, 3), np.float32(1e30), aligned.dtype)])
   # Float32 rounding of distances is ~1e-7 R; the margin keeps the band test conservative.
   band = np.float32(preset.voxel_radius + 1e-4 * preset.support_radius)

@@ -114,9 +114,9 @@ def evaluate_pair(pair, described: dict, protocol: Protocol, criterion: str,
   """Every per-pair number of the protocol, plus the match residuals (for the curves).
 
   With `clouds` ({fragment key: voxel-downsampled points}) and the descriptor's `preset`, a
-  registered pair also carries the verdict on RANSAC's estimate
-  (`spinnet_jax.registration.verdict`): its probability of being within the success thresholds, from
-  what the registration itself sees.
+  registered pair also carries the verdict on the estimator's estimate refined by ICP, as
+  `register` refines it (`spinnet_jax.registration.verdict`): its probability of being within the
+  success thresholds, from what the registration itself sees.
   """
   src_kp, src_desc, tgt_kp, tgt_desc, truth, moved = _pair_keypoints(pair, described, protocol)
   matches = metrics.mutual_nearest_neighbours(src_desc, tgt_desc)
@@ -132,8 +132,8 @@ def evaluate_pair(pair, described: dict, protocol: Protocol, criterion: str,
       corres = metrics.nearest_correspondences(src_desc, tgt_desc)
       found = sc2.sc2_pcr(src_kp[corres[:, 0]], tgt_kp[corres[:, 1]],
                           sc2.SC2Settings().scaled(protocol.ransac_distance * 6 / 0.30))
-      transform, details = found.transform, dict(sc2_inliers=found.num_inliers,
-                                                  sc2_seeds=found.num_seeds)
+      transform, details = found.transform, dict(sc2_inliers=found.search["num_inliers"],
+                                                  sc2_seeds=found.search["num_seeds"])
     else:
       corres = (matches if protocol.ransac_matches == "mutual" else
                 ransac.nearest_descriptor_correspondences(src_desc, tgt_desc))
@@ -141,8 +141,8 @@ def evaluate_pair(pair, described: dict, protocol: Protocol, criterion: str,
                              rules=protocol.ransac_rules(), ransac_n=protocol.ransac_n,
                              seed=pair_ransac_seed(protocol, pair))
       transform, details = result.transform, dict(
-          ransac_fitness=result.fitness, ransac_samples=result.num_samples,
-          ransac_validated=result.num_validated)
+          ransac_fitness=result.fitness, ransac_samples=result.search["num_samples"],
+          ransac_validated=result.search["num_validated"])
     seconds = time.perf_counter() - start
     # Scored in the pair's direction (x_target = T x_source), whichever fragment was moved.
     estimate = transform if not protocol.swap_pairs else np.linalg.inv(transform)

@@ -5,8 +5,9 @@ the installed open3d's loop or its global random generator; ICP, alignment check
 open3d's. This is the one module that touches open3d's registration pipelines; every open3d call
 passes its arguments by keyword, because the positional signatures changed between open3d
 releases. Transforms follow the project convention: the result maps the source into the target
-frame, x_tgt = T x_src. The end-to-end `register` (describe, match, RANSAC, ICP,
-verdict) is `spinnet_jax.registration.pipeline`'s.
+frame, x_tgt = T x_src; every function returns the one result type, `result.Registration`. The
+end-to-end `register` (describe, match, estimate, ICP, verdict) is
+`spinnet_jax.registration.pipeline`'s.
 """
 
 from __future__ import annotations
@@ -21,28 +22,11 @@ import open3d as o3d
 from spinnet_jax.registration import metrics
 from spinnet_jax.registration import ransac as ransac_lib
 from spinnet_jax.errors import InputError
+from spinnet_jax.registration.result import Registration
 
 logger = logging.getLogger(__name__)
 
 _reg = o3d.pipelines.registration
-
-
-@dataclasses.dataclass(frozen=True)
-class RegistrationResult:
-  """An estimated rigid transform and how well it explains the data.
-
-  Attributes:
-    transform: (4, 4), source into target frame.
-    fitness: share of source points (RANSAC: source keypoints) whose nearest target point
-      (keypoint) lies within the threshold after the transform (open3d's definition).
-    inlier_rmse: RMS distance of those inliers, in the clouds' units.
-    num_correspondences: correspondences RANSAC was given (0 for ICP).
-  """
-
-  transform: np.ndarray
-  fitness: float
-  inlier_rmse: float
-  num_correspondences: int = 0
 
 
 def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
@@ -55,7 +39,7 @@ def ransac_on_correspondences(source_keypoints: np.ndarray, target_keypoints: np
                               edge_length_similarity: float = 0.9, ransac_n: int = 3,
                               checkers: bool = True, seed: int = 0,
                               rules: Optional[ransac_lib.RansacRules] = None
-                              ) -> RegistrationResult:
+                              ) -> Registration:
   """Estimates the transform from putative matches by RANSAC (`spinnet_jax.registration.ransac`, in
   JAX).
 
@@ -77,22 +61,20 @@ def ransac_on_correspondences(source_keypoints: np.ndarray, target_keypoints: np
     rules: the whole loop instead of the four settings above.
 
   Returns:
-    A RegistrationResult; the identity with fitness 0 when there are fewer than `ransac_n`
-    matches.
+    A `Registration` (see `ransac.ransac`); the identity with fitness 0 when there are fewer
+    than `ransac_n` matches.
   """
   matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
   if len(matches) < max(3, ransac_n):
     logger.warning("RANSAC needs at least %d matches, got %d: returning the identity.",
                     max(3, ransac_n), len(matches))
-    return RegistrationResult(np.eye(4), 0.0, 0.0, len(matches))
+    return Registration(np.eye(4), num_matches=len(matches), estimator="ransac")
   if rules is None:
     rules = ransac_lib.RansacRules(scoring="nearest", checkers=checkers,
                                    edge_length=edge_length_similarity,
                                    max_iteration=max_iterations, confidence=confidence)
-  result = ransac_lib.ransac(source_keypoints, target_keypoints, matches,
-                             distance=distance_threshold, rules=rules, ransac_n=ransac_n,
-                             seed=seed)
-  return RegistrationResult(result.transform, result.fitness, result.inlier_rmse, len(matches))
+  return ransac_lib.ransac(source_keypoints, target_keypoints, matches,
+                           distance=distance_threshold, rules=rules, ransac_n=ransac_n, seed=seed)
 
 
 def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarray,
@@ -100,7 +82,7 @@ def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarra
                        distance_threshold: float, ransac_n: int = 4,
                        max_iterations: int = 50_000, max_validation: Optional[int] = 1000,
                        edge_length_similarity: float = 0.9, checkers: bool = True,
-                       seed: int = 0) -> RegistrationResult:
+                       seed: int = 0) -> Registration:
   """Feature-matching RANSAC as open3d 0.10/0.11 ran it for the ETH and KITTI scripts.
 
   Every source keypoint is paired with its nearest target descriptor (no mutual filter), and
@@ -124,7 +106,7 @@ def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarra
     seed: seeds this RANSAC's own samples.
 
   Returns:
-    A RegistrationResult (num_correspondences: the source keypoints).
+    A `Registration` (num_matches: the source keypoints).
   """
   source_descriptors = np.asarray(source_descriptors, np.float64)
   target_descriptors = np.asarray(target_descriptors, np.float64)
@@ -139,7 +121,7 @@ def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarra
     logger.warning("Feature-matching RANSAC needs at least %d keypoints per side, got %d and "
                     "%d: returning the identity.", ransac_n, len(source_keypoints),
                     len(target_keypoints))
-    return RegistrationResult(np.eye(4), 0.0, 0.0, 0)
+    return Registration(np.eye(4), estimator="ransac")
   corres = ransac_lib.nearest_descriptor_correspondences(source_descriptors, target_descriptors)
   rules = ransac_lib.RansacRules(scoring="nearest", checkers=checkers,
                                  edge_length=edge_length_similarity,
@@ -147,12 +129,12 @@ def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarra
   result = ransac_on_correspondences(source_keypoints, target_keypoints, corres,
                                      distance_threshold=distance_threshold, ransac_n=ransac_n,
                                      seed=seed, rules=rules)
-  return dataclasses.replace(result, num_correspondences=len(source_keypoints))
+  return dataclasses.replace(result, num_matches=len(source_keypoints))
 
 
 def refine_with_icp(source_points: np.ndarray, target_points: np.ndarray,
                     initial_transform: np.ndarray, *, distance_threshold: float,
-                    max_iterations: int = 50, point_to_plane: bool = False) -> RegistrationResult:
+                    max_iterations: int = 50, point_to_plane: bool = False) -> Registration:
   """Refines a transform with ICP (point-to-point, or point-to-plane with estimated normals)."""
   source, target = _cloud(source_points), _cloud(target_points)
   if point_to_plane:
@@ -165,19 +147,19 @@ def refine_with_icp(source_points: np.ndarray, target_points: np.ndarray,
       source=source, target=target, max_correspondence_distance=float(distance_threshold),
       init=np.asarray(initial_transform, dtype=np.float64), estimation_method=method,
       criteria=_reg.ICPConvergenceCriteria(max_iteration=int(max_iterations)))
-  return RegistrationResult(np.asarray(result.transformation).copy(), float(result.fitness),
-                            float(result.inlier_rmse))
+  return Registration(np.asarray(result.transformation).copy(), float(result.fitness),
+                      float(result.inlier_rmse), estimator="icp")
 
 
 def evaluate_alignment(source_points: np.ndarray, target_points: np.ndarray, transform: np.ndarray,
-                       *, distance_threshold: float) -> RegistrationResult:
+                       *, distance_threshold: float) -> Registration:
   """Fitness and inlier RMSE of `transform` on whole clouds (open3d's nearest-neighbour check)."""
   result = _reg.evaluate_registration(
       source=_cloud(source_points), target=_cloud(target_points),
       max_correspondence_distance=float(distance_threshold),
       transformation=np.asarray(transform, dtype=np.float64))
-  return RegistrationResult(np.asarray(transform, dtype=np.float64), float(result.fitness),
-                            float(result.inlier_rmse))
+  return Registration(np.asarray(transform, dtype=np.float64), float(result.fitness),
+                      float(result.inlier_rmse), estimator="check")
 
 
 def fpfh_descriptors(points: np.ndarray, keypoints: np.ndarray, *, support_radius: float,
@@ -227,7 +209,7 @@ def fpfh_descriptors(points: np.ndarray, keypoints: np.ndarray, *, support_radiu
 def register_descriptors(source_keypoints: np.ndarray, target_keypoints: np.ndarray,
                          source_descriptors: np.ndarray, target_descriptors: np.ndarray, *,
                          distance_threshold: float, max_iterations: int = 50_000,
-                         seed: int = 0) -> tuple[RegistrationResult, np.ndarray]:
+                         seed: int = 0) -> tuple[Registration, np.ndarray]:
   """Mutual nearest-neighbour matching followed by RANSAC; returns (result, matches)."""
   matches = metrics.mutual_nearest_neighbours(source_descriptors, target_descriptors)
   result = ransac_on_correspondences(source_keypoints, target_keypoints, matches,

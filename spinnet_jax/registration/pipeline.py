@@ -26,60 +26,13 @@ from spinnet_jax.registration import metrics, sc2 as sc2_lib, verdict as verdict
 # Part of what register_many's callers see (PairResult holds DescribedClouds).
 from spinnet_jax.registration.clouds import DescribedCloud, cloud_seed  # noqa: F401
 from spinnet_jax.registration.alignment import RegistrationError
+# The one registration result type; `register` returns one with every field filled in.
+from spinnet_jax.registration.result import Registration
 from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
 ICP_METHODS = ("point_to_point", "point_to_plane")
 ESTIMATORS = ("sc2", "ransac")
-
-
-@dataclasses.dataclass(frozen=True, repr=False)
-class Registration:
-  """What `register` found.
-
-  Attributes:
-    transform: (4, 4), source into target frame (x_tgt = T x_src).
-    fitness: share of the voxel-downsampled source within 2 voxels of the target after the move.
-    inlier_rmse: RMS distance of those points, in the clouds' units.
-    num_matches: mutual nearest-neighbour matches of the descriptors.
-    estimate: the estimator's transform before ICP.
-    keypoint_fitness: share of source keypoints with a target keypoint within the inlier
-      distance (support radius / 6) under `estimate`.
-    source_keypoints: (Ks, 3) keypoints of the source.
-    target_keypoints: (Kt, 3) keypoints of the target.
-    verdict: how far to trust `transform` (`verdict.probability`, `verdict.likely_correct`).
-    matches: (M, 2) the mutual matches (source keypoint index, target keypoint index).
-    timings: seconds per stage ("describe_source", "describe_target", "match", "estimate",
-      "icp", "verdict"); a cloud described before (register_many) shows 0.
-    estimator: "sc2" or "ransac", the estimator that gave `estimate`.
-  """
-
-  transform: np.ndarray
-  fitness: float
-  inlier_rmse: float
-  num_matches: int
-  estimate: np.ndarray
-  keypoint_fitness: float
-  source_keypoints: np.ndarray
-  target_keypoints: np.ndarray
-  verdict: Optional[verdict_lib.Verdict] = None
-  matches: Optional[np.ndarray] = None
-  timings: dict = dataclasses.field(default_factory=dict)
-  estimator: str = "sc2"
-
-  def __repr__(self) -> str:  # the arrays would fill a screen
-    verdict = "" if self.verdict is None else (
-        f", probability={self.verdict.probability:.2f} "
-        f"({'likely correct' if self.verdict.likely_correct else 'LIKELY WRONG'})")
-    return (f"Registration(estimator={self.estimator!r}, fitness={self.fitness:.3f}, "
-            f"inlier_rmse={self.inlier_rmse:.4f}, num_matches={self.num_matches}, "
-            f"keypoints={len(self.source_keypoints)}/{len(self.target_keypoints)}{verdict}, "
-            f"transform={np.round(self.transform, 4).tolist()})")
-
-  # Earlier names (RANSAC was the only estimator).
-  @property
-  def ransac_transform(self) -> np.ndarray:
-    return self.estimate
 
 
 def _icp_method(icp) -> Optional[str]:
@@ -102,8 +55,9 @@ def estimate_transform(estimator: str, source_keypoints: np.ndarray,
                        target_keypoints: np.ndarray, source_descriptors: np.ndarray,
                        target_descriptors: np.ndarray, matches: np.ndarray, *,
                        support_radius: float, seed: int,
-                       ransac_iterations: int = 50_000) -> np.ndarray:
-  """The estimator's transform (source into target) from described keypoints.
+                       ransac_iterations: int = 50_000) -> Registration:
+  """The estimator's `Registration` (its transform maps source into target) from described
+  keypoints.
 
   "ransac": today's open3d-style RANSAC (`spinnet_jax.registration.ransac.CURRENT`) on the mutual
   matches, inlier distance radius / 6. "sc2": SC2-PCR (`spinnet_jax.registration.sc2`) on the
@@ -119,14 +73,14 @@ def estimate_transform(estimator: str, source_keypoints: np.ndarray,
         max_iterations=ransac_iterations, seed=seed)
     if result.fitness <= 0:
       raise RegistrationError(f"RANSAC found no consensus among {len(matches)} mutual matches.")
-    return result.transform
+    return result
   corres = metrics.nearest_correspondences(source_descriptors, target_descriptors)
   result = sc2_lib.sc2_pcr(source_keypoints[corres[:, 0]], target_keypoints[corres[:, 1]],
                            sc2_lib.SC2Settings().scaled(support_radius / 0.30))
-  if result.num_inliers < 3:
+  if result.search["num_inliers"] < 3:
     raise RegistrationError(f"SC2 found no consensus among {len(corres)} correspondences "
-                            f"({result.num_inliers} inliers).")
-  return result.transform
+                            f"({result.search['num_inliers']} inliers).")
+  return result
 
 
 def _align(source: DescribedCloud, target: DescribedCloud, *, preset, seed: int, icp,
@@ -154,13 +108,14 @@ def _align(source: DescribedCloud, target: DescribedCloud, *, preset, seed: int,
                                     target.keypoints)
   start = time.perf_counter()
   try:
-    estimate = estimate_transform(estimator, frame.source_keypoints, frame.target_keypoints,
-                                  source.descriptors, target.descriptors, matches,
-                                  support_radius=radius, seed=seed,
-                                  ransac_iterations=ransac_iterations)
+    found = estimate_transform(estimator, frame.source_keypoints, frame.target_keypoints,
+                               source.descriptors, target.descriptors, matches,
+                               support_radius=radius, seed=seed,
+                               ransac_iterations=ransac_iterations)
   except RegistrationError as e:
     raise RegistrationError(f"{e}{advice}") from None
   timings["estimate"] = time.perf_counter() - start
+  estimate = found.transform
   start = time.perf_counter()
   transform = verdict_lib.refine_in_frame(frame, estimate, preset, _icp_method(icp))
   timings["icp"] = time.perf_counter() - start
@@ -173,7 +128,7 @@ def _align(source: DescribedCloud, target: DescribedCloud, *, preset, seed: int,
   return Registration(frame.to_user(transform), figures["fitness"],
                       figures["inlier_rmse_voxels"] * voxel, len(matches),
                       frame.to_user(estimate), figures["keypoint_fitness"], source.keypoints,
-                      target.keypoints, judged, matches, timings, estimator)
+                      target.keypoints, judged, matches, timings, estimator, found.search)
 
 
 def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoints="random:1000",

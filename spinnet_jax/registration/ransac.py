@@ -42,7 +42,6 @@ so clouds far from their origin lose nothing. This module does not import open3d
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from typing import Optional
@@ -51,7 +50,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from spinnet_jax.descriptor import padding
 from spinnet_jax.errors import InputError
+from spinnet_jax.registration.result import Registration
 # The rule sets are named there; imported here, they read as ransac.CURRENT and so on too.
 from spinnet_jax.registration.ransac_rules import (  # noqa: F401
     CURRENT, EXIT_QUANTITIES, OPEN3D_0_12, OPEN3D_0_15, PUBLISHED_CORRESPONDENCE,
@@ -59,29 +60,6 @@ from spinnet_jax.registration.ransac_rules import (  # noqa: F401
 _CHUNK = 1024  # hypotheses per proposal call
 _SLICE = 128  # hypotheses per scoring call
 _SCORE_ELEMENTS = 1 << 23  # (hypotheses x source x target) distances per nearest-score step
-
-
-@dataclasses.dataclass(frozen=True)
-class RansacResult:
-  """The chosen hypothesis.
-
-  Attributes:
-    transform: (4, 4) float64, source into target frame (identity when nothing scored > 0).
-    fitness: its score (see `RansacRules.scoring`).
-    inlier_rmse: RMS distance of its inliers.
-    hypothesis: index of the chosen sample (-1 for the identity).
-    num_samples: samples drawn.
-    num_validated: samples that passed the checkers and were scored.
-    num_correspondences: correspondences the loop was given.
-  """
-
-  transform: np.ndarray
-  fitness: float
-  inlier_rmse: float
-  hypothesis: int
-  num_samples: int
-  num_validated: int
-  num_correspondences: int
 
 
 def kabsch(source: jax.Array, target: jax.Array,
@@ -141,7 +119,7 @@ def _score_correspondences(rotation, translation, source, target, count, distanc
   """(fitness, rmse) per hypothesis: the first `count` correspondences within `distance`."""
   moved = jnp.einsum("hij,mj->hmi", rotation, source) + translation[:, None]
   d2 = jnp.sum((moved - target) ** 2, axis=-1)
-  inlier = (d2 < distance * distance) & (jnp.arange(source.shape[0]) < count)  # padding is out
+  inlier = (d2 < distance * distance) & padding.row_mask(source.shape[0], count)
   good = inlier.sum(axis=1)
   error2 = jnp.where(inlier, d2, 0.0).sum(axis=1)
   return good / count, jnp.where(good > 0, jnp.sqrt(error2 / jnp.maximum(good, 1)), 0.)
@@ -151,7 +129,7 @@ def _score_correspondences(rotation, translation, source, target, count, distanc
 def _score_nearest(rotation, translation, keypoints_s, keypoints_t, count_s, distance, *,
                    batch: int):
   """(fitness, rmse) per hypothesis: of the first `count_s` source keypoints, those with a target
-  keypoint within `distance` (padded target rows lie far beyond any distance)."""
+  keypoint within `distance` (padded target rows repeat a real one: no minimum changes)."""
 
   def one(args):
     r, t = args
@@ -160,7 +138,7 @@ def _score_nearest(rotation, translation, keypoints_s, keypoints_t, count_s, dis
     # the min without storing the (Ks, Kt) distances.
     d2 = sum((moved[:, None, k] - keypoints_t[None, :, k]) ** 2 for k in range(3))
     nearest = jnp.min(d2, axis=1)
-    inlier = (nearest < distance * distance) & (jnp.arange(keypoints_s.shape[0]) < count_s)
+    inlier = (nearest < distance * distance) & padding.row_mask(keypoints_s.shape[0], count_s)
     good = inlier.sum()
     error2 = jnp.where(inlier, nearest, 0.0).sum()
     return good / count_s, jnp.where(good > 0, jnp.sqrt(error2 / jnp.maximum(good, 1)), 0.)
@@ -170,7 +148,7 @@ def _score_nearest(rotation, translation, keypoints_s, keypoints_t, count_s, dis
 
 def _bucket(n: int) -> int:
   """Padded size of n rows or scored hypotheses: a power of two, so few shapes compile."""
-  return max(16, 1 << (max(n, 1) - 1).bit_length())
+  return padding.power_of_two_rows(n, 16)
 
 
 def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, *,
@@ -178,7 +156,7 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
            key: Optional[jax.Array] = None, seed: int = 0,
            source_keypoints: Optional[np.ndarray] = None,
            target_keypoints: Optional[np.ndarray] = None,
-           samples: Optional[np.ndarray] = None) -> RansacResult:
+           samples: Optional[np.ndarray] = None) -> Registration:
   """Rigid transform from putative correspondences by RANSAC under `rules`.
 
   Args:
@@ -196,8 +174,10 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
       loop then stops after H samples or its caps); for tests and oracles.
 
   Returns:
-    A `RansacResult`; the identity with fitness 0 when there are fewer than `ransac_n`
-    correspondences (as open3d returns) or no hypothesis scores above 0.
+    A `Registration` (estimator "ransac"; `search`: "hypothesis", the index of the chosen
+    sample or -1, "num_samples" drawn, "num_validated" passed the checkers and scored); the
+    identity with fitness 0 when there are fewer than `ransac_n` correspondences (as open3d
+    returns) or no hypothesis scores above 0.
   """
   source = np.asarray(source, np.float64).reshape(-1, 3)
   target = np.asarray(target, np.float64).reshape(-1, 3)
@@ -208,9 +188,8 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
                       or corres[:, 1].max() >= len(target)):
     raise ValueError(f"correspondences index past the keypoints ({len(source)} source, "
                      f"{len(target)} target).")
-  identity = RansacResult(np.eye(4), 0.0, 0.0, -1, 0, 0, len(corres))
   if len(corres) < ransac_n or distance <= 0:
-    return identity
+    return _result(np.eye(4), 0.0, 0.0, len(corres), -1, 0, 0)
   key = jax.random.key(seed) if key is None else key
   kp_s = np.asarray(source if source_keypoints is None else source_keypoints, np.float64)
   kp_t = np.asarray(target if target_keypoints is None else target_keypoints, np.float64)
@@ -219,13 +198,12 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
   centre_s, centre_t = source.mean(axis=0), target.mean(axis=0)
   source, target = source - centre_s, target - centre_t
   kp_s, kp_t = kp_s - centre_s, kp_t - centre_t
-  # Padded to power-of-two rows, so that pairs with other match and keypoint counts reuse the
-  # compiled programs: padded correspondences are never drawn nor counted, padded source
-  # keypoints not counted, padded target keypoints lie far beyond any inlier distance.
-  rows_s, rows_t = (_pad(a, 0.0) for a in (source[corres[:, 0]], target[corres[:, 1]]))
-  far = float(np.abs(kp_t).max(initial=0.0)) + 1e3 + 10 * distance
+  # Padded to power-of-two rows (`spinnet_jax.descriptor.padding`), so that pairs with other
+  # match and keypoint counts reuse the compiled programs: the rows past each count are never
+  # drawn or counted, and repeat a real row where a nearest target is searched.
+  rows_s, rows_t = (_pad(a) for a in (source[corres[:, 0]], target[corres[:, 1]]))
   counts = (jnp.int32(len(corres)), jnp.int32(len(kp_s)))
-  kp_s, kp_t = _pad(kp_s, 0.0), _pad(kp_t, far)
+  kp_s, kp_t = _pad(kp_s), _pad(kp_t)
   distance32 = jnp.float32(distance)
   limit = rules.max_iteration if samples is None else min(rules.max_iteration, len(samples))
   cap = rules.max_validation if rules.max_validation is not None else limit
@@ -267,21 +245,24 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
     # An early exit below the sample that set it still ran that sample.
     drawn = min(drawn, max(exit_at, best["hypothesis"] + 1))
   if best["hypothesis"] < 0:
-    return dataclasses.replace(identity, num_samples=drawn, num_validated=validated)
+    return _result(np.eye(4), 0.0, 0.0, len(corres), -1, drawn, validated)
   transform = np.eye(4)
   transform[:3, :3] = best["rotation"]
   # x_t - c_t = R (x_s - c_s) + t'  =>  x_t = R x_s + (t' + c_t - R c_s).
   transform[:3, 3] = best["translation"] + centre_t - best["rotation"] @ centre_s
-  return RansacResult(transform, best["fitness"], best["rmse"], best["hypothesis"], drawn,
-                      validated, len(corres))
+  return _result(transform, best["fitness"], best["rmse"], len(corres), best["hypothesis"], drawn,
+                 validated)
 
 
-def _pad(array: np.ndarray, value: float) -> jax.Array:
-  """(N, 3) rows padded with `value` to a power of two (at least 16), as float32."""
-  size = _bucket(len(array))
-  out = np.full((size, 3), value, np.float32)
-  out[:len(array)] = array
-  return jnp.asarray(out)
+def _result(transform, fitness, rmse, num_matches, hypothesis, drawn, validated) -> Registration:
+  return Registration(transform, fitness, rmse, num_matches, estimator="ransac",
+                      search={"hypothesis": hypothesis, "num_samples": drawn,
+                              "num_validated": validated})
+
+
+def _pad(array: np.ndarray) -> jax.Array:
+  """(N, 3) rows padded to a power of two (at least 16) as the package pads, as float32."""
+  return jnp.asarray(padding.pad_rows(np.asarray(array, np.float32), _bucket(len(array))))
 
 
 def _score(rotation, translation, order, rows_s, rows_t, kp_s, kp_t, counts, distance, scoring,
@@ -290,7 +271,7 @@ def _score(rotation, translation, order, rows_s, rows_t, kp_s, kp_t, counts, dis
   shapes repeat; the ratio (share of the correspondences within the distance) only where an
   early exit may need it, else None."""
   size = _bucket(len(order))
-  take = jnp.asarray(np.pad(order, (0, size - len(order)), mode="edge"))
+  take = jnp.asarray(padding.pad_rows(order, size))
   r, t = rotation[take], translation[take]
   ratio = None
   if scoring == "correspondences" or with_ratio:

@@ -41,7 +41,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from spinnet_jax.descriptor import padding
 from spinnet_jax.registration import ransac
+from spinnet_jax.registration.result import Registration
 from spinnet_jax.errors import InputError
 
 
@@ -90,31 +92,6 @@ class SC2Settings:
                                nms_radius=self.nms_radius * factor)
 
 
-@dataclasses.dataclass(frozen=True)
-class SC2Result:
-  """The chosen hypothesis.
-
-  Attributes:
-    transform: (4, 4) float64, source into target frame (identity with fewer than 3 rows).
-    num_inliers: correspondences within `inlier_distance` after the transform.
-    inlier_ratio: num_inliers / num_correspondences.
-    num_seeds: hypotheses evaluated.
-    num_correspondences: rows the estimator read.
-    inliers: (M,) bool, which rows are inliers.
-  """
-
-  transform: np.ndarray
-  num_inliers: int
-  inlier_ratio: float
-  num_seeds: int
-  num_correspondences: int
-  inliers: np.ndarray
-
-  def __repr__(self) -> str:
-    return (f"SC2Result(num_inliers={self.num_inliers} of {self.num_correspondences}, "
-            f"num_seeds={self.num_seeds}, transform={np.round(self.transform, 4).tolist()})")
-
-
 def _leading_eigenvector(matrix: jax.Array, iterations: int) -> jax.Array:
   """Power iteration from the ones vector on (..., n, n), normalised each step."""
   v = jnp.ones(matrix.shape[:-1], matrix.dtype)
@@ -137,7 +114,7 @@ def _sc2(source, target, count, inlier_distance, compatibility, nms_radius, seed
          num_seeds: int, k1: int, k2: int, power_iterations: int, refine_iterations: int):
   """The whole estimator on (N, 3) padded, centred float32 rows of which `count` are real."""
   n = source.shape[0]
-  valid = jnp.arange(n) < count
+  valid = padding.row_mask(n, count)
   pair_valid = valid[:, None] & valid[None, :]
   d_source = _pairwise(source)
   cross = jnp.abs(d_source - _pairwise(target))
@@ -204,11 +181,11 @@ def _sc2(source, target, count, inlier_distance, compatibility, nms_radius, seed
 
 def bucket(n: int) -> int:
   """Padded row count: a power of two, at least 32 (so k1 = 30 always fits)."""
-  return max(32, 1 << (max(n, 1) - 1).bit_length())
+  return padding.power_of_two_rows(n, 32)
 
 
 def sc2_pcr(source_points: np.ndarray, target_points: np.ndarray,
-            settings: SC2Settings = SC2Settings()) -> SC2Result:
+            settings: SC2Settings = SC2Settings()) -> Registration:
   """SC2-PCR on M correspondences given as matched rows (source_points[i] ~ target_points[i]).
 
   Args:
@@ -217,7 +194,9 @@ def sc2_pcr(source_points: np.ndarray, target_points: np.ndarray,
     settings: the estimator's parameters (distances in the clouds' units).
 
   Returns:
-    An `SC2Result`; the identity with no inliers when there are fewer than 3 correspondences.
+    A `Registration` (estimator "sc2"): fitness the share of the correspondences within the
+    inlier distance, `inliers` which they are, `search` "num_seeds" and "num_inliers"; the
+    identity with no inliers when there are fewer than 3 correspondences.
   """
   source = np.asarray(source_points, np.float64).reshape(-1, 3)
   target = np.asarray(target_points, np.float64).reshape(-1, 3)
@@ -229,13 +208,12 @@ def sc2_pcr(source_points: np.ndarray, target_points: np.ndarray,
   source, target = source[:settings.max_correspondences], target[:settings.max_correspondences]
   m = len(source)
   if m < 3:
-    return SC2Result(np.eye(4), 0, 0.0, 0, m, np.zeros(m, bool))
+    return _result(np.eye(4), source, target, np.zeros(m, bool), 0)
   # Centred in float64, then float32: the arithmetic sees metres around zero at any offset.
   centre_s, centre_t = source.mean(axis=0), target.mean(axis=0)
   size = bucket(m)
-  rows_s = np.zeros((size, 3), np.float32)
-  rows_t = np.zeros((size, 3), np.float32)
-  rows_s[:m], rows_t[:m] = source - centre_s, target - centre_t
+  rows_s = padding.pad_rows((source - centre_s).astype(np.float32), size)
+  rows_t = padding.pad_rows((target - centre_t).astype(np.float32), size)
   k1 = min(settings.k1, size)
   num_seeds = max(1, min(size, math.ceil(size * settings.seed_ratio)))
   r, t, inliers, seeds = _sc2(
@@ -249,5 +227,14 @@ def sc2_pcr(source_points: np.ndarray, target_points: np.ndarray,
   transform[:3, :3] = rotation
   # x_t - c_t = R (x_s - c_s) + t'  =>  x_t = R x_s + (t' + c_t - R c_s), in float64.
   transform[:3, 3] = np.asarray(t, np.float64) + centre_t - rotation @ centre_s
-  inliers = np.asarray(inliers)[:m]
-  return SC2Result(transform, int(inliers.sum()), float(inliers.mean()), int(seeds), m, inliers)
+  return _result(transform, source, target, np.asarray(inliers)[:m], int(seeds))
+
+
+def _result(transform: np.ndarray, source: np.ndarray, target: np.ndarray, inliers: np.ndarray,
+            num_seeds: int) -> Registration:
+  """The `Registration` of SC2-PCR's transform on the (M, 3) float64 rows it read."""
+  residual = np.linalg.norm(source @ transform[:3, :3].T + transform[:3, 3] - target, axis=1)
+  rmse = float(np.sqrt(np.mean(residual[inliers] ** 2))) if inliers.any() else 0.0
+  return Registration(transform, float(inliers.mean()) if len(inliers) else 0.0, rmse,
+                      len(inliers), estimator="sc2", inliers=inliers,
+                      search={"num_seeds": num_seeds, "num_inliers": int(inliers.sum())})

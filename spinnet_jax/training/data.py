@@ -25,6 +25,8 @@ import jax
 import numpy as np
 import open3d as o3d
 
+from spinnet_jax.descriptor import batching
+from spinnet_jax.descriptor import padding
 from spinnet_jax.descriptor import patches as patches_lib
 from spinnet_jax.descriptor import presets
 from spinnet_jax.datasets.base import FragmentPair, RegistrationDataset, random_rotation
@@ -45,23 +47,23 @@ def pairs_manifest(dataset: RegistrationDataset) -> dict[str, Any]:
 
 
 @functools.partial(jax.jit, static_argnames=("preset",))
-def _patch_offsets(padded_points, keypoints, key, preset):
-  return patches_lib.extract_patches(padded_points, keypoints, preset, key=key)[0]
+def _patch_offsets(padded_points, num_points, keypoints, key, preset):
+  return patches_lib.extract_patches(padded_points, keypoints, preset, key=key,
+                                     num_valid=num_points)[0]
 
 
 def build_patches(points: np.ndarray, keypoints: np.ndarray, preset: presets.Preset,
                   seed: int) -> np.ndarray:
   """(K, n, 3) float32 offsets of the patches around `keypoints` (docs/model.md section 1).
 
-  The cloud, padded with rows at 1e30 (which no ball query reaches) to the next multiple of
-  `patches.CLOUD_BUCKET` rows so that clouds of similar size share one compiled program, is
-  scanned in an order drawn from `seed`: the same rule as `describe`, on a padded cloud (describe
-  pads by a row count instead), so a training patch holds the neighbours describe would sample
-  only in distribution, not row for row.
+  The patches `describe` cuts with the key `jax.random.key(seed)`, row for row: the cloud is
+  padded as the package pads (`spinnet_jax.descriptor.padding`: zero rows past its count) to the
+  row counts describe's neighbour search uses (`batching.cloud_rows`), so that clouds of similar
+  size share one compiled program, and it is scanned in the order of its unpadded rows.
   """
-  pad = (-len(points)) % patches_lib.CLOUD_BUCKET
-  padded = np.concatenate([points, np.full((pad, 3), 1e30)]) if pad else points
-  return np.asarray(_patch_offsets(padded.astype(np.float32), keypoints.astype(np.float32),
+  num = len(points)
+  padded = padding.pad_rows(np.asarray(points, np.float32), batching.cloud_rows(num))
+  return np.asarray(_patch_offsets(padded, np.int32(num), keypoints.astype(np.float32),
                                    jax.random.key(seed), preset))
 
 

@@ -109,7 +109,7 @@ def test_feature_matching_ransac_recovers_the_transform_from_nearest_descriptors
   result = alignment.ransac_on_features(source, target, wrong, descriptors,
                                         distance_threshold=0.3, max_iterations=5000)
   np.testing.assert_allclose(result.transform, truth, atol=1e-6)
-  assert result.num_correspondences == 60
+  assert result.num_matches == 60
   with pytest.raises(ValueError, match="rows of their keypoints"):
     alignment.ransac_on_features(source, target, descriptors[:5], descriptors,
                                  distance_threshold=0.3)

@@ -247,13 +247,19 @@ def test_float16_input_is_warned_about(model, cloud, caplog):
   assert "float16" in caplog.text
 
 
-@pytest.mark.parametrize("where", [0.0, 1e30])
+@pytest.mark.parametrize("where", ["origin", "far", "first row"])
 def test_padding_rows_never_count_as_neighbours(where):
-  """Padding is marked by a count: a keypoint at the padding's old (or any) coordinate is safe."""
+  """Padding is marked by a count (`descriptor.padding`): a keypoint at the old zero fill, at the
+  old far value, or on the first row that the padding now repeats counts only the real points."""
   from spinnet_jax.descriptor import patches  # pylint: disable=g-import-not-at-top
   points = np.random.default_rng(1).uniform(5.0, 6.0, (40, 3)).astype(np.float32)  # 24 pad rows
-  indices, counts = patches.neighbour_indices(points, np.full((1, 3), where, np.float32), PRESET)
-  assert int(counts[0]) == 0 and (np.asarray(indices) == patches.KEYPOINT_ROW).all()
+  keypoint = {"origin": np.zeros((1, 3)), "far": np.full((1, 3), 1e30),
+              "first row": points[:1]}[where].astype(np.float32)
+  indices, counts = patches.neighbour_indices(points, keypoint, PRESET)
+  inside = np.sum(np.sum((points - keypoint) ** 2, axis=1) < PRESET.support_radius ** 2)
+  assert int(counts[0]) == inside and (where == "first row") == (inside > 0)
+  rows = np.asarray(indices)[0]
+  assert (rows < 40).all() and set(rows[rows >= 0]) <= set(range(40))
   scanned, num = patches.pad_cloud(jnp.asarray(points), 64)
   assert scanned.shape == (64, 3) and int(num) == 40
 

@@ -54,7 +54,7 @@ def test_ransac_with_too_few_matches_returns_identity(cloud):
   result = alignment.ransac_on_correspondences(cloud, cloud, np.array([[0, 0], [1, 1]]),
                                                distance_threshold=0.05)
   np.testing.assert_array_equal(result.transform, np.eye(4))
-  assert result.fitness == 0.0 and result.num_correspondences == 2
+  assert result.fitness == 0.0 and result.num_matches == 2
 
 
 def test_icp_refines_a_close_estimate(shared_dir):

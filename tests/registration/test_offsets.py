@@ -79,7 +79,7 @@ def test_ransac_at_a_utm_offset(pair):
   assert metrics.translation_error(origin.transform, truth) < 0.05
   back = _shifted(far.transform, -OFFSET)
   assert metrics.translation_error(back, origin.transform) < 1e-3
-  assert far.hypothesis == origin.hypothesis and far.fitness == origin.fitness
+  assert far.search["hypothesis"] == origin.search["hypothesis"] and far.fitness == origin.fitness
 
 
 def test_the_verdicts_refinement_fixes_a_near_estimate_at_any_offset(pair):

@@ -101,10 +101,10 @@ def test_matches_the_numpy_oracle_on_the_same_samples(rules, outliers, exits):
   samples = np.random.default_rng(5).integers(0, len(corres), (3000, 3))
   got = ransac.ransac(source, target, corres, distance=0.05, rules=rules, samples=samples)
   hypothesis, fitness, drawn, validated = oracle(source, target, corres, samples, 0.05, rules)
-  assert got.hypothesis == hypothesis
+  assert got.search["hypothesis"] == hypothesis
   assert got.fitness == pytest.approx(fitness, abs=1e-6)
-  assert got.num_samples == drawn
-  assert got.num_validated == validated
+  assert got.search["num_samples"] == drawn
+  assert got.search["num_validated"] == validated
   if exits:  # the early exit fired, after some samples ran
     assert 0 < validated and drawn < 3000
   else:  # the caps alone stop it
@@ -122,15 +122,15 @@ def test_the_exit_comes_from_the_inlier_ratio_not_the_fitness():
   old = ransac.ransac(source, target, corres, distance=0.05, seed=0, rules=dataclasses.replace(
       ransac.CURRENT, max_iteration=20_000, exit_from="fitness"))
   assert now.fitness < 0.2  # ~96 of 720 source keypoints
-  assert now.num_samples < 100 < old.num_samples
+  assert now.search["num_samples"] < 100 < old.search["num_samples"]
 
 
 def test_validation_cap_counts_only_samples_that_pass_the_checkers():
   source, target, corres, _ = _scene(outliers=0.8)
   rules = ransac.RansacRules(checkers=True, max_iteration=20_000, max_validation=25)
   result = ransac.ransac(source, target, corres, distance=0.05, rules=rules, seed=3)
-  assert result.num_validated == 25
-  assert result.num_samples > 25  # most samples of an 80 % outlier set fail the checkers
+  assert result.search["num_validated"] == 25
+  assert result.search["num_samples"] > 25  # most samples of an 80 % outlier set fail the checkers
 
 
 def test_recovers_the_transform_and_is_reproducible():
@@ -142,8 +142,7 @@ def test_recovers_the_transform_and_is_reproducible():
     np.testing.assert_array_equal(result.transform, again.transform)
   other = ransac.ransac(source, target, corres, distance=0.05, seed=1,
                         rules=ransac.PUBLISHED_CORRESPONDENCE)
-  assert other.hypothesis != result.hypothesis or other.num_samples != result.num_samples or \
-      not np.array_equal(other.transform, result.transform)
+  assert other.search != result.search or not np.array_equal(other.transform, result.transform)
 
 
 def test_samples_do_not_depend_on_the_chunk():
@@ -201,7 +200,7 @@ def test_too_few_correspondences_give_the_identity_and_bad_rows_an_error():
   source, target, corres, _ = _scene()
   result = ransac.ransac(source, target, corres[:2], distance=0.05)
   np.testing.assert_array_equal(result.transform, np.eye(4))
-  assert result.fitness == 0 and result.hypothesis == -1
+  assert result.fitness == 0 and result.search["hypothesis"] == -1
   with pytest.raises(ValueError, match="index past"):
     ransac.ransac(source, target, corres + len(source), distance=0.05)
   with pytest.raises(ValueError, match="scoring"):
@@ -243,7 +242,7 @@ def test_the_exit_rule_against_the_installed_open3d_below_confidence_1():
   by_fitness = ransac.ransac(source, target, corres, distance=0.05, seed=0,
                              rules=dataclasses.replace(rules, exit_from="fitness"))
   np.testing.assert_allclose(ours.transform, np.eye(4), atol=1e-4)  # T_A, stopped early
-  assert ours.num_samples < 20 and ours.fitness < 0.2  # ~90 of 700
+  assert ours.search["num_samples"] < 20 and ours.fitness < 0.2  # ~90 of 700
   np.testing.assert_allclose(by_fitness.transform[:3, :3], rotation_b, atol=1e-4)  # ran on
   o3d.utility.random.seed(0)
   cloud = lambda p: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))  # noqa: E731

@@ -99,7 +99,7 @@ def test_matches_the_float64_oracle_and_the_truth(m, share, seed):
   settings = sc2.SC2Settings()
   found = sc2.sc2_pcr(source, target, settings)
   expected, seeds = oracle(source - source.mean(0), target - target.mean(0), settings)
-  assert found.num_seeds == len(seeds)
+  assert found.search["num_seeds"] == len(seeds)
   # Same winner: the oracle's transform, un-centred, within float32 arithmetic.
   shift = lambda c: np.block([[np.eye(3), c[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
   expected = shift(target.mean(0)) @ expected @ shift(-source.mean(0))
@@ -115,7 +115,7 @@ def test_finds_few_inliers_among_many_outliers():
   rre, rte = _errors(found.transform, truth)
   assert rre < 1.0 and rte < 0.02, (rre, rte)
   assert found.inliers[inliers].mean() > 0.95  # the true inliers are found ...
-  assert found.num_inliers < 2 * inliers.sum()  # ... and few outliers with them
+  assert found.search["num_inliers"] < 2 * inliers.sum()  # ... and few outliers with them
 
 
 def test_a_georeferenced_offset_gives_the_same_transform():
@@ -139,8 +139,8 @@ def test_padded_counts_share_one_program_and_few_rows_give_the_identity():
     assert rre < 1.0 and rte < 0.02
   assert sc2._sc2._cache_size() - before <= 1  # pylint: disable=protected-access
   few = sc2.sc2_pcr(np.zeros((2, 3)), np.ones((2, 3)))
-  assert np.array_equal(few.transform, np.eye(4)) and few.num_inliers == 0
-  assert "num_inliers=0 of 2" in repr(few)
+  assert np.array_equal(few.transform, np.eye(4)) and few.search["num_inliers"] == 0
+  assert "num_inliers=0" in repr(few) and "num_matches=2" in repr(few)
 
 
 def test_bad_input_is_refused():

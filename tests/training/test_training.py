@@ -26,6 +26,7 @@ import pytest
 import fault_injection as faults
 from spinnet_jax.descriptor import checkpoints
 from spinnet_jax.descriptor import model as model_lib
+from spinnet_jax.descriptor import patches as patches_lib
 from spinnet_jax.descriptor import presets
 from spinnet_jax.datasets.base import DatasetLayoutError
 from spinnet_jax.training import defaults as base
@@ -131,6 +132,19 @@ def test_pairs_overlap_and_cache(dataset_root, tmp_path):
   assert np.mean(near < 0.03) > 0.3  # the ground truth aligns the fragments
   again = fragments_lib.ThreeDMatchFragments(dataset_root, ["scene_a"], cache_dir=tmp_path)
   assert [p.name for p in again.pairs] == [p.name for p in dataset.pairs]
+
+
+@pytest.mark.parametrize("num_points", [1000, 1500, 9000])  # padded to 1024, 2048, 16384 rows
+def test_training_patches_are_the_patches_describe_cuts(num_points):
+  """The padded training cloud gives describe's patches for the same key, row for row."""
+  cloud = _surface(np.random.default_rng(0))[:num_points]
+  keypoints = cloud[np.random.default_rng(1).choice(num_points, 12, replace=False)]
+  got = data_lib.build_patches(cloud, keypoints, TINY_PRESET, seed=7)
+  want, _ = patches_lib.extract_patches(cloud.astype(np.float32), keypoints.astype(np.float32),
+                                        TINY_PRESET, key=jax.random.key(7))
+  np.testing.assert_array_equal(got, np.asarray(want))
+  other = data_lib.build_patches(cloud, keypoints, TINY_PRESET, seed=8)
+  assert not np.array_equal(other, got)  # the seed draws the patch
 
 
 def test_batches_are_deterministic_and_positives_correspond(dataset_root, tmp_path):
