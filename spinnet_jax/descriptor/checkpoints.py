@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import os
 import pathlib
 import shutil
@@ -243,6 +244,12 @@ def move_aside(step_dir: pathlib.Path) -> pathlib.Path:
   return target
 
 
+def _validation_loss(metrics: Mapping[str, float]) -> float:
+  """What Orbax ranks steps by: the validation loss; +inf for a half-epoch snapshot, saved with
+  empty metrics (Orbax warns at every step saved with none), so it never ranks best."""
+  return float(metrics.get(VALIDATION_METRIC, math.inf))
+
+
 class TrainCheckpoints:
   """A training workdir's checkpoints: periodic saves, the last few and the best kept.
 
@@ -260,13 +267,13 @@ class TrainCheckpoints:
     policy = ocp.checkpoint_managers.AnyPreservationPolicy([
         ocp.checkpoint_managers.LatestN(n=self._keep_last),
         # reverse=True sorts by descending loss; BestN keeps the tail, the lowest loss.
-        ocp.checkpoint_managers.BestN(get_metric_fn=lambda m: m[VALIDATION_METRIC],
-                                      reverse=True, n=1, keep_checkpoints_without_metrics=False),
+        ocp.checkpoint_managers.BestN(get_metric_fn=_validation_loss, reverse=True, n=1,
+                                      keep_checkpoints_without_metrics=False),
     ])
     return ocp.CheckpointManager(
         self.directory,
         options=ocp.CheckpointManagerOptions(
-            preservation_policy=policy, best_fn=lambda m: m[VALIDATION_METRIC],
+            preservation_policy=policy, best_fn=_validation_loss,
             best_mode="min", enable_async_checkpointing=False, create=True),
         item_names=(MODEL_ITEM, METADATA_ITEM, TRAIN_ITEM, DATA_ITEM, CONFIG_ITEM,
                     MANIFEST_ITEM))
@@ -292,8 +299,7 @@ class TrainCheckpoints:
         DATA_ITEM: ocp.args.JsonSave(dict(data_position)),
         CONFIG_ITEM: ocp.args.JsonSave(dict(config)),
         MANIFEST_ITEM: ocp.args.JsonSave(dict(manifest)),
-    }), metrics=None if metrics is None else {k: float(v) for k, v in metrics.items()},
-        force=True)
+    }), metrics={k: float(v) for k, v in (metrics or {}).items()}, force=True)
     self._manager.wait_until_finished()
     if jax.process_index() == 0:
       record_checksums(self.directory / str(step))

@@ -78,6 +78,26 @@ def test_workdir_restores_best_by_validation_loss(tmp_path):
                                 checkpoints.network_variables(models[20].network))
 
 
+def test_snapshots_without_a_loss_warn_nothing_and_never_rank_best(tmp_path, caplog):
+  """Half-epoch snapshots carry no validation loss: no Orbax warning per save, the best step
+  is still the lowest loss, and the latest snapshots are kept."""
+  models = {step: _perturbed_model(seed=step) for step in (10, 20, 30, 40)}
+  losses = {10: 0.9, 20: None, 30: 0.5, 40: None}
+  with caplog.at_level("WARNING"):
+    with checkpoints.TrainCheckpoints(tmp_path, keep_last=2) as manager:
+      for step, model in models.items():
+        _save_step(manager, step, model, losses[step])
+      assert manager.all_steps() == [30, 40]
+      assert manager.best_step() == 30
+  assert "metrics" not in caplog.text, caplog.text
+  assert checkpoints.best_step(tmp_path) == 30
+  first = tmp_path / "first"
+  with checkpoints.TrainCheckpoints(first) as manager:  # snapshots only: the latest is used
+    for step in (10, 20):
+      _save_step(manager, step, models[step], None)
+  assert checkpoints.best_step(first) == 20
+
+
 def test_training_state_round_trip_and_missing_step(tmp_path):
   model = _perturbed_model(seed=2)
   train_state = {"step": np.int64(7), "rng": np.arange(2, dtype=np.uint32),
