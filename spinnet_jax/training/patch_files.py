@@ -147,10 +147,9 @@ class PatchFileBatches:
     self.files = files
     self.batch_size = batch_size
     self.schedule = pool_lib.PoolSchedule(files.num_patches, anchors_per_pair=1,
-                                          pool_pairs=max(files.sizes), batch_size=batch_size,
-                                          shuffle=shuffle, seed=seed, file_sizes=files.sizes)
+                                          batch_size=batch_size, shuffle=shuffle, seed=seed,
+                                          file_sizes=files.sizes)
     self.steps_per_epoch = self.schedule.steps_per_epoch
-    self._starts = np.cumsum([0] + files.sizes)
     self._loaded: collections.OrderedDict = collections.OrderedDict()
     self._lock = threading.Lock()
 
@@ -169,11 +168,11 @@ class PatchFileBatches:
   def batch(self, step: int, rows: slice = slice(None)) -> dict[str, np.ndarray]:
     """Batch `step` as `PatchBatches.batch` gives it: offsets from, and keypoints at, the last row."""
     slots = self.schedule.slots(step)[rows]
-    which = np.searchsorted(self._starts, slots, side="right") - 1
+    which, rows_in_file = self.schedule.locate(slots)
     patches = np.empty((len(slots), self.files.points, 6), np.float32)
     for f in dict.fromkeys(which.tolist()):
       where = np.flatnonzero(which == f)
-      patches[where] = self._file(f)[slots[where] - self._starts[f]]
+      patches[where] = self._file(f)[rows_in_file[where]]
     anchors, positives = patches[..., :3], patches[..., 3:]
     return {"anchor_offsets": anchors - anchors[:, -1:], "positive_offsets": positives -
             positives[:, -1:], "anchor_keypoints": anchors[:, -1].copy(),

@@ -29,17 +29,21 @@ class PoolSchedule:
   Args:
     num_pairs: training pairs, in data-set order (the offline files keep that order).
     anchors_per_pair: patches per pair (published: 20).
-    pool_pairs: pairs per pre-generated file (published 3DMatch: 2000).
+    pool_pairs: pairs per pre-generated file (published 3DMatch: 2000); give it or `file_sizes`.
     batch_size: patches per batch.
     shuffle: shuffle each file (training) or not (validation).
     seed: seeds the shuffles.
     file_sizes: pairs per file, when the files are not all `pool_pairs` long (the released
       patch files, read with `anchors_per_pair=1`: one slot per stored patch); they must add up
-      to `num_pairs`.
+      to `num_pairs`. `locate` maps slots to (file, slot within the file).
   """
 
-  def __init__(self, num_pairs: int, *, anchors_per_pair: int, pool_pairs: int, batch_size: int,
-               shuffle: bool, seed: int, file_sizes: Sequence[int] | None = None):
+  def __init__(self, num_pairs: int, *, anchors_per_pair: int, batch_size: int, shuffle: bool,
+               seed: int, pool_pairs: int | None = None, file_sizes: Sequence[int] | None = None):
+    if (pool_pairs is None) == (file_sizes is None):
+      raise InputError("PoolSchedule takes pool_pairs (equal files) or file_sizes, one of them.")
+    if file_sizes is not None:
+      pool_pairs = max(int(n) for n in file_sizes) if len(file_sizes) else 0
     if num_pairs < 1 or anchors_per_pair < 1 or pool_pairs < 1 or batch_size < 1:
       raise InputError(f"PoolSchedule needs positive sizes, got num_pairs={num_pairs}, "
                        f"anchors_per_pair={anchors_per_pair}, pool_pairs={pool_pairs}, "
@@ -70,6 +74,12 @@ class PoolSchedule:
     if self._cycle_batches == 0:
       raise InputError("No file holds a whole batch; raise pool_pairs.")
     self._first_batch = np.cumsum([0] + self._file_batches)
+
+  def locate(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(file, slot within that file) of each slot."""
+    starts = np.asarray(self._bounds) * self.anchors_per_pair
+    files = np.searchsorted(starts, slots, side="right") - 1
+    return files, slots - starts[files]
 
   def _file_slots(self, f: int) -> np.ndarray:
     first, last = self._bounds[f], self._bounds[f + 1]

@@ -473,6 +473,18 @@ def test_pool_schedule_serves_each_slot_once_per_cycle_with_leftovers_carried():
     pool.PoolSchedule(2, anchors_per_pair=20, pool_pairs=5, batch_size=76, shuffle=True, seed=0)
 
 
+def test_pool_schedule_over_files_of_other_sizes_locates_each_slot():
+  from spinnet_jax.training import pool  # pylint: disable=g-import-not-at-top
+  schedule = pool.PoolSchedule(10, anchors_per_pair=1, batch_size=2, shuffle=True, seed=0,
+                               file_sizes=[3, 5, 2])
+  files, rows = schedule.locate(np.arange(10))
+  np.testing.assert_array_equal(files, [0, 0, 0, 1, 1, 1, 1, 1, 2, 2])
+  np.testing.assert_array_equal(rows, [0, 1, 2, 0, 1, 2, 3, 4, 0, 1])
+  with pytest.raises(ValueError, match="one of them"):
+    pool.PoolSchedule(10, anchors_per_pair=1, batch_size=2, shuffle=True, seed=0, pool_pairs=5,
+                      file_sizes=[3, 5, 2])
+
+
 def test_a_training_step_from_a_loaded_model_leaves_the_cached_one_unchanged(
     dataset_root, tmp_path, weights_home):
   import spinnet_jax  # pylint: disable=g-import-not-at-top
