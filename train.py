@@ -21,8 +21,8 @@ from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file(
     "config", None, "Training config file (configs/*.py).", lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None,
-                               "Run folder (checkpoints, metrics.jsonl); default runs/<config name>.")
+_WORKDIR = flags.DEFINE_string(
+    "workdir", None, "Run folder (checkpoints, metrics.jsonl); default runs/<config name>.")
 
 def _define_distributed_flags():
   from spinnet_jax import distributed  # pylint: disable=g-import-not-at-top

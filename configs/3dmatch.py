@@ -42,9 +42,9 @@ Expected: the best checkpoint should approach the published FMR of 97.6% on the 
 that needs the 3DMatch training set and a GPU).
 Fine-tune the released weights instead with --config.init_from=3dmatch, usually with
 --config.freeze_batch_stats=True: the released BatchNorm statistics then stay those of 3DMatch
-(`python benchmarks/training/finetune_drift.py` measures the difference: at lr 1e-7 on the staged 2.5 cm
-fragments the golden descriptors keep cosine 1.000000 for 3 steps when frozen, and 0.983, 0.973,
-0.974 when the running averages follow the new data, exactly as at lr 0).
+(`python benchmarks/training/finetune_drift.py` measures the difference: at lr 1e-7 on the staged
+2.5 cm fragments the golden descriptors keep cosine 1.000000 for 3 steps when frozen, and 0.983,
+0.973, 0.974 when the running averages follow the new data, exactly as at lr 0).
 """
 
 from spinnet_jax.training import defaults as base

@@ -12,8 +12,8 @@ point: noise that a grid this sparse is mostly made of), and the learning rate i
 Elevation needs more than 8 rings: the last convolution (kernel 2, dilation 16) reaches 8 rings
 up and down, so with K <= 8 it would see only zero padding (Preset refuses such grids).
 These fragments are 3DMatch *test* scenes: this trains a smoke test, not a model to benchmark.
-Expected (measured on the 2-core CPU; `python benchmarks/training/smoke_heldout.py --out DIR` reruns it):
-200 steps; the training loss (mean over each 20-step log window) falls from 1.339 at step 1 to
+Expected (measured on the 2-core CPU; `python benchmarks/training/smoke_heldout.py --out DIR` reruns
+it): 200 steps; the training loss (mean over each 20-step log window) falls from 1.339 at step 1 to
 1.291 at step 200 and the hardest-pair accuracy from 0.06 to 0.57. On the held-out scene the best
 checkpoint (step 200) reaches a validation hardest-pair accuracy of 0.50, and FMR 0.375 on its 8
 pairs (500 keypoints) against 0.125 for the random initialisation. 9 minutes measured while an

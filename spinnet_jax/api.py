@@ -49,7 +49,8 @@ def _is_traced(*xs) -> bool:
 def _finish(raw: np.ndarray, normalize: bool, where: str) -> np.ndarray:
   bad = ~np.isfinite(raw).all(axis=1)
   if bad.any():
-    raise FloatingPointError(f"Non-finite descriptors for {where} {np.flatnonzero(bad)[:5].tolist()}"
+    raise FloatingPointError(f"Non-finite descriptors for {where} "
+                             f"{np.flatnonzero(bad)[:5].tolist()}"
                              "; please report this with the input that caused it.")
   return np.asarray(model_lib.normalize(raw)) if normalize else raw
 
@@ -61,8 +62,8 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
              precision: compilation.Precision = "float32") -> np.ndarray | jax.Array:
   """SpinNet descriptors of keypoints on a point cloud.
 
-  Builds one patch per keypoint (docs/model.md section 1, reproducible from `seed` or `key`), maps it
-  to a cylindrical volume and runs the network, in memory-bounded chunks split across
+  Builds one patch per keypoint (docs/model.md section 1, reproducible from `seed` or `key`), maps
+  it to a cylindrical volume and runs the network, in memory-bounded chunks split across
   `jax.local_devices()`. Inside `jax.jit` or `jax.vmap` (traced arguments) it runs the pure path
   instead: float32 coordinates throughout, no value checks, progress bar or warnings.
 
@@ -127,7 +128,8 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
   cloud32 = jnp.asarray((cloud64 - origin).astype(np.float32))
   order = np.asarray(patches_lib.scan_order(
       cloud.shape[0], preset, jax.random.key(seed) if key is None else key))
-  indices, counts = batching.neighbours(cloud32, order, (queries64 - origin).astype(np.float32), preset)
+  indices, counts = batching.neighbours(cloud32, order, (queries64 - origin).astype(np.float32),
+                                        preset)
   # Every keypoint's count is known before the network runs: the warnings cover all of them and
   # the error comes before any expensive work.
   input_checks.check_scale(cloud64, counts, preset)
@@ -140,8 +142,8 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
   progress = progress_bar(queries.shape[0], f"SpinNet ({preset.name})", "patch")
   try:
     # The network sees keypoints only through the axis orientation: relative to the sensor.
-    raw = batching.run_network(loaded, offsets_of, (queries64 - sensor64).astype(np.float32), batch_size,
-                       progress, precision)
+    raw = batching.run_network(loaded, offsets_of, (queries64 - sensor64).astype(np.float32),
+                               batch_size, progress, precision)
   finally:
     progress.close()
   out = _finish(raw, normalize, "keypoints")
@@ -299,12 +301,12 @@ def make_describe_fn(model: ModelLike = "3dmatch", *, normalize: bool = True,
   """A pure function `(points (N, 3), keypoints (K, 3), key) -> (K, 32)` descriptors.
 
   Usable under `jax.jit`, `jax.vmap` and `jax.grad` (docs/functional.md says what the gradient
-  means); `sensor=` and `num_valid=` (padded clouds) as `DescribeFn` describes. Coordinates are float32 throughout (centre large-offset
-  clouds yourself first), the patch order is drawn from `key` for random-sampling presets, and
-  patches are processed `batch_size` at a time with `lax.map` to bound memory. Its `apply(params,
-  points, keypoints, key)` takes the weights as an argument. Under your own `jax.jit` the
-  program compiles with your XLA options, not spinnet_jax's; the network is as fast with XLA's
-  defaults on CPU (docs/speed.md).
+  means); `sensor=` and `num_valid=` (padded clouds) as `DescribeFn` describes. Coordinates are
+  float32 throughout (centre large-offset clouds yourself first), the patch order is drawn from
+  `key` for random-sampling presets, and patches are processed `batch_size` at a time with `lax.map`
+  to bound memory. Its `apply(params, points, keypoints, key)` takes the weights as an argument.
+  Under your own `jax.jit` the program compiles with your XLA options, not spinnet_jax's; the
+  network is as fast with XLA's defaults on CPU (docs/speed.md).
 
   Args:
     model: a preset name, a checkpoint path, or a loaded `SpinNetModel`.

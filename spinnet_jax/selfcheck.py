@@ -19,8 +19,8 @@ import numpy as np
 
 from spinnet_jax.errors import InputError
 
-# The bounds tests/descriptor/test_parity.py asserts (cosine, and 1e-4 per entry for "within"). On one
-# 2-core EPYC these patches came within 4.6e-6 (3dmatch) and 2.1e-6 (kitti) of the reference; on
+# The bounds tests/descriptor/test_parity.py asserts (cosine, and 1e-4 per entry for "within"). On
+# one 2-core EPYC these patches came within 4.6e-6 (3dmatch) and 2.1e-6 (kitti) of the reference; on
 # another (same jax, no AVX-512 either) 3dmatch patch 0 differed by 1.0e-3 and the rest by
 # 3e-6: a point of that patch sits on a voxel boundary, and float32 rounding that differs between
 # CPUs moves it across. So one patch of a model may differ by up to ROUNDING_OUTLIER; all the

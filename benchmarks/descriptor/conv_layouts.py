@@ -1,4 +1,4 @@
-"""Layouts for the network's cylindrical convolutions under XLA:CPU, per layer, defaults vs YNNPACK off.
+"""Layouts for SpinNet's cylindrical convolutions under XLA:CPU, per layer, defaults vs YNNPACK off.
 
 Each of the 11 convolutions of the 3dmatch network (batch 8; the 3x3x3 ones as 2D convolutions with
 the radial slices in channels, as `network.py` runs them) is computed five ways from the same

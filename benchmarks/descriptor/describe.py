@@ -1,4 +1,4 @@
-"""Throughput and peak memory of SpinNet's descriptor pipeline for the 3dmatch preset, per precision.
+"""Throughput and peak memory of SpinNet's descriptor pipeline (3dmatch preset), per precision.
 
 For each batch size and precision ("float32", the parity mode, and "bfloat16") a fresh process
 times, after compilation: the spatial point transformer alone (as `describe` runs it, and under
@@ -75,7 +75,8 @@ def measure(batch: int, precision: str, repeats: int) -> dict:
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   from flax import nnx  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.descriptor import spatial_transformer as st  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import (  # pylint: disable=g-import-not-at-top
+      spatial_transformer as st)
   from spinnet_jax.descriptor import voxel_query
   from spinnet_jax.descriptor.presets import get_preset  # pylint: disable=g-import-not-at-top
 

@@ -84,8 +84,8 @@ def main() -> None:
   print(f"export ({','.join(platforms)}, {len(points)} points, {args.num_keypoints} keypoints): "
         f"{export_s:.1f} s; artifact {len(blob) / 2**20:.2f} MiB")
   print(f"fresh process: import jax {fresh['import_jax_s']:.2f} s, deserialize "
-        f"{fresh['deserialize_s']:.3f} s, first call (compile + run) {fresh['first_call_s']:.1f} s, "
-        f"second call {fresh['second_call_s']:.2f} s")
+        f"{fresh['deserialize_s']:.3f} s, first call (compile + run) "
+        f"{fresh['first_call_s']:.1f} s, second call {fresh['second_call_s']:.2f} s")
   print(f"cosine to describe: min {cosine.min():.6f}")
   print(f"load average: {open('/proc/loadavg').read().split()[:3]}")
 

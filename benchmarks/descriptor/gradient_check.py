@@ -60,8 +60,8 @@ def main() -> None:
   print(f"{len(errors)} directions compared of {found.tried} drawn; left out: {found.frame} "
         f"turning the frame would carry another point across a surface, {found.weak} below "
         f"the float32 noise floor, {found.crossings} with a structure change all the same, "
-        f"{found.kinks} with a kink over {args.max_kink:g}; {seconds:.0f} s ({setup:.0f} s of it loading, compiling "
-        f"and measuring surfaces)")
+        f"{found.kinks} with a kink over {args.max_kink:g}; {seconds:.0f} s ({setup:.0f} s of it "
+        f"loading, compiling and measuring surfaces)")
   if errors.size:
     print(f"relative error of the finite difference vs jax.grad: max {errors.max():.4f}, "
           f"median {np.median(errors):.4f}, under 1e-2: {(errors < 1e-2).sum()} of {errors.size}")

@@ -41,7 +41,8 @@ def main() -> None:
   golden = golden / np.linalg.norm(golden, axis=1, keepdims=True)
   dense = counts >= 2048
   print(f"spinnet_jax from {spinnet_jax.__file__}")
-  print(f"{scan.shape[0]} points, {len(keypoints)} keypoints, {dense.sum()} with >= 2048 neighbours")
+  print(f"{scan.shape[0]} points, {len(keypoints)} keypoints, {dense.sum()} with >= 2048 "
+        "neighbours")
   for seed in (int(s) for s in args.seeds.split(",")):
     desc = spinnet_jax.describe(scan, keypoints, model="kitti", seed=seed)
     cos = np.sum(desc * golden, axis=1)

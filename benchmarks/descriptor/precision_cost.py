@@ -28,7 +28,8 @@ def main() -> None:
   import jax  # pylint: disable=g-import-not-at-top
   from flax import nnx  # pylint: disable=g-import-not-at-top
   import spinnet_jax  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.descriptor import spatial_transformer as st  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import (  # pylint: disable=g-import-not-at-top
+      spatial_transformer as st)
 
   print(f"{'golden':>8} {'bf16 vs f32 mean':>17} {'min':>8} {'f32 vs published min':>21}")
   for name in ("3dmatch", "eth", "kitti"):

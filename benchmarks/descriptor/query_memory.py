@@ -19,7 +19,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))
 def main() -> None:
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.descriptor import presets, spatial_transformer  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import (  # pylint: disable=g-import-not-at-top
+      presets, spatial_transformer)
   from spinnet_jax.descriptor import voxel_query
   preset = presets.get_preset("3dmatch")
   for name, query in (("dense (GPU path)", voxel_query.voxel_query_dense),

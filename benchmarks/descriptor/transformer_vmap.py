@@ -29,7 +29,8 @@ def main() -> None:
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   import numpy as np  # pylint: disable=g-import-not-at-top
   from describe import OPTIONS, _patches, best_times  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.descriptor import spatial_transformer as st  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import (  # pylint: disable=g-import-not-at-top
+      spatial_transformer as st)
   from spinnet_jax.descriptor import voxel_query
   from spinnet_jax.descriptor.presets import get_preset  # pylint: disable=g-import-not-at-top
 

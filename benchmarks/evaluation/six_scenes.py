@@ -103,8 +103,8 @@ def table(out: pathlib.Path, runs: list[str], num_keypoints: int) -> list[str]:
     default = next((v for r, v in loaded.items() if r.startswith("default")),
                    next(iter(loaded.values())))
     scenes = sorted(default["scenes"])
-    mean = lambda key, v: float(np.mean([v["scenes"][s].get(key, np.nan) for s in scenes  # noqa: E731
-                                         if s in v["scenes"]]))
+    mean = lambda key, v: float(np.mean([v["scenes"][s].get(key, np.nan)  # noqa: E731
+                                         for s in scenes if s in v["scenes"]]))
     for scene in scenes + ["mean over scenes"]:
       whole = scene == "mean over scenes"
       s = None if whole else default["scenes"][scene]

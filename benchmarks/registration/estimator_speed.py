@@ -67,8 +67,8 @@ def main() -> None:
           estimate(ks, ds, kt, dt)
           if timed:
             seconds.append(time.perf_counter() - start)
-      print(f"{benchmark:>9} {name:>6}: {len(seconds)} pairs, median {1e3 * np.median(seconds):.1f} "
-            f"ms, mean {1e3 * np.mean(seconds):.1f} ms", flush=True)
+      print(f"{benchmark:>9} {name:>6}: {len(seconds)} pairs, median "
+            f"{1e3 * np.median(seconds):.1f} ms, mean {1e3 * np.mean(seconds):.1f} ms", flush=True)
   print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

@@ -1,4 +1,4 @@
-"""The JAX RANSAC (default protocol's rules) against the installed open3d's, on the 62 3DMatch pairs.
+"""The JAX RANSAC (default protocol's rules) against the installed open3d's on the 62 3DMatch pairs.
 
 Both loops get the same keypoints, descriptors (from the descriptor cache, or described once) and
 mutual matches, and the default protocol's settings (3-point samples, R / 6 = 0.05 m, edge-length
@@ -57,7 +57,8 @@ def main() -> None:
   def open3d_loop(pair, src_kp, tgt_kp, matches, seed):
     o3d.utility.random.seed(seed)  # a benchmark script: the process is ours
     checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(similarity_threshold=0.9),
-                reg.CorrespondenceCheckerBasedOnDistance(distance_threshold=protocol.ransac_distance)]
+                reg.CorrespondenceCheckerBasedOnDistance(
+                    distance_threshold=protocol.ransac_distance)]
     result = reg.registration_ransac_based_on_correspondence(
         source=cloud(src_kp), target=cloud(tgt_kp),
         corres=o3d.utility.Vector2iVector(matches.astype(np.int32)),

@@ -26,8 +26,8 @@ REPO = pathlib.Path(__file__).resolve().parents[2]
 def _command(*args):
   env = dict(os.environ, PYTHONPATH=str(REPO))
   start = time.perf_counter()
-  result = subprocess.run([sys.executable, "-m", "spinnet_jax.cli.register", *map(str, args)], env=env,
-                          capture_output=True, text=True, timeout=7200)
+  result = subprocess.run([sys.executable, "-m", "spinnet_jax.cli.register", *map(str, args)],
+                          env=env, capture_output=True, text=True, timeout=7200)
   return result, time.perf_counter() - start
 
 

@@ -53,7 +53,8 @@ def main() -> None:
   args = parser.parse_args()
   import numpy as np  # pylint: disable=g-import-not-at-top
   import spinnet_jax  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.descriptor import checkpoints, model as model_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import (  # pylint: disable=g-import-not-at-top
+      checkpoints, model as model_lib)
 
   with np.load(SHARED / "golden/spinnet_3dmatch_golden.npz") as golden:
     patches = golden["patches"]

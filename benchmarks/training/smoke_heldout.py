@@ -30,7 +30,8 @@ def main() -> None:
   args = parser.parse_args()
   sys.path.insert(0, str(ROOT))
   from flax import nnx  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.descriptor import checkpoints, model, network  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import (  # pylint: disable=g-import-not-at-top
+      checkpoints, model, network)
   from spinnet_jax.datasets import threedmatch  # pylint: disable=g-import-not-at-top
   from spinnet_jax.training import loop  # pylint: disable=g-import-not-at-top
 

@@ -26,7 +26,8 @@ def main() -> None:
   parser.add_argument("--compare", type=pathlib.Path)
   args = parser.parse_args()
   sys.path.insert(0, str(ROOT))
-  from spinnet_jax.descriptor import checkpoints, model as model_lib  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import (  # pylint: disable=g-import-not-at-top
+      checkpoints, model as model_lib)
 
   command = [sys.executable, str(ROOT / "train.py"), "--config", str(ROOT / "configs/smoke.py"),
              "--workdir", str(args.workdir)]

@@ -212,7 +212,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     sensor = (src_sensor, src_sensor if args.target_sensor is None else args.target_sensor)
   scale = 1.0 if args.scale is None else args.scale
   icp = False if args.no_icp else args.icp
-  from spinnet_jax.registration import alignment, pipeline  # pylint: disable=g-import-not-at-top  (open3d)
+  from spinnet_jax.registration import (  # pylint: disable=g-import-not-at-top  (open3d)
+      alignment, pipeline)
   try:
     if args.table and pathlib.Path(args.table).suffix.lower() not in (".csv", ".json"):
       raise InputError(f"--table {args.table}: use a .csv or .json file.")

@@ -269,7 +269,8 @@ class ResampledDataset(RegistrationDataset):
     self.success_criterion = base.success_criterion
     super().__init__(base.pairs, seed=base.seed)
     self.keypoint_source = (f"--keypoints files {template}" if template else
-                            f"--keypoints {spec} per fragment (seeded; spinnet_jax.sample_keypoints)")
+                            f"--keypoints {spec} per fragment "
+                            "(seeded; spinnet_jax.sample_keypoints)")
 
   def load_points(self, key):
     return self.base.load_points(key)

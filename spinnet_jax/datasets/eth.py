@@ -56,7 +56,8 @@ class ETH(RegistrationDataset):
     if missing:
       shown = sorted(set(missing))
       raise DatasetLayoutError(_layout_message(
-          self.root, f"{len(shown)} scans listed in gt.log are missing, e.g. {', '.join(shown[:5])}"))
+          self.root,
+          f"{len(shown)} scans listed in gt.log are missing, e.g. {', '.join(shown[:5])}"))
     super().__init__(pairs, seed=seed)
     without = sorted({s for s, n in self.fragments if self._keypoint_file(s, n) is None})
     if without:

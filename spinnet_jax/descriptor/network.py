@@ -3,8 +3,9 @@
 A cylindrical volume (J, K, L, k_v, 3) goes through a shared point layer (Dense 3 -> 16, BatchNorm,
 ReLU, max over the k_v points of each voxel), four cylindrical 3D convolutions that consume the
 radial axis (9 -> 1 shells), seven dilated cylindrical 2D convolutions over (elevation, azimuth),
-and a global max: a 32-d descriptor (docs/model.md section 3). "Cylindrical" means wrap-around padding
-along azimuth only; elevation is zero-padded (it is not periodic) and the radial axis is not padded.
+and a global max: a 32-d descriptor (docs/model.md section 3). "Cylindrical" means wrap-around
+padding along azimuth only; elevation is zero-padded (it is not periodic) and the radial axis
+is not padded.
 
 For speed on CPU each 3x3x3 convolution is evaluated as one 2D convolution over (elevation,
 azimuth) with the three radial slices stacked into channels: XLA:CPU runs that much faster than its
@@ -57,8 +58,9 @@ def _convolve(x: jax.Array, kernel: jax.Array, dilation: int, pad: int,
   YNNPACK fusion (on by default in jaxlib 0.10) unless the output is larger than the input,
   and YNNPACK runs these convolutions slower than XLA's own (Eigen) one (docs/speed.md). With the
   extra row the network runs at Eigen speed under XLA's default options too, so it stays fast
-  inside a user's own `jax.jit` (benchmarks/descriptor/api_speed.py; tests/descriptor/test_backend_paths.py checks
-  the compiled program). The extra row costs 1/40 of the work and is never read.
+  inside a user's own `jax.jit` (benchmarks/descriptor/api_speed.py;
+  tests/descriptor/test_backend_paths.py checks the compiled program). The extra row costs 1/40 of
+  the work and is never read.
   """
   if precision == "bfloat16":
     x, kernel, config = x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16), None
@@ -270,7 +272,8 @@ class SpinNet(nnx.Module):
   def __call__(self, volume: jax.Array, precision: str = "float32") -> jax.Array:
     """Raw descriptors (B, 32) of volumes (B, J, K, L, k_v, 3); see `from_coordinates`."""
     if volume.ndim != 6 or volume.shape[-1] != 3:
-      raise ValueError(f"SpinNet expects volumes of shape (B, J, K, L, k_v, 3), got {volume.shape}.")
+      raise ValueError("SpinNet expects volumes of shape (B, J, K, L, k_v, 3), got "
+                       f"{volume.shape}.")
     return self.from_coordinates(volume[..., 0], volume[..., 1], volume[..., 2], precision)
 
   def from_coordinates(self, x: jax.Array, y: jax.Array, z: jax.Array,

@@ -1,7 +1,7 @@
 """Patch building: the n points around each keypoint that the spatial point transformer consumes.
 
-docs/model.md section 1. Both published schemes reduce to one ordered selection: shuffle the cloud once
-per call with a permutation drawn from the seed (`scan_order`, shared by `describe`,
+docs/model.md section 1. Both published schemes reduce to one ordered selection: shuffle the cloud
+once per call with a permutation drawn from the seed (`scan_order`, shared by `describe`,
 `make_describe_fn`, evaluation and training), then keep the first n points inside the support
 ball in that order. "index_order" (KITTI scripts, which `np.random.shuffle` the scan first) fills
 rows beyond the hits with the keypoint. "random" (3DMatch/ETH scripts) takes a uniformly random

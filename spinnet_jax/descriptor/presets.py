@@ -55,7 +55,8 @@ class Preset:
                   "points_per_patch"):
       value = getattr(self, field)
       if not isinstance(value, int) or value < 1:
-        raise InputError(f"Preset {self.name!r}: {field} must be a positive integer, got {value!r}.")
+        raise InputError(f"Preset {self.name!r}: {field} must be a positive integer, "
+                         f"got {value!r}.")
     if self.radial_shells != 9:
       # The network's four unpadded 3x3x3 convolutions shrink the radial axis by 8 and the
       # published architecture drops it when exactly one shell is left.

@@ -1,14 +1,15 @@
 """The spatial point transformer: a patch of points becomes a rotation-robust cylindrical volume.
 
-SpinNet (section 3.1 of the paper, docs/model.md section 2) centres a patch on its keypoint, aligns it
-to a reference axis (the normal-like eigenvector of the patch's scatter matrix, oriented towards
+SpinNet (section 3.1 of the paper, docs/model.md section 2) centres a patch on its keypoint, aligns
+it to a reference axis (the normal-like eigenvector of the patch's scatter matrix, oriented towards
 the sensor), queries a spherical grid of J x K x L voxel balls for their first k_v points, and
 spins every voxel's points to a canonical azimuth. The result is equivariant to rotations of the
 aligned patch about +Z by multiples of 2 pi / L: such a rotation rolls the volume along the
 azimuth axis and changes nothing else.
 
-The voxel search itself is `spinnet_jax.descriptor.voxel_query`. Everything here is a pure function of static-shaped arrays, so it can be `jit`ted and `vmap`ped.
-The per-patch functions take one patch; the public `cylindrical_volume*` functions take a batch.
+The voxel search itself is `spinnet_jax.descriptor.voxel_query`. Everything here is a pure function
+of static-shaped arrays, so it can be `jit`ted and `vmap`ped. The per-patch functions take one
+patch; the public `cylindrical_volume*` functions take a batch.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Which points of an aligned patch fall in which voxel of the spherical grid (docs/model.md, section 1).
+"""Which points of an aligned patch fall in which voxel of the spherical grid
+(docs/model.md, section 1).
 
 The grid's J x K x L voxels (radius shells, polar rings, azimuth sectors) are searched in groups of
 rings: a dense query on small patches and a pruned one that skips the groups a patch cannot reach,
@@ -45,7 +46,8 @@ def voxel_centres(preset: Preset) -> np.ndarray:
 @functools.lru_cache(maxsize=None)
 def sector_spins(preset: Preset) -> np.ndarray:
   """(L, 2, 2) float32 rotations Rz(-2 pi l / L) restricted to (x, y), built in float64."""
-  angle = -2.0 * np.pi * np.arange(preset.azimuth_sectors, dtype=np.float64) / preset.azimuth_sectors
+  angle = (-2.0 * np.pi * np.arange(preset.azimuth_sectors, dtype=np.float64)
+           / preset.azimuth_sectors)
   c, s = np.cos(angle), np.sin(angle)
   spins = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2).astype(np.float32)
   spins.flags.writeable = False

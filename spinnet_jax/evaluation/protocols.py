@@ -80,11 +80,13 @@ DEFAULT_DIFFERENCES = (
     ("KITTI ground truth", "published: each pair's pose-derived transform refined by the "
      "script's ICP (icp/ folder, or computed and cached); default: the same where an icp/ "
      "folder exists, the raw poses otherwise (with a warning)."),
-    ("KITTI errors", "published: mean RTE over the pairs with RTE < 2 m and mean RRE over the pairs "
-     "with RRE < 5 deg, each criterion on its own; default: both over the successful pairs."),
+    ("KITTI errors", "published: mean RTE over the pairs with RTE < 2 m and mean RRE over the "
+     "pairs with RRE < 5 deg, each criterion on its own; default: both over the successful "
+     "pairs."),
     ("KITTI keypoints", "published: 5000 points drawn with replacement; default: distinct points."),
-    ("keypoint subsets", "published (3DMatch): with keypoint files larger than --num_keypoints, one "
-     "random index set per pair shared by both fragments; default: a seeded subset per fragment."),
+    ("keypoint subsets", "published (3DMatch): with keypoint files larger than --num_keypoints, "
+     "one random index set per pair shared by both fragments; default: a seeded subset per "
+     "fragment."),
 )
 DEFAULT_DIFFERENCES_HELP = "; ".join(f"{what}: {text}" for what, text in DEFAULT_DIFFERENCES)
 

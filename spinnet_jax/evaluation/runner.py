@@ -26,7 +26,8 @@ from spinnet_jax.registration import alignment, metrics, ransac, sc2
 from spinnet_jax.registration import verdict as verdict_lib
 from spinnet_jax.datasets.base import RegistrationDataset, fragment_seed
 from spinnet_jax.errors import InputError
-from spinnet_jax.storage.backends import DescriptorBackend, spinnet_backend  # noqa: F401  (re-exported)
+# spinnet_backend is re-exported.
+from spinnet_jax.storage.backends import DescriptorBackend, spinnet_backend  # noqa: F401
 from spinnet_jax.storage.descriptor_cache import DescriptorCache
 from spinnet_jax.progress import progress
 from spinnet_jax.evaluation.protocols import Protocol
@@ -251,7 +252,8 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
   describe_seconds = time.perf_counter() - start
   pairs, ground_truth = dataset.pairs, None
   if protocol.refine_ground_truth and dataset.success_criterion == "rte_rre":
-    from spinnet_jax.registration import ground_truth as ground_truth_lib  # pylint: disable=g-import-not-at-top
+    from spinnet_jax.registration import (  # pylint: disable=g-import-not-at-top
+        ground_truth as ground_truth_lib)
     pairs, ground_truth = ground_truth_lib.refine_pairs(
         dataset, None if cache_dir is None else pathlib.Path(cache_dir) / "icp_ground_truth")
   rows, residuals = [], []
@@ -310,7 +312,8 @@ def evaluate(dataset: RegistrationDataset, backend: DescriptorBackend, protocol:
 
 DATASETS = ("3dmatch", "3dmatch_rotated", "3dlomatch", "eth", "kitti", "synthetic",
             "synthetic_lidar")
-# `--data_dir` layout and origin of each data set (evaluate.py --help, and the missing-folder error).
+# `--data_dir` layout and origin of each data set (evaluate.py --help, and the
+# missing-folder error).
 DATA_LAYOUTS = {
     "3dmatch": "fragments/<scene>/cloud_bin_<i>.ply (or .npz/.pth/.npy), "
                "fragments/<scene>-evaluation/gt.log and gt.info, optionally "

@@ -92,7 +92,8 @@ class Describer:
 
   def __init__(self, model, *, preset=None, batch_size=None, precision="float32",
                cache_dir=None):
-    from spinnet_jax.descriptor import model as model_lib  # pylint: disable=g-import-not-at-top (imports JAX)
+    from spinnet_jax.descriptor import (  # pylint: disable=g-import-not-at-top (imports JAX)
+        model as model_lib)
     from spinnet_jax.descriptor import network  # pylint: disable=g-import-not-at-top
     network.check_precision(precision)  # before any keypoint is drawn
     self.model = model_lib.load_pretrained(model, preset=preset)

@@ -31,8 +31,8 @@ import numpy as np
 THRESHOLDS = {"indoor": (15.0, 0.30), "kitti": (5.0, 2.0)}
 # A transform is called likely wrong below this probability (spinnet-register exits 3), unless the
 # fitted model names its own threshold ("likely_correct_threshold" in verdict_model.json: the one
-# benchmarks/registration/fit_verdict.py chose so that held-out "likely correct" calls are right 95 % of the
-# time).
+# benchmarks/registration/fit_verdict.py chose so that held-out "likely correct" calls are right
+# 95 % of the time).
 LIKELY_CORRECT = 0.5
 FEATURES = ("match_share", "inlier_share", "inlier_ratio", "keypoint_fitness", "fitness",
             "rmse_voxels", "overlap", "log_icp_rotation_deg", "log_icp_shift_voxels")
@@ -98,7 +98,8 @@ def measure(source_down: np.ndarray, target_down: np.ndarray, source_keypoints: 
     voxel: the preset's voxel (support radius / 12).
     inlier_distance: the inlier distance on keypoints (support radius / 6).
   """
-  from spinnet_jax.registration import alignment, metrics  # pylint: disable=g-import-not-at-top  (open3d)
+  from spinnet_jax.registration import (  # pylint: disable=g-import-not-at-top  (open3d)
+      alignment, metrics)
   matches = np.asarray(matches, np.int64).reshape(-1, 2)
   source_keypoints = np.asarray(source_keypoints, np.float64).reshape(-1, 3)
   target_keypoints = np.asarray(target_keypoints, np.float64).reshape(-1, 3)
@@ -144,7 +145,8 @@ def fitted_model() -> dict:
   model = json.loads(path.read_text())
   if tuple(model["features"]) != FEATURES:
     raise RuntimeError(f"verdict_model.json was fitted on features {model['features']}, this "
-                       f"code computes {FEATURES}; refit with benchmarks/registration/fit_verdict.py.")
+                       f"code computes {FEATURES}; refit with "
+                       "benchmarks/registration/fit_verdict.py.")
   return model
 
 

@@ -220,7 +220,8 @@ def _process_label() -> str:
 
 
 def read_descriptors(path) -> dict:
-  """One output file as a dict (arrays, and metadata as str or int); raises if it does not verify."""
+  """One output file as a dict (arrays, and metadata as str or int); raises if it
+  does not verify."""
   try:
     return descriptor_files.check(path)
   except descriptor_files.DescriptorFileError as e:

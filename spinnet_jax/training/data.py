@@ -9,7 +9,8 @@ come in two modes: "pool", the published trainer's (fixed anchors per pair, shuf
 pairs, so a batch spans about as many pairs as it has rows; `spinnet_jax.training.pool`), and
 "pairs" (`pairs_per_batch` pairs per batch, B / pairs_per_batch anchors each, fresh draws every
 time: far fewer fragment loads per batch when streaming from raw fragments). Patches are built as
-docs/model.md section 1 says. A batch is a pure function of (seed, step), which makes resuming exact.
+docs/model.md section 1 says. A batch is a pure function of (seed, step), which makes
+resuming exact.
 """
 
 from __future__ import annotations

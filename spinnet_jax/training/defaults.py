@@ -22,7 +22,8 @@ def preset_config(preset: presets.Preset) -> ml_collections.ConfigDict:
 
 
 def default_config(preset_name: str) -> ml_collections.ConfigDict:
-  """The published training settings (docs/model.md section 4) around the geometry of `preset_name`."""
+  """The published training settings (docs/model.md section 4) around the geometry of
+  `preset_name`."""
   config = ml_collections.ConfigDict()
   config.name = preset_name
   config.seed = 0

@@ -1,4 +1,5 @@
-"""3DMatch training pairs from the raw fragment layout, with their overlaps computed once and cached.
+"""3DMatch training pairs from the raw fragment layout, with their overlaps computed once
+and cached.
 
 `<root>/<scene>/cloud_bin_<i>.{ply,npz,...}` with a pose per fragment (`cloud_bin_<i>.info.txt`
 or `cloud_bin_<i>.pose.npy`, also under `<scene>/seq-XX/`): every pair of a scene whose overlap
@@ -111,7 +112,8 @@ class ThreeDMatchFragments(RegistrationDataset):
       pose = self.poses[(scene, name)]
       world = io.read_point_cloud(path) @ pose[:3, :3].T + pose[:3, 3]
       clouds[name] = _voxel_points(world, self.overlap_radius)
-      boxes[name] = (world.min(axis=0) - self.overlap_radius, world.max(axis=0) + self.overlap_radius)
+      boxes[name] = (world.min(axis=0) - self.overlap_radius,
+                     world.max(axis=0) + self.overlap_radius)
     names = list(fragments)
     candidates = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]
                   if np.all(boxes[a][0] <= boxes[b][1]) and np.all(boxes[b][0] <= boxes[a][1])]

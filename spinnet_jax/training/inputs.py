@@ -1,4 +1,5 @@
-"""What a training run reads, from its config: the preset, the pairs, the batches and the run's length.
+"""What a training run reads, from its config: the preset, the pairs, the batches and
+the run's length.
 
 `build_datasets` lists the training and validation pairs of `config.data` (3DMatch fragments,
 KITTI, the synthetic scenes), `build_batches` turns them, or the released patch files or the

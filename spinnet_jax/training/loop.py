@@ -175,7 +175,8 @@ class Trainer:
                         self.mesh),
         in_shardings=(self.replicated, self.sharded),
         out_shardings=(self.replicated, self.replicated), donate_argnums=(0,))
-    # The gradient the train step takes, without the update (benchmarks/training/train_step_parity.py).
+    # The gradient the train step takes, without the update
+    # (benchmarks/training/train_step_parity.py).
     self.gradients = jax.jit(make_gradient_fn(train_graphdef, self.preset, config.loss, self.mesh),
                              in_shardings=(self.replicated, self.replicated, self.sharded),
                              out_shardings=self.replicated)

@@ -166,7 +166,8 @@ class PatchFileBatches:
     return patches
 
   def batch(self, step: int, rows: slice = slice(None)) -> dict[str, np.ndarray]:
-    """Batch `step` as `PatchBatches.batch` gives it: offsets from, and keypoints at, the last row."""
+    """Batch `step` as `PatchBatches.batch` gives it: offsets from, and keypoints at,
+    the last row."""
     slots = self.schedule.slots(step)[rows]
     which, rows_in_file = self.schedule.locate(slots)
     patches = np.empty((len(slots), self.files.points, 6), np.float32)

@@ -71,7 +71,8 @@ def _entries_predator(info, path: pathlib.Path) -> list[tuple[str, str, Any, Any
 
 
 def metadata_files(root, metadata: str = "") -> tuple[dict[str, pathlib.Path], pathlib.Path, str]:
-  """({'train': path, 'val': path}, folder the listed paths are under, 'geotransformer'|'predator')."""
+  """({'train': path, 'val': path}, folder the listed paths are under,
+  'geotransformer'|'predator')."""
   root = pathlib.Path(root)
   if metadata:
     train = pathlib.Path(metadata)

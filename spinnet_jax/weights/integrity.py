@@ -43,7 +43,8 @@ def record_checksums(directory: PathLike) -> pathlib.Path:
   no record or a whole one.
   """
   directory = pathlib.Path(directory)
-  sizes = {p.relative_to(directory).as_posix(): {"bytes": p.stat().st_size, "sha256": files.sha256_of(p)}
+  sizes = {p.relative_to(directory).as_posix(): {"bytes": p.stat().st_size,
+                                                 "sha256": files.sha256_of(p)}
            for p in _checkpoint_files(directory)}
   record = {"format": _FORMAT, "files": sizes}
   files.write_json(directory / CHECKSUMS_FILE, record, indent=1, sort_keys=True)

@@ -120,7 +120,8 @@ def _unwritable(entry: OfficialWeights, target: pathlib.Path, error: OSError) ->
 def _remove_stale_parts(entry: OfficialWeights, folder: pathlib.Path) -> None:
   """Deletes temporary files of `entry` that no running download can still own (killed ones).
 
-  `files.atomic_write` names them `.<file>.<random>.tmp`; versions before it, `.<file>.<random>.part`.
+  `files.atomic_write` names them `.<file>.<random>.tmp`; versions before it,
+  `.<file>.<random>.part`.
   """
   now = time.time()
   leftovers = [*folder.glob(f".{entry.filename}.*.tmp"), *folder.glob(f".{entry.filename}.*.part")]

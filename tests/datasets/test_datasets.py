@@ -174,7 +174,8 @@ def _rot_y(angle):
 
 
 def _write_kitti_fixture(root, data_dir):
-  """Sequence 08: 12 poses 0.95 m apart, mostly along the camera z; real scans at frames 0 and 10."""
+  """Sequence 08: 12 poses 0.95 m apart, mostly along the camera z; real scans at frames 0
+  and 10."""
   seq = root / "sequences" / "08"
   (seq / "velodyne").mkdir(parents=True)
   (root / "poses").mkdir()

@@ -50,7 +50,8 @@ def test_pruned_query_keeps_its_switch_under_vmap():
   assert "cond" in _primitives(jax.make_jaxpr(batched)(aligned).jaxpr)
   indices, counts = jax.jit(batched)(aligned)
   for i in range(aligned.shape[0]):
-    one_indices, one_counts = jax.jit(lambda a: voxel_query.voxel_query_pruned(a, preset))(aligned[i])
+    one_indices, one_counts = jax.jit(lambda a: voxel_query.voxel_query_pruned(a, preset))(
+        aligned[i])
     np.testing.assert_array_equal(counts[i], one_counts)
     np.testing.assert_array_equal(indices[i], one_indices)
 
@@ -76,7 +77,8 @@ def test_dense_query_equals_pruned_on_golden_patches(golden):
   np.testing.assert_array_equal(dense[0], pruned[0])
 
 
-@pytest.mark.parametrize("num_words", [1, 3, ball_query.GATHER_WORDS - 1, ball_query.GATHER_WORDS, 20, 64])
+@pytest.mark.parametrize("num_words",
+                         [1, 3, ball_query.GATHER_WORDS - 1, ball_query.GATHER_WORDS, 20, 64])
 def test_first_hits_few_words_both_formulations_match_a_reference(num_words):
   # Rows of fewer than _GATHER_WORDS words take the select scan, longer ones the count-and-gather
   # form; both must give the first k set bits in index order, in either layout.

@@ -32,7 +32,8 @@ def test_bad_names_and_files(tmp_path):
     spinnet_jax.load_pretrained("3dmatchh")
   text = tmp_path / "notes.pkl"
   text.write_text("not a checkpoint")
-  with pytest.raises(torch_checkpoint.CheckpointFormatError, match="expected a PyTorch zip checkpoint"):
+  with pytest.raises(torch_checkpoint.CheckpointFormatError,
+                     match="expected a PyTorch zip checkpoint"):
     spinnet_jax.load_pretrained(text)
   with pytest.raises(ValueError, match="not a SpinNet checkpoint"):
     spinnet_jax.load_pretrained(tmp_path)

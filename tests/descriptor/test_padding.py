@@ -1,4 +1,5 @@
-"""The one padded-cloud convention (spinnet_jax.descriptor.padding) and consumers that rely on it."""
+"""The one padded-cloud convention (spinnet_jax.descriptor.padding) and consumers that
+rely on it."""
 
 from __future__ import annotations
 

@@ -54,7 +54,8 @@ def _descriptors_from_aligned(model, aligned: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("name,preset", SETTINGS)
 def test_voxel_centres_are_bit_exact(golden, name, preset):
-  np.testing.assert_array_equal(voxel_query.voxel_centres(get_preset(preset)), golden(name)["voxel_centers"])
+  np.testing.assert_array_equal(voxel_query.voxel_centres(get_preset(preset)),
+                                golden(name)["voxel_centers"])
 
 
 @pytest.mark.parametrize("name,preset", SETTINGS)

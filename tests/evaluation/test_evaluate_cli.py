@@ -1,4 +1,5 @@
-"""evaluate.py as a user meets it: the default run's outputs, --help, and one line per user error."""
+"""evaluate.py as a user meets it: the default run's outputs, --help, and one line per
+user error."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The published protocol, rule by rule on hand-made pairs (issue 8), and feature-matching RANSAC."""
+"""The published protocol, rule by rule on hand-made pairs (issue 8), and
+feature-matching RANSAC."""
 
 from __future__ import annotations
 

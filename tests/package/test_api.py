@@ -52,8 +52,8 @@ def test_make_describe_fn_matches_describe_under_jit_and_vmap(model, cloud):
   points = jnp.asarray(cloud, jnp.float32)
   key = jax.random.key(0)
   jitted = jax.jit(fn)(points, points[:6], key)
-  np.testing.assert_allclose(np.asarray(jitted), spinnet_jax.describe(cloud, cloud[:6], model=model),
-                             atol=2e-5)
+  np.testing.assert_allclose(np.asarray(jitted),
+                             spinnet_jax.describe(cloud, cloud[:6], model=model), atol=2e-5)
   batched = jax.jit(jax.vmap(fn, in_axes=(0, 0, None)))(
       jnp.stack([points, points]), jnp.stack([points[:6], points[6:12]]), key)
   np.testing.assert_allclose(np.asarray(batched[0]), np.asarray(jitted), atol=2e-5)

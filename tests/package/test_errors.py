@@ -1,4 +1,5 @@
-"""User errors are the project's own types; an internal ValueError is a bug and shows its traceback."""
+"""User errors are the project's own types; an internal ValueError is a bug and
+shows its traceback."""
 
 from __future__ import annotations
 

@@ -177,10 +177,12 @@ def test_persistent_cache_is_only_switched_on_when_asked(tmp_path, monkeypatch):
 def test_library_modules_leave_process_state_alone():
   """A source scan: only the entry-point modules (cli/common.py, cli/register.py, cli/describe.py)
   may install filters or set logging up."""
-  forbidden = [(re.compile(r"(?<![.\w])logging\.(info|warning|error|debug|exception|basicConfig)\("),
+  forbidden = [(re.compile(r"(?<![.\w])logging\."
+                           r"(info|warning|error|debug|exception|basicConfig)\("),
                 "root-logger call (use logging.getLogger(__name__))"),
                (re.compile(r"\.addFilter\(|\.addHandler\("), "process-wide log filter or handler"),
-               (re.compile(r"matplotlib\.use\(|import matplotlib\.pyplot"), "matplotlib backend state"),
+               (re.compile(r"matplotlib\.use\(|import matplotlib\.pyplot"),
+                "matplotlib backend state"),
                (re.compile(r"os\.environ\[[^]]+\]\s*=|os\.environ\.(update|setdefault)\(|putenv\("),
                 "environment edit")]
   package = pathlib.Path(spinnet_jax.__file__).parent

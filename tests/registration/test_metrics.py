@@ -86,7 +86,8 @@ def test_quaternion_round_trip():
 def test_registration_rmse_by_hand():
   ground_truth = _transform(random_rotation(3), (0.3, -0.2, 1.0))
   info = np.diag([100.0, 100.0, 100.0, 40.0, 40.0, 40.0])
-  assert metrics.registration_rmse(ground_truth, ground_truth, info) == pytest.approx(0.0, abs=1e-12)
+  assert (metrics.registration_rmse(ground_truth, ground_truth, info)
+          == pytest.approx(0.0, abs=1e-12))
   # A pure translation error of (0.1, 0.2, 0.2) in the source frame: RMSE = |t| = 0.3.
   estimated = ground_truth @ _transform(translation=(0.1, 0.2, 0.2))
   assert metrics.registration_rmse(estimated, ground_truth, info) == pytest.approx(0.3, abs=1e-12)

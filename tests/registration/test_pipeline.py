@@ -19,11 +19,13 @@ from spinnet_jax.registration import pipeline, verdict
 # RANSAC runs in parallel); over seeds 0-11 six outcomes were right and six wrong
 # (docs/registration.md, "The 157-degree pair"). These are the figures register() measured on
 # 2026-12-17 at RANSAC seed 10 (RRE 109.8 deg, RTE 283 cm) and seed 0 (RRE 2.6 deg, RTE 17 cm).
-WRONG_157 = {"num_keypoints": 1000, "num_matches": 204, "num_inliers": 2, "inlier_ratio": 0.00980392156862745,
+WRONG_157 = {"num_keypoints": 1000, "num_matches": 204, "num_inliers": 2,
+             "inlier_ratio": 0.00980392156862745,
              "keypoint_fitness": 0.156, "fitness": 0.23971409694275933,
              "inlier_rmse_voxels": 0.9003958893004287, "overlap": 0.18518324332826508,
              "icp_rotation_deg": 2.7910151144670876, "icp_shift_voxels": 2.4170313758966726}
-RIGHT_157 = {"num_keypoints": 1000, "num_matches": 204, "num_inliers": 11, "inlier_ratio": 0.05392156862745098,
+RIGHT_157 = {"num_keypoints": 1000, "num_matches": 204, "num_inliers": 11,
+             "inlier_ratio": 0.05392156862745098,
              "keypoint_fitness": 0.142, "fitness": 0.2466814823713136,
              "inlier_rmse_voxels": 0.8656142203055236, "overlap": 0.2228280815812929,
              "icp_rotation_deg": 4.346420785144009, "icp_shift_voxels": 6.227700361234861}
@@ -232,7 +234,8 @@ def test_register_cli_exits_3_when_the_result_is_likely_wrong(tmp_path, monkeypa
 
 def test_a_cloud_draws_the_same_keypoints_alone_and_in_a_list(monkeypatch):
   """Keypoints depend on the seed and the cloud, not on the cloud's place in a list."""
-  from helpers import random_model, small_preset, surface_cloud  # pylint: disable=g-import-not-at-top
+  from helpers import (  # pylint: disable=g-import-not-at-top
+      random_model, small_preset, surface_cloud)
   rng = np.random.default_rng(0)
   clouds = [surface_cloud(rng, 1500, 1.0) for _ in range(3)]
   seen = []
@@ -268,7 +271,8 @@ def test_register_cli_refuses_target_sensor_with_pairs(tmp_path, capsys):
 def test_register_reads_spinnet_describe_output(tmp_path, monkeypatch):
   """descriptors=(file, file): the stored keypoints and descriptors, nothing described."""
   import spinnet_jax  # pylint: disable=g-import-not-at-top
-  from helpers import random_model, small_preset, surface_cloud  # pylint: disable=g-import-not-at-top
+  from helpers import (  # pylint: disable=g-import-not-at-top
+      random_model, small_preset, surface_cloud)
   rng = np.random.default_rng(1)
   model = random_model(small_preset(points_per_patch=64))
   for name in ("a", "b"):

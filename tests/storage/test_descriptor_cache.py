@@ -102,7 +102,8 @@ def test_code_fingerprint_files_exist():
 
 
 def test_code_fingerprint_follows_the_source(tmp_path, monkeypatch):
-  source = descriptor_cache._PACKAGE / "registration" / "alignment.py"  # pylint: disable=protected-access
+  source = (descriptor_cache._PACKAGE  # pylint: disable=protected-access
+            / "registration" / "alignment.py")
   (tmp_path / "registration").mkdir()
   (tmp_path / "registration" / "alignment.py").write_bytes(source.read_bytes())
   monkeypatch.setattr(descriptor_cache, "_PACKAGE", tmp_path)

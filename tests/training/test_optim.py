@@ -1,4 +1,5 @@
-"""The optax chain equals torch's Adam with weight_decay, and the schedules match docs/model.md section 4."""
+"""The optax chain equals torch's Adam with weight_decay, and the schedules match
+docs/model.md section 4."""
 
 from __future__ import annotations
 

@@ -532,10 +532,12 @@ def test_anchors_of_a_pair_are_distinct_even_when_it_has_few(dataset_root, tmp_p
   hits = int(np.sum(distance < batches.positive_radius))
   # Asking for every overlapping point gives each exactly once (draws with replacement, or
   # repeated draws of one point, would make a row its own twin's hardest negative).
-  anchors, positives = batches._correspondences(pair, hits, np.random.default_rng(0))  # pylint: disable=protected-access
+  anchors, positives = batches._correspondences(  # pylint: disable=protected-access
+      pair, hits, np.random.default_rng(0))
   assert len(np.unique(anchors, axis=0)) == hits == len(anchors)
   np.testing.assert_allclose(
       np.linalg.norm(anchors @ pair.transform[:3, :3].T + pair.transform[:3, 3] - positives,
                      axis=1).max(), 0, atol=batches.positive_radius)
   with pytest.raises(ValueError, match=f"only {hits} source points have a target point"):
-    batches._correspondences(pair, hits + 1, np.random.default_rng(0))  # pylint: disable=protected-access
+    batches._correspondences(  # pylint: disable=protected-access
+        pair, hits + 1, np.random.default_rng(0))

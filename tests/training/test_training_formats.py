@@ -50,7 +50,8 @@ def layouts(raw, tmp_path_factory):
         helpers.legacy_torch_save(folder / scene / f"{name}.pth", points)
     pairs = dataset.pairs
     # GeoTransformer: pcd0 = pcd1 @ R.T + t, so pcd1 is our source.
-    listing = [{"pcd0": f"train/{p.scene}/{p.target}.pth", "pcd1": f"train/{p.scene}/{p.source}.pth",
+    listing = [{"pcd0": f"train/{p.scene}/{p.target}.pth",
+                "pcd1": f"train/{p.scene}/{p.source}.pth",
                 "rotation": p.transform[:3, :3].copy(), "translation": p.transform[:3, 3].copy(),
                 "overlap": np.float64(p.overlap), "scene_name": p.scene,
                 "frag_id0": int(p.target.split("_")[-1]), "frag_id1": int(p.source.split("_")[-1])}
