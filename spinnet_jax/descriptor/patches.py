@@ -141,7 +141,7 @@ def neighbour_rows(scanned: jax.Array, keypoints: jax.Array, preset: Preset,
 
 
 def pad_cloud(points: jax.Array, size: int | None = None) -> tuple[jax.Array, jax.Array]:
-  """Pads the cloud with zero rows to `size` rows (default: the next multiple of 32).
+  """Pads the cloud to `size` rows (default: the next multiple of 32) as `padding.pad_rows` does.
 
   The package's one padding convention (`spinnet_jax.descriptor.padding`): the padding is marked
   by the returned count, never by a far-away coordinate that a keypoint could reach.

@@ -143,7 +143,7 @@ def voxel_query_dense(aligned: jax.Array, preset: Preset, index_dtype=jnp.int32
   centres = voxel_centres(preset)
   num_voxels = centres.shape[0]
   blocks = -(-num_voxels // _DENSE_VOXEL_BLOCK)
-  # The last block is filled up with copies of the origin; their rows are dropped below.
+  # The last block is filled up with copies of the first centre; their rows are dropped below.
   centres = padding.pad_rows(centres, blocks * _DENSE_VOXEL_BLOCK)
 
   def block(block_centres):

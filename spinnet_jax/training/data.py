@@ -58,7 +58,7 @@ def build_patches(points: np.ndarray, keypoints: np.ndarray, preset: presets.Pre
   """(K, n, 3) float32 offsets of the patches around `keypoints` (docs/model.md section 1).
 
   The patches `describe` cuts with the key `jax.random.key(seed)`, row for row: the cloud is
-  padded as the package pads (`spinnet_jax.descriptor.padding`: zero rows past its count) to the
+  padded as the package pads (`spinnet_jax.descriptor.padding`: rows past its count) to the
   row counts describe's neighbour search uses (`batching.cloud_rows`), so that clouds of similar
   size share one compiled program, and it is scanned in the order of its unpadded rows.
   """
