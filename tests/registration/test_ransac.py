@@ -158,15 +158,20 @@ def _two_consensus_case():
   """Group A (20 correspondences) agrees on T_A; group B (10) on T_B, which 200 further source
   keypoints (in no correspondence) also follow: correspondence scoring prefers T_A (20/30),
   nearest-keypoint scoring T_B (210/230)."""
-  rng = np.random.default_rng(0)
-  a, b, extra = rng.uniform(-1, 1, (20, 3)), rng.uniform(-1, 1, (10, 3)), rng.uniform(-1, 1,
-                                                                                       (200, 3))
   c, s = math.cos(1.0), math.sin(1.0)
-  rotation_b = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-  shift_b = np.array([3.0, 0, 0])
+  return _consensus_groups(0, 20, 10, 200, np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]),
+                           np.array([3.0, 0, 0]))
+
+
+def _consensus_groups(seed, num_a, num_b, num_extra, rotation_b, shift_b):
+  """Group A (num_a correspondences) follows the identity, group B (num_b) and num_extra source
+  keypoints in no correspondence follow (rotation_b, shift_b)."""
+  rng = np.random.default_rng(seed)
+  a, b = rng.uniform(-1, 1, (num_a, 3)), rng.uniform(-1, 1, (num_b, 3))
+  extra = rng.uniform(-1, 1, (num_extra, 3))
   source = np.concatenate([a, b, extra])
   target = np.concatenate([a, b @ rotation_b.T + shift_b, extra @ rotation_b.T + shift_b])
-  corres = np.stack([np.arange(30), np.arange(30)], 1)
+  corres = np.stack([np.arange(num_a + num_b), np.arange(num_a + num_b)], 1)
   return source, target, corres, rotation_b
 
 
@@ -221,16 +226,9 @@ def _exit_rule_case():
   against 90), but T_A's correspondence inlier ratio (0.9) stops the loop after ~6 samples, long
   before a sample of three T_B rows (one in 1,000) is drawn; an exit from T_A's fitness (0.13)
   would run ~4,000 samples and find T_B."""
-  rng = np.random.default_rng(1)
-  a, b, extra = rng.uniform(-1, 1, (90, 3)), rng.uniform(-1, 1, (10, 3)), rng.uniform(-1, 1,
-                                                                                       (600, 3))
   c, s = math.cos(0.7), math.sin(0.7)
-  rotation_b = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-  shift_b = np.array([0.0, 4.0, 0])
-  source = np.concatenate([a, b, extra])
-  target = np.concatenate([a, b @ rotation_b.T + shift_b, extra @ rotation_b.T + shift_b])
-  corres = np.stack([np.arange(100), np.arange(100)], 1)
-  return source, target, corres, rotation_b
+  return _consensus_groups(1, 90, 10, 600, np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
+                           np.array([0.0, 4.0, 0]))
 
 
 def test_the_exit_rule_against_the_installed_open3d_below_confidence_1():
