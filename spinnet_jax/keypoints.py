@@ -1,7 +1,11 @@
 """How keypoints are chosen: a seeded random draw, one per voxel, or farthest point sampling.
 
 `sample_keypoints` is the one implementation that the benchmarks (where they ship no keypoint
-files), `evaluate.py --keypoints`, `spinnet-register` and `spinnet_jax.register` use. `random` is
+files), `evaluate.py --keypoints`, `spinnet-describe`, `spinnet-register` and
+`spinnet_jax.register` use. Every method is nested: the first K keypoints of a count are the K of
+a smaller count (one seeded order per cloud), so 250 keypoints are part of 1,000 and a cloud
+described at 250 needs only the 750 new patches at 1,000. `cloud_seed` is the seed every route
+draws a cloud's keypoints and patches from: the user's seed and the cloud's own points. `random` is
 the paper's choice (5000 random points per 3DMatch fragment); `voxel` spreads keypoints evenly over
 the surface whatever the scan density; `fps` gives the widest spread at a higher cost (a jitted
 loop of `count` passes over the cloud). `parse_spec` reads the command-line form
@@ -13,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import os
 import pathlib
 from typing import Optional
@@ -44,6 +49,14 @@ class KeypointSpec:
     return sample_keypoints(points, self.count, self.method, seed=seed,
                             voxel_size=self.voxel_size)
 
+  @property
+  def order(self) -> str:
+    """What decides the keypoints' order apart from the seed and the cloud (the count does not):
+    two specs of one order name prefixes of the same sequence (`random:250` of `random:1000`)."""
+    if self.method == "file":
+      return f"file:{self.path}"
+    return f"voxel:{self.voxel_size:.9g}" if self.method == "voxel" else self.method
+
   def __str__(self) -> str:
     if self.method == "file":
       return str(self.path)
@@ -66,8 +79,10 @@ def sample_keypoints(points: np.ndarray, count: int, method: str = "random", *, 
     voxel_size: voxel edge for "voxel", in the cloud's units.
 
   Returns:
-    (min(count, candidates), 3) points of the cloud in their original dtype, in row order for
-    "random" and "voxel", in sampling order for "fps".
+    (min(count, candidates), 3) points of the cloud in their original dtype, in draw order:
+    every method is nested, the result for a smaller count being the first rows of this one
+    (same points, seed and method). Before 0.2 "random" and "voxel" drew a fresh subset per
+    count and returned it in row order (docs/api.md, "Keypoints").
 
   Raises:
     ValueError: an unknown method, a negative count, or "voxel" without a positive voxel_size.
@@ -89,17 +104,14 @@ def keypoint_indices(points: np.ndarray, count: int, method: str = "random", *, 
   count = int(count)
   rng = np.random.default_rng(seed)
   if method == "random":
-    take = min(count, len(points))
-    return np.sort(rng.choice(len(points), size=take, replace=False))
+    # One seeded permutation of the rows, of which a count is a prefix.
+    return rng.permutation(len(points))[:count].astype(np.int64)
   if method == "voxel":
     if voxel_size is None or not voxel_size > 0:
       raise InputError(f"method 'voxel' needs a positive voxel_size, got {voxel_size!r} "
                        "(e.g. voxel_size=0.05 for 5 cm in a cloud in metres).")
-    grid = np.floor((points - points.min(axis=0)) / voxel_size).astype(np.int64)
-    _, first = np.unique(grid, axis=0, return_index=True)
-    candidates = np.sort(first)
-    take = min(count, len(candidates))
-    return candidates[np.sort(rng.choice(len(candidates), size=take, replace=False))]
+    candidates = voxel_rows(points, voxel_size)
+    return candidates[rng.permutation(len(candidates))[:count]].astype(np.int64)
   take = min(count, len(points))
   if take == 0:
     return np.zeros(0, np.int64)
@@ -107,6 +119,37 @@ def keypoint_indices(points: np.ndarray, count: int, method: str = "random", *, 
   local = (points - points.mean(axis=0, dtype=np.float64)).astype(np.float32)
   start = int(rng.integers(len(points)))
   return np.asarray(_farthest_point_sampling(local, start, take)).astype(np.int64)
+
+
+def voxel_rows(points: np.ndarray, voxel_size: float) -> np.ndarray:
+  """The first row of each occupied voxel of edge `voxel_size`, in row order (int64)."""
+  points = np.asarray(points)
+  if len(points) == 0:
+    return np.zeros(0, np.int64)
+  grid = np.floor((points - points.min(axis=0)) / voxel_size).astype(np.int64)
+  _, first = np.unique(grid, axis=0, return_index=True)
+  return np.sort(first).astype(np.int64)
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+  """The cloud thinned to the first point of each voxel, in row order: what ICP and the verdict
+  read (`register` and the evaluation alike, at the preset's radius / 12)."""
+  if not voxel_size > 0:
+    raise InputError(f"voxel_size must be positive, got {voxel_size!r}.")
+  return np.asarray(points)[voxel_rows(points, voxel_size)]
+
+
+def cloud_seed(seed: int, points: np.ndarray) -> int:
+  """The keypoint and patch seed of one cloud: the user's seed and the cloud's own points.
+
+  Every route draws a cloud's keypoints and its patches from this seed (`register`,
+  `register_many`, `describe_files` / `spinnet-describe`, `evaluate.py`), so a cloud gets the same
+  keypoints and descriptors alone or as one of many, whatever its place in a list, and describing
+  first then registering from the files gives what registering directly gives; two different
+  clouds draw independently.
+  """
+  digest = hashlib.sha256(np.ascontiguousarray(points, np.float64).tobytes()).digest()
+  return (int(seed) * 1_000_003 + int.from_bytes(digest[:4], "little")) % (2**32)
 
 
 @functools.partial(jax.jit, static_argnums=(2,))

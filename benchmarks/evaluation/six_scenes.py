@@ -52,9 +52,7 @@ def run_all(args) -> None:
   layout = threedmatch.layout_from_predator(args.data / "test_2p5cm", args.data / "benchmarks",
                                             args.out / "layout")
   backend = runner.spinnet_backend("3dmatch")
-  scenes = args.scenes.split(",") if args.scenes else sorted(
-      p.name for p in (args.data / "test_2p5cm").iterdir() if p.is_dir())
-  for scene in scenes:
+  for scene in _scenes(args):
     for benchmark in args.benchmarks.split(","):
       dataset = runner.make_dataset(benchmark, layout, seed=args.seed, scenes=[scene])
       for run in args.runs.split(","):
@@ -72,6 +70,34 @@ def run_all(args) -> None:
         path.write_text(json.dumps(result))
         print(f"{scene}/{path.name}: {len(result['pairs'])} pairs in "
               f"{time.perf_counter() - start:.0f} s", flush=True)
+
+
+def describe_all(args) -> None:
+  """Describes every fragment of each scene (both benchmarks' pairs) into the descriptor cache at
+  --num_keypoints, scene by scene, so the runs at that count and any smaller one (prefixes of
+  the same keypoint order) are matching only. Resumable: described fragments are cache hits."""
+  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.evaluation import protocols, runner
+  from spinnet_jax.datasets import threedmatch
+  from spinnet_jax.storage.descriptor_cache import DescriptorCache
+  layout = threedmatch.layout_from_predator(args.data / "test_2p5cm", args.data / "benchmarks",
+                                            args.out / "layout")
+  backend = runner.spinnet_backend("3dmatch")
+  cache = DescriptorCache(args.cache_dir)
+  for scene in _scenes(args):
+    start, described = time.perf_counter(), cache.described
+    for benchmark in args.benchmarks.split(","):
+      dataset = runner.make_dataset(benchmark, layout, seed=args.seed, scenes=[scene])
+      protocol = protocols.make_protocol("default", dataset, backend.preset,
+                                         num_keypoints=args.num_keypoints, seed=args.seed)
+      runner.describe_fragments(dataset, backend, protocol, cache)
+    print(f"{scene}: described {cache.described - described} patches in "
+          f"{time.perf_counter() - start:.0f} s", flush=True)
+
+
+def _scenes(args) -> list[str]:
+  return args.scenes.split(",") if args.scenes else sorted(
+      p.name for p in (args.data / "test_2p5cm").iterdir() if p.is_dir())
 
 
 def _merged(out: pathlib.Path, benchmark: str, run: str, num_keypoints: int) -> Optional[dict]:
@@ -143,8 +169,13 @@ def main() -> None:
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--overwrite", action="store_true", help="redo runs whose JSON exists")
   parser.add_argument("--table_only", action="store_true", help="print the table from --out")
+  parser.add_argument("--describe_only", action="store_true",
+                      help="describe every fragment into the cache at --num_keypoints, no runs")
   args = parser.parse_args()
   logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")  # an entry point
+  if args.describe_only:
+    describe_all(args)
+    return
   if not args.table_only:
     run_all(args)
   print("\n".join(table(args.out, args.runs.split(","), args.num_keypoints)))

@@ -16,7 +16,7 @@ from typing import Iterable, Optional
 
 import numpy as np
 
-from spinnet_jax.keypoints import KeypointSpec, sample_keypoints
+from spinnet_jax.keypoints import KeypointSpec, cloud_seed, sample_keypoints
 from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
@@ -111,15 +111,29 @@ class RegistrationDataset:
   def load_points(self, key: FragmentKey) -> np.ndarray:
     raise NotImplementedError
 
+  def seed_of(self, key: FragmentKey, points: np.ndarray, seed: Optional[int] = None) -> int:
+    """The seed of a fragment's keypoints and patches: `spinnet_jax.keypoints.cloud_seed` of the
+    data set's seed (or `seed`) and the fragment's points, the seed `register` and
+    `spinnet-describe` draw the same cloud with (so their descriptors are the evaluation's,
+    cache hits included)."""
+    del key
+    return cloud_seed(self.seed if seed is None else seed, points)
+
+  def keypoint_order(self, key: FragmentKey) -> str:
+    """Names the sequence of which `keypoints(key, ...)` of any count is a prefix (the
+    descriptor cache keeps one entry per sequence and extends it, `storage/descriptor_cache.py`)."""
+    return "file" if self.has_keypoint_file(key) else "random"
+
   def keypoints(self, key: FragmentKey, points: np.ndarray, num_keypoints: int, *,
                 replace: bool = False) -> np.ndarray:
     """Keypoints of one fragment; the default is a seeded random draw from its points.
 
-    `replace` draws exactly `num_keypoints` with replacement, in draw order, as the published
-    KITTI script does (`np.random.choice(N, 5000)`); data sets with keypoint files need not
-    accept it.
+    The draw is nested (`spinnet_jax.sample_keypoints`): a smaller count is a prefix of a larger
+    one. `replace` draws exactly `num_keypoints` with replacement, in draw order, as the
+    published KITTI script does (`np.random.choice(N, 5000)`); data sets with keypoint files need
+    not accept it.
     """
-    seed = fragment_seed(self.seed, key)
+    seed = self.seed_of(key, points)
     if replace:
       rng = np.random.default_rng(seed)
       return points[rng.choice(points.shape[0], size=int(num_keypoints), replace=True)]
@@ -186,11 +200,20 @@ class RotatedDataset(RegistrationDataset):
   def has_keypoint_file(self, key):
     return self.base.has_keypoint_file(key)
 
+  def keypoint_order(self, key):
+    return self.base.keypoint_order(key)
+
+  def seed_of(self, key, points, seed=None):
+    # The unrotated fragment's seed: the same scan order and keypoints as 3dmatch, rotated.
+    del points
+    return self.base.seed_of(key, self.base.load_points(key), seed)
+
   def keypoints(self, key, points, num_keypoints, *, replace=False):
     # The base's keypoints on the unrotated cloud, moved with it: same surface points as 3dmatch.
+    del points
     rotation = self.rotations[key][:3, :3]
     extra = {"replace": True} if replace else {}
-    base_keypoints = self.base.keypoints(key, points @ rotation, num_keypoints, **extra)
+    base_keypoints = self.base.keypoints(key, self.base.load_points(key), num_keypoints, **extra)
     return base_keypoints @ rotation.T
 
   def describe_protocol(self):
@@ -244,8 +267,18 @@ class ScaledDataset(RegistrationDataset):
   def has_keypoint_file(self, key):
     return self.base.has_keypoint_file(key)
 
+  def keypoint_order(self, key):
+    return self.base.keypoint_order(key)
+
+  def seed_of(self, key, points, seed=None):
+    # The unscaled fragment's seed, so the scaled data set cuts the same patches.
+    del points
+    return self.base.seed_of(key, self.base.load_points(key), seed)
+
   def keypoints(self, key, points, num_keypoints, **kwargs):
-    return self.base.keypoints(key, points / self.scale, num_keypoints, **kwargs) * self.scale
+    del points
+    return self.base.keypoints(key, self.base.load_points(key), num_keypoints,
+                               **kwargs) * self.scale
 
   def describe_protocol(self):
     protocol = self.base.describe_protocol()
@@ -275,6 +308,12 @@ class ResampledDataset(RegistrationDataset):
   def load_points(self, key):
     return self.base.load_points(key)
 
+  def seed_of(self, key, points, seed=None):
+    return self.base.seed_of(key, points, seed)
+
+  def keypoint_order(self, key):
+    return f"file:{self.template}" if self.template else self.spec.order
+
   def keypoints(self, key, points, num_keypoints, *, replace=False):
     """The spec's keypoints of one fragment.
 
@@ -284,7 +323,7 @@ class ResampledDataset(RegistrationDataset):
     count with replacement, and is ignored by `voxel` and `fps`, whose points are distinct by
     construction.
     """
-    seed = fragment_seed(self.seed, key)
+    seed = self.seed_of(key, points)
     if self.template:
       from spinnet_jax.keypoints import read_keypoint_file  # pylint: disable=g-import-not-at-top
       keypoints = read_keypoint_file(self.template.format(scene=key[0], fragment=key[1]), points)

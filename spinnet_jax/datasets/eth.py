@@ -21,7 +21,7 @@ import numpy as np
 
 from spinnet_jax.storage import io
 from spinnet_jax.datasets.base import (DatasetLayoutError, FragmentPair, RegistrationDataset,
-                                       fragment_seed, sample_keypoints, subsample_keypoints)
+                                       sample_keypoints, subsample_keypoints)
 from spinnet_jax.datasets.threedmatch import read_gt_log
 from spinnet_jax.errors import InputError
 
@@ -76,7 +76,7 @@ class ETH(RegistrationDataset):
     return io.read_point_cloud(self.root / scene / f"{name}.ply")
 
   def keypoints(self, key, points, num_keypoints):
-    seed = fragment_seed(self.seed, key)
+    seed = self.seed_of(key, points)
     path = self._keypoint_file(*key)
     if path is None:
       return sample_keypoints(points, num_keypoints, seed=seed)

@@ -26,7 +26,7 @@ import numpy as np
 
 from spinnet_jax.storage import io
 from spinnet_jax.datasets.base import (DatasetLayoutError, FragmentPair, RegistrationDataset,
-                                       fragment_seed, sample_keypoints, subsample_keypoints)
+                                       sample_keypoints, subsample_keypoints)
 from spinnet_jax.errors import InputError
 
 logger = logging.getLogger(__name__)
@@ -253,7 +253,7 @@ class ThreeDMatch(RegistrationDataset):
 
   def keypoints(self, key, points, num_keypoints):
     path = self._keypoint_file(*key)
-    seed = fragment_seed(self.seed, key)
+    seed = self.seed_of(key, points)
     if path is None:
       return sample_keypoints(points, num_keypoints, seed=seed)
     if path.suffix == ".bin":

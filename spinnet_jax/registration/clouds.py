@@ -9,13 +9,14 @@ registration of two described clouds is `spinnet_jax.registration.pipeline`.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import pathlib
 import time
 
 import numpy as np
 
 from spinnet_jax.errors import InputError
+# The one cloud seed of every route (re-exported: register's callers and tests name it here).
+from spinnet_jax.keypoints import cloud_seed  # noqa: F401
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,14 +55,16 @@ def keypoint_pair(keypoints, source: np.ndarray, target: np.ndarray,
   return np.asarray(kp_source, np.float64), np.asarray(kp_target, np.float64)
 
 
-def cloud_seed(seed: int, points: np.ndarray) -> int:
-  """The keypoint and patch seed of one cloud: the user's seed and the cloud's own points.
-
-  A cloud draws the same keypoints whether it is registered alone (`register`) or as one of many
-  (`register_many`), whatever its place in a list; two different clouds draw independently.
-  """
-  digest = hashlib.sha256(np.ascontiguousarray(points, np.float64).tobytes()).digest()
-  return (int(seed) * 1_000_003 + int.from_bytes(digest[:4], "little")) % (2**32)
+def keypoint_order(keypoints):
+  """The `KeypointSpec.order` of a spec string or spec (whose counts are prefixes of one
+  sequence per cloud), or None for files and arrays (the keypoints as given)."""
+  from spinnet_jax import keypoints as keypoints_lib  # pylint: disable=g-import-not-at-top
+  if isinstance(keypoints, keypoints_lib.KeypointSpec):
+    return None if keypoints.method == "file" else keypoints.order
+  if isinstance(keypoints, str) and "," not in keypoints:
+    spec = keypoints_lib.parse_spec(keypoints)
+    return None if spec.method == "file" else spec.order
+  return None
 
 
 def keypoint_spec(keypoints):
@@ -109,7 +112,9 @@ class Describer:
                                              precision=precision)
 
   def __call__(self, points: np.ndarray, keypoints: np.ndarray, seed: int,
-               sensor: np.ndarray) -> DescribedCloud:
+               sensor: np.ndarray, order=None) -> DescribedCloud:
+    """Describes one cloud; `order` (a `KeypointSpec.order`) lets the cache serve and extend one
+    entry for every count of that order (None: these keypoints exactly)."""
     from spinnet_jax import api  # pylint: disable=g-import-not-at-top
     start = time.perf_counter()
     describe = lambda p, k, s: np.asarray(api.describe(
@@ -126,7 +131,7 @@ class Describer:
           identity=self._backend.identity + where, describe=describe, name="spinnet",
           preset=self.preset, precision=self.precision)
       hits = self.cache.hits
-      descriptors = self.cache.get_or_compute(backend, points, keypoints, seed)
+      descriptors = self.cache.get_or_compute(backend, points, keypoints, seed, order=order)
       cached = self.cache.hits > hits
     return DescribedCloud(points, keypoints, descriptors, self.downsample(points),
                           time.perf_counter() - start, cached)
@@ -134,7 +139,7 @@ class Describer:
   def downsample(self, points: np.ndarray) -> np.ndarray:
     """The cloud at the preset's voxel (radius / 12): what ICP and the verdict read."""
     from spinnet_jax import keypoints as keypoints_lib  # pylint: disable=g-import-not-at-top
-    return keypoints_lib.sample_keypoints(points, len(points), "voxel", voxel_size=self.voxel)
+    return keypoints_lib.voxel_downsample(points, self.voxel)
 
   def stored(self, points: np.ndarray, path) -> DescribedCloud:
     """A cloud whose keypoints and descriptors `spinnet-describe` wrote to `path` (verified)."""

@@ -1,4 +1,5 @@
-"""The evaluation's descriptor cache: damaged or poisoned entries are recomputed, never used."""
+"""The evaluation's descriptor cache: entries grow with the keypoint count, keep their key when
+code moves, and damaged or poisoned entries are recomputed, never used."""
 
 from __future__ import annotations
 
@@ -16,13 +17,16 @@ from spinnet_jax.storage.backends import DescriptorBackend
 class _Counting:
   """A deterministic descriptor that counts its calls."""
 
-  def __init__(self):
-    self.calls = 0
-
   def __call__(self, points, keypoints, seed):
     self.calls += 1
-    rng = np.random.default_rng(seed)
-    return rng.normal(size=(len(keypoints), 8)).astype(np.float32)
+    self.rows.append(len(keypoints))
+    # Each keypoint's descriptor depends on it and the seed only, as SpinNet's do.
+    return np.stack([np.random.default_rng([seed, *np.abs(k * 1e6).astype(np.int64)]).normal(
+        size=8) for k in np.asarray(keypoints)]).astype(np.float32)
+
+  def __init__(self):
+    self.calls = 0
+    self.rows = []
 
 
 @pytest.fixture
@@ -84,12 +88,12 @@ def test_damaged_entry_is_recomputed_with_a_warning(setup, caplog, fault):
   assert describe.calls == 2 and cache.hits == 1
 
 
-def test_key_covers_version_and_code(setup, monkeypatch):
+def test_key_covers_the_code_but_not_the_release_number(setup, monkeypatch):
+  """A release that changes nothing the descriptors depend on keeps the cache; code does not."""
   cache, backend, _, args, _, _ = setup
   key = cache.key(backend, *args)
   monkeypatch.setattr(descriptor_cache, "package_version", lambda: "99.0")
-  assert cache.key(backend, *args) != key
-  monkeypatch.undo()
+  assert cache.key(backend, *args) == key
   monkeypatch.setattr(descriptor_cache, "code_fingerprint", lambda name: "edited")
   assert cache.key(backend, *args) != key
 
@@ -101,21 +105,122 @@ def test_code_fingerprint_files_exist():
       assert (descriptor_cache._PACKAGE / name).is_file(), name  # pylint: disable=protected-access
 
 
-def test_code_fingerprint_follows_the_source(tmp_path, monkeypatch):
-  source = (descriptor_cache._PACKAGE  # pylint: disable=protected-access
-            / "registration" / "alignment.py")
-  (tmp_path / "registration").mkdir()
-  (tmp_path / "registration" / "alignment.py").write_bytes(source.read_bytes())
-  monkeypatch.setattr(descriptor_cache, "_PACKAGE", tmp_path)
+def _module_of(target: str) -> str:
+  return target.replace("spinnet_jax.", "", 1).replace(".", "/") + ".py"
+
+
+def test_every_module_the_describing_code_imports_is_fingerprinted_or_decides_nothing():
+  """A module the descriptor code comes to import (a new helper, a split) must be fingerprinted,
+  or it could change descriptors without invalidating the cache (descriptor/padding.py was
+  missing before this test)."""
+  import ast  # pylint: disable=g-import-not-at-top
+  package = descriptor_cache._PACKAGE  # pylint: disable=protected-access
+  listed = set(descriptor_cache._CODE_FOR_BACKEND["spinnet"])  # pylint: disable=protected-access
+  neutral = set(descriptor_cache._DECIDES_NOTHING)  # pylint: disable=protected-access
+  missing = set()
+  for name in listed:
+    for node in ast.walk(ast.parse((package / name).read_text())):
+      targets = []
+      if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith(
+          "spinnet_jax"):
+        targets = [f"{node.module}.{a.name}" for a in node.names] + [node.module]
+      elif isinstance(node, ast.Import):
+        targets = [a.name for a in node.names if a.name.startswith("spinnet_jax")]
+      for target in targets:
+        module = _module_of(target)
+        if (package / module).is_file() and module not in listed | neutral:
+          missing.add(f"{name} imports {module}")
+  assert not missing, sorted(missing)
+
+
+_SOURCE = '''"""A module."""
+
+import numpy as np
+
+
+def scale(x: np.ndarray, factor: float = 2.0) -> np.ndarray:
+  """Doubles x."""
+  return x * factor  # the only line that computes
+
+
+def shift(x):
+  return x + 1
+'''
+
+
+def _fingerprint(tmp_path, monkeypatch, files: dict) -> str:
+  root = tmp_path / str(len(list(tmp_path.iterdir())))
+  for name, text in files.items():
+    (root / name).parent.mkdir(parents=True, exist_ok=True)
+    (root / name).write_text(text)
+  monkeypatch.setattr(descriptor_cache, "_PACKAGE", root)
+  monkeypatch.setitem(descriptor_cache._CODE_FOR_BACKEND,  # pylint: disable=protected-access
+                      "toy", tuple(files))
   descriptor_cache.code_fingerprint.cache_clear()
-  before = descriptor_cache.code_fingerprint("fpfh")
-  with open(tmp_path / "registration" / "alignment.py", "a") as f:
-    f.write("\n# a fix\n")
-  descriptor_cache.code_fingerprint.cache_clear()
-  assert descriptor_cache.code_fingerprint("fpfh") != before
+  try:
+    return descriptor_cache.code_fingerprint("toy")
+  finally:
+    descriptor_cache.code_fingerprint.cache_clear()
+
+
+def test_code_fingerprint_follows_what_computes_not_where_it_lives(tmp_path, monkeypatch):
+  fp = lambda files: _fingerprint(tmp_path, monkeypatch, files)  # noqa: E731
+  before = fp({"a.py": _SOURCE})
+  # Comments, docstrings, imports, annotations and line wrapping compute nothing.
+  edited = (_SOURCE.replace("# the only line that computes", "# computes")
+            .replace('"""Doubles x."""', '"""Multiplies x by factor."""')
+            .replace("import numpy as np", "import numpy as np\nimport math")
+            .replace("def scale(x: np.ndarray, factor: float = 2.0) -> np.ndarray:",
+                     "def scale(x,\n          factor=2.0):"))
+  assert fp({"a.py": edited}) == before
+  # Moving a function into another fingerprinted module (a split, a rename) keeps the key.
+  first, second = _SOURCE.split("def shift(x):")
+  assert fp({"descriptor/a.py": first, "b.py": "def shift(x):" + second}) == before
+  # A changed statement, constant or default does not.
+  assert fp({"a.py": _SOURCE.replace("x + 1", "x + 2")}) != before
+  assert fp({"a.py": _SOURCE.replace("factor: float = 2.0", "factor: float = 3.0")}) != before
+  assert fp({"a.py": _SOURCE.replace("return x * factor", "return x / factor")}) != before
   monkeypatch.undo()
   descriptor_cache.code_fingerprint.cache_clear()
   assert descriptor_cache.code_fingerprint("spinnet") != descriptor_cache.code_fingerprint("fpfh")
+
+
+def test_a_larger_count_describes_only_the_new_keypoints(tmp_path):
+  """Keypoints of one order (random:250 is the first 250 of random:1000): the entry grows."""
+  describe = _Counting()
+  backend = DescriptorBackend(identity="test:v1", describe=describe, name="test")
+  cache = descriptor_cache.DescriptorCache(tmp_path)
+  rng = np.random.default_rng(0)
+  points, keypoints = rng.normal(size=(50, 3)), rng.normal(size=(1000, 3))
+  small = cache.get_or_compute(backend, points, keypoints[:250], 3, order="random")
+  assert describe.rows == [250]
+  large = cache.get_or_compute(backend, points, keypoints, 3, order="random")
+  assert describe.rows == [250, 750] and cache.extended == 1 and cache.described == 1000
+  np.testing.assert_array_equal(large[:250], small)
+  np.testing.assert_array_equal(large, describe(points, keypoints, 3))  # as if described at once
+  # A smaller count is a prefix of the entry: no call at all.
+  middle = cache.get_or_compute(backend, points, keypoints[:500], 3, order="random")
+  assert describe.rows == [250, 750, 1000] and cache.hits == 1
+  np.testing.assert_array_equal(middle, large[:500])
+  assert len(list((tmp_path / "test").glob("*.npz"))) == 1  # one entry per cloud and order
+
+
+def test_keypoints_that_are_not_the_entrys_prefix_are_described_anew(tmp_path, caplog):
+  describe = _Counting()
+  backend = DescriptorBackend(identity="test:v1", describe=describe, name="test")
+  cache = descriptor_cache.DescriptorCache(tmp_path)
+  rng = np.random.default_rng(0)
+  points, keypoints = rng.normal(size=(50, 3)), rng.normal(size=(20, 3))
+  cache.get_or_compute(backend, points, keypoints, 3, order="random")
+  other = keypoints[::-1].copy()
+  caplog.set_level(logging.WARNING, logger=descriptor_cache.__name__)
+  got = cache.get_or_compute(backend, points, other[:10], 3, order="random")
+  assert "are not the ones asked for" in caplog.text and describe.rows == [20, 10]
+  np.testing.assert_array_equal(got, describe(points, other[:10], 3))
+  # Without an order, keypoints are their own entry: exact reuse only.
+  cache.get_or_compute(backend, points, keypoints[:10], 3)
+  cache.get_or_compute(backend, points, keypoints[:12], 3)
+  assert describe.rows[-2:] == [10, 12]
 
 
 def test_concurrent_writers_of_one_entry(setup):
@@ -136,7 +241,7 @@ def test_concurrent_writers_of_one_entry(setup):
   for t in threads:
     t.join()
   assert errors == []
-  read = cache._read(path, len(args[1]))  # pylint: disable=protected-access
+  read = cache._read(path, len(args[1]))["descriptors"]  # pylint: disable=protected-access
   np.testing.assert_array_equal(read, first)
   assert sorted(p.name for p in path.parent.iterdir()) == [path.name]  # no temporary left
 
