@@ -15,7 +15,7 @@ from spinnet_jax.api import (DescribeFn, cylindrical_volume, describe, describe_
 from spinnet_jax import io  # read_point_cloud, read_transform (open3d only when a file needs it)
 from spinnet_jax.descriptor.compilation import enable_persistent_cache
 from spinnet_jax.storage.describe_many import describe_files
-from spinnet_jax.errors import SpinNetInputError
+from spinnet_jax.errors import RegistrationError, SpinNetInputError
 from spinnet_jax.exporting import export, export_weights
 from spinnet_jax.keypoints import sample_keypoints
 from spinnet_jax.descriptor.model import SpinNetModel, load_pretrained
@@ -23,7 +23,7 @@ from spinnet_jax.descriptor.presets import PRESETS, Preset, get_preset
 from spinnet_jax.version import __version__
 
 __all__ = [
-    "PRESETS", "DescribeFn", "Preset", "SpinNetInputError", "SpinNetModel", "cylindrical_volume",
+    "PRESETS", "DescribeFn", "Preset", "RegistrationError", "SpinNetInputError", "SpinNetModel", "cylindrical_volume",
     "describe", "describe_files", "describe_patches", "enable_persistent_cache", "export",
     "export_weights", "get_preset", "io", "load_pretrained", "make_describe_fn", "register",
     "register_many", "sample_keypoints",

@@ -28,3 +28,9 @@ class ScaleError(SpinNetInputError):
 
 class OptionError(SpinNetInputError):
   """An argument or option value outside what is accepted (batch_size, precision, preset...)."""
+
+
+class RegistrationError(RuntimeError):
+  """Registration found no transform: too few matches, no consensus among them, or a consensus
+  that leaves the transform undetermined (correspondences on a line). Not a `ValueError`: the
+  input was valid, the data did not register; the message says what to try."""

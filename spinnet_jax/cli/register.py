@@ -24,7 +24,7 @@ from spinnet_jax.cli import register_output
 from spinnet_jax.cli.common import (PRECISION_HELP, plain_log_lines, quiet_startup_noise,
                                     report_user_error, user_errors)
 from spinnet_jax.cli.register_output import plot_before_after, unscale_transform, write_aligned
-from spinnet_jax.errors import InputError
+from spinnet_jax.errors import InputError, RegistrationError
 from spinnet_jax.descriptor.network import PRECISIONS
 
 
@@ -126,8 +126,9 @@ def _parser() -> argparse.ArgumentParser:
                       help="seeds keypoints, patches and RANSAC (each cloud's draw also depends "
                            "on its points, so a pair gives the same result alone or in --pairs)")
   parser.add_argument("--estimator", choices=("sc2", "ransac"), default="sc2",
-                      help="sc2 (default: SC2-PCR on each source keypoint's nearest target "
-                           "descriptor) or ransac (RANSAC on the mutual matches)")
+                      help="sc2 (default: SC2-PCR on the nearest descriptors both ways: each "
+                           "source keypoint's nearest target and each target keypoint's nearest "
+                           "source) or ransac (RANSAC on the mutual matches)")
   parser.add_argument("--descriptors", default=None, metavar="DIR",
                       help="read each cloud's keypoints and descriptors from DIR/<stem>.npz, "
                            "written by spinnet-describe with the same model, instead of "
@@ -213,7 +214,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   scale = 1.0 if args.scale is None else args.scale
   icp = False if args.no_icp else args.icp
   from spinnet_jax.registration import (  # pylint: disable=g-import-not-at-top  (open3d)
-      alignment, pipeline)
+      pipeline)
   try:
     if args.table and pathlib.Path(args.table).suffix.lower() not in (".csv", ".json"):
       raise InputError(f"--table {args.table}: use a .csv or .json file.")
@@ -234,7 +235,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         sensor=None if sensor is None else tuple(scale * p for p in sensor), seed=args.seed,
         icp=icp, precision=args.precision, cache_dir=args.cache_dir, estimator=args.estimator,
         descriptors=_stored(args, args.clouds).get("descriptors"))
-  except alignment.RegistrationError as e:
+  except RegistrationError as e:
     report_user_error("spinnet-register", e, args.verbose)
     return 1
   except user_errors() as e:

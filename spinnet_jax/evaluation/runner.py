@@ -22,10 +22,11 @@ from typing import Optional
 
 import numpy as np
 
-from spinnet_jax.registration import alignment, metrics, ransac, sc2
-from spinnet_jax.registration import verdict as verdict_lib
+from spinnet_jax.registration import alignment, estimation, metrics, refinement
+from spinnet_jax.registration import frame as frame_lib, verdict as verdict_lib
+from spinnet_jax.registration.result import Registration
 from spinnet_jax.datasets.base import RegistrationDataset, fragment_seed
-from spinnet_jax.errors import InputError
+from spinnet_jax.errors import InputError, RegistrationError
 # spinnet_backend is re-exported.
 from spinnet_jax.storage.backends import DescriptorBackend, spinnet_backend  # noqa: F401
 from spinnet_jax.storage.descriptor_cache import DescriptorCache
@@ -60,17 +61,21 @@ def describe_fragments(dataset: RegistrationDataset, backend: DescriptorBackend,
     start = time.perf_counter()
     points = dataset.load_points(key)
     has_file = dataset.has_keypoint_file(key)
+    order = dataset.keypoint_order(key)
     if protocol.keypoints_with_replacement and not has_file:
       keypoints = dataset.keypoints(key, points, count or 5000, replace=True)
+      order += ":with-replacement"
     elif (protocol.shared_subsets or count is None) and has_file:
       # Shared per-pair subsets (published 3DMatch) are drawn at matching time: describe every
       # keypoint of the file here.
       keypoints = dataset.keypoints(key, points, 2**31 - 1)
+      order += ":all"  # the whole file in its own order, not a prefix of a subset's order
     else:
       keypoints = dataset.keypoints(key, points, count or 5000)
     hits = cache.hits
     descriptors = cache.get_or_compute(backend, points, keypoints,
-                                       fragment_seed(protocol.seed, key))
+                                       dataset.seed_of(key, points, protocol.seed),
+                                       order=order)
     if descriptors.shape[0] != keypoints.shape[0]:
       raise RuntimeError(f"{backend.name} returned {descriptors.shape[0]} descriptors for "
                          f"{keypoints.shape[0]} keypoints of {key}.")
@@ -128,45 +133,49 @@ def evaluate_pair(pair, described: dict, protocol: Protocol, criterion: str,
          "inlier_ratio": metrics.inlier_ratio(residuals, protocol.tau_1)}
   row["matched"] = bool(row["inlier_ratio"] > protocol.tau_2)
   if protocol.register and criterion in ("rmse", "rte_rre"):
+    # As `register` runs it (registration/estimation.py): between clouds centred in float64,
+    # in the estimator's own direction (its source cloud, keypoints and transform).
+    other = pair.target_key if moved == pair.source_key else pair.source_key
+    down = clouds if clouds is not None else {moved: src_kp, other: tgt_kp}
+    frame = frame_lib.centred_frame(down[moved], down[other], src_kp, tgt_kp)
     start = time.perf_counter()
-    if protocol.estimator == "sc2":
-      corres = metrics.nearest_correspondences(src_desc, tgt_desc)
-      found = sc2.sc2_pcr(src_kp[corres[:, 0]], tgt_kp[corres[:, 1]],
-                          sc2.SC2Settings().scaled(protocol.ransac_distance * 6 / 0.30))
-      transform, details = found.transform, dict(sc2_inliers=found.search["num_inliers"],
-                                                  sc2_seeds=found.search["num_seeds"])
-    else:
-      corres = (matches if protocol.ransac_matches == "mutual" else
-                ransac.nearest_descriptor_correspondences(src_desc, tgt_desc))
-      result = ransac.ransac(src_kp, tgt_kp, corres, distance=protocol.ransac_distance,
-                             rules=protocol.ransac_rules(), ransac_n=protocol.ransac_n,
-                             seed=pair_ransac_seed(protocol, pair))
-      transform, details = result.transform, dict(
-          ransac_fitness=result.fitness, ransac_samples=result.search["num_samples"],
-          ransac_validated=result.search["num_validated"])
+    try:
+      found, failure = estimation.estimate(
+          protocol.estimator, frame.source_keypoints, frame.target_keypoints, src_desc, tgt_desc,
+          matches, distance=protocol.ransac_distance, seed=pair_ransac_seed(protocol, pair),
+          rules=protocol.ransac_rules(), ransac_n=protocol.ransac_n,
+          correspondences=protocol.ransac_matches), None
+    except RegistrationError as e:  # counted as a failed registration, as `register` raises
+      found, failure = Registration(np.eye(4), estimator=protocol.estimator), str(e)
     seconds = time.perf_counter() - start
+    # A failed registration is the identity in the clouds' own frame (what the scores read).
+    transform = np.eye(4) if failure else frame.to_user(found.transform)
+    details = {k: v for k, v in found.search.items() if k != "runner_up"}
     # Scored in the pair's direction (x_target = T x_source), whichever fragment was moved.
     estimate = transform if not protocol.swap_pairs else np.linalg.inv(transform)
     row.update(estimated_transform=estimate.round(8).ravel().tolist(),
                rte=metrics.translation_error(estimate, pair.transform),
                rre=metrics.rotation_error_deg(estimate, pair.transform),
                estimator=protocol.estimator, estimate_s=seconds, ransac_source=moved[1],
-               **details, **({"ransac_s": seconds} if protocol.estimator == "ransac" else {}))
+               estimator_fitness=found.fitness, search=details,
+               **({"ransac_s": seconds} if protocol.estimator == "ransac" else {}),
+               **({"failed": failure} if failure else {}))
     if criterion == "rmse" and pair.information is not None:
-      frame = pair.information_frame
-      rmse = metrics.registration_rmse(estimate @ frame, pair.transform @ frame, pair.information)
+      info_frame = pair.information_frame
+      rmse = metrics.registration_rmse(estimate @ info_frame, pair.transform @ info_frame,
+                                       pair.information)
       row.update(rmse=rmse, eligible=bool(pair.registration_eligible),
-                 registered=bool(rmse < protocol.rmse_threshold))
+                 registered=bool(rmse < protocol.rmse_threshold and not failure))
     elif criterion == "rte_rre":
       row.update(eligible=True, registered=bool(row["rte"] < protocol.max_rte and
-                                                row["rre"] < protocol.max_rre))
-    if clouds is not None and preset is not None:
-      # Judged in RANSAC's own direction: its source cloud, keypoints and transform.
-      other = pair.target_key if moved == pair.source_key else pair.source_key
-      judged, refined = verdict_lib.judge_estimate(clouds[moved], clouds[other], src_kp, tgt_kp,
-                                                   matches, transform, preset)
+                                                row["rre"] < protocol.max_rre and not failure))
+    if clouds is not None and preset is not None and not failure:
+      refined = refinement.refine_in_frame(frame, found.transform, preset)
+      judged = verdict_lib.judge_in_frame(frame, matches, found.transform, refined, preset,
+                                          search=found.search, estimator=protocol.estimator)
       # The errors of the transform the verdict is about (ICP-refined, as `register` returns
       # it), in the pair's direction like the estimate's.
+      refined = frame.to_user(refined)
       refined = refined if not protocol.swap_pairs else np.linalg.inv(refined)
       row.update(verdict_probability=judged.probability,
                  verdict_likely_correct=judged.likely_correct, verdict_figures=judged.figures,
@@ -185,8 +194,7 @@ def _verdict_inputs(dataset, backend, protocol, described) -> tuple:
   clouds = {}
   for key in described:
     points = dataset.load_points(key)
-    clouds[key] = keypoints_lib.sample_keypoints(points, len(points), "voxel",
-                                                 voxel_size=preset.support_radius / 12)
+    clouds[key] = keypoints_lib.voxel_downsample(points, preset.support_radius / 12)
   return preset, clouds
 
 

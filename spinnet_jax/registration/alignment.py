@@ -65,6 +65,8 @@ def ransac_on_correspondences(source_keypoints: np.ndarray, target_keypoints: np
     than `ransac_n` matches.
   """
   matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
+  metrics.check_finite("RANSAC", source_keypoints=source_keypoints,
+                       target_keypoints=target_keypoints)
   if len(matches) < max(3, ransac_n):
     logger.warning("RANSAC needs at least %d matches, got %d: returning the identity.",
                     max(3, ransac_n), len(matches))
@@ -108,6 +110,8 @@ def ransac_on_features(source_keypoints: np.ndarray, target_keypoints: np.ndarra
   Returns:
     A `Registration` (num_matches: the source keypoints).
   """
+  metrics.check_finite("RANSAC", source_keypoints=source_keypoints,
+                       target_keypoints=target_keypoints)
   source_descriptors = np.asarray(source_descriptors, np.float64)
   target_descriptors = np.asarray(target_descriptors, np.float64)
   if source_descriptors.ndim != 2 or target_descriptors.ndim != 2 or \
@@ -204,19 +208,3 @@ def fpfh_descriptors(points: np.ndarray, keypoints: np.ndarray, *, support_radiu
     histograms = histograms[indices]
   norms = np.linalg.norm(histograms, axis=1, keepdims=True)
   return histograms / np.maximum(norms, 1e-12)
-
-
-def register_descriptors(source_keypoints: np.ndarray, target_keypoints: np.ndarray,
-                         source_descriptors: np.ndarray, target_descriptors: np.ndarray, *,
-                         distance_threshold: float, max_iterations: int = 50_000,
-                         seed: int = 0) -> tuple[Registration, np.ndarray]:
-  """Mutual nearest-neighbour matching followed by RANSAC; returns (result, matches)."""
-  matches = metrics.mutual_nearest_neighbours(source_descriptors, target_descriptors)
-  result = ransac_on_correspondences(source_keypoints, target_keypoints, matches,
-                                     distance_threshold=distance_threshold,
-                                     max_iterations=max_iterations, seed=seed)
-  return result, matches
-
-
-class RegistrationError(RuntimeError):
-  """`register` found no transform: too few matches, or no RANSAC consensus among them."""

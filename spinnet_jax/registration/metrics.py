@@ -37,8 +37,49 @@ def nearest_neighbours(queries: np.ndarray, references: np.ndarray,
   return out
 
 
-def nearest_correspondences(source_descriptors: np.ndarray,
-                            target_descriptors: np.ndarray) -> np.ndarray:
+def nearest_two(queries: np.ndarray, references: np.ndarray,
+                chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+  """Each query's nearest reference and the ratio of its distance to the second nearest's.
+
+  Returns (index (Q,) int64, ratio (Q,) float64 in [0, 1]; 1 with a single reference): Lowe's
+  ratio test, low where the match is distinctive.
+  """
+  queries = np.asarray(queries, dtype=np.float64)
+  references = np.asarray(references, dtype=np.float64)
+  ref_sq = np.einsum("ij,ij->i", references, references)
+  index = np.empty(queries.shape[0], dtype=np.int64)
+  ratio = np.ones(queries.shape[0], dtype=np.float64)
+  for start in range(0, queries.shape[0], chunk):
+    q = queries[start:start + chunk]
+    # The argmin as `nearest_neighbours` takes it (||q||^2 left out), so the rows agree.
+    partial = ref_sq[None, :] - 2.0 * q @ references.T
+    index[start:start + chunk] = np.argmin(partial, axis=1)
+    d2 = np.maximum(partial + np.einsum("ij,ij->i", q, q)[:, None], 0.0)
+    if references.shape[0] > 1:
+      two = np.sqrt(np.partition(d2, 1, axis=1)[:, :2])
+      ratio[start:start + chunk] = two[:, 0] / np.maximum(two[:, 1], 1e-12)
+  return index, ratio
+
+
+def check_finite(what: str, **arrays) -> None:
+  """Raises InputError naming the first array (keyword) with a NaN or infinite row.
+
+  `what` names the caller ("ransac", "register"): a NaN keypoint matches nothing and an
+  estimator would return the identity as if the data had no consensus, so it is refused.
+  """
+  for name, array in arrays.items():
+    if array is None:
+      continue
+    rows = np.asarray(array, np.float64)
+    rows = rows.reshape(len(rows), -1) if rows.ndim else rows.reshape(1, 1)
+    bad = int(np.sum(~np.isfinite(rows).all(axis=1)))
+    if bad:
+      raise InputError(f"{what}: {bad} of {len(rows)} {name} rows are not finite (NaN or inf); "
+                       "drop those rows (and their descriptors) first.")
+
+
+def nearest_correspondences(source_descriptors: np.ndarray, target_descriptors: np.ndarray, *,
+                            with_ratio: bool = False):
   """Nearest neighbours in descriptor space both ways, as one set of correspondences.
 
   The rows (i, nearest target of source i) and (nearest source of target j, j), each pair
@@ -46,17 +87,26 @@ def nearest_correspondences(source_descriptors: np.ndarray,
   inliers the first misses (on 3DMatch redkitchen at 250 keypoints, docs/evaluation.md).
 
   Returns:
-    (M, 2) int64 rows (source index, target index), Ks <= M <= Ks + Kt.
+    (M, 2) int64 rows (source index, target index), Ks <= M <= Ks + Kt; with `with_ratio`, also
+    (M,) the lower of the row's ratio tests (`nearest_two`) in the directions that found it,
+    which SC2 reads to keep the most distinctive rows when there are more than it takes.
   """
   source_descriptors = np.asarray(source_descriptors)
   target_descriptors = np.asarray(target_descriptors)
   if len(source_descriptors) == 0 or len(target_descriptors) == 0:
-    return np.zeros((0, 2), dtype=np.int64)
-  forward = np.stack([np.arange(len(source_descriptors)),
-                      nearest_neighbours(source_descriptors, target_descriptors)], axis=1)
-  backward = np.stack([nearest_neighbours(target_descriptors, source_descriptors),
-                       np.arange(len(target_descriptors))], axis=1)
-  return np.unique(np.concatenate([forward, backward]), axis=0).astype(np.int64)
+    empty = np.zeros((0, 2), dtype=np.int64)
+    return (empty, np.zeros(0)) if with_ratio else empty
+  nearest_target, ratio_forward = nearest_two(source_descriptors, target_descriptors)
+  nearest_source, ratio_backward = nearest_two(target_descriptors, source_descriptors)
+  forward = np.stack([np.arange(len(source_descriptors)), nearest_target], axis=1)
+  backward = np.stack([nearest_source, np.arange(len(target_descriptors))], axis=1)
+  rows, inverse = np.unique(np.concatenate([forward, backward]), axis=0, return_inverse=True)
+  rows = rows.astype(np.int64)
+  if not with_ratio:
+    return rows
+  ratio = np.ones(len(rows))
+  np.minimum.at(ratio, inverse.reshape(-1), np.concatenate([ratio_forward, ratio_backward]))
+  return rows, ratio
 
 
 def mutual_nearest_neighbours(source_descriptors: np.ndarray,

@@ -19,20 +19,18 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-# `registration` is also a field of PairResult below, so the module keeps its old name here.
-from spinnet_jax.registration import alignment as registration
 from spinnet_jax.registration import clouds as clouds_lib
-from spinnet_jax.registration import metrics, sc2 as sc2_lib, verdict as verdict_lib
+from spinnet_jax.registration import estimation, frame as frame_lib, metrics, refinement
+from spinnet_jax.registration import verdict as verdict_lib
 # Part of what register_many's callers see (PairResult holds DescribedClouds).
 from spinnet_jax.registration.clouds import DescribedCloud, cloud_seed  # noqa: F401
-from spinnet_jax.registration.alignment import RegistrationError
 # The one registration result type; `register` returns one with every field filled in.
 from spinnet_jax.registration.result import Registration
-from spinnet_jax.errors import InputError
+from spinnet_jax.errors import InputError, RegistrationError
 
 logger = logging.getLogger(__name__)
 ICP_METHODS = ("point_to_point", "point_to_plane")
-ESTIMATORS = ("sc2", "ransac")
+ESTIMATORS = estimation.ESTIMATORS
 
 
 def _icp_method(icp) -> Optional[str]:
@@ -45,50 +43,12 @@ def _icp_method(icp) -> Optional[str]:
   return icp
 
 
-def _check_estimator(estimator: str) -> str:
-  if estimator not in ESTIMATORS:
-    raise InputError(f"estimator={estimator!r}: choose one of {', '.join(ESTIMATORS)}.")
-  return estimator
-
-
-def estimate_transform(estimator: str, source_keypoints: np.ndarray,
-                       target_keypoints: np.ndarray, source_descriptors: np.ndarray,
-                       target_descriptors: np.ndarray, matches: np.ndarray, *,
-                       support_radius: float, seed: int,
-                       ransac_iterations: int = 50_000) -> Registration:
-  """The estimator's `Registration` (its transform maps source into target) from described
-  keypoints.
-
-  "ransac": today's open3d-style RANSAC (`spinnet_jax.registration.ransac.CURRENT`) on the mutual
-  matches, inlier distance radius / 6. "sc2": SC2-PCR (`spinnet_jax.registration.sc2`) on the
-  nearest descriptors both ways (`metrics.nearest_correspondences`), its distances scaled from
-  3DMatch's 0.10 m at radius 0.30 m. Coordinates are used as given; `_align` centres them first.
-
-  Raises:
-    RegistrationError: no consensus (RANSAC scored nothing, or SC2 found fewer than 3 inliers).
-  """
-  if estimator == "ransac":
-    result = registration.ransac_on_correspondences(
-        source_keypoints, target_keypoints, matches, distance_threshold=support_radius / 6,
-        max_iterations=ransac_iterations, seed=seed)
-    if result.fitness <= 0:
-      raise RegistrationError(f"RANSAC found no consensus among {len(matches)} mutual matches.")
-    return result
-  corres = metrics.nearest_correspondences(source_descriptors, target_descriptors)
-  result = sc2_lib.sc2_pcr(source_keypoints[corres[:, 0]], target_keypoints[corres[:, 1]],
-                           sc2_lib.SC2Settings().scaled(support_radius / 0.30))
-  if result.search["num_inliers"] < 3:
-    raise RegistrationError(f"SC2 found no consensus among {len(corres)} correspondences "
-                            f"({result.search['num_inliers']} inliers).")
-  return result
-
-
 def _align(source: DescribedCloud, target: DescribedCloud, *, preset, seed: int, icp,
            ransac_iterations: int, estimator: str = "sc2") -> Registration:
   """Matches two described clouds, estimates the transform, refines it by ICP, and judges it.
 
   Everything after describing runs on clouds centred on their downsampled points' mean, in
-  float64 (`verdict.centred_frame`), and the transforms go back to the clouds' own frames at the
+  float64 (`frame.centred_frame`), and the transforms go back to the clouds' own frames at the
   end: a pair far from its origin (UTM coordinates) registers and is judged as at the origin.
   """
   radius = preset.support_radius
@@ -100,33 +60,45 @@ def _align(source: DescribedCloud, target: DescribedCloud, *, preset, seed: int,
   advice = (f" Check that the clouds overlap and are in metres (support radius {radius:g} m; "
             "--scale 0.001 for clouds in millimetres), give each cloud's sensor position if it is "
             "not at the origin, or try more keypoints (e.g. keypoints='random:5000').")
-  if len(matches) < 3:
-    raise RegistrationError(f"Registration needs at least 3 mutual descriptor matches, found "
+  if estimator == "ransac" and len(matches) < 3:
+    raise RegistrationError(f"RANSAC needs at least 3 mutual descriptor matches, found "
                             f"{len(matches)} among {len(source.keypoints)} and "
                             f"{len(target.keypoints)} keypoints.{advice}")
-  frame = verdict_lib.centred_frame(source.down, target.down, source.keypoints,
-                                    target.keypoints)
+  frame = frame_lib.centred_frame(source.down, target.down, source.keypoints, target.keypoints)
   start = time.perf_counter()
   try:
-    found = estimate_transform(estimator, frame.source_keypoints, frame.target_keypoints,
-                               source.descriptors, target.descriptors, matches,
-                               support_radius=radius, seed=seed,
-                               ransac_iterations=ransac_iterations)
+    found = estimation.estimate(
+        estimator, frame.source_keypoints, frame.target_keypoints, source.descriptors,
+        target.descriptors, matches, distance=radius / 6, seed=seed,
+        rules=dataclasses.replace(estimation.ransac.CURRENT, max_iteration=ransac_iterations))
   except RegistrationError as e:
     raise RegistrationError(f"{e}{advice}") from None
   timings["estimate"] = time.perf_counter() - start
   estimate = found.transform
   start = time.perf_counter()
-  transform = verdict_lib.refine_in_frame(frame, estimate, preset, _icp_method(icp))
+  method = _icp_method(icp)
+  transform = refinement.refine_in_frame(frame, estimate, preset, method)
   timings["icp"] = time.perf_counter() - start
   start = time.perf_counter()
-  judged = verdict_lib.judge_in_frame(frame, matches, estimate, transform, preset)
+  # The verdict reads the point-to-point refinement it was fitted on, whatever was returned.
+  fitted_on = (transform if method == "point_to_point" else
+               refinement.refine_in_frame(frame, estimate, preset, "point_to_point"))
+  about = (verdict_lib.ABOUT_RETURNED if method == "point_to_point" else
+           "the point-to-point ICP refinement of the estimate, not the returned "
+           + ("unrefined estimate" if method is None else "point-to-plane refinement"))
+  judged = verdict_lib.judge_in_frame(frame, matches, estimate, fitted_on, preset,
+                                      search=found.search, estimator=estimator, about=about)
   figures = judged.figures
   timings["verdict"] = time.perf_counter() - start
   logger.info("%d mutual matches; %s: %.3f of the keypoints fit.", len(matches), estimator,
               figures["keypoint_fitness"])
-  return Registration(frame.to_user(transform), figures["fitness"],
-                      figures["inlier_rmse_voxels"] * voxel, len(matches),
+  fitness, rmse = figures["fitness"], figures["inlier_rmse_voxels"] * voxel
+  if method != "point_to_point":  # the returned transform's own fit, not the verdict's
+    from spinnet_jax.registration import alignment  # pylint: disable=g-import-not-at-top
+    check = alignment.evaluate_alignment(frame.source_down, frame.target_down, transform,
+                                         distance_threshold=2 * voxel)
+    fitness, rmse = check.fitness, check.inlier_rmse
+  return Registration(frame.to_user(transform), fitness, rmse, len(matches),
                       frame.to_user(estimate), figures["keypoint_fitness"], source.keypoints,
                       target.keypoints, judged, matches, timings, estimator, found.search)
 
@@ -173,7 +145,7 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
       message says what to try.
   """
   _icp_method(icp)
-  _check_estimator(estimator)
+  estimation.check_estimator(estimator)
   describer = clouds_lib.Describer(model, preset=preset, batch_size=batch_size, precision=precision,
                          cache_dir=cache_dir)
   source, target = np.asarray(source), np.asarray(target)
@@ -186,9 +158,10 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
                  describer.stored(target, descriptors[1])]
   else:
     kp_source, kp_target = clouds_lib.keypoint_pair(keypoints, source, target, seed)
+    order = clouds_lib.keypoint_order(keypoints)
     sensor_source, sensor_target = clouds_lib.sensors(sensor)
-    described = [describer(source, kp_source, cloud_seed(seed, source), sensor_source),
-                 describer(target, kp_target, cloud_seed(seed, target), sensor_target)]
+    described = [describer(source, kp_source, cloud_seed(seed, source), sensor_source, order),
+                 describer(target, kp_target, cloud_seed(seed, target), sensor_target, order)]
   result = _align(*described, preset=describer.preset, seed=seed, icp=icp,
                   ransac_iterations=ransac_iterations, estimator=estimator)
   result.timings.update(describe_source=described[0].seconds,
@@ -257,7 +230,7 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
     raise InputError(f"pairs name clouds that were not given: {', '.join(missing[:5])}.")
   spec = clouds_lib.keypoint_spec(keypoints)
   _icp_method(icp)
-  _check_estimator(estimator)
+  estimation.check_estimator(estimator)
   describer = clouds_lib.Describer(model, preset=preset, batch_size=batch_size, precision=precision,
                          cache_dir=cache_dir)
   described: dict[str, DescribedCloud] = {}
@@ -275,7 +248,7 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
     sensor = np.zeros(3) if not sensors or name not in sensors else np.asarray(sensors[name],
                                                                                np.float64)
     described[name] = describer(points, spec.sample(points, seed=seed_of_cloud), seed_of_cloud,
-                                sensor)
+                                sensor, spec.order)
     logger.info("Described %s once: %d keypoints, %s in %.1f s (%d of %d clouds).", name,
                 len(described[name].keypoints),
                 "from the cache" if described[name].cached else "computed",

@@ -51,6 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from spinnet_jax.descriptor import padding
+from spinnet_jax.registration import metrics
 from spinnet_jax.errors import InputError
 from spinnet_jax.registration.result import Registration
 # The rule sets are named there; imported here, they read as ransac.CURRENT and so on too.
@@ -156,7 +157,8 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
            key: Optional[jax.Array] = None, seed: int = 0,
            source_keypoints: Optional[np.ndarray] = None,
            target_keypoints: Optional[np.ndarray] = None,
-           samples: Optional[np.ndarray] = None) -> Registration:
+           samples: Optional[np.ndarray] = None, runner_up_deg: float = 15.0,
+           runner_up_distance: Optional[float] = None) -> Registration:
   """Rigid transform from putative correspondences by RANSAC under `rules`.
 
   Args:
@@ -172,12 +174,20 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
       and `target`).
     samples: (H, ransac_n) row indices into `correspondences` to use instead of drawing (the
       loop then stops after H samples or its caps); for tests and oracles.
+    runner_up_deg, runner_up_distance: how far from the winner (rotation, or displacement of
+      the source keypoints' centre; default 6 x `distance`, 30 cm at 3DMatch's 5 cm) a
+      hypothesis must be to count as its runner-up.
 
   Returns:
     A `Registration` (estimator "ransac"; `search`: "hypothesis", the index of the chosen
-    sample or -1, "num_samples" drawn, "num_validated" passed the checkers and scored); the
-    identity with fitness 0 when there are fewer than `ransac_n` correspondences (as open3d
-    returns) or no hypothesis scores above 0.
+    sample or -1, "num_samples" drawn, "num_validated" passed the checkers and scored,
+    "winner_support" the winner's score, "runner_up_support" the best score of a hypothesis that
+    far from it (0 if none ran) and "runner_up" its 4x4 transform or None); the identity with
+    fitness 0 when there are fewer than `ransac_n` correspondences (as open3d returns) or no
+    hypothesis scores above 0.
+
+  Raises:
+    InputError: keypoints that are not finite, or correspondences past the keypoints.
   """
   source = np.asarray(source, np.float64).reshape(-1, 3)
   target = np.asarray(target, np.float64).reshape(-1, 3)
@@ -186,8 +196,10 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
     raise InputError(f"ransac_n must be at least 3, got {ransac_n}.")
   if len(corres) and (corres.min() < 0 or corres[:, 0].max() >= len(source)
                       or corres[:, 1].max() >= len(target)):
-    raise ValueError(f"correspondences index past the keypoints ({len(source)} source, "
+    raise InputError(f"correspondences index past the keypoints ({len(source)} source, "
                      f"{len(target)} target).")
+  metrics.check_finite("ransac", source=source, target=target,
+                       source_keypoints=source_keypoints, target_keypoints=target_keypoints)
   if len(corres) < ransac_n or distance <= 0:
     return _result(np.eye(4), 0.0, 0.0, len(corres), -1, 0, 0)
   key = jax.random.key(seed) if key is None else key
@@ -207,7 +219,9 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
   distance32 = jnp.float32(distance)
   limit = rules.max_iteration if samples is None else min(rules.max_iteration, len(samples))
   cap = rules.max_validation if rules.max_validation is not None else limit
-  best = dict(fitness=0.0, rmse=0.0, hypothesis=-1, rotation=None, translation=None)
+  best = dict(fitness=0.0, rmse=0.0, hypothesis=-1, rotation=None, translation=None,
+              rivals=_Rivals(runner_up_deg, 6 * distance if runner_up_distance is None
+                             else runner_up_distance))
   exit_at, drawn, validated = limit, 0, 0
   while drawn < min(limit, exit_at) and validated < cap:
     count = min(_CHUNK, limit - drawn)
@@ -220,6 +234,7 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
     rotation, translation, passed = _propose(rows_s, rows_t, chunk, distance32,
                                              jnp.float32(rules.edge_length),
                                              checkers=rules.checkers)
+    rotation, translation = np.asarray(rotation, np.float64), np.asarray(translation, np.float64)
     passed = np.asarray(passed)[:count]
     order = np.flatnonzero(passed)[:cap - validated]  # the validation cap counts passing samples
     # Scored a slice at a time, so that an early exit does not pay for the rest of the chunk.
@@ -246,18 +261,74 @@ def ransac(source: np.ndarray, target: np.ndarray, correspondences: np.ndarray, 
     drawn = min(drawn, max(exit_at, best["hypothesis"] + 1))
   if best["hypothesis"] < 0:
     return _result(np.eye(4), 0.0, 0.0, len(corres), -1, drawn, validated)
-  transform = np.eye(4)
-  transform[:3, :3] = best["rotation"]
+  uncentre = lambda r, t: _uncentred(r, t, centre_s, centre_t)  # noqa: E731
+  rival = best["rivals"].runner_up(best["rotation"], best["translation"])
+  return _result(uncentre(best["rotation"], best["translation"]), best["fitness"], best["rmse"],
+                 len(corres), best["hypothesis"], drawn, validated,
+                 runner_up=None if rival is None else (rival[0], uncentre(*rival[1:])))
+
+
+def _uncentred(rotation, translation, centre_s, centre_t) -> np.ndarray:
   # x_t - c_t = R (x_s - c_s) + t'  =>  x_t = R x_s + (t' + c_t - R c_s).
-  transform[:3, 3] = best["translation"] + centre_t - best["rotation"] @ centre_s
-  return _result(transform, best["fitness"], best["rmse"], len(corres), best["hypothesis"], drawn,
-                 validated)
+  transform = np.eye(4)
+  transform[:3, :3] = rotation
+  transform[:3, 3] = translation + centre_t - rotation @ centre_s
+  return transform
 
 
-def _result(transform, fitness, rmse, num_matches, hypothesis, drawn, validated) -> Registration:
+def _result(transform, fitness, rmse, num_matches, hypothesis, drawn, validated,
+            runner_up=None) -> Registration:
   return Registration(transform, fitness, rmse, num_matches, estimator="ransac",
                       search={"hypothesis": hypothesis, "num_samples": drawn,
-                              "num_validated": validated})
+                              "num_validated": validated, "winner_support": fitness,
+                              "runner_up_support": 0.0 if runner_up is None else runner_up[0],
+                              "runner_up": None if runner_up is None else runner_up[1]})
+
+
+class _Rivals:
+  """The best-scored hypotheses that differ from each other (at most `size`), for the runner-up.
+
+  A hypothesis within `degrees` and `distance` of a kept one with a score at least as high is
+  dropped; one that beats its near neighbours replaces them. The runner-up is then the best kept
+  hypothesis that far from the winner: exact unless a better hypothesis near the winner
+  displaced, from the pool, one that was far from it (then a lower bound).
+  """
+
+  def __init__(self, degrees: float, distance: float, size: int = 16):
+    self.cos, self.distance, self.size = math.cos(math.radians(degrees)), distance, size
+    self.scores, self.rotations, self.translations = [], [], []
+
+  def _near(self, rotation, translation) -> np.ndarray:
+    if not self.scores:
+      return np.zeros(0, bool)
+    rotations, translations = np.asarray(self.rotations), np.asarray(self.translations)
+    cos = (np.einsum("ij,kij->k", rotation, rotations) - 1.0) / 2.0
+    return (cos >= self.cos) & (np.linalg.norm(translations - translation, axis=1) <
+                                self.distance)
+
+  def offer(self, score: float, rotation: np.ndarray, translation: np.ndarray) -> None:
+    if score <= 0 or (len(self.scores) >= self.size and score <= min(self.scores)):
+      return
+    near = self._near(rotation, translation)
+    if any(self.scores[i] >= score for i in np.flatnonzero(near)):
+      return
+    keep = [i for i in range(len(self.scores)) if not near[i]]
+    self.scores = [self.scores[i] for i in keep] + [score]
+    self.rotations = [self.rotations[i] for i in keep] + [rotation]
+    self.translations = [self.translations[i] for i in keep] + [translation]
+    if len(self.scores) > self.size:
+      drop = int(np.argmin(self.scores))
+      for values in (self.scores, self.rotations, self.translations):
+        del values[drop]
+
+  def runner_up(self, rotation, translation):
+    """(score, rotation, translation) of the best kept hypothesis far from the given one."""
+    near = self._near(rotation, translation)
+    far = [i for i in range(len(self.scores)) if not near[i]]
+    if not far:
+      return None
+    i = max(far, key=lambda k: self.scores[k])
+    return self.scores[i], self.rotations[i], self.translations[i]
 
 
 def _pad(array: np.ndarray) -> jax.Array:
@@ -297,6 +368,7 @@ def _walk(best: dict, hypotheses, fitness, rmse, ratio, exit_at: int, rules: Ran
     if h >= exit_at:
       return exit_at, i
     f, r = float(fitness[i]), float(rmse[i])
+    best["rivals"].offer(f, rotation[int(order[i])], translation[int(order[i])])
     if f > best["fitness"] or (f == best["fitness"] and r < best["rmse"]):
       best.update(fitness=f, rmse=r, hypothesis=int(h),
                   rotation=np.asarray(rotation[int(order[i])], np.float64),

@@ -13,7 +13,54 @@ from typing import Optional
 
 import numpy as np
 
-from spinnet_jax.registration import verdict as verdict_lib
+
+@dataclasses.dataclass(frozen=True)
+class Verdict:
+  """The probability that a registration is within the success thresholds, and why.
+
+  Attributes:
+    probability: calibrated probability that the transform `about` names has RRE < max_rre_deg
+      and RTE < max_rte_m.
+    likely_correct: probability >= the model's threshold (`likely_correct_threshold`).
+    max_rre_deg: the rotation threshold the probability is about.
+    max_rte_m: the translation threshold (metres: one support radius of the preset).
+    figures: the measured figures the model read (see `verdict.measure`).
+    estimator: what made the estimate ("sc2", "ransac").
+    about: which transform the probability is about: "this transform" (the returned one, the
+      point-to-point ICP refinement the model was fitted on) or, when the returned transform is
+      another (icp=False, point to plane), that refinement of the estimate.
+    validated: False for presets the model was not fitted at (the outdoor ones): the figure is
+      an extrapolation there.
+  """
+
+  probability: float
+  likely_correct: bool
+  max_rre_deg: float
+  max_rte_m: float
+  figures: dict
+  estimator: str = ""
+  about: str = "this transform"
+  validated: bool = True
+
+  def line(self) -> str:
+    word = "likely correct" if self.likely_correct else "LIKELY WRONG"
+    f = self.figures
+    agree = (f"{f['num_inliers']} of {f['num_matches']} mutual matches agree with the "
+             f"{self.estimator.upper() + ' ' if self.estimator else ''}estimate")
+    rival = (f", runner-up {100 * f['runner_up_support_ratio']:.0f} % as supported"
+             if f.get("runner_up") else "")
+    about = "" if self.about == "this transform" else f" (about {self.about})"
+    caveat = ("" if self.validated else
+              "; fitted on indoor scans at the 3dmatch scale, not validated for this preset")
+    return (f"verdict: {word}: probability {self.probability:.2f} that RRE < "
+            f"{self.max_rre_deg:g} deg and RTE < {100 * self.max_rte_m:g} cm{about} ({agree}, "
+            f"fitness {f['fitness']:.2f}, overlap {f['overlap']:.2f}{rival}{caveat})")
+
+  def to_dict(self) -> dict:
+    return {"probability": self.probability, "likely_correct": self.likely_correct,
+            "max_rre_deg": self.max_rre_deg, "max_rte_m": self.max_rte_m,
+            "estimator": self.estimator, "about": self.about, "validated": self.validated,
+            "figures": {k: v for k, v in self.figures.items()}}
 
 
 @dataclasses.dataclass(frozen=True, repr=False)
@@ -56,7 +103,7 @@ class Registration:
   keypoint_fitness: Optional[float] = None
   source_keypoints: Optional[np.ndarray] = None
   target_keypoints: Optional[np.ndarray] = None
-  verdict: Optional[verdict_lib.Verdict] = None
+  verdict: Optional[Verdict] = None
   matches: Optional[np.ndarray] = None
   timings: dict = dataclasses.field(default_factory=dict)
   estimator: str = ""

@@ -21,6 +21,13 @@ how well every pair of correspondences agrees:
    least squares on its inliers (weights 1 / (1 + (r / inlier_distance)^2)) until the inlier
    count stops changing, at most `refine_iterations` times.
 
+Two additions of this package's: a consensus set whose points lie near a line (its second
+principal spread below `min_spread`) cannot win, since every rotation about that line fits it;
+and the best hypothesis at least 15 deg / 30 cm from the winner is reported as the runner-up,
+with its support, which the verdict reads (a wrong registration often has a rival almost as well
+supported; a right one rarely does). Above `max_correspondences` rows, the ones kept are chosen by
+a priority (the descriptors' ratio test, from `register`) or at random, never by position.
+
 The defaults are the authors' 3DMatch settings (0.10 m distances, 20 % seeds, k1 = 30, k2 = 20,
 10 power iterations, 20 refinements). Where their code leaves a choice to the order of ties (seed
 slots beyond the local maxima), this module fills them with the best-scored remaining
@@ -36,6 +43,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -60,7 +68,13 @@ class SC2Settings:
     k2: second (final) consensus set size.
     power_iterations: power iterations for each leading eigenvector.
     refine_iterations: least-squares refinements of the winner at most.
-    max_correspondences: correspondences beyond this many are dropped (the first ones kept).
+    max_correspondences: at most this many correspondences are read; beyond it, those whose
+      descriptors are least ambiguous are kept (`sc2_pcr`'s `priority`), never the first rows.
+    runner_up_deg, runner_up_distance: a hypothesis this far from the winner (rotation, or the
+      displacement of the correspondences' centre) competes as the runner-up, whose support
+      the verdict reads (15 deg / 30 cm: the 3DMatch success thresholds).
+    min_spread: a consensus set whose source points lie within this distance of a line (second
+      principal spread below it) leaves the rotation about that line free: it cannot win.
   """
 
   inlier_distance: float = 0.10
@@ -72,6 +86,9 @@ class SC2Settings:
   power_iterations: int = 10
   refine_iterations: int = 20
   max_correspondences: int = 8000
+  runner_up_deg: float = 15.0
+  runner_up_distance: float = 0.30
+  min_spread: float = 0.05
 
   def __post_init__(self):
     if min(self.inlier_distance, self.compatibility, self.nms_radius) <= 0:
@@ -89,7 +106,9 @@ class SC2Settings:
     """The same settings with every distance multiplied by `factor` (another preset's scale)."""
     return dataclasses.replace(self, inlier_distance=self.inlier_distance * factor,
                                compatibility=self.compatibility * factor,
-                               nms_radius=self.nms_radius * factor)
+                               nms_radius=self.nms_radius * factor,
+                               runner_up_distance=self.runner_up_distance * factor,
+                               min_spread=self.min_spread * factor)
 
 
 def _leading_eigenvector(matrix: jax.Array, iterations: int) -> jax.Array:
@@ -108,9 +127,20 @@ def _pairwise(points: jax.Array) -> jax.Array:
                                       axis=-1), 0.0))
 
 
+def _second_spread(points: jax.Array, weights: jax.Array) -> jax.Array:
+  """The second principal spread (standard deviation) of (..., n, 3) points weighted by
+  (..., n): about 0 when they lie on a line, which leaves a rotation about it undetermined."""
+  w = weights / jnp.maximum(weights.sum(axis=-1, keepdims=True), 1e-12)
+  mean = jnp.einsum("...n,...ni->...i", w, points)
+  centred = points - mean[..., None, :]
+  covariance = jnp.einsum("...n,...ni,...nj->...ij", w, centred, centred)
+  return jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(covariance)[..., 1], 0.0))
+
+
 @functools.partial(jax.jit, static_argnames=("num_seeds", "k1", "k2", "power_iterations",
                                              "refine_iterations"))
-def _sc2(source, target, count, inlier_distance, compatibility, nms_radius, seed_ratio, *,
+def _sc2(source, target, count, inlier_distance, compatibility, nms_radius, seed_ratio,
+         runner_up_cos, runner_up_distance, min_spread, *,
          num_seeds: int, k1: int, k2: int, power_iterations: int, refine_iterations: int):
   """The whole estimator on (N, 3) padded, centred float32 rows of which `count` are real."""
   n = source.shape[0]
@@ -159,9 +189,19 @@ def _sc2(source, target, count, inlier_distance, compatibility, nms_radius, seed
 
   moved = jnp.einsum("sij,nj->sni", rotation, source) + translation[:, None]
   inliers = (jnp.linalg.norm(moved - target[None], axis=-1) < inlier_distance) & valid[None]
-  counts = jnp.where(seed_ok, inliers.sum(axis=1), -1)
+  # A consensus set on a line fits every rotation about it (40 of 40 inliers at any angle):
+  # such a hypothesis does not compete.
+  spread = _second_spread(s2, fine_ok.astype(jnp.float32))
+  counts = jnp.where(seed_ok & (spread >= min_spread), inliers.sum(axis=1), -1)
   best = jnp.argmax(counts)
+  has_winner = counts[best] >= 0
   r, t = rotation[best], translation[best]
+  # The runner-up: the best-supported hypothesis at least runner_up_deg or runner_up_distance
+  # (the correspondences' centre, the origin of these centred rows) from the winner.
+  cos = (jnp.einsum("ij,sij->s", r, rotation) - 1.0) / 2.0
+  far = (cos < runner_up_cos) | (jnp.linalg.norm(translation - t, axis=-1) >= runner_up_distance)
+  rival_counts = jnp.where(far, counts, -1)
+  rival = jnp.argmax(rival_counts)
 
   def refine(state):
     r, t, previous, i, _ = state
@@ -175,8 +215,12 @@ def _sc2(source, target, count, inlier_distance, compatibility, nms_radius, seed
 
   r, t, _, _, _ = jax.lax.while_loop(lambda s: s[4] & (s[3] < refine_iterations), refine,
                                      (r, t, jnp.int32(0), jnp.int32(0), jnp.bool_(True)))
-  final = (residuals(r, t) < inlier_distance) & valid
-  return r, t, final, seed_ok.sum()
+  final = (residuals(r, t) < inlier_distance) & valid & has_winner
+  final_spread = _second_spread(source, final.astype(jnp.float32))
+  return dict(rotation=r, translation=t, inliers=final, num_seeds=seed_ok.sum(),
+              winner_support=counts[best], spread=final_spread,
+              runner_up_support=rival_counts[rival], runner_up_rotation=rotation[rival],
+              runner_up_translation=translation[rival])
 
 
 def bucket(n: int) -> int:
@@ -185,18 +229,30 @@ def bucket(n: int) -> int:
 
 
 def sc2_pcr(source_points: np.ndarray, target_points: np.ndarray,
-            settings: SC2Settings = SC2Settings()) -> Registration:
+            settings: SC2Settings = SC2Settings(), *,
+            priority: Optional[np.ndarray] = None) -> Registration:
   """SC2-PCR on M correspondences given as matched rows (source_points[i] ~ target_points[i]).
 
   Args:
     source_points: (M, 3) source side of each correspondence.
     target_points: (M, 3) target side.
     settings: the estimator's parameters (distances in the clouds' units).
+    priority: (M,) which correspondences to keep when M exceeds
+      `settings.max_correspondences`: the highest, ties by row. None keeps a seeded uniform
+      random subset (seed 0). `register` passes the descriptors' ratio test
+      (`metrics.correspondence_priority`). Either way no region of a scan loses its rows for
+      standing late in the list.
 
   Returns:
-    A `Registration` (estimator "sc2"): fitness the share of the correspondences within the
-    inlier distance, `inliers` which they are, `search` "num_seeds" and "num_inliers"; the
-    identity with no inliers when there are fewer than 3 correspondences.
+    A `Registration` (estimator "sc2"): fitness the share of the kept correspondences within the
+    inlier distance, `inliers` which of the M rows they are, `search` "num_seeds",
+    "num_inliers", "num_correspondences" (M), "num_read" (kept), "kept_by" ("all", "priority"
+    or "random"), "winner_support" (the winner's inliers before refinement), "runner_up_support"
+    (those of the best hypothesis at least `runner_up_deg` / `runner_up_distance` from it; 0
+    when there is none), "runner_up" (its 4x4 transform or None), "spread" (the inliers' second
+    principal spread, in the clouds' units) and "degenerate" (the inliers lie near a line: the
+    rotation about it is not determined, and `register` refuses it). The identity with no
+    inliers when there are fewer than 3 correspondences or every consensus set is degenerate.
   """
   source = np.asarray(source_points, np.float64).reshape(-1, 3)
   target = np.asarray(target_points, np.float64).reshape(-1, 3)
@@ -205,10 +261,13 @@ def sc2_pcr(source_points: np.ndarray, target_points: np.ndarray,
                      "target points.")
   if not (np.all(np.isfinite(source)) and np.all(np.isfinite(target))):
     raise InputError("sc2_pcr: correspondence coordinates must be finite (found NaN or inf).")
-  source, target = source[:settings.max_correspondences], target[:settings.max_correspondences]
+  total = len(source)
+  kept, kept_by = keep_rows(total, settings.max_correspondences, priority)
+  source, target = source[kept], target[kept]
   m = len(source)
+  info = {"num_correspondences": total, "num_read": m, "kept_by": kept_by}
   if m < 3:
-    return _result(np.eye(4), source, target, np.zeros(m, bool), 0)
+    return _result(np.eye(4), source, target, np.zeros(m, bool), kept, total, info)
   # Centred in float64, then float32: the arithmetic sees metres around zero at any offset.
   centre_s, centre_t = source.mean(axis=0), target.mean(axis=0)
   size = bucket(m)
@@ -216,25 +275,61 @@ def sc2_pcr(source_points: np.ndarray, target_points: np.ndarray,
   rows_t = padding.pad_rows((target - centre_t).astype(np.float32), size)
   k1 = min(settings.k1, size)
   num_seeds = max(1, min(size, math.ceil(size * settings.seed_ratio)))
-  r, t, inliers, seeds = _sc2(
+  out = _sc2(
       jnp.asarray(rows_s), jnp.asarray(rows_t), jnp.int32(m),
       jnp.float32(settings.inlier_distance), jnp.float32(settings.compatibility),
-      jnp.float32(settings.nms_radius), jnp.float32(settings.seed_ratio), num_seeds=num_seeds,
-      k1=k1, k2=min(settings.k2, k1), power_iterations=settings.power_iterations,
-      refine_iterations=settings.refine_iterations)
-  rotation = np.asarray(r, np.float64)
+      jnp.float32(settings.nms_radius), jnp.float32(settings.seed_ratio),
+      jnp.float32(math.cos(math.radians(settings.runner_up_deg))),
+      jnp.float32(settings.runner_up_distance), jnp.float32(settings.min_spread),
+      num_seeds=num_seeds, k1=k1, k2=min(settings.k2, k1),
+      power_iterations=settings.power_iterations, refine_iterations=settings.refine_iterations)
+  out = jax.tree_util.tree_map(np.asarray, out)
+  uncentre = lambda r, t: _uncentred(r, t, centre_s, centre_t)  # noqa: E731
+  runner_up = int(out["runner_up_support"])
+  info.update(num_seeds=int(out["num_seeds"]), winner_support=max(int(out["winner_support"]), 0),
+              runner_up_support=max(runner_up, 0),
+              runner_up=(uncentre(out["runner_up_rotation"], out["runner_up_translation"])
+                         if runner_up > 0 else None),
+              spread=float(out["spread"]),
+              degenerate=bool(out["inliers"][:m].sum() >= 3 and
+                              float(out["spread"]) < settings.min_spread))
+  return _result(uncentre(out["rotation"], out["translation"]), source, target,
+                 out["inliers"][:m], kept, total, info)
+
+
+def keep_rows(total: int, limit: int, priority: Optional[np.ndarray]) -> tuple[np.ndarray, str]:
+  """The rows SC2 reads of `total` correspondences, in row order, and by which rule."""
+  if total <= limit:
+    return np.arange(total), "all"
+  if priority is not None:
+    priority = np.asarray(priority, np.float64).reshape(-1)
+    if len(priority) != total:
+      raise InputError(f"sc2_pcr: priority has {len(priority)} values for {total} "
+                       "correspondences.")
+    # Highest first, ties by row (a stable sort of the negated priorities).
+    return np.sort(np.argsort(-priority, kind="stable")[:limit]), "priority"
+  return np.sort(np.random.default_rng(0).permutation(total)[:limit]), "random"
+
+
+def _uncentred(rotation, translation, centre_s, centre_t) -> np.ndarray:
+  # x_t - c_t = R (x_s - c_s) + t'  =>  x_t = R x_s + (t' + c_t - R c_s), in float64.
+  rotation = np.asarray(rotation, np.float64)
   transform = np.eye(4)
   transform[:3, :3] = rotation
-  # x_t - c_t = R (x_s - c_s) + t'  =>  x_t = R x_s + (t' + c_t - R c_s), in float64.
-  transform[:3, 3] = np.asarray(t, np.float64) + centre_t - rotation @ centre_s
-  return _result(transform, source, target, np.asarray(inliers)[:m], int(seeds))
+  transform[:3, 3] = np.asarray(translation, np.float64) + centre_t - rotation @ centre_s
+  return transform
 
 
 def _result(transform: np.ndarray, source: np.ndarray, target: np.ndarray, inliers: np.ndarray,
-            num_seeds: int) -> Registration:
-  """The `Registration` of SC2-PCR's transform on the (M, 3) float64 rows it read."""
+            kept: np.ndarray, total: int, info: dict) -> Registration:
+  """The `Registration` of SC2-PCR's transform on the (m, 3) float64 rows it read, `inliers`
+  reported over all `total` rows (`kept` says which it read)."""
+  inliers = np.asarray(inliers, bool)
   residual = np.linalg.norm(source @ transform[:3, :3].T + transform[:3, 3] - target, axis=1)
   rmse = float(np.sqrt(np.mean(residual[inliers] ** 2))) if inliers.any() else 0.0
+  every = np.zeros(total, bool)
+  every[kept] = inliers
+  search = {"num_seeds": 0, "winner_support": 0, "runner_up_support": 0, "runner_up": None,
+            "spread": 0.0, "degenerate": False, **info, "num_inliers": int(inliers.sum())}
   return Registration(transform, float(inliers.mean()) if len(inliers) else 0.0, rmse,
-                      len(inliers), estimator="sc2", inliers=inliers,
-                      search={"num_seeds": num_seeds, "num_inliers": int(inliers.sum())})
+                      total, estimator="sc2", inliers=every, search=search)

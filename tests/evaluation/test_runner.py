@@ -98,25 +98,25 @@ def test_fmr_ir_rr_match_the_hand_computation(tmp_path):
   assert results["mean"]["FMR"] == 0.5 and results["std"]["FMR"] == 0.5
   assert results["mean"]["IR"] == pytest.approx(15 / 32)
   assert results["mean"]["RR"] == 0.25
-  # Every registered pair carries the verdict on its estimate (spinnet_jax.registration.verdict).
-  for row in results["pairs"]:
-    assert 0.0 <= row["verdict_probability"] <= 1.0
-    assert row["verdict_likely_correct"] == (
-        row["verdict_probability"] >= verdict.likely_correct_threshold())
-    assert row["verdict_figures"]["num_matches"] == row["num_matches"]
-    # The probability is the committed model's on exactly these figures.
-    assert row["verdict_probability"] == pytest.approx(
-        verdict.judge(row["verdict_figures"], "3dmatch").probability, abs=1e-12)
-  # What the figures say of each estimate: a->b's 7 exact matches agree with it, c->d's single
-  # match is the whole (identity) story, e->f's two matches are 1 m off the identity.
-  figures = {k: row["verdict_figures"] for k, row in pairs.items()}
-  assert figures["a", "b"]["num_inliers"] == 7 and figures["a", "b"]["inlier_ratio"] == 7 / 8
-  assert figures["a", "b"]["icp_shift_voxels"] < 0.5  # ICP leaves an exact estimate in place
-  assert figures["e", "f"]["num_inliers"] == 0
-  # Each row also carries the errors of the transform the verdict is about (the estimate refined
-  # by ICP, as `register` returns it): a->b's exact estimate stays where it is.
-  for row in results["pairs"]:
-    assert {"refined_rre", "refined_rte"} <= set(row)
+  # c->d (one match) and e->f (two) leave RANSAC without a sample: a failed registration, as
+  # `register` would raise, scored on the identity and judged by no verdict.
+  assert "no consensus" in pairs["c", "d"]["failed"] and "no consensus" in pairs["e", "f"]["failed"]
+  assert "verdict_probability" not in pairs["c", "d"] and "refined_rte" not in pairs["e", "f"]
+  # A registered pair carries the verdict on its estimate (spinnet_jax.registration.verdict).
+  row = pairs["a", "b"]
+  assert "failed" not in row and 0.0 <= row["verdict_probability"] <= 1.0
+  assert row["verdict_likely_correct"] == (
+      row["verdict_probability"] >= verdict.likely_correct_threshold())
+  assert row["verdict_figures"]["num_matches"] == row["num_matches"]
+  # The probability is the committed model's on exactly these figures.
+  assert row["verdict_probability"] == pytest.approx(
+      verdict.judge(row["verdict_figures"], "3dmatch").probability, abs=1e-12)
+  # a->b's 7 exact matches agree with its estimate, which ICP leaves in place; the row carries
+  # the errors of the transform the verdict is about (refined by ICP, as `register` returns it).
+  figures = row["verdict_figures"]
+  assert figures["num_inliers"] == 7 and figures["inlier_ratio"] == 7 / 8
+  assert figures["icp_shift_voxels"] < 0.5
+  assert {"refined_rre", "refined_rte"} <= set(row)
   assert pairs["a", "b"]["refined_rte"] == pytest.approx(pairs["a", "b"]["rte"], abs=0.01)
   assert results["overall"]["FMR"] == pytest.approx(2 / 3)
   # At tau_2 = 0.9 only c->d (IR 1) counts; at tau_1 = 0.04 pair c->d's 0.05 m residual fails.
@@ -204,7 +204,8 @@ def test_evaluate_py_fpfh_on_synthetic(tmp_path):
   assert "FMR %" in result.stdout and "room_0_0" in result.stdout
   written = json.loads((tmp_path / "r.json").read_text())
   assert written["protocol"]["descriptor"].startswith("fpfh")
-  assert all("verdict_probability" in row for row in written["pairs"])
+  assert all("verdict_probability" in row or "failed" in row for row in written["pairs"])
+  assert any("verdict_probability" in row for row in written["pairs"])
   assert (tmp_path / "plots" / "fmr_over_tau_2.png").exists()
 
 

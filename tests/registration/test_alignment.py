@@ -207,7 +207,8 @@ def test_register_failure_exits_1_with_advice(tmp_path, shared_dir, weights_home
                          tmp_path / "T.txt")
   assert result.returncode == 1, result.stderr[-3000:]
   assert "Traceback" not in result.stderr
-  assert "at least 3 mutual descriptor matches" in result.stderr
+  # SC2 (the default) reads the nearest descriptors both ways, not the mutual matches.
+  assert "SC2 found no consensus among" in result.stderr
   assert "more keypoints" in result.stderr and not (tmp_path / "T.txt").exists()
 
 
@@ -236,5 +237,5 @@ def test_register_cli_argument_errors(tmp_path, shared_dir):
 def test_import_stays_free_of_open3d():
   code = ("import sys, spinnet_jax; assert 'open3d' not in sys.modules; "
           "assert callable(spinnet_jax.sample_keypoints); spinnet_jax.register; "
-          "assert 'open3d' in sys.modules")
+          "assert 'open3d' not in sys.modules")
   subprocess.run([sys.executable, "-c", code], check=True, timeout=300)

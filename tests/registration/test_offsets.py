@@ -83,10 +83,10 @@ def test_ransac_at_a_utm_offset(pair):
 
 
 def test_the_verdicts_refinement_fixes_a_near_estimate_at_any_offset(pair):
-  """`verdict.refine` (what the verdict's label is about, as `register` returns it) takes an
+  """`refinement.refine` (what the verdict's label is about, as `register` returns it) takes an
   estimate 4 deg and 12 cm off to within a degree and 5 cm of the truth, at the origin
   and 4e6 m away alike."""
-  from spinnet_jax.registration import verdict  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.registration import refinement  # pylint: disable=g-import-not-at-top
   source, target, _, _, _, _, truth = pair
   preset = presets.get_preset("3dmatch")
   angle = np.deg2rad(4.0)
@@ -99,9 +99,8 @@ def test_the_verdicts_refinement_fixes_a_near_estimate_at_any_offset(pair):
   assert metrics.rotation_error_deg(rough, truth) > 3.9
   results = {}
   for name, offset in (("origin", np.zeros(3)), ("utm", OFFSET)):
-    down = [keypoints_lib.sample_keypoints(c + offset, len(c), "voxel", voxel_size=0.025)
-            for c in (source, target)]
-    refined = verdict.refine(down[0], down[1], _shifted(rough, offset), preset)
+    down = [keypoints_lib.voxel_downsample(c + offset, 0.025) for c in (source, target)]
+    refined = refinement.refine(down[0], down[1], _shifted(rough, offset), preset)
     results[name] = _shifted(refined, -offset)
   for refined in results.values():
     assert metrics.rotation_error_deg(refined, truth) < 1.0

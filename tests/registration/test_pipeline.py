@@ -48,17 +48,24 @@ def test_fit_logistic_separates_and_calibrates():
 
 
 def test_thresholds_follow_the_preset():
+  """15 deg and one support radius: the 3DMatch labels (30 cm) at each preset's scale, which is
+  what a model of voxel-unit figures fitted on them can be about."""
   assert verdict.thresholds_for("3dmatch") == (15.0, 0.30)
-  assert verdict.thresholds_for("eth") == (15.0, 0.30)
-  assert verdict.thresholds_for("kitti_to_3dmatch") == (15.0, 0.30)
-  assert verdict.thresholds_for("kitti") == (5.0, 2.0)
-  assert verdict.thresholds_for("3dmatch_to_kitti") == (5.0, 2.0)
+  assert verdict.thresholds_for("eth") == (15.0, 0.80)
+  assert verdict.thresholds_for("kitti") == (15.0, 2.0)
+  assert verdict.thresholds_for("3dmatch_to_kitti") == (15.0, 3.0)
+
+
+def test_outdoor_presets_say_the_model_was_not_fitted_there():
+  line = verdict.judge(_figures(), "kitti").line()
+  assert "RTE < 200 cm" in line and "RRE < 15 deg" in line and "not validated" in line
+  assert "not validated" not in verdict.judge(_figures(), "3dmatch").line()
 
 
 def test_the_committed_model_reads_this_codes_features():
   model = verdict.fitted_model()
-  assert tuple(model["features"]) == verdict.FEATURES
-  assert len(model["weights"]) == len(verdict.FEATURES)
+  assert set(model["features"]) <= set(verdict.FEATURE_FUNCTIONS)
+  assert len(model["weights"]) == len(model["features"]) == len(model["mean"])
   assert "fit_verdict.py" in model["fitted_on"]["script"]
 
 
