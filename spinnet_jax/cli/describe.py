@@ -50,13 +50,18 @@ def _parser() -> argparse.ArgumentParser:
                       help="describe a benchmark's fragments instead (the names evaluate.py "
                            "takes: 3dmatch, 3dlomatch, eth, kitti, synthetic, ...)")
   parser.add_argument("--data_dir", default=None, help="the --dataset's folder")
-  parser.add_argument("--keypoints", default="random:5000",
+  parser.add_argument("--keypoints", default="random:1000",
                       help="random:COUNT, voxel:SIZE:COUNT, fps:COUNT, a keypoint file, or a "
-                           "template with {stem} (e.g. kp/{stem}.txt); default random:5000, "
-                           "about 5 minutes a cloud on a 2-core CPU")
+                           "template with {stem} (e.g. kp/{stem}.txt); default random:1000, "
+                           "spinnet-register's default, so its --descriptors route gives what "
+                           "registering directly gives (about a minute a cloud on a 2-core "
+                           "CPU). Counts are nested: rerun with random:5000 (the paper's "
+                           "count) and each file grows by the 4,000 new keypoints only")
   parser.add_argument("--model", default="3dmatch",
                       help="preset name, official .pkl or training run (default 3dmatch)")
-  parser.add_argument("--seed", type=int, default=0, help="keypoint draws and patch sampling")
+  parser.add_argument("--seed", type=int, default=0,
+                      help="keypoint draws and patch sampling (with each cloud's points, as "
+                           "spinnet-register draws them)")
   parser.add_argument("--precision", choices=PRECISIONS, default="float32",
                       help="the network's arithmetic: " + cli.PRECISION_HELP)
   parser.add_argument("--batch_size", type=int, default=None,

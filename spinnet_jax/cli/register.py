@@ -132,7 +132,9 @@ def _parser() -> argparse.ArgumentParser:
   parser.add_argument("--descriptors", default=None, metavar="DIR",
                       help="read each cloud's keypoints and descriptors from DIR/<stem>.npz, "
                            "written by spinnet-describe with the same model, instead of "
-                           "describing")
+                           "describing: every stored keypoint, or with --keypoints the first "
+                           "rows of the same sampling (the same seed gives the result of "
+                           "registering directly)")
   parser.add_argument("--precision", choices=PRECISIONS, default="float32",
                       help="the network's arithmetic: " + PRECISION_HELP)
   parser.add_argument("--icp", choices=("point_to_point", "point_to_plane"),
@@ -170,9 +172,10 @@ def _check_arguments(parser, args) -> None:
   if many and args.target_sensor is not None:
     parser.error("--target_sensor is for one pair: with --pairs or --sequence a cloud can be a "
                  "source and a target, so every cloud takes --sensor.")
-  if args.descriptors is not None and (args.keypoints or args.num_keypoints is not None):
-    parser.error("--descriptors DIR reads the keypoints stored with the descriptors: give no "
-                 "--keypoints or --num_keypoints.")
+  if args.descriptors is not None and args.keypoints and "," in args.keypoints:
+    parser.error("--descriptors DIR reads the keypoints stored with the descriptors: "
+                 "--keypoints may take their first rows (random:500 of a random:1000 file), "
+                 "not other files.")
   if many:
     single_only = [f"--{name}" for name in ("out", "plot", "save_aligned", "ground_truth")
                    if getattr(args, name)]
@@ -205,8 +208,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   _check_arguments(parser, args)
   quiet_startup_noise()
   plain_log_lines(args.verbose)
-  count = 1000 if args.num_keypoints is None else args.num_keypoints
-  keypoints = args.keypoints or f"random:{count}"
+  keypoints = args.keypoints or (None if args.num_keypoints is None else
+                                 f"random:{args.num_keypoints}")
+  if keypoints is None and args.descriptors is None:
+    keypoints = "random:1000"  # the library's default (pipeline.DEFAULT_KEYPOINTS)
   sensor = None
   if args.sensor is not None or args.target_sensor is not None:
     src_sensor = np.zeros(3) if args.sensor is None else args.sensor

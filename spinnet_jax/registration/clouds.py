@@ -141,8 +141,14 @@ class Describer:
     from spinnet_jax import keypoints as keypoints_lib  # pylint: disable=g-import-not-at-top
     return keypoints_lib.voxel_downsample(points, self.voxel)
 
-  def stored(self, points: np.ndarray, path) -> DescribedCloud:
-    """A cloud whose keypoints and descriptors `spinnet-describe` wrote to `path` (verified)."""
+  def stored(self, points: np.ndarray, path, keypoints=None, seed: int = 0) -> DescribedCloud:
+    """A cloud whose keypoints and descriptors `spinnet-describe` wrote to `path` (verified).
+
+    With `keypoints` (a spec of the sampling the file was described with, at any count up to
+    the file's), the first rows of the file: files are nested as the keypoints are, so a file
+    described at 5,000 serves `random:1000`. None takes every stored keypoint.
+    """
+    from spinnet_jax import keypoints as keypoints_lib  # pylint: disable=g-import-not-at-top
     from spinnet_jax.storage import describe_many  # pylint: disable=g-import-not-at-top
     start = time.perf_counter()
     if not pathlib.Path(path).is_file():
@@ -153,6 +159,26 @@ class Describer:
       raise InputError(f"{path} holds descriptors of model {data['model']} (preset "
                        f"{data['preset']}), not of {self.model.source} ({self.preset.name}): "
                        "describe again with this model, or register with that one.")
-    return DescribedCloud(points, np.asarray(data["keypoints"], np.float64),
-                          np.asarray(data["descriptors"]), self.downsample(points),
+    kp, desc = np.asarray(data["keypoints"], np.float64), np.asarray(data["descriptors"])
+    spec = None if keypoints is None else keypoint_spec(keypoints)
+    stored_spec = str(data.get("keypoint_spec", ""))
+    try:
+      stored = keypoints_lib.parse_spec(stored_spec)
+    except ValueError:
+      stored = None
+    if spec is not None and stored is not None and stored.method != "file":
+      if stored.order != spec.order or str(data["seed"]) != str(seed):
+        raise InputError(f"{path} holds keypoints {stored_spec} drawn with seed {data['seed']}; "
+                         f"this registration asks for {spec} with seed {seed}: describe again "
+                         f"with --keypoints {spec} --seed {seed}, or register with those.")
+      wanted = spec.count
+      if len(kp) < wanted:
+        available = len(spec.sample(points, seed=keypoints_lib.cloud_seed(seed, points)))
+        if len(kp) < available:
+          raise InputError(f"{path} holds {len(kp)} keypoints ({stored_spec}); {spec} needs "
+                           f"{min(wanted, available)}: rerun spinnet-describe with --keypoints "
+                           f"{spec} (it describes only the {min(wanted, available) - len(kp)} "
+                           "new ones).")
+      kp, desc = kp[:wanted], desc[:wanted]
+    return DescribedCloud(points, kp, desc, self.downsample(points),
                           time.perf_counter() - start, True)

@@ -31,6 +31,7 @@ from spinnet_jax.errors import InputError, RegistrationError
 logger = logging.getLogger(__name__)
 ICP_METHODS = ("point_to_point", "point_to_plane")
 ESTIMATORS = estimation.ESTIMATORS
+DEFAULT_KEYPOINTS = "random:1000"  # register's, register_many's and spinnet-describe's default
 
 
 def _icp_method(icp) -> Optional[str]:
@@ -103,7 +104,7 @@ def _align(source: DescribedCloud, target: DescribedCloud, *, preset, seed: int,
                       target.keypoints, judged, matches, timings, estimator, found.search)
 
 
-def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoints="random:1000",
+def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoints=None,
              sensor=None, seed: int = 0, icp=True, preset=None,
              ransac_iterations: int = 50_000, batch_size: Optional[int] = None,
              precision: str = "float32", cache_dir=None, estimator: str = "sc2",
@@ -114,9 +115,10 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
     source: (N, 3) cloud to move, in metres for the published presets.
     target: (M, 3) cloud that stays.
     model: preset name, weights/checkpoint path or loaded model (see `spinnet_jax.describe`).
-    keypoints: a spec ("random:1000", "voxel:0.05:1000", "fps:1000"; see
+    keypoints: a spec ("random:1000", the default, "voxel:0.05:1000", "fps:1000"; see
       `spinnet_jax.sample_keypoints`), "SOURCE_FILE,TARGET_FILE" (indices or coordinates), or a
-      pair of (K, 3) arrays.
+      pair of (K, 3) arrays. With `descriptors`, a spec takes the first rows of the files
+      (default: every stored keypoint).
     sensor: each cloud's sensor position in its own frame (None: the origin); one (x, y, z) for
       both, or a pair. Scans far from their frame's origin need it (see `describe`).
     seed: seeds keypoints, patches and RANSAC; each cloud draws with a seed made of this one and
@@ -135,7 +137,9 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
       the mutual matches); docs/evaluation.md compares them.
     descriptors: (source file, target file) written by `spinnet_jax.describe_files` /
       `spinnet-describe` with this model: their keypoints and descriptors are used instead of
-      describing (`keypoints` and `sensor` are then not used).
+      describing (`sensor` is then not used). Both routes draw with the same seed, so the files
+      of `describe_files(..., keypoints=K, seed=S)` register as `register(..., keypoints=K,
+      seed=S)` does.
 
   Returns:
     A `Registration` with the transform, its fit figures and its `verdict`.
@@ -154,9 +158,10 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
       descriptors = tuple(descriptors.values())
     if len(descriptors) != 2:
       raise InputError("descriptors: give (source file, target file).")
-    described = [describer.stored(source, descriptors[0]),
-                 describer.stored(target, descriptors[1])]
+    described = [describer.stored(source, descriptors[0], keypoints, seed),
+                 describer.stored(target, descriptors[1], keypoints, seed)]
   else:
+    keypoints = DEFAULT_KEYPOINTS if keypoints is None else keypoints
     kp_source, kp_target = clouds_lib.keypoint_pair(keypoints, source, target, seed)
     order = clouds_lib.keypoint_order(keypoints)
     sensor_source, sensor_target = clouds_lib.sensors(sensor)
@@ -185,7 +190,7 @@ class PairResult:
 
 
 def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = False,
-                  model="3dmatch", keypoints="random:1000", sensors=None, seed: int = 0,
+                  model="3dmatch", keypoints=None, sensors=None, seed: int = 0,
                   icp=True, preset=None, ransac_iterations: int = 50_000,
                   batch_size: Optional[int] = None, precision: str = "float32",
                   cache_dir=None, estimator: str = "sc2",
@@ -228,7 +233,7 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
   missing = sorted({p for pair in pairs for p in pair} - set(names))
   if missing:
     raise InputError(f"pairs name clouds that were not given: {', '.join(missing[:5])}.")
-  spec = clouds_lib.keypoint_spec(keypoints)
+  spec = clouds_lib.keypoint_spec(DEFAULT_KEYPOINTS if keypoints is None else keypoints)
   _icp_method(icp)
   estimation.check_estimator(estimator)
   describer = clouds_lib.Describer(model, preset=preset, batch_size=batch_size, precision=precision,
@@ -242,7 +247,7 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
     points = np.asarray(io.read_point_cloud(cloud) if isinstance(cloud, (str, bytes)) or
                         hasattr(cloud, "__fspath__") else cloud)
     if descriptors and name in descriptors:
-      described[name] = describer.stored(points, descriptors[name])
+      described[name] = describer.stored(points, descriptors[name], keypoints, seed)
       return described[name], described[name].seconds
     seed_of_cloud = cloud_seed(seed, points)
     sensor = np.zeros(3) if not sensors or name not in sensors else np.asarray(sensors[name],

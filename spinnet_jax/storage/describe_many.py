@@ -10,7 +10,10 @@ of paths, one a line) or a data set's fragments (`dataset_inputs`). Each cloud g
 written atomically (a temporary file, then a rename), so a killed run leaves whole files only.
 A cloud whose file is already there is skipped only when it verifies: every field present, the
 same model, preset, keypoint spec, seed, precision and source, shapes that agree, finite values
-and the recorded checksum of both arrays; anything else is described again. In a job of several
+and the recorded checksum of both arrays; anything else is described again, except that a file
+of the same sampling method at another count is grown (describing only the new keypoints) or, if
+it holds more, kept. Keypoints and patches are drawn with each cloud's own seed
+(`keypoints.cloud_seed`), as `register` draws them. In a job of several
 processes (`spinnet_jax.distributed`) each process takes every N-th cloud of the sorted list, so
 the folder ends up with exactly the files one process would write, each computed the same way.
 Nothing here starts processes or changes the process: entry points do that.
@@ -57,6 +60,7 @@ class DescribeFilesResult:
   share: int
   total: int
   seconds: float
+  described: int = 0  # patches described by this call (a grown file counts its new rows only)
 
 
 def _expand(text: str) -> list[pathlib.Path]:
@@ -129,14 +133,24 @@ def verify(path: pathlib.Path, expected: dict) -> Optional[str]:
   return None
 
 
-def _keypoints_of(spec: str, cloud: CloudInput, points: np.ndarray, seed: int) -> np.ndarray:
+def _spec_of(spec: str, cloud: CloudInput) -> keypoints_lib.KeypointSpec:
   if "{stem}" in spec or "{name}" in spec:
     spec = spec.format(stem=pathlib.Path(cloud.source).stem, name=cloud.name)
-  return np.asarray(keypoints_lib.parse_spec(spec).sample(points, seed=seed), np.float64)
+  return keypoints_lib.parse_spec(spec)
+
+
+def _grows(stored_spec: str, spec: keypoints_lib.KeypointSpec) -> bool:
+  """Whether a file described with `stored_spec` holds a prefix of `spec`'s keypoints (the same
+  sampling order, another count)."""
+  try:
+    stored = keypoints_lib.parse_spec(stored_spec)
+  except ValueError:
+    return False
+  return spec.method != "file" and stored.method != "file" and stored.order == spec.order
 
 
 def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir, *,
-                   keypoints: str = "random:5000", model="3dmatch", seed: int = 0,
+                   keypoints: str = "random:1000", model="3dmatch", seed: int = 0,
                    precision: str = "float32", batch_size: Optional[int] = None,
                    shard: Optional[tuple[int, int]] = None) -> DescribeFilesResult:
   """Describes every cloud of `inputs` into `output_dir/<name>.npz` (see the module docstring).
@@ -144,10 +158,14 @@ def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir,
   Args:
     inputs: `CloudInput`s, or file paths, globs and list files (as `file_inputs` reads them).
     output_dir: the folder of results (created); shared by every process of a job.
-    keypoints: `random:N`, `voxel:SIZE:N`, `fps:N` (seeded by `seed`), or a keypoint file, or a
-      template of one with `{stem}` (the cloud file's stem) or `{name}` (its output name).
+    keypoints: `random:N`, `voxel:SIZE:N`, `fps:N` (default random:1000, as `register`), or a
+      keypoint file, or a template of one with `{stem}` (the cloud file's stem) or `{name}` (its
+      output name). Sampled keypoints are nested: a file described at a smaller count of the
+      same method grows by the new keypoints only, and one described at a larger count is kept
+      (it holds these as its first rows).
     model: what `spinnet_jax.load_pretrained` takes (a preset name, a .pkl, a run directory).
-    seed: keypoint draws and patch sampling; the same for every cloud, whichever process.
+    seed: keypoint draws and patch sampling, with each cloud's own points
+      (`spinnet_jax.keypoints.cloud_seed`, as `register` draws), whichever process.
     precision: "float32" (parity) or "bfloat16".
     batch_size: patches per network call (default: the device's, see `spinnet_jax.describe`).
     shard: (index, count): describe only every count-th cloud from index, for independent jobs
@@ -192,26 +210,57 @@ def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir,
       expected = dict(source=cloud.source, model=loaded.source, preset=loaded.preset.name,
                       keypoint_spec=keypoints, seed=seed, precision=precision,
                       spinnet_jax_version=__version__)
+      spec = _spec_of(keypoints, cloud)
       why = verify(path, expected) if path.exists() else "not described yet"
-      if why is None:
-        result.skipped.append(path)
+      held = _held_prefix(path, expected, spec) if why is not None and path.exists() else None
+      if why is None or (held is not None and len(held["keypoints"]) >= spec.count):
+        result.skipped.append(path)  # (a file of the same order and more keypoints holds these)
       else:
-        if path.exists():
+        if path.exists() and held is None:
           logger.warning("%s: %s; describing it again.", path, why)
         tick = time.perf_counter()
         points = cloud.load()
-        kp = _keypoints_of(keypoints, cloud, points, seed)
-        desc = api.describe(points, kp, model=loaded, seed=seed, precision=precision,
-                            batch_size=batch_size)
+        # The cloud's own seed, as register's: describing here then registering from the file
+        # gives what registering directly gives.
+        cloud_seed = keypoints_lib.cloud_seed(seed, points)
+        kp = np.asarray(spec.sample(points, seed=cloud_seed), np.float64)
+        start_row = 0
+        if held is not None:
+          start_row = len(held["keypoints"])
+          if not np.array_equal(held["keypoints"], kp[:start_row]):
+            logger.warning("%s: its keypoints are not the first %d of %s for this cloud; "
+                           "describing it again.", path, start_row, spec)
+            start_row = 0
+        if start_row >= len(kp):  # a cloud with fewer points than the count: nothing new
+          desc = held["descriptors"][:len(kp)]
+        else:
+          desc = np.asarray(api.describe(points, kp[start_row:], model=loaded, seed=cloud_seed,
+                                         precision=precision, batch_size=batch_size))
+          if start_row:
+            desc = np.concatenate([held["descriptors"], desc], axis=0)
         descriptor_files.write(path, kp, desc, **expected)
         result.written.append(path)
-        logger.info("%s: %d points, %d keypoints in %.1f s -> %s", cloud.source, len(points),
-                    len(kp), time.perf_counter() - tick, path)
+        result.described += max(len(kp) - start_row, 0)
+        logger.info("%s: %d points, %d keypoints (%d described now) in %.1f s -> %s",
+                    cloud.source, len(points), len(kp), max(len(kp) - start_row, 0),
+                    time.perf_counter() - tick, path)
       bar.update(1)
   finally:
     bar.close()
   result.seconds = time.perf_counter() - start
   return result
+
+
+def _held_prefix(path: pathlib.Path, expected: dict, spec) -> Optional[dict]:
+  """A file that verifies in everything but its keypoint count, of `spec`'s sampling order:
+  its keypoints are a prefix of this run's (or this run's of its), so only the difference needs
+  describing. None otherwise."""
+  try:
+    stored = descriptor_files.check(path, required=_FIELDS)
+  except descriptor_files.DescriptorFileError:
+    return None
+  same = all(str(stored[k]) == str(v) for k, v in expected.items() if k != "keypoint_spec")
+  return stored if same and _grows(str(stored["keypoint_spec"]), spec) else None
 
 
 def _process_label() -> str:

@@ -19,7 +19,8 @@ ABSL_LINE = re.compile(r"^[IWEF]\d{4} \d\d:\d\d:\d\d\.\d+ +\d+ \S+:\d+\]")
 PLAIN_LINE = re.compile(r"^\d\d:\d\d:\d\d (INFO|WARNING|ERROR|DEBUG) \S")
 
 COMMANDS = {"train.py": [str(REPO / "train.py")], "evaluate.py": [str(REPO / "evaluate.py")],
-            "spinnet-register": ["-m", "spinnet_jax.cli.register"]}
+            "spinnet-register": ["-m", "spinnet_jax.cli.register"],
+            "spinnet-describe": ["-m", "spinnet_jax.cli.describe"]}
 
 
 def _run(command, *args, cwd=None, home=None):
@@ -184,3 +185,22 @@ def test_readme_shows_reading_a_file():
   if not readme.exists():
     pytest.skip("no README beside the package")
   assert "spinnet_jax.io.read_point_cloud(" in readme.read_text()
+
+
+@pytest.mark.slow
+def test_describe_then_register_from_the_files_gives_registering_directly(tmp_path, shared_dir,
+                                                                          weights_home):
+  """spinnet-describe, then spinnet-register --descriptors: the transform spinnet-register gives
+  alone (one seed per cloud on both routes), printed digit for digit."""
+  folder = shared_dir / "data" / "3dmatch" / "fragments_2p5cm" / "7-scenes-redkitchen"
+  clouds = [folder / "cloud_bin_1.npz", folder / "cloud_bin_0.npz"]
+  described = _run("spinnet-describe", *clouds, "--output_dir", tmp_path / "desc", "--keypoints",
+                   "random:150", "--seed", "2", home=weights_home)
+  assert described.returncode == 0, described.stderr[-3000:]
+  direct = _run("spinnet-register", *clouds, "--keypoints", "random:150", "--seed", "2", "--out",
+                tmp_path / "direct.txt", home=weights_home)
+  stored = _run("spinnet-register", *clouds, "--descriptors", tmp_path / "desc", "--seed", "2",
+                "--out", tmp_path / "stored.txt", home=weights_home)
+  assert direct.returncode in (0, 3) and stored.returncode == direct.returncode, (
+      direct.stderr[-2000:], stored.stderr[-2000:])
+  assert (tmp_path / "stored.txt").read_text() == (tmp_path / "direct.txt").read_text()

@@ -35,11 +35,30 @@ def test_counts_membership_and_determinism(cloud, method, kwargs):
                                                               **kwargs).shape == (0, 3)
 
 
-def test_random_is_the_benchmarks_draw(cloud):
-  # The protocol's seeded draw (and so every cached result) is unchanged by the refactor.
-  rng = np.random.default_rng(5)
-  expected = cloud[np.sort(rng.choice(len(cloud), size=100, replace=False))]
+@pytest.mark.parametrize("method,kwargs", [("random", {}), ("voxel", {"voxel_size": 0.1}),
+                                           ("fps", {})])
+def test_every_sampler_is_nested(cloud, method, kwargs):
+  """250 of a cloud's keypoints are the first 250 of its 1,000 (one seeded order per cloud), so
+  a larger count describes only the new ones."""
+  seed = keypoints.cloud_seed(0, cloud)
+  counts = (10, 25, 100, 250) if method == "voxel" else (250, 500, 1000)
+  drawn = [keypoints.sample_keypoints(cloud, k, method, seed=seed, **kwargs) for k in counts]
+  for small, large in zip(drawn, drawn[1:]):
+    np.testing.assert_array_equal(small, large[:len(small)])
+  spec = keypoints.parse_spec(f"{method}:0.1:10" if method == "voxel" else f"{method}:10")
+  assert spec.order == keypoints.parse_spec(str(spec).replace(":10", ":99")).order
+
+
+def test_random_is_a_seeded_permutation_of_the_rows(cloud):
+  """The draw documented in docs/api.md: the first K rows of numpy's permutation."""
+  expected = cloud[np.random.default_rng(5).permutation(len(cloud))[:100]]
   np.testing.assert_array_equal(keypoints.sample_keypoints(cloud, 100, seed=5), expected)
+
+
+def test_the_cloud_seed_depends_on_the_seed_and_the_points_only(cloud):
+  assert keypoints.cloud_seed(0, cloud) == keypoints.cloud_seed(0, cloud.copy())
+  assert keypoints.cloud_seed(0, cloud) != keypoints.cloud_seed(1, cloud)
+  assert keypoints.cloud_seed(0, cloud) != keypoints.cloud_seed(0, cloud[1:])
 
 
 def test_voxel_keeps_one_point_per_voxel(cloud):

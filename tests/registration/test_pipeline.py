@@ -302,3 +302,37 @@ def test_register_reads_spinnet_describe_output(tmp_path, monkeypatch):
     pipeline.register(*clouds, model=other, descriptors=files)
   with pytest.raises(FileNotFoundError, match="spinnet-describe"):
     pipeline.register(*clouds, model=model, descriptors=(tmp_path / "x.npz", files[1]))
+
+
+def test_describing_first_registers_as_registering_directly(tmp_path, monkeypatch):
+  """spinnet-describe's files and register's own describing draw each cloud with the same seed:
+  the same keypoints and descriptors reach the estimator; a smaller count reads the files'
+  first rows, and a larger one asks for describing the difference. (The transform itself, from a
+  real model: tests/cli/test_entry_points.py.)"""
+  import spinnet_jax  # pylint: disable=g-import-not-at-top
+  from helpers import (  # pylint: disable=g-import-not-at-top
+      random_model, small_preset, surface_cloud)
+  rng = np.random.default_rng(2)
+  model = random_model(small_preset(points_per_patch=64))
+  base = surface_cloud(rng, 1500, 1.0)
+  clouds = [base, base[rng.permutation(len(base))[:1200]] + [0.05, 0.0, 0.0]]
+  for name, cloud in zip("ab", clouds):
+    np.save(tmp_path / f"{name}.npy", cloud)
+  spinnet_jax.describe_files([str(tmp_path / "*.npy")], tmp_path / "desc", keypoints="random:40",
+                             model=model, seed=3)
+  files = (tmp_path / "desc" / "a.npz", tmp_path / "desc" / "b.npz")
+  seen = []
+  monkeypatch.setattr(pipeline, "_align", lambda s, t, **k: seen.append((s, t)) or
+                      _fake_registration(np.eye(4)))
+  for keypoints in ("random:40", "random:25"):
+    pipeline.register(*clouds, model=model, keypoints=keypoints, seed=3)
+    pipeline.register(*clouds, model=model, keypoints=keypoints, seed=3, descriptors=files)
+    (direct, stored) = seen[-2:]
+    for a, b in zip(direct, stored):
+      assert len(a.keypoints) == int(keypoints.split(":")[1])
+      np.testing.assert_array_equal(a.keypoints, b.keypoints)
+      np.testing.assert_allclose(a.descriptors, b.descriptors, rtol=0, atol=1e-6)
+  with pytest.raises(ValueError, match="describes only the 20 new ones"):
+    pipeline.register(*clouds, model=model, keypoints="random:60", seed=3, descriptors=files)
+  with pytest.raises(ValueError, match="drawn with seed 3"):
+    pipeline.register(*clouds, model=model, keypoints="random:25", seed=4, descriptors=files)

@@ -14,6 +14,7 @@ import spinnet_jax
 from helpers import random_model, small_preset, surface_cloud
 from spinnet_jax.storage import describe_many
 from spinnet_jax import io
+from spinnet_jax import keypoints as keypoints_lib
 from spinnet_jax.cli import describe as describe_cli
 
 
@@ -46,7 +47,9 @@ def test_one_file_per_cloud_equal_to_describe_and_a_rerun_skips(clouds, tmp_path
   assert len(result.written) == 3 and not result.skipped and result.share == result.total == 3
   stored = describe_many.read_descriptors(out / "scan_1.npz")
   points = io.read_point_cloud(clouds / "scan_1.npz")
-  expected = spinnet_jax.describe(points, stored["keypoints"], model=model, seed=0)
+  # Patches drawn with the cloud's own seed, as `register` draws them.
+  expected = spinnet_jax.describe(points, stored["keypoints"], model=model,
+                                  seed=keypoints_lib.cloud_seed(0, points))
   np.testing.assert_array_equal(stored["descriptors"], expected)
   assert stored["keypoints"].shape == (6, 3) and stored["preset"] == model.preset.name
   assert stored["seed"] == 0 and isinstance(stored["seed"], int)  # a number, not "0"
@@ -86,6 +89,32 @@ def test_a_damaged_or_different_output_is_described_again(clouds, tmp_path, mode
   if damage != "seed":
     np.testing.assert_array_equal(redone["descriptors"], good["descriptors"])
   assert redone["seed"] == seed
+
+
+def test_a_larger_count_grows_the_file_by_the_new_keypoints_only(clouds, tmp_path, model,
+                                                                 monkeypatch):
+  out, source = tmp_path / "out", [clouds / "scan_1.npz"]
+  spinnet_jax.describe_files(source, out, keypoints="random:6", model=model)
+  small = describe_many.read_descriptors(out / "scan_1.npz")
+  calls = []
+  real = describe_many_api_describe = spinnet_jax.api.describe
+  monkeypatch.setattr(spinnet_jax.api, "describe",
+                      lambda p, k, **kw: calls.append(len(k)) or real(p, k, **kw))
+  grown = spinnet_jax.describe_files(source, out, keypoints="random:10", model=model)
+  assert calls == [4] and grown.described == 4 and grown.written == [out / "scan_1.npz"]
+  large = describe_many.read_descriptors(out / "scan_1.npz")
+  assert large["keypoint_spec"] == "random:10"
+  np.testing.assert_array_equal(large["keypoints"][:6], small["keypoints"])
+  np.testing.assert_array_equal(large["descriptors"][:6], small["descriptors"])
+  # What describing 10 at once writes, row for row.
+  monkeypatch.setattr(spinnet_jax.api, "describe", describe_many_api_describe)
+  spinnet_jax.describe_files(source, tmp_path / "once", keypoints="random:10", model=model)
+  once = describe_many.read_descriptors(tmp_path / "once" / "scan_1.npz")
+  np.testing.assert_array_equal(large["descriptors"], once["descriptors"])
+  # A smaller count of the same order is held by the file: nothing described, nothing written.
+  monkeypatch.setattr(spinnet_jax.api, "describe", lambda *a, **k: pytest.fail("described"))
+  kept = spinnet_jax.describe_files(source, out, keypoints="random:3", model=model)
+  assert kept.skipped == [out / "scan_1.npz"] and not kept.written
 
 
 def test_list_file_and_keypoint_template(clouds, tmp_path, model):
