@@ -247,9 +247,11 @@ def sc2_pcr(source_points: np.ndarray, target_points: np.ndarray,
     A `Registration` (estimator "sc2"): fitness the share of the kept correspondences within the
     inlier distance, `inliers` which of the M rows they are, `search` "num_seeds",
     "num_inliers", "num_correspondences" (M), "num_read" (kept), "kept_by" ("all", "priority"
-    or "random"), "winner_support" (the winner's inliers before refinement), "runner_up_support"
-    (those of the best hypothesis at least `runner_up_deg` / `runner_up_distance` from it; 0
-    when there is none), "runner_up" (its 4x4 transform or None), "spread" (the inliers' second
+    or "random"), "winner_support" (the winner's inliers among the rows read),
+    "runner_up_support" (those of the best hypothesis at least `runner_up_deg` /
+    `runner_up_distance` from it: among the winner's pass's seeds, or the winner of a second
+    pass on the rows the winner leaves unexplained; 0 when there is none), "runner_up" (its
+    4x4 transform or None), "spread" (the inliers' second
     principal spread, in the clouds' units) and "degenerate" (the inliers lie near a line: the
     rotation about it is not determined, and `register` refuses it). The identity with no
     inliers when there are fewer than 3 correspondences or every consensus set is degenerate.
@@ -270,9 +272,26 @@ def sc2_pcr(source_points: np.ndarray, target_points: np.ndarray,
     return _result(np.eye(4), source, target, np.zeros(m, bool), kept, total, info)
   # Centred in float64, then float32: the arithmetic sees metres around zero at any offset.
   centre_s, centre_t = source.mean(axis=0), target.mean(axis=0)
+  local_s, local_t = source - centre_s, target - centre_t
+  out = _run(local_s, local_t, settings)
+  winner = _transform(out["rotation"], out["translation"])
+  inliers = out["inliers"]
+  rival = _runner_up(local_s, local_t, winner, inliers, out, settings)
+  uncentre = lambda t: _shift(centre_t) @ t @ _shift(-centre_s)  # noqa: E731
+  info.update(num_seeds=int(out["num_seeds"]), winner_support=int(inliers.sum()),
+              runner_up_support=0 if rival is None else rival[0],
+              runner_up=None if rival is None else uncentre(rival[1]),
+              spread=float(out["spread"]),
+              degenerate=bool(inliers.sum() >= 3 and float(out["spread"]) < settings.min_spread))
+  return _result(uncentre(winner), source, target, inliers, kept, total, info)
+
+
+def _run(source: np.ndarray, target: np.ndarray, settings: SC2Settings) -> dict:
+  """One SC2 pass on (m, 3) centred float64 rows, padded to a bucket; numpy results over m."""
+  m = len(source)
   size = bucket(m)
-  rows_s = padding.pad_rows((source - centre_s).astype(np.float32), size)
-  rows_t = padding.pad_rows((target - centre_t).astype(np.float32), size)
+  rows_s = padding.pad_rows(source.astype(np.float32), size)
+  rows_t = padding.pad_rows(target.astype(np.float32), size)
   k1 = min(settings.k1, size)
   num_seeds = max(1, min(size, math.ceil(size * settings.seed_ratio)))
   out = _sc2(
@@ -284,17 +303,49 @@ def sc2_pcr(source_points: np.ndarray, target_points: np.ndarray,
       num_seeds=num_seeds, k1=k1, k2=min(settings.k2, k1),
       power_iterations=settings.power_iterations, refine_iterations=settings.refine_iterations)
   out = jax.tree_util.tree_map(np.asarray, out)
-  uncentre = lambda r, t: _uncentred(r, t, centre_s, centre_t)  # noqa: E731
-  runner_up = int(out["runner_up_support"])
-  info.update(num_seeds=int(out["num_seeds"]), winner_support=max(int(out["winner_support"]), 0),
-              runner_up_support=max(runner_up, 0),
-              runner_up=(uncentre(out["runner_up_rotation"], out["runner_up_translation"])
-                         if runner_up > 0 else None),
-              spread=float(out["spread"]),
-              degenerate=bool(out["inliers"][:m].sum() >= 3 and
-                              float(out["spread"]) < settings.min_spread))
-  return _result(uncentre(out["rotation"], out["translation"]), source, target,
-                 out["inliers"][:m], kept, total, info)
+  out["inliers"] = out["inliers"][:m]
+  return out
+
+
+def _runner_up(source, target, winner, inliers, out, settings):
+  """(support, 4x4) of the best hypothesis at least runner_up_deg / runner_up_distance from the
+  winner, or None: the best such hypothesis among the winner's pass's seeds, or the winner of a
+  second pass on the correspondences the winner leaves unexplained (beyond twice the inlier
+  distance), whichever explains more of all the correspondences."""
+  candidates = []
+  if int(out["runner_up_support"]) > 0:
+    candidates.append(_transform(out["runner_up_rotation"], out["runner_up_translation"]))
+  residual = np.linalg.norm(source @ winner[:3, :3].T + winner[:3, 3] - target, axis=1)
+  rest = residual >= 2 * settings.inlier_distance
+  if rest.sum() >= 3 and inliers.any():
+    second = _run(source[rest], target[rest], settings)
+    if second["inliers"].sum() >= 3:
+      candidates.append(_transform(second["rotation"], second["translation"]))
+  best = None
+  cos_limit = math.cos(math.radians(settings.runner_up_deg))
+  for candidate in candidates:
+    cos = (np.trace(winner[:3, :3].T @ candidate[:3, :3]) - 1.0) / 2.0
+    if cos >= cos_limit and np.linalg.norm(candidate[:3, 3] - winner[:3, 3]) < \
+        settings.runner_up_distance:
+      continue  # the same motion, not a rival
+    moved = source @ candidate[:3, :3].T + candidate[:3, 3]
+    support = int(np.sum(np.linalg.norm(moved - target, axis=1) < settings.inlier_distance))
+    if support > 0 and (best is None or support > best[0]):
+      best = (support, candidate)
+  return best
+
+
+def _transform(rotation, translation) -> np.ndarray:
+  out = np.eye(4)
+  out[:3, :3] = np.asarray(rotation, np.float64)
+  out[:3, 3] = np.asarray(translation, np.float64)
+  return out
+
+
+def _shift(offset: np.ndarray) -> np.ndarray:
+  out = np.eye(4)
+  out[:3, 3] = offset
+  return out
 
 
 def keep_rows(total: int, limit: int, priority: Optional[np.ndarray]) -> tuple[np.ndarray, str]:
@@ -309,15 +360,6 @@ def keep_rows(total: int, limit: int, priority: Optional[np.ndarray]) -> tuple[n
     # Highest first, ties by row (a stable sort of the negated priorities).
     return np.sort(np.argsort(-priority, kind="stable")[:limit]), "priority"
   return np.sort(np.random.default_rng(0).permutation(total)[:limit]), "random"
-
-
-def _uncentred(rotation, translation, centre_s, centre_t) -> np.ndarray:
-  # x_t - c_t = R (x_s - c_s) + t'  =>  x_t = R x_s + (t' + c_t - R c_s), in float64.
-  rotation = np.asarray(rotation, np.float64)
-  transform = np.eye(4)
-  transform[:3, :3] = rotation
-  transform[:3, 3] = np.asarray(translation, np.float64) + centre_t - rotation @ centre_s
-  return transform
 
 
 def _result(transform: np.ndarray, source: np.ndarray, target: np.ndarray, inliers: np.ndarray,

@@ -69,6 +69,20 @@ def oracle(source, target, corres, samples, distance, rules, ransac_n=3):
   return best_h, best_f, drawn, validated
 
 
+def _passes_checkers(source, target, rows, distance, rules) -> bool:
+  """open3d's edge-length and distance checkers on one sample (True without checkers)."""
+  if not rules.checkers:
+    return True
+  s, t = source[rows[:, 0]], target[rows[:, 1]]
+  for i in range(len(s)):
+    for j in range(i + 1, len(s)):
+      ds, dt = np.linalg.norm(s[i] - s[j]), np.linalg.norm(t[i] - t[j])
+      if ds < dt * rules.edge_length or dt < ds * rules.edge_length:
+        return False
+  r, tr = _umeyama(s, t)
+  return bool(np.all(np.linalg.norm(t - (s @ r.T + tr), axis=1) <= distance))
+
+
 def _scene(seed=0, n=120, outliers=0.6):
   rng = np.random.default_rng(seed)
   source = rng.uniform(-1, 1, (n, 3)) * [2.0, 1.5, 1.0]
@@ -107,9 +121,14 @@ def test_matches_the_numpy_oracle_on_the_same_samples(rules, outliers, exits):
   assert got.search["num_validated"] == validated
   if exits:  # the early exit fired, after some samples ran
     assert 0 < validated and drawn < 3000
-  else:  # the caps alone stop it
-    assert drawn == (min(3000, rules.max_validation) if not rules.checkers else drawn)
-    assert validated == min(rules.max_validation or 3000, validated)
+  else:  # the caps alone stop it: count what they allow, sample by sample, independently
+    passing = [_passes_checkers(source, target, corres[rows], 0.05, rules) for rows in samples]
+    cap = rules.max_validation or len(samples)
+    expected_validated = min(cap, sum(passing))
+    expected_drawn = (int(np.flatnonzero(passing)[cap - 1]) + 1 if sum(passing) >= cap
+                      else len(samples))
+    assert (drawn, validated) == (expected_drawn, expected_validated)
+    assert got.search["num_samples"] == expected_drawn
 
 
 def test_the_exit_comes_from_the_inlier_ratio_not_the_fitness():
@@ -254,3 +273,37 @@ def test_the_exit_rule_against_the_installed_open3d_below_confidence_1():
   # The installed open3d stops on T_A too: its exit reads the inlier ratio, as CURRENT does.
   np.testing.assert_allclose(np.asarray(theirs.transformation), np.eye(4), atol=1e-4)
   assert theirs.fitness == pytest.approx(ours.fitness, abs=1e-3)
+
+
+def test_nan_keypoints_are_refused_not_answered_with_the_identity():
+  """ransac.ransac and alignment.ransac_on_correspondences returned the identity for NaN
+  keypoints, as if the data had no consensus."""
+  from spinnet_jax.registration import alignment  # pylint: disable=g-import-not-at-top
+  source, target, corres, _ = _scene()
+  bad = source.copy()
+  bad[3] = np.nan
+  with pytest.raises(ValueError, match="1 of 120 source rows are not finite"):
+    ransac.ransac(bad, target, corres, distance=0.05)
+  with pytest.raises(ValueError, match="not finite"):
+    ransac.ransac(source, target, corres, distance=0.05, target_keypoints=np.full((4, 3), np.inf))
+  with pytest.raises(ValueError, match="not finite"):
+    alignment.ransac_on_correspondences(bad, target, corres, distance_threshold=0.05)
+  with pytest.raises(ValueError, match="not finite"):  # even below RANSAC's 3 matches
+    alignment.ransac_on_correspondences(bad, target, corres[:2], distance_threshold=0.05)
+
+
+def test_the_runner_up_is_the_best_hypothesis_far_from_the_winner():
+  """Group A (20 correspondences) on the identity, group B (12) a turn of 1 rad: the winner is
+  T_A, the runner-up T_B with B's support; without group B it is only weak."""
+  c, s = math.cos(1.0), math.sin(1.0)
+  rotation_b = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+  source, target, corres, _ = _consensus_groups(1, 20, 12, 0, rotation_b, np.array([1.0, 0, 0]))
+  rules = ransac.RansacRules(scoring="correspondences", checkers=False, max_iteration=2000)
+  found = ransac.ransac(source, target, corres, distance=0.05, seed=0, rules=rules)
+  np.testing.assert_allclose(found.transform, np.eye(4), atol=1e-4)
+  search = found.search
+  assert search["winner_support"] == pytest.approx(20 / 32)
+  assert search["runner_up_support"] == pytest.approx(12 / 32)
+  np.testing.assert_allclose(search["runner_up"][:3, :3], rotation_b, atol=1e-4)
+  alone = ransac.ransac(source[:20], target[:20], corres[:20], distance=0.05, seed=0, rules=rules)
+  assert alone.search["runner_up_support"] < 0.5 * alone.search["winner_support"]

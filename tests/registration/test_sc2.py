@@ -151,3 +151,111 @@ def test_bad_input_is_refused():
   with pytest.raises(ValueError, match="k2 <= k1"):
     sc2.SC2Settings(k1=10, k2=20)
   assert sc2.SC2Settings().scaled(2.0).inlier_distance == pytest.approx(0.2)
+
+
+def _scan_ordered(m=600, seed=5):
+  """Correspondences of a scan stored in scan order (sorted by x, as nearest_correspondences'
+  rows follow the source index): every row of the last third lies beyond x = 0.5 m."""
+  source, target, truth, inliers = _problem(m, 0.3, seed)
+  order = np.argsort(source[:, 0])
+  return source[order], target[order], truth, inliers[order]
+
+
+def test_above_the_cap_no_region_loses_its_rows():
+  """The cut kept the first rows: a scan-ordered list lost its whole far end (issue: 8,945 rows
+  cut to 8,000, every keypoint beyond x = 8.96 m gone). Kept rows now come from everywhere."""
+  source, target, truth, inliers = _scan_ordered()
+  settings = sc2.SC2Settings(max_correspondences=400)
+  found = sc2.sc2_pcr(source, target, settings)
+  assert found.search["kept_by"] == "random" and found.search["num_read"] == 400
+  assert found.search["num_correspondences"] == 600 and len(found.inliers) == 600
+  far = source[:, 0] > np.quantile(source[:, 0], 2 / 3)
+  assert (found.inliers & far).sum() > 0.5 * (inliers & far).sum() * 400 / 600
+  rre, rte = _errors(found.transform, truth)
+  assert rre < 1.0 and rte < 0.02
+  # The first-rows cut it replaces: no inlier of the far end.
+  first = sc2.sc2_pcr(source[:400], target[:400], settings)
+  assert not (first.inliers & far[:400]).any()
+  # A priority keeps the highest, wherever they stand.
+  priority = np.where(far, 1.0, 0.0) + np.linspace(0, 0.1, 600)
+  kept = sc2.sc2_pcr(source, target, settings, priority=priority)
+  assert kept.search["kept_by"] == "priority" and (kept.inliers & far).sum() == (inliers & far).sum()
+  with pytest.raises(ValueError, match="priority has 5 values"):
+    sc2.sc2_pcr(source, target, settings, priority=np.ones(5))
+
+
+def test_register_keeps_the_most_distinctive_rows_at_5000_keypoints():
+  """Through `estimation.estimate` (what register runs): at 5,000 keypoints a cloud yields up to
+  10,000 nearest-both-ways rows, over SC2's 8,000; the kept ones come from every region of a
+  scan-ordered cloud (here at a cap of 300 of 600, the same rule)."""
+  from spinnet_jax.registration import estimation, metrics  # pylint: disable=g-import-not-at-top
+  rng = np.random.default_rng(7)
+  source = rng.uniform(-1.5, 1.5, (300, 3))
+  source = source[np.argsort(source[:, 0])]  # stored in scan order along x
+  truth = np.eye(4)
+  truth[:3, 3] = [0.2, -0.1, 0.05]
+  target = source + truth[:3, 3]
+  desc = rng.normal(size=(300, 16))
+  desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+  noisy = desc + rng.normal(0, 0.3, desc.shape)
+  corres, ratio = metrics.nearest_correspondences(desc, noisy, with_ratio=True)
+  assert len(corres) > 300 and ratio.min() >= 0 and ratio.max() <= 1
+  settings = estimation.sc2_settings(0.05)
+  import dataclasses  # pylint: disable=g-import-not-at-top
+  capped = dataclasses.replace(settings, max_correspondences=len(corres) // 2)
+  original = estimation.sc2_settings
+  try:
+    estimation.sc2_settings = lambda distance: capped
+    found = estimation.estimate("sc2", source, target, desc, noisy, np.zeros((0, 2), int),
+                                distance=0.05, seed=0)
+  finally:
+    estimation.sc2_settings = original
+  assert found.search["kept_by"] == "priority"
+  kept_sources = source[corres[found.inliers, 0]]
+  assert kept_sources[:, 0].min() < -1.0 and kept_sources[:, 0].max() > 1.0  # both ends
+  rre, rte = _errors(found.transform, truth)
+  assert rre < 0.5 and rte < 0.01
+
+
+def test_a_consensus_on_a_line_cannot_win_and_register_says_so():
+  """40 collinear correspondences fit every rotation about their line: SC2 reported 40 of 40
+  inliers for a transform 101.5 deg off. Now no hypothesis wins, and `estimate` raises."""
+  from spinnet_jax.errors import RegistrationError  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.registration import estimation  # pylint: disable=g-import-not-at-top
+  t = np.linspace(-1.0, 1.0, 40)
+  source = np.stack([t, 0.5 * t, 0.2 * t], axis=1)
+  target = source @ random_rotation(3).T
+  target = target - target.mean(0) + source.mean(0)  # a rotation about a point of the line
+  line = sc2.sc2_pcr(source, target)
+  assert line.search["num_inliers"] == 0 or line.search["degenerate"]
+  desc = np.eye(40)
+  with pytest.raises(RegistrationError, match="no consensus|along a line"):
+    estimation.estimate("sc2", source, target, desc, desc, np.zeros((0, 2), int), distance=0.05,
+                        seed=0)
+  # A real 3D consensus among them still registers.
+  source3, target3, truth, _ = _problem(200, 0.3, seed=8)
+  assert not sc2.sc2_pcr(source3, target3).search["degenerate"]
+
+
+def test_the_runner_up_is_a_different_hypothesis_and_supported_less():
+  """Two rigid motions among the correspondences: the winner explains the larger group, the
+  runner-up (at least 15 deg / 30 cm away) the smaller one, with its support."""
+  rng = np.random.default_rng(9)
+  source = rng.uniform(-1.5, 1.5, (300, 3))
+  first, second = np.eye(4), np.eye(4)
+  first[:3, 3] = [0.3, 0.0, 0.0]
+  second[:3, :3] = random_rotation(11)
+  target = np.where((np.arange(300) < 120)[:, None], source + first[:3, 3],
+                    source @ second[:3, :3].T)
+  target[200:] = rng.uniform(-1.5, 1.5, (100, 3))  # outliers
+  found = sc2.sc2_pcr(source, target)
+  rre, _ = _errors(found.transform, first)
+  assert rre < 1.0
+  search = found.search
+  assert search["runner_up"] is not None
+  assert 0 < search["runner_up_support"] < search["winner_support"]
+  rival_rre, _ = _errors(search["runner_up"], second)
+  assert rival_rre < 2.0
+  # One motion only: whatever comes second is far weaker.
+  alone = sc2.sc2_pcr(*_problem(300, 0.3, seed=12)[:2]).search
+  assert alone["runner_up_support"] < 0.5 * alone["winner_support"]
