@@ -70,8 +70,9 @@ def _is_module(dotted: str, package_root: pathlib.Path) -> bool:
 
 
 def imports_of(module: str, source: str, *, is_package: bool = False,
-               package_root: pathlib.Path = PACKAGE) -> list[Import]:
-  """Every import statement in `source`, the ones inside functions (lazy) included."""
+               package_root: pathlib.Path = PACKAGE, known=frozenset()) -> list[Import]:
+  """Every import statement in `source`, the ones inside functions (lazy) and under
+  `if TYPE_CHECKING:` included; `known` names modules besides the files under package_root."""
   found = []
 
   def visit(node: ast.AST, lazy: bool) -> None:
@@ -91,7 +92,7 @@ def imports_of(module: str, source: str, *, is_package: bool = False,
           # `from spinnet_jax.x import y` imports module x.y when y is one, else x's attribute y.
           candidate = f"{stem}.{alias.name}"
           target = (candidate if candidate.startswith("spinnet_jax")
-                    and _is_module(candidate, package_root) else stem)
+                    and (candidate in known or _is_module(candidate, package_root)) else stem)
           found.append(Import(module, target, child.lineno, lazy, child.level))
       visit(child, inner)
 
@@ -116,12 +117,13 @@ def check(modules: dict[str, tuple[str, bool]], *, layers=LAYERS,
              for level, layer in enumerate(layers) for unit in layer}
   problems = []
   graph: dict[str, set[str]] = {}
+  inside: dict[str, set[str]] = {}  # module -> modules of its own unit it imports
   for module, (source, is_package) in modules.items():
     unit = unit_of(module)
     if unit not in allowed:
       problems.append(f"{module}: its unit {unit!r} is in no layer of LAYERS (docs/design.md)")
       continue
-    for imp in imports_of(module, source, is_package=is_package):
+    for imp in imports_of(module, source, is_package=is_package, known=frozenset(modules)):
       where = f"{module}:{imp.line}"
       if imp.level > 1:
         problems.append(f"{where}: relative import that climbs ({'.' * imp.level})")
@@ -131,6 +133,8 @@ def check(modules: dict[str, tuple[str, bool]], *, layers=LAYERS,
         problems.append(f"{where}: the subpackage's __init__ imports {imp.target}")
       target_unit = unit_of(imp.target)
       if target_unit == unit:
+        if imp.target != module and imp.target in modules:
+          inside.setdefault(module, set()).add(imp.target)
         continue
       excepted = (module, imp.target) in exceptions
       if excepted and not imp.lazy:
@@ -141,6 +145,9 @@ def check(modules: dict[str, tuple[str, bool]], *, layers=LAYERS,
           problems.append(f"{where}: {unit} may not import {target_unit} ({imp.target}"
                           f"{', lazily' if imp.lazy else ''})")
   problems += [f"import cycle between units: {' -> '.join(c)}" for c in cycles(graph)]
+  # Inside a unit too: every import counts, lazy and type-only ones (`if TYPE_CHECKING:`)
+  # included, so a circle cannot hide behind an import moved into a function.
+  problems += [f"import cycle inside {unit_of(c[0])}: {' -> '.join(c)}" for c in cycles(inside)]
   return problems
 
 
@@ -236,10 +243,24 @@ def test_the_checker_reports_a_cycle_and_an_eager_exception():
   fake = {"spinnet_jax.a.x": ("from spinnet_jax.b import y\n", False),
           "spinnet_jax.b.y": ("from spinnet_jax.a import x\n", False)}
   assert any("cycle" in p for p in check(fake, layers=layers)), check(fake, layers=layers)
-  exceptions = {("spinnet_jax.b.y", "spinnet_jax.a")}
+  exceptions = {("spinnet_jax.b.y", "spinnet_jax.a.x")}
   assert any("only if lazy" in p for p in check(fake, layers=layers, exceptions=exceptions))
   assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == [["a", "b", "c", "a"]]
   assert cycles({"a": {"b"}, "b": {"c"}}) == []
+
+
+def test_the_checker_reports_a_cycle_inside_a_unit_lazy_and_type_only_imports_included():
+  fake = {"spinnet_jax.registration.a": ("from spinnet_jax.registration import b\n", False),
+          "spinnet_jax.registration.b": ("def f():\n  from spinnet_jax.registration import c\n",
+                                         False),
+          "spinnet_jax.registration.c": ("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                                         "  from spinnet_jax.registration.a import Thing\n", False)}
+  problems = check(fake)
+  assert problems == ["import cycle inside registration: spinnet_jax.registration.a -> "
+                      "spinnet_jax.registration.b -> spinnet_jax.registration.c -> "
+                      "spinnet_jax.registration.a"], problems
+  del fake["spinnet_jax.registration.c"]
+  assert check(fake) == []
 
 
 def test_the_checker_reports_a_unit_in_no_layer():
