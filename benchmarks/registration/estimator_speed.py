@@ -5,8 +5,9 @@
 
 Takes the first --pairs 3DMatch and 3DLoMatch pairs of one scene from the layout and descriptor
 cache benchmarks/evaluation/six_scenes.py filled, and times what `evaluate.py` times per pair under
-the default protocol: the correspondences and SC2-PCR (`--estimator sc2`), and RANSAC with the
-default rules (`ransac.CURRENT`: 50,000 samples at most, early exit at 0.999) on the mutual matches.
+the default protocol, through `estimation.estimate` as `register` runs it: the correspondences and
+SC2-PCR with its runner-up pass (`--estimator sc2`), and RANSAC with the default rules
+(`ransac.CURRENT`: 50,000 samples at most, early exit at 0.999) on the mutual matches.
 Each estimator runs once on every pair before the timed pass, so compiling is not counted. Prints
 the median and mean per benchmark and estimator, with the machine's load.
 """
@@ -36,7 +37,8 @@ def main() -> None:
   args = parser.parse_args()
   # pylint: disable=g-import-not-at-top
   from spinnet_jax.evaluation import protocols, runner
-  from spinnet_jax.registration import metrics, ransac, sc2
+  from spinnet_jax.errors import RegistrationError
+  from spinnet_jax.registration import estimation, metrics
   from spinnet_jax.storage.descriptor_cache import DescriptorCache
   backend = runner.spinnet_backend("3dmatch")
   cache = DescriptorCache(args.cache_dir)
@@ -47,18 +49,19 @@ def main() -> None:
     protocol = protocols.make_protocol("default", dataset, backend.preset,
                                        num_keypoints=args.num_keypoints)
     described = runner.describe_fragments(dataset, backend, protocol, cache)
-    settings = sc2.SC2Settings().scaled(protocol.ransac_distance * 6 / 0.30)
 
-    def run_sc2(ks, ds, kt, dt):
-      corres = metrics.nearest_correspondences(ds, dt)
-      return sc2.sc2_pcr(ks[corres[:, 0]], kt[corres[:, 1]], settings).transform
+    def run(estimator):
+      def one(ks, ds, kt, dt):
+        matches = metrics.mutual_nearest_neighbours(ds, dt)
+        try:  # what register and the evaluation run (registration/estimation.py)
+          return estimation.estimate(estimator, ks, kt, ds, dt, matches,
+                                     distance=protocol.ransac_distance, seed=0,
+                                     rules=protocol.ransac_rules()).transform
+        except RegistrationError:
+          return None
+      return one
 
-    def run_ransac(ks, ds, kt, dt):
-      matches = metrics.mutual_nearest_neighbours(ds, dt)
-      return ransac.ransac(ks, kt, matches, distance=protocol.ransac_distance,
-                           rules=protocol.ransac_rules(), seed=0).transform
-
-    for name, estimate in (("sc2", run_sc2), ("ransac", run_ransac)):
+    for name, estimate in (("sc2", run("sc2")), ("ransac", run("ransac"))):
       seconds = []
       for timed in (False, True):
         for pair in dataset.pairs:
