@@ -1,22 +1,24 @@
 """Fits the registration verdict (spinnet_jax/registration/verdict_model.json) and prints how well
 it holds.
 
-  python benchmarks/registration/fit_verdict.py --rows 'results/six_scenes/*_250.json' [--write]
+  python benchmarks/registration/fit_verdict.py [--rows 'benchmarks/evaluation/six_scenes/*.json.gz']
+      [--features NAME,...] [--precision 0.95] [--write]
 
-Reads the results JSON files of benchmarks/evaluation/six_scenes.py (every pair of the six staged
-3DMatch test scenes, 3DMatch and 3DLoMatch, under each run PROTOCOL:ESTIMATOR): each registered pair
-carries the verdict's figures (`spinnet_jax.registration.verdict.measure`, computed the same way for
-every estimator and protocol) and the errors against the ground truth of the transform the verdict
-is about: the estimate refined by ICP as `spinnet_jax.register` returns it (`refined_rre`,
-`refined_rte`; benchmarks/registration/refine_labels.py adds them to rows written before the
-evaluation recorded them). The label is RRE < 15 deg and RTE < 30 cm of that transform
+Reads the rows benchmarks/evaluation/six_scenes.py commits for each scene (every 3DMatch and
+3DLoMatch pair of the six staged 3DMatch test scenes, at 250, 500 and 1,000 keypoints, under each
+run PROTOCOL:ESTIMATOR; or older results JSON files): each registered pair carries the verdict's
+figures (`spinnet_jax.registration.verdict.measure`, computed the same way for every estimator and
+protocol, the estimator's runner-up included) and the errors against the ground truth of the
+transform the verdict is about: the estimate refined by ICP as `spinnet_jax.register` returns it
+(`refined_rre`, `refined_rte`). The label is RRE < 15 deg and RTE < 30 cm of that transform
 (`--labels estimate`: of the unrefined estimate, as the benchmark scores it). Then:
 
 * leave-one-scene-out: for each scene, the model is fitted on the other scenes (both benchmarks,
-  every run) and judges this scene's pairs;
-* held-out precision and recall of "likely correct" at thresholds 0.50, 0.55, ..., 0.95, then at
-  --threshold (default 0.5, stored with the model) per run and benchmark, with a calibration
-  table;
+  every run and count) and judges this scene's pairs;
+* held-out precision and recall of "likely correct" at thresholds 0.50 ... 0.95, the threshold
+  (stored with the model) chosen as the lowest whose held-out precision reaches --precision over
+  all judgements, then precision and recall per count, run and benchmark at it, with a
+  calibration table;
 * the final model is fitted on everything and, with --write, stored in the package.
 """
 
@@ -41,25 +43,34 @@ OUT = REPO / "spinnet_jax" / "registration" / "verdict_model.json"
 
 
 def load_samples(patterns: list[str], labels: str = "refined") -> list[dict]:
-  """One sample per registered pair of the given results files: its figures, run and label."""
+  """One sample per registered pair of the given rows files: its figures, run, count and label."""
+  sys.path.insert(0, str(REPO / "benchmarks" / "evaluation"))
+  import six_scenes  # pylint: disable=g-import-not-at-top
   samples = []
   for pattern in patterns:
     paths = sorted(glob.glob(pattern)) or [pattern]
     for path in paths:
-      results = json.loads(pathlib.Path(path).read_text())
-      protocol = results["protocol"]
-      run = f"{protocol['name']}:{protocol.get('estimator', 'ransac')}"
-      benchmark = "3dlomatch" if protocol.get("benchmark") == "3DLoMatch" else "3dmatch"
-      keypoints = protocol.get("num_keypoints")
-      for row in results["pairs"]:
-        if "verdict_figures" not in row:
-          continue
-        samples.append({"benchmark": benchmark, "scene": row["scene"], "run": run,
-                        "keypoints": keypoints, "pair": f"{row['source']}-{row['target']}",
-                        "rre": row["rre"], "rte": row["rte"],
-                        "correct": _label(row, labels, path),
-                        # Rows written before the figures carried it: the protocol's count.
-                        "num_keypoints": keypoints, **row["verdict_figures"]})
+      if str(path).endswith(".json.gz"):
+        data = six_scenes.read_rows(pathlib.Path(path))
+        runs = [(key.split("/"), six_scenes.expand(run)) for key, run in data["runs"].items()]
+        scene_rows = [((b, r, int(k)), [{**row, "scene": data["scene"]} for row in rows])
+                      for (b, r, k), rows in runs]
+      else:
+        results = json.loads(pathlib.Path(path).read_text())
+        protocol = results["protocol"]
+        run = f"{protocol['name']}:{protocol.get('estimator', 'ransac')}"
+        benchmark = "3dlomatch" if protocol.get("benchmark") == "3DLoMatch" else "3dmatch"
+        scene_rows = [((benchmark, run, protocol.get("num_keypoints")), results["pairs"])]
+      for (benchmark, run, keypoints), rows in scene_rows:
+        for row in rows:
+          if "verdict_figures" not in row:
+            continue
+          samples.append({"benchmark": benchmark, "scene": row["scene"], "run": run,
+                          "keypoints": keypoints, "pair": f"{row['source']}-{row['target']}",
+                          "rre": row["rre"], "rte": row["rte"],
+                          "correct": _label(row, labels, path),
+                          "num_keypoints": keypoints, **row["verdict_figures"],
+                          "estimator": run.split(":")[1]})
   return samples
 
 
@@ -74,8 +85,8 @@ def _label(row: dict, labels: str, path) -> bool:
   return bool(row["refined_rre"] < 15 and row["refined_rte"] < 0.30)
 
 
-def _arrays(samples):
-  x = np.stack([verdict.feature_vector(s) for s in samples])
+def _arrays(samples, features):
+  x = np.stack([verdict.feature_vector(s, features) for s in samples])
   y = np.array([s["correct"] for s in samples], np.float64)
   return x, y
 
@@ -90,19 +101,24 @@ def _rates(y, p, threshold=verdict.LIKELY_CORRECT) -> dict:
           "wrong_precision": div(tn, tn + fn), "wrong_recall": div(tn, tn + fp)}
 
 
-def held_out(samples, l2: float) -> np.ndarray:
+def held_out(samples, l2: float, features) -> np.ndarray:
   """Each sample's probability from a model fitted without its scene (both benchmarks)."""
-  x, y = _arrays(samples)
+  x, y = _arrays(samples, features)
   groups = np.array([s["scene"] for s in samples])
   p = np.zeros(len(samples))
   for group in np.unique(groups):
     test = groups == group
-    model = {"features": verdict.FEATURES, **verdict.fit_logistic(x[~test], y[~test], l2=l2)}
+    model = {"features": list(features), **verdict.fit_logistic(x[~test], y[~test], l2=l2)}
     p[test] = [verdict.probability(s, model) for s, t in zip(samples, test) if t]
   return p
 
 
 THRESHOLDS = tuple(np.round(np.arange(0.5, 0.951, 0.05), 2))
+# The inputs the committed model reads (verdict.FEATURE_FUNCTIONS names them all).
+FEATURES = ("match_share", "inlier_share", "inlier_ratio", "keypoint_fitness", "fitness",
+            "rmse_voxels", "overlap", "log_icp_rotation_deg", "log_icp_shift_voxels",
+            "log_keypoints", "sc2", "runner_up_support_ratio", "runner_up_inlier_ratio",
+            "runner_up_keypoint_fitness_ratio", "runner_up_fitness_ratio", "inlier_margin_share")
 
 
 def threshold_table(samples, p) -> list[str]:
@@ -119,11 +135,16 @@ def report(samples, p, threshold: float = verdict.LIKELY_CORRECT) -> list[str]:
   lines = ["| held-out judgements | judged | correct | precision (likely correct) | recall | "
            "precision (likely wrong) | recall (likely wrong) |", "|---|---|---|---|---|---|---|"]
   subsets = [("all", np.ones(len(samples), bool))]
-  for run in sorted({s["run"] for s in samples}):
-    for benchmark in ("3dmatch", "3dlomatch"):
-      subsets.append((f"{run}, {benchmark}", np.array(
-          [s["run"] == run and s["benchmark"] == benchmark for s in samples])))
-    subsets.append((f"{run}, both", np.array([s["run"] == run for s in samples])))
+  for count in sorted({s["keypoints"] for s in samples}):
+    subsets.append((f"{count} keypoints, every run", np.array(
+        [s["keypoints"] == count for s in samples])))
+    for run in sorted({s["run"] for s in samples}):
+      subsets.append((f"{count}, {run}", np.array(
+          [s["run"] == run and s["keypoints"] == count for s in samples])))
+      for benchmark in ("3dmatch", "3dlomatch"):
+        subsets.append((f"{count}, {run}, {benchmark}", np.array(
+            [s["run"] == run and s["benchmark"] == benchmark and s["keypoints"] == count
+             for s in samples])))
   for name, mask in subsets:
     if not mask.any():
       continue
@@ -139,40 +160,68 @@ def report(samples, p, threshold: float = verdict.LIKELY_CORRECT) -> list[str]:
   return lines
 
 
+def choose_threshold(y: np.ndarray, p: np.ndarray, precision: float) -> float:
+  """The lowest probability (0.50, 0.51, ... 0.99) whose held-out precision reaches `precision`
+  (the highest precision's threshold if none does)."""
+  best = (0.0, 0.99)
+  for threshold in np.round(np.arange(0.5, 0.995, 0.01), 2):
+    r = _rates(y, p, threshold)
+    if r["precision"] == r["precision"] and r["precision"] >= precision:
+      return float(threshold)
+    if r["precision"] == r["precision"] and r["precision"] > best[0]:
+      best = (r["precision"], float(threshold))
+  return best[1]
+
+
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument("--rows", nargs="+", required=True,
-                      help="results JSON files (or globs) of benchmarks/evaluation/six_scenes.py")
+  parser.add_argument("--rows", nargs="+",
+                      default=[str(REPO / "benchmarks" / "evaluation" / "six_scenes" /
+                                   "*.json.gz")],
+                      help="rows files of benchmarks/evaluation/six_scenes.py (globs), or older "
+                           "results JSON files")
+  parser.add_argument("--features", default=",".join(FEATURES),
+                      help="the model's inputs, comma separated (names of "
+                           "verdict.FEATURE_FUNCTIONS)")
   parser.add_argument("--l2", type=float, default=1.0)
   parser.add_argument("--labels", choices=("refined", "estimate"), default="refined",
                       help="label by the ICP-refined transform register returns (default) or by "
                            "the unrefined estimate")
-  parser.add_argument("--threshold", type=float, default=verdict.LIKELY_CORRECT,
-                      help="probability from which a registration is called likely correct, "
-                           "stored with the model (default 0.5)")
+  parser.add_argument("--precision", type=float, default=0.95,
+                      help="the held-out precision of 'likely correct' the threshold is chosen "
+                           "for (over all judgements)")
+  parser.add_argument("--threshold", type=float, default=None,
+                      help="a fixed threshold instead of choosing one by --precision")
+  parser.add_argument("--keypoints", default=None,
+                      help="only rows at these counts (comma separated)")
   parser.add_argument("--write", action="store_true", help=f"write {OUT.relative_to(REPO)}")
   args = parser.parse_args()
+  features = tuple(args.features.split(","))
+  unknown = [f for f in features if f not in verdict.FEATURE_FUNCTIONS]
+  if unknown:
+    raise SystemExit(f"unknown features {unknown}; choose from {sorted(verdict.FEATURE_FUNCTIONS)}")
   samples = load_samples(args.rows, args.labels)
+  if args.keypoints:
+    counts = {int(k) for k in args.keypoints.split(",")}
+    samples = [s for s in samples if s["keypoints"] in counts]
   if not samples:
     raise SystemExit(f"no registered pairs with verdict figures in {args.rows}")
   scenes = sorted({s["scene"] for s in samples})
   print(f"{len(samples)} registrations ({sum(s['correct'] for s in samples)} correct) of "
-        f"{len(scenes)} scenes, runs {sorted({s['run'] for s in samples})}")
-  p = held_out(samples, args.l2)
-  threshold = args.threshold
+        f"{len(scenes)} scenes, runs {sorted({s['run'] for s in samples})}, keypoints "
+        f"{sorted({s['keypoints'] for s in samples})}")
+  p = held_out(samples, args.l2, features)
+  y = np.array([s["correct"] for s in samples], np.float64)
   print("held-out precision and recall of 'likely correct' at each threshold:\n")
   print("\n".join(threshold_table(samples, p)))
-  print(f"\nlikely correct from probability {threshold:.2f} (--threshold)\n")
+  threshold = (args.threshold if args.threshold is not None else
+               choose_threshold(y, p, args.precision))
+  print(f"\nlikely correct from probability {threshold:.2f}"
+        f"{' (--threshold)' if args.threshold is not None else f' (held-out precision >= {args.precision} over all)'}\n")
   print("\n".join(report(samples, p, threshold)))
-  published = [q for q, pq in zip(samples, p) if q["run"].startswith("published") and q["correct"]]
-  if published:
-    shares = np.array([pq for q, pq in zip(samples, p) if q["run"].startswith("published")
-                       and q["correct"]])
-    print(f"\npublished-protocol successes: {len(published)}, held-out probability median "
-          f"{np.median(shares):.3f}, {np.mean(shares > 0.5):.3f} of them above 0.5")
-  x, y = _arrays(samples)
+  x, y = _arrays(samples, features)
   labelled = "ICP-refined transform" if args.labels == "refined" else "estimate"
-  model = {"features": list(verdict.FEATURES), **verdict.fit_logistic(x, y, l2=args.l2),
+  model = {"features": list(features), **verdict.fit_logistic(x, y, l2=args.l2),
            "likely_correct_threshold": threshold,
            "fitted_on": {
                "date": datetime.date.today().isoformat(), "samples": len(samples),
@@ -183,9 +232,11 @@ def main() -> None:
                        "scenes (shared/data/3dmatch/test_2p5cm, 2.5 cm), registered by "
                        "benchmarks/evaluation/six_scenes.py; labels RRE < 15 deg and RTE < 30 cm "
                        f"of the {labelled}",
+               "threshold_rule": (f"held-out precision >= {args.precision}"
+                                  if args.threshold is None else "given"),
                "scenes": scenes, "script": "benchmarks/registration/fit_verdict.py"}}
-  for name, w in zip(verdict.FEATURES, model["weights"]):
-    print(f"  {name:>22}: {w:+.3f}")
+  for name, w in zip(features, model["weights"]):
+    print(f"  {name:>32}: {w:+.3f}")
   if args.write:
     OUT.write_text(json.dumps(model, indent=1) + "\n")
     print(f"wrote {OUT}")

@@ -155,6 +155,7 @@ FEATURE_FUNCTIONS: dict[str, Callable[[dict], float]] = {
     "log_icp_rotation_deg": lambda f: math.log1p(f["icp_rotation_deg"]),
     "log_icp_shift_voxels": lambda f: math.log1p(f["icp_shift_voxels"]),
     "log_keypoints": lambda f: math.log(max(f["num_keypoints"], 1)),
+    "sc2": lambda f: 1.0 if f.get("estimator") == "sc2" else 0.0,
     "runner_up_support_ratio": lambda f: f.get("runner_up_support_ratio", 0.0),
     "runner_up_inlier_ratio": lambda f: _share(f.get("runner_up_inliers", 0),
                                                max(f["num_inliers"], 1)),
@@ -202,6 +203,8 @@ def likely_correct_threshold(model: Optional[dict] = None) -> float:
 def judge(figures: dict, preset, model: Optional[dict] = None, *, estimator: str = "",
           about: str = ABOUT_RETURNED) -> Verdict:
   """The `Verdict` on one registration's figures (`measure`) for a preset's thresholds."""
+  if estimator:
+    figures = {**figures, "estimator": estimator}
   p = probability(figures, model)
   max_rre, max_rte = thresholds_for(preset)
   name = str(getattr(preset, "name", preset) or "")
