@@ -162,16 +162,29 @@ def _redkitchen_pair(shared_dir):
 
 
 @pytest.mark.slow
-def test_register_function_aligns_a_real_3dmatch_pair(shared_dir, weights_home):
+def test_register_function_aligns_a_real_3dmatch_pair(shared_dir, weights_home, tmp_path):
   import spinnet_jax  # pylint: disable=g-import-not-at-top
   source, target, truth = _redkitchen_pair(shared_dir)
-  result = spinnet_jax.register(io.read_point_cloud(source), io.read_point_cloud(target),
-                                keypoints="random:250")
+  clouds = io.read_point_cloud(source), io.read_point_cloud(target)
+  cache = tmp_path / "cache"
+  result = spinnet_jax.register(*clouds, keypoints="random:250", cache_dir=cache)
   # Measured: RRE 0.44 deg, RTE 1.3 cm after ICP (JAX RANSAC alone 1.3 deg, 3.6 cm), 95 matches.
   assert metrics.rotation_error_deg(result.transform, truth) < 3.0
   assert metrics.translation_error(result.transform, truth) < 0.05
   assert result.fitness > 0.5 and result.num_matches >= 3
   assert result.source_keypoints.shape == (250, 3)
+  assert result.verdict.about == "this transform" and result.verdict.estimator == "sc2"
+  assert "with the SC2 estimate" in result.verdict.line() and "RANSAC" not in result.verdict.line()
+  # Without ICP the verdict still reads the point-to-point refinement it was fitted on (the same
+  # figures and probability), and says that it is about that refinement, not the estimate.
+  raw = spinnet_jax.register(*clouds, keypoints="random:250", cache_dir=cache, icp=False)
+  np.testing.assert_array_equal(raw.transform, result.estimate)
+  assert raw.verdict.probability == pytest.approx(result.verdict.probability, abs=1e-9)
+  assert "point-to-point ICP refinement" in raw.verdict.about and "about" in raw.verdict.line()
+  plane = spinnet_jax.register(*clouds, keypoints="random:250", cache_dir=cache,
+                               icp="point_to_plane")
+  assert plane.verdict.probability == pytest.approx(result.verdict.probability, abs=1e-9)
+  assert "point-to-plane" in plane.verdict.about
 
 
 @pytest.mark.slow
