@@ -199,13 +199,17 @@ def test_library_modules_leave_process_state_alone():
 
 
 def test_code_cites_the_repository_not_files_outside_it():
-  """The package and its tests point to docs/ (model.md, speed.md), never to the development
-  checkout's notes beside the repository, which a user does not have."""
-  outside = ("SPEC" + ".md", "PERF" + "_NOTES")
+  """The package, its tests, benchmarks and docs point to docs/ (model.md, speed.md), never to the
+  development checkout's notes beside the repository, which a user does not have (docs/speed.md
+  cited the performance notes there)."""
+  outside = ("SPEC" + ".md", "PERF" + "_NOTES", "STYLE" + ".md")
   found = []
-  for folder in (REPO / "spinnet_jax", REPO / "tests", REPO / "configs"):
-    for path in sorted(folder.rglob("*.py")):
-      for number, line in enumerate(path.read_text().splitlines(), 1):
-        if any(name in line for name in outside):
-          found.append(f"{path.relative_to(REPO)}:{number}: {line.strip()}")
+  sources = [path for folder in (REPO / "spinnet_jax", REPO / "tests", REPO / "configs",
+                                 REPO / "benchmarks") for path in sorted(folder.rglob("*.py"))]
+  sources += sorted((REPO / "docs").glob("*.md")) + [REPO / "README.md",
+                                                     REPO / "benchmarks" / "README.md"]
+  for path in sources:
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+      if any(name in line for name in outside):
+        found.append(f"{path.relative_to(REPO)}:{number}: {line.strip()}")
   assert not found, "\n".join(found)
