@@ -25,15 +25,18 @@ from spinnet_jax.version import __version__
 __all__ = [
     "PRESETS", "DescribeFn", "Preset", "RegistrationError", "SpinNetInputError", "SpinNetModel", "cylindrical_volume",
     "describe", "describe_files", "describe_patches", "enable_persistent_cache", "export",
-    "export_weights", "get_preset", "io", "load_pretrained", "make_describe_fn", "register",
-    "register_many", "sample_keypoints",
+    "export_weights", "get_preset", "io", "load_pretrained", "make_describe_fn", "reconstruct",
+    "register", "register_many", "sample_keypoints",
 ]
 
 
 def __getattr__(name: str):
-  # `register` and `register_many` live in the open3d-using pipeline module; importing it on
-  # first use keeps `import spinnet_jax` free of open3d.
+  # `register`, `register_many` and `reconstruct` use open3d; importing their modules on first
+  # use keeps `import spinnet_jax` free of open3d.
   if name in ("register", "register_many"):
     from spinnet_jax.registration import pipeline  # pylint: disable=g-import-not-at-top
     return getattr(pipeline, name)
+  if name == "reconstruct":
+    from spinnet_jax.registration import scene  # pylint: disable=g-import-not-at-top
+    return scene.reconstruct
   raise AttributeError(f"module 'spinnet_jax' has no attribute {name!r}")

@@ -217,10 +217,7 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
     One `PairResult` per pair, in order; a pair that fails carries its error instead of
     stopping the others.
   """
-  from spinnet_jax.storage import io  # pylint: disable=g-import-not-at-top
-  named = dict(clouds) if isinstance(clouds, dict) else {
-      (str(c) if isinstance(c, (str, bytes)) or hasattr(c, "__fspath__") else str(n)): c
-      for n, c in enumerate(clouds)}
+  named = named_clouds(clouds)
   names = list(named)
   if sequence:
     if pairs is not None:
@@ -233,32 +230,12 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
   missing = sorted({p for pair in pairs for p in pair} - set(names))
   if missing:
     raise InputError(f"pairs name clouds that were not given: {', '.join(missing[:5])}.")
-  spec = clouds_lib.keypoint_spec(DEFAULT_KEYPOINTS if keypoints is None else keypoints)
   _icp_method(icp)
   estimation.check_estimator(estimator)
-  describer = clouds_lib.Describer(model, preset=preset, batch_size=batch_size, precision=precision,
-                         cache_dir=cache_dir)
-  described: dict[str, DescribedCloud] = {}
-
-  def get(name: str) -> tuple[DescribedCloud, float]:
-    if name in described:
-      return described[name], 0.0
-    cloud = named[name]
-    points = np.asarray(io.read_point_cloud(cloud) if isinstance(cloud, (str, bytes)) or
-                        hasattr(cloud, "__fspath__") else cloud)
-    if descriptors and name in descriptors:
-      described[name] = describer.stored(points, descriptors[name], keypoints, seed)
-      return described[name], described[name].seconds
-    seed_of_cloud = cloud_seed(seed, points)
-    sensor = np.zeros(3) if not sensors or name not in sensors else np.asarray(sensors[name],
-                                                                               np.float64)
-    described[name] = describer(points, spec.sample(points, seed=seed_of_cloud), seed_of_cloud,
-                                sensor, spec.order)
-    logger.info("Described %s once: %d keypoints, %s in %.1f s (%d of %d clouds).", name,
-                len(described[name].keypoints),
-                "from the cache" if described[name].cached else "computed",
-                described[name].seconds, len(described), len(names))
-    return described[name], described[name].seconds
+  described = CloudSet(named, model=model, keypoints=keypoints, sensors=sensors, seed=seed,
+                       preset=preset, batch_size=batch_size, precision=precision,
+                       cache_dir=cache_dir, descriptors=descriptors)
+  describer, get = described.describer, described.get
 
   results, pose = [], np.eye(4)
   for source_name, target_name in pairs:
@@ -278,5 +255,54 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
       logger.info("%s -> %s: %s", source_name, target_name, result.verdict.line())
     else:
       logger.warning("%s -> %s: failed: %s", source_name, target_name, error)
-  logger.info("%d pairs from %d clouds, each described once.", len(pairs), len(described))
+  logger.info("%d pairs from %d clouds, each described once.", len(pairs), len(described.done))
   return results
+
+
+def named_clouds(clouds) -> dict:
+  """{name: cloud} from a dict, or a list named by its paths (or positions, for arrays)."""
+  return dict(clouds) if isinstance(clouds, dict) else {
+      (str(c) if isinstance(c, (str, bytes)) or hasattr(c, "__fspath__") else str(n)): c
+      for n, c in enumerate(clouds)}
+
+
+class CloudSet:
+  """Clouds by name, each read and described once, when first asked for (`get`).
+
+  The describing of `register_many` and `spinnet_jax.reconstruct`: keypoints from `keypoints`
+  (a spec, default random:1000) with each cloud's own seed, through the descriptor cache with
+  `cache_dir`, or from `descriptors` ({name: spinnet-describe file}).
+  """
+
+  def __init__(self, named: dict, *, model="3dmatch", keypoints=None, sensors=None, seed=0,
+               preset=None, batch_size=None, precision="float32", cache_dir=None,
+               descriptors=None):
+    self.named, self.keypoints, self.sensors, self.seed = named, keypoints, sensors, seed
+    self.descriptors = descriptors
+    self.spec = clouds_lib.keypoint_spec(DEFAULT_KEYPOINTS if keypoints is None else keypoints)
+    self.describer = clouds_lib.Describer(model, preset=preset, batch_size=batch_size,
+                                          precision=precision, cache_dir=cache_dir)
+    self.done: dict[str, DescribedCloud] = {}
+
+  def get(self, name: str) -> tuple[DescribedCloud, float]:
+    """(the described cloud, seconds spent now: 0 when described before)."""
+    from spinnet_jax.storage import io  # pylint: disable=g-import-not-at-top
+    if name in self.done:
+      return self.done[name], 0.0
+    cloud = self.named[name]
+    points = np.asarray(io.read_point_cloud(cloud) if isinstance(cloud, (str, bytes)) or
+                        hasattr(cloud, "__fspath__") else cloud)
+    if self.descriptors and name in self.descriptors:
+      self.done[name] = self.describer.stored(points, self.descriptors[name], self.keypoints,
+                                              self.seed)
+      return self.done[name], self.done[name].seconds
+    seed_of_cloud = cloud_seed(self.seed, points)
+    sensor = (np.zeros(3) if not self.sensors or name not in self.sensors else
+              np.asarray(self.sensors[name], np.float64))
+    self.done[name] = self.describer(points, self.spec.sample(points, seed=seed_of_cloud),
+                                     seed_of_cloud, sensor, self.spec.order)
+    logger.info("Described %s once: %d keypoints, %s in %.1f s (%d of %d clouds).", name,
+                len(self.done[name].keypoints),
+                "from the cache" if self.done[name].cached else "computed",
+                self.done[name].seconds, len(self.done), len(self.named))
+    return self.done[name], self.done[name].seconds

@@ -1,0 +1,421 @@
+"""A whole scene from its scans: every candidate pair registered, a pose graph, one set of poses.
+
+`reconstruct(clouds)` describes each scan once (`pipeline.CloudSet`: nested keypoints, the
+descriptor cache), registers candidate pairs with `register`'s own alignment (the estimator, ICP
+and the verdict), and turns the pairs into poses:
+
+1. **Candidates**: every pair for up to `ALL_PAIRS_UP_TO` scans; beyond, each scan's `top`
+   best-matching scans by descriptor agreement (the share of its keypoints with a mutual
+   nearest-neighbour match in the other scan) and its neighbours in the given order.
+2. **Edges**: a registered pair is an edge if the verdict calls it likely correct; likely wrong
+   or failed pairs are rejected and never reach the graph.
+3. **A consistent tree**: the maximum spanning tree by verdict probability gives first poses;
+   every other edge closes a cycle of the tree, and agrees with it when its transform is within
+   15 deg and one support radius of the tree's. A tree edge that more cycles contradict than
+   confirm is dropped (a wrong registration with a high score), and the tree rebuilt; edges that
+   still contradict the tree are rejected.
+4. **The pose graph**: Open3D's `global_optimization` (Levenberg-Marquardt with the line process
+   of Choi et al. 2015) on the tree edges (certain) and the agreeing loop closures (uncertain),
+   information matrices from `get_information_matrix_from_point_clouds`, every option stated
+   (`graph_options`); loop closures the line process prunes are reported.
+
+Scans that no chain of edges links to the reference scan are unplaced; each group of linked
+scans is returned with its own poses. Poses map each scan's frame into the reference scan's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import logging
+import math
+import time
+from typing import Optional
+
+import numpy as np
+
+from spinnet_jax.errors import InputError, RegistrationError
+from spinnet_jax.registration import metrics, pipeline
+from spinnet_jax.registration.result import Registration
+
+logger = logging.getLogger(__name__)
+
+ALL_PAIRS_UP_TO = 20  # scans: every pair is a candidate up to this many
+TOP = 6  # best-matching scans per scan beyond it
+MAX_ROTATION_DEG = 15.0  # an edge agrees with the tree within these (and one support radius)
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneEdge:
+  """One registered candidate pair and what became of it.
+
+  Attributes:
+    source, target: scan names; `transform` maps source into target (x_t = T x_s).
+    transform: the registration's (None when it failed).
+    probability: the verdict's (NaN when it failed).
+    used: whether the pose graph kept it.
+    why: "tree" or "loop closure" when used; else why not: "likely wrong", "failed: ...",
+      "contradicts the graph (... deg, ... m)", "pruned by the pose graph".
+  """
+
+  source: str
+  target: str
+  transform: Optional[np.ndarray]
+  probability: float
+  used: bool
+  why: str
+
+  def to_dict(self) -> dict:
+    return {"source": self.source, "target": self.target, "used": self.used, "why": self.why,
+            "probability": None if self.probability != self.probability else self.probability,
+            "transform": None if self.transform is None else np.round(self.transform, 9).tolist()}
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneResult:
+  """A reconstructed scene.
+
+  Attributes:
+    poses: {scan: 4x4} for the scans placed with the reference, each mapping the scan's frame
+      into the reference scan's.
+    reference: the scan whose frame the poses are in.
+    groups: the scans in groups linked by edges, the reference's first; a scene that fell apart
+      has more than one.
+    group_poses: for each group, {scan: 4x4} into the group's first scan's frame (the first
+      group's are `poses`).
+    unplaced: scans not linked to the reference (in other groups).
+    edges: every registered candidate pair (`SceneEdge`), used or rejected, and why.
+    candidates: how the pairs were chosen.
+    timings: seconds: "describe", "candidates", "register", "graph".
+  """
+
+  poses: dict
+  reference: str
+  groups: list
+  group_poses: list
+  unplaced: list
+  edges: list
+  candidates: str
+  timings: dict
+
+  def __repr__(self) -> str:
+    used = sum(e.used for e in self.edges)
+    return (f"SceneResult({len(self.poses)} of {len(self.poses) + len(self.unplaced)} scans "
+            f"placed in {self.reference!r}'s frame, {len(self.groups)} group(s), {used} of "
+            f"{len(self.edges)} registered pairs used)")
+
+
+def graph_options(voxel: float):
+  """The Open3D options of the pose graph, every one stated (the keyword and the default
+  constructors of GlobalOptimizationOption disagree: 0.03 against 0.075 m correspondences)."""
+  import open3d as o3d  # pylint: disable=g-import-not-at-top
+  reg = o3d.pipelines.registration
+  # The criteria have no keyword constructor: set every field on the default one.
+  criteria = reg.GlobalOptimizationConvergenceCriteria()
+  for name, value in dict(max_iteration=100, min_relative_increment=1e-6,
+                          min_relative_residual_increment=1e-6, min_right_term=1e-6,
+                          min_residual=1e-6, max_iteration_lm=20, upper_scale_factor=2.0 / 3.0,
+                          lower_scale_factor=1.0 / 3.0).items():
+    setattr(criteria, name, value)
+  return (reg.GlobalOptimizationLevenbergMarquardt(), criteria,
+          dict(max_correspondence_distance=2 * voxel, edge_prune_threshold=0.25,
+               preference_loop_closure=1.0))
+
+
+def reconstruct(clouds, *, model="3dmatch", keypoints=None, sensors=None, seed: int = 0,
+                icp=True, preset=None, batch_size: Optional[int] = None,
+                precision: str = "float32", cache_dir=None, estimator: str = "sc2",
+                descriptors: Optional[dict] = None, reference: Optional[str] = None,
+                pairs="auto", top: int = TOP) -> SceneResult:
+  """Registers a scene's scans into one frame (see the module docstring).
+
+  Args:
+    clouds: {name: (N, 3) array or file path}, or a list of them (as `register_many`).
+    model, keypoints, sensors, seed, icp, preset, batch_size, precision, cache_dir, estimator,
+      descriptors: as for `register_many`.
+    reference: the scan whose frame the poses are in (default the first).
+    pairs: "auto" (every pair up to ALL_PAIRS_UP_TO scans, else the best-matching ones),
+      "all", or a list of (source, target) names.
+    top: best-matching scans per scan under "auto" beyond ALL_PAIRS_UP_TO scans.
+
+  Returns:
+    A `SceneResult`.
+  """
+  start = time.perf_counter()
+  named = pipeline.named_clouds(clouds)
+  names = list(named)
+  if len(names) < 2:
+    raise InputError(f"reconstruct needs at least two scans, got {len(names)}.")
+  reference = names[0] if reference is None else str(reference)
+  if reference not in named:
+    raise InputError(f"reference {reference!r} is not one of the scans.")
+  estimation_check = pipeline.estimation.check_estimator
+  estimation_check(estimator)
+  cloud_set = pipeline.CloudSet(named, model=model, keypoints=keypoints, sensors=sensors,
+                                seed=seed, preset=preset, batch_size=batch_size,
+                                precision=precision, cache_dir=cache_dir,
+                                descriptors=descriptors)
+  described = {name: cloud_set.get(name)[0] for name in names}
+  preset = cloud_set.describer.preset
+  timings = {"describe": time.perf_counter() - start}
+  start = time.perf_counter()
+  candidates, rule = candidate_pairs(names, described, pairs, top)
+  timings["candidates"] = time.perf_counter() - start
+  start = time.perf_counter()
+  from spinnet_jax.progress import progress  # pylint: disable=g-import-not-at-top
+  registered = []
+  for source, target in progress(candidates, desc="registering pairs"):
+    try:
+      result = pipeline._align(  # pylint: disable=protected-access
+          described[source], described[target], preset=preset, seed=seed, icp=icp,
+          ransac_iterations=50_000, estimator=estimator)
+      registered.append((source, target, result, None))
+    except RegistrationError as e:
+      registered.append((source, target, None, str(e).split(". Check that")[0]))
+  timings["register"] = time.perf_counter() - start
+  start = time.perf_counter()
+  downs = {name: described[name].down for name in names}
+  result = solve(names, registered, downs, preset.support_radius, reference)
+  timings["graph"] = time.perf_counter() - start
+  return dataclasses.replace(result, candidates=rule, timings=timings)
+
+
+def agreement(described: dict, names: list) -> np.ndarray:
+  """(n, n): the share of scan i's keypoints with a mutual descriptor match in scan j."""
+  n = len(names)
+  score = np.zeros((n, n))
+  for i, j in itertools.combinations(range(n), 2):
+    a, b = described[names[i]], described[names[j]]
+    matches = len(metrics.mutual_nearest_neighbours(a.descriptors, b.descriptors))
+    score[i, j] = matches / max(len(a.keypoints), 1)
+    score[j, i] = matches / max(len(b.keypoints), 1)
+  return score
+
+
+def candidate_pairs(names: list, described: dict, pairs, top: int) -> tuple[list, str]:
+  """(source, target) pairs to register, and the rule that chose them (for the result)."""
+  if not isinstance(pairs, str):
+    chosen = [(str(s), str(t)) for s, t in pairs]
+    missing = sorted({p for pair in chosen for p in pair} - set(names))
+    if missing:
+      raise InputError(f"pairs name scans that were not given: {', '.join(missing[:5])}.")
+    return chosen, f"{len(chosen)} given pairs"
+  if pairs not in ("auto", "all"):
+    raise InputError(f"pairs={pairs!r}: give 'auto', 'all' or a list of (source, target).")
+  if pairs == "all" or len(names) <= ALL_PAIRS_UP_TO:
+    chosen = [(names[j], names[i]) for i, j in itertools.combinations(range(len(names)), 2)]
+    return chosen, f"every pair of {len(names)} scans"
+  score = agreement(described, names)
+  keep = set()
+  for i in range(len(names)):
+    both = np.minimum(score[i], score[:, i])
+    both[i] = -1
+    for j in np.argsort(-both, kind="stable")[:top]:
+      keep.add((min(i, j), max(i, j)))
+    if i + 1 < len(names):
+      keep.add((i, i + 1))
+  chosen = [(names[j], names[i]) for i, j in sorted(keep)]
+  return chosen, (f"{len(chosen)} pairs of {len(names)} scans: each scan's {top} best-matching "
+                  "scans by mutual descriptor matches, and its neighbours in the given order")
+
+
+def _discrepancy(a: np.ndarray, b: np.ndarray, centre: np.ndarray) -> tuple[float, float]:
+  """(degrees, metres) between two transforms of one source: the rotation between them and how
+  far they put the source's centre apart."""
+  cos = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
+  shift = np.linalg.norm((a[:3, :3] - b[:3, :3]) @ centre + a[:3, 3] - b[:3, 3])
+  return math.degrees(math.acos(max(-1.0, min(1.0, cos)))), float(shift)
+
+
+class _Tree:
+  """A maximum spanning forest by verdict probability over the edges (indices into `edges`)."""
+
+  def __init__(self, names: list, edges: list):
+    parent = {n: n for n in names}
+
+    def find(x):
+      while parent[x] != x:
+        parent[x] = parent[parent[x]]
+        x = parent[x]
+      return x
+
+    self.tree = []
+    for k in sorted(range(len(edges)), key=lambda k: (-edges[k][3], k)):
+      s, t = edges[k][0], edges[k][1]
+      rs, rt = find(s), find(t)
+      if rs != rt:
+        parent[rs] = rt
+        self.tree.append(k)
+    self.adjacent = {n: [] for n in names}
+    for k in self.tree:
+      s, t = edges[k][0], edges[k][1]
+      self.adjacent[s].append((t, k))
+      self.adjacent[t].append((s, k))
+
+  def components(self, names: list, first: str) -> list:
+    seen, out = set(), []
+    for root in [first] + [n for n in names if n != first]:
+      if root in seen:
+        continue
+      group, stack = [], [root]
+      seen.add(root)
+      while stack:
+        node = stack.pop()
+        group.append(node)
+        for other, _ in self.adjacent[node]:
+          if other not in seen:
+            seen.add(other)
+            stack.append(other)
+      out.append(sorted(group, key=names.index))
+    return out
+
+  def poses(self, root: str, edges: list) -> tuple[dict, dict]:
+    """{scan: pose into root's frame}, {scan: (parent, edge index)} over root's component."""
+    poses, via, stack = {root: np.eye(4)}, {}, [root]
+    while stack:
+      node = stack.pop()
+      for other, k in self.adjacent[node]:
+        if other in poses:
+          continue
+        s, t, transform = edges[k][0], edges[k][1], edges[k][2]
+        # pose_s = pose_t @ T (x_t = T x_s); pose_t = pose_s @ T^-1.
+        poses[other] = (poses[node] @ transform if other == s else
+                        poses[node] @ np.linalg.inv(transform))
+        via[other] = (node, k)
+        stack.append(other)
+    return poses, via
+
+  def path(self, a: str, b: str, via: dict) -> set:
+    """The tree edges between two scans of one component (parents from `poses`)."""
+    def up(x):
+      chain = []
+      while x in via:
+        x, k = via[x]
+        chain.append((x, k))
+      return chain
+    ua, ub = up(a), up(b)
+    ancestors_b = {node for node, _ in ub} | {b}
+    edges_a = []
+    node = a
+    for parent, k in ua:
+      if node in ancestors_b:
+        break
+      edges_a.append(k)
+      node = parent
+    meet = node
+    edges_b, node = [], b
+    for parent, k in ub:
+      if node == meet:
+        break
+      edges_b.append(k)
+      node = parent
+    return set(edges_a) | set(edges_b)
+
+
+def solve(names: list, registered: list, downs: dict, support_radius: float,
+          reference: str) -> SceneResult:
+  """Poses from registered pairs (see the module docstring, steps 2 to 4).
+
+  Args:
+    names: the scans, in order.
+    registered: (source, target, Registration or None, error or None) per candidate pair.
+    downs: {scan: voxel-downsampled points} (information matrices, discrepancies).
+    support_radius: the preset's (distances scale with it: voxel = radius / 12).
+    reference: the scan of the result's frame.
+  """
+  edges_out: dict[int, SceneEdge] = {}
+  edges = []  # (source, target, transform, probability, index into registered)
+  for index, (source, target, result, error) in enumerate(registered):
+    if result is None:
+      edges_out[index] = SceneEdge(source, target, None, float("nan"), False, f"failed: {error}")
+    elif not result.verdict.likely_correct:
+      edges_out[index] = SceneEdge(source, target, result.transform, result.verdict.probability,
+                                   False, f"likely wrong (probability "
+                                          f"{result.verdict.probability:.2f})")
+    else:
+      edges.append((source, target, result.transform, result.verdict.probability, index))
+  centres = {n: np.asarray(downs[n], np.float64).mean(axis=0) for n in names}
+  dropped: dict[int, str] = {}
+  while True:
+    alive = [e for k, e in enumerate(edges) if k not in dropped]
+    keys = [k for k in range(len(edges)) if k not in dropped]
+    tree = _Tree(names, alive)
+    groups = tree.components(names, reference)
+    votes = {k: [0, 0] for k in tree.tree}  # (agree, contradict) per tree edge
+    contradicting = {}
+    for group in groups:
+      poses, via = tree.poses(group[0], alive)
+      for k, (s, t, transform, _, _) in enumerate(alive):
+        if k in votes or s not in poses:
+          continue
+        implied = np.linalg.inv(poses[t]) @ poses[s]
+        degrees, metres = _discrepancy(transform, implied, centres[s])
+        agrees = degrees < MAX_ROTATION_DEG and metres < support_radius
+        if not agrees:
+          contradicting[k] = (degrees, metres)
+        for j in tree.path(s, t, via):
+          votes[j][0 if agrees else 1] += 1
+    suspect = [(votes[j][1] - votes[j][0], -alive[j][3], j) for j in tree.tree
+               if votes[j][1] > votes[j][0]]
+    if not suspect:
+      break
+    _, _, worst = max(suspect)
+    dropped[keys[worst]] = (f"contradicts the graph ({votes[worst][1]} cycles against, "
+                            f"{votes[worst][0]} for)")
+  for k, (degrees, metres) in contradicting.items():
+    dropped[keys[k]] = f"contradicts the graph ({degrees:.1f} deg, {metres:.2f} m off)"
+  for k, why in dropped.items():
+    s, t, transform, p, index = edges[k]
+    edges_out[index] = SceneEdge(s, t, transform, p, False, why)
+  kept = [k for k in range(len(edges)) if k not in dropped]
+  alive = [edges[k] for k in kept]
+  tree = _Tree(names, alive)
+  groups = tree.components(names, reference)
+  group_poses = []
+  for group in groups:
+    poses, pruned = _optimise(group, tree, alive, downs, support_radius)
+    group_poses.append(poses)
+    for k, (s, t, transform, p, index) in enumerate(alive):
+      if s in poses:
+        why = ("pruned by the pose graph" if k in pruned else
+               "tree" if k in tree.tree else "loop closure")
+        edges_out[index] = SceneEdge(s, t, transform, p, k not in pruned, why)
+  ordered = [edges_out[i] for i in sorted(edges_out)]
+  unplaced = [n for group in groups[1:] for n in group]
+  if unplaced:
+    logger.warning("%d of %d scans are not linked to %s: %s", len(unplaced), len(names),
+                   reference, ", ".join(unplaced[:8]) + (" ..." if len(unplaced) > 8 else ""))
+  return SceneResult(group_poses[0], reference, groups, group_poses, unplaced, ordered, "", {})
+
+
+def _optimise(group: list, tree: "_Tree", edges: list, downs: dict,
+              support_radius: float) -> tuple[dict, set]:
+  """Open3D's global optimisation of one group: ({scan: pose}, pruned edge indices)."""
+  poses, _ = tree.poses(group[0], edges)
+  if len(group) == 1:
+    return poses, set()
+  import open3d as o3d  # pylint: disable=g-import-not-at-top
+  reg = o3d.pipelines.registration
+  voxel = support_radius / 12
+  index = {name: i for i, name in enumerate(group)}
+  graph = reg.PoseGraph()
+  for name in group:
+    graph.nodes.append(reg.PoseGraphNode(poses[name]))
+  members = [k for k, e in enumerate(edges) if e[0] in index]
+  cloud = lambda p: o3d.geometry.PointCloud(  # noqa: E731
+      o3d.utility.Vector3dVector(np.asarray(p, np.float64)))
+  for k in members:
+    s, t, transform = edges[k][0], edges[k][1], edges[k][2]
+    information = reg.get_information_matrix_from_point_clouds(
+        source=cloud(downs[s]), target=cloud(downs[t]), max_correspondence_distance=2 * voxel,
+        transformation=transform)
+    graph.edges.append(reg.PoseGraphEdge(index[s], index[t], transform, information,
+                                         uncertain=k not in tree.tree))
+  method, criteria, options = graph_options(voxel)
+  reg.global_optimization(graph, method, criteria,
+                          reg.GlobalOptimizationOption(reference_node=0, **options))
+  survived = {(e.source_node_id, e.target_node_id) for e in graph.edges}
+  pruned = {k for k in members if (index[edges[k][0]], index[edges[k][1]]) not in survived}
+  # Node 0 (the group's first scan) is the reference: its pose stays the identity.
+  first = np.linalg.inv(np.asarray(graph.nodes[0].pose))
+  return {name: first @ np.asarray(graph.nodes[index[name]].pose) for name in group}, pruned

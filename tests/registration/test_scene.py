@@ -1,0 +1,115 @@
+"""spinnet_jax.reconstruct's pose graph: a wrong edge with a high score is rejected, a scene that
+falls apart is returned in groups, and the poses follow Open3D's conventions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from spinnet_jax.datasets.base import random_rotation
+from spinnet_jax.registration import metrics, scene
+from spinnet_jax.registration.result import Registration, Verdict
+
+
+def _pose(seed: int, spread: float = 1.0) -> np.ndarray:
+  pose = np.eye(4)
+  pose[:3, :3] = random_rotation(seed)
+  pose[:3, 3] = np.random.default_rng(seed).uniform(-spread, spread, 3)
+  return pose
+
+
+def _registration(transform: np.ndarray, probability: float) -> Registration:
+  verdict = Verdict(probability, probability >= 0.5, 15.0, 0.3, {})
+  return Registration(transform, verdict=verdict)
+
+
+def _scene(num_scans: int, seed: int = 0):
+  """Scans of one room (each sees all of it, in its own frame) and their true poses."""
+  rng = np.random.default_rng(seed)
+  world = rng.uniform(-1.5, 1.5, (2000, 3)) * [1.0, 1.0, 0.4]
+  poses = {f"s{i}": (np.eye(4) if i == 0 else _pose(seed + i)) for i in range(num_scans)}
+  downs = {n: (world - p[:3, 3]) @ p[:3, :3] for n, p in poses.items()}  # inv(pose) @ world
+  return poses, downs
+
+
+def _true(poses, source, target, noise_deg=0.3, seed=0):
+  """x_target = T x_source, a little off (as a registration is)."""
+  nudge = np.eye(4)
+  nudge[:3, :3] = random_rotation(seed)[:3, :3]
+  angle = np.deg2rad(noise_deg)
+  axis = np.array([0.0, 0.0, 1.0])
+  nudge[:3, :3] = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
+                            [0, 0, 1]])
+  nudge[:3, 3] = 0.005 * axis
+  return nudge @ np.linalg.inv(poses[target]) @ poses[source]
+
+
+def _errors_to_truth(result, poses):
+  out = {}
+  for name, pose in result.poses.items():
+    truth = np.linalg.inv(poses[result.reference]) @ poses[name]
+    out[name] = (metrics.rotation_error_deg(pose, truth), metrics.translation_error(pose, truth))
+  return out
+
+
+def test_a_wrong_edge_with_the_highest_score_is_rejected_and_the_poses_hold():
+  poses, downs = _scene(6)
+  names = list(poses)
+  registered = []
+  for k, (i, j) in enumerate((i, j) for i in range(6) for j in range(i + 1, 6)):
+    registered.append((names[j], names[i], _registration(_true(poses, names[j], names[i], seed=k),
+                                                         0.8), None))
+  # s5 onto s2: a symmetric room's wrong answer, 120 deg off, scored above every right one.
+  wrong = _pose(99) @ np.linalg.inv(poses["s2"]) @ poses["s5"]
+  registered = [r for r in registered if (r[0], r[1]) != ("s5", "s2")]
+  registered.append(("s5", "s2", _registration(wrong, 0.99), None))
+  result = scene.solve(names, registered, downs, 0.30, "s0")
+  by_pair = {(e.source, e.target): e for e in result.edges}
+  assert not by_pair["s5", "s2"].used and "contradicts the graph" in by_pair["s5", "s2"].why
+  assert sum(e.used for e in result.edges) == len(registered) - 1
+  errors = _errors_to_truth(result, poses)
+  assert set(errors) == set(names) and result.unplaced == []
+  assert all(deg < 15 and m < 0.30 for deg, m in errors.values()), errors
+  assert all(deg < 1.5 and m < 0.05 for deg, m in errors.values()), errors  # and close
+  np.testing.assert_allclose(result.poses["s0"], np.eye(4), atol=1e-9)
+
+
+def test_a_scene_in_two_groups_returns_both_and_names_the_unplaced():
+  poses, downs = _scene(5, seed=3)
+  registered = [("s1", "s0", _registration(_true(poses, "s1", "s0"), 0.9), None),
+                ("s2", "s1", _registration(_true(poses, "s2", "s1"), 0.9), None),
+                ("s4", "s3", _registration(_true(poses, "s4", "s3"), 0.9), None),
+                # Between the groups only failures and a likely-wrong result: no link.
+                ("s3", "s0", None, "SC2 found no consensus among 300 correspondences"),
+                ("s4", "s2", _registration(_pose(7), 0.2), None)]
+  result = scene.solve(list(poses), registered, downs, 0.30, "s0")
+  assert result.groups == [["s0", "s1", "s2"], ["s3", "s4"]]
+  assert result.unplaced == ["s3", "s4"] and set(result.poses) == {"s0", "s1", "s2"}
+  assert set(result.group_poses[1]) == {"s3", "s4"}
+  np.testing.assert_allclose(result.group_poses[1]["s3"], np.eye(4), atol=1e-9)
+  truth = np.linalg.inv(poses["s3"]) @ poses["s4"]
+  assert metrics.rotation_error_deg(result.group_poses[1]["s4"], truth) < 1.0
+  why = {(e.source, e.target): e.why for e in result.edges}
+  assert why["s3", "s0"].startswith("failed: SC2 found no consensus")
+  assert why["s4", "s2"] == "likely wrong (probability 0.20)"
+
+
+def test_candidates_are_every_pair_of_a_small_scene_and_the_best_matching_of_a_large_one():
+  class Described:
+    def __init__(self, descriptors):
+      self.descriptors, self.keypoints = descriptors, descriptors
+  rng = np.random.default_rng(0)
+  names = [f"s{i}" for i in range(30)]
+  # Scan i shares half its descriptors with scan i + 5: its best match beyond its neighbours.
+  base = {n: rng.normal(size=(40, 8)) for n in names}
+  for i in range(25):
+    base[names[i + 5]][:20] = base[names[i]][:20]
+  described = {n: Described(d) for n, d in base.items()}
+  small, rule = scene.candidate_pairs(names[:6], described, "auto", top=2)
+  assert len(small) == 15 and "every pair" in rule
+  large, rule = scene.candidate_pairs(names, described, "auto", top=2)
+  pairs = {frozenset(p) for p in large}
+  assert {frozenset(("s0", "s5")), frozenset(("s0", "s1"))} <= pairs and "best-matching" in rule
+  assert len(large) < 30 * 29 / 2 / 4
+  with pytest.raises(ValueError, match="not given"):
+    scene.candidate_pairs(names, described, [("s0", "x")], top=2)
