@@ -1,0 +1,194 @@
+"""Whole scenes from their scans: `spinnet_jax.reconstruct` on every fragment of each staged scene.
+
+  python benchmarks/registration/scenes.py --cache_dir CACHE [--scenes a,b] [--num_keypoints 250]
+      [--pairs auto|all] [--out benchmarks/registration/scenes] [--table_only]
+
+For each of the six staged 3DMatch test scenes (`../shared/data/3dmatch/test_2p5cm/`: every
+fragment with its pose), `reconstruct` places all fragments (SC2, --num_keypoints a fragment,
+seed 0: the keypoints and descriptors of benchmarks/evaluation/six_scenes.py, so its descriptor
+cache serves both). From the poses, the relative pose of every gt.log pair (fragment j into i,
+T_i^-1 T_j) is scored as the 3DMatch benchmark scores a pairwise registration: registered when
+its RMSE over the gt.info correspondences is below 0.2 m, recall averaged over scenes; pairs with
+an unplaced fragment fail. Beside it: the same pairs chained as `spinnet-register --sequence`
+chains them (each fragment onto the previous one, in index order, from the same registrations)
+and pairwise SC2 from the six-scene rows at the same count; the share of fragments within
+15 deg / 30 cm of their true pose relative to the reference; seconds per scene after describing.
+Each scene's figures go to --out/<scene>.json (committed); the table is built from those files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+DATA = REPO.parent / "shared" / "data" / "3dmatch"
+OUT = REPO / "benchmarks" / "registration" / "scenes"
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks" / "evaluation"))
+
+
+def _pairs(benchmark: str, scene: str, layout: pathlib.Path):
+  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.evaluation import runner
+  dataset = runner.make_dataset(benchmark, layout, scenes=[scene])
+  return [p for p in dataset.pairs if p.registration_eligible and p.information is not None]
+
+
+def _recall(pairs, poses: dict) -> float:
+  """The share of pairs whose relative pose from `poses` has RMSE < 0.2 m (unplaced: a miss)."""
+  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.registration import metrics
+  hits = []
+  for pair in pairs:
+    source, target = pair.source, pair.target
+    if source not in poses or target not in poses or poses[source] is None or \
+        poses[target] is None:
+      hits.append(False)
+      continue
+    estimate = np.linalg.inv(poses[target]) @ poses[source]
+    frame = pair.information_frame
+    hits.append(metrics.registration_rmse(estimate @ frame, pair.transform @ frame,
+                                          pair.information) < 0.2)
+  return float(np.mean(hits)) if hits else float("nan")
+
+
+def _chained(names: list, edges: list) -> dict:
+  """--sequence's poses: each fragment onto the one before it, from the registrations made;
+  a failed or missing link leaves the rest unplaced."""
+  transforms = {(e.source, e.target): e.transform for e in edges}
+  poses, pose = {names[0]: np.eye(4)}, np.eye(4)
+  for previous, name in zip(names, names[1:]):
+    link = transforms.get((name, previous))
+    if link is None and transforms.get((previous, name)) is not None:
+      link = np.linalg.inv(transforms[(previous, name)])
+    if link is None or pose is None:
+      pose = None
+    else:
+      pose = pose @ link
+    poses[name] = pose
+  return poses
+
+
+def run_scene(scene: str, args, layout: pathlib.Path) -> dict:
+  # pylint: disable=g-import-not-at-top
+  import spinnet_jax
+  from spinnet_jax.registration import metrics
+  folder = args.data / "test_2p5cm" / scene
+  files = sorted(folder.glob("cloud_bin_*.npz"), key=lambda p: int(p.stem.split("_")[-1]))
+  names = [p.stem for p in files]
+  truth = {p.stem: np.load(p)["pose_fragment_to_scene"] for p in files}
+  start = time.perf_counter()
+  result = spinnet_jax.reconstruct({p.stem: p for p in files}, keypoints=f"random:"
+                                   f"{args.num_keypoints}", cache_dir=args.cache_dir,
+                                   pairs=args.pairs)
+  total = time.perf_counter() - start
+  reference = result.reference
+  placed = 0
+  for name, pose in result.poses.items():
+    true_pose = np.linalg.inv(truth[reference]) @ truth[name]
+    placed += (metrics.rotation_error_deg(pose, true_pose) < 15 and
+               metrics.translation_error(pose, true_pose) < 0.30)
+  chained = _chained(names, result.edges)
+  out = {"scene": scene, "fragments": len(names), "num_keypoints": args.num_keypoints,
+         "candidates": result.candidates, "registered_pairs": len(result.edges),
+         "used_edges": sum(e.used for e in result.edges), "groups": len(result.groups),
+         "unplaced": result.unplaced, "placed_within_15deg_30cm": placed / len(names),
+         "seconds_after_describing": total - result.timings["describe"],
+         "seconds_describing": result.timings["describe"], "timings": result.timings,
+         "rejected": {}}
+  for edge in result.edges:
+    if not edge.used:
+      kind = edge.why.split(" (")[0].split(":")[0]
+      out["rejected"][kind] = out["rejected"].get(kind, 0) + 1
+  for benchmark in ("3dmatch", "3dlomatch"):
+    pairs = _pairs(benchmark, scene, layout)
+    out[benchmark] = {"pairs": len(pairs), "recall": _recall(pairs, result.poses),
+                      "recall_chained": _recall(pairs, chained)}
+  return out
+
+
+def pairwise_rr(rows_dir: pathlib.Path, scene: str, benchmark: str, count: int) -> float:
+  import six_scenes  # pylint: disable=g-import-not-at-top
+  path = six_scenes.rows_path(rows_dir, scene)
+  if not path.exists():
+    return float("nan")
+  run = six_scenes.read_rows(path)["runs"].get(six_scenes.run_key(benchmark, "default:sc2",
+                                                                    count))
+  return float("nan") if run is None else run["summary"].get("RR", float("nan"))
+
+
+def table(out: pathlib.Path, rows_dir: pathlib.Path, count: int) -> list[str]:
+  results = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))]
+  results = [r for r in results if r["num_keypoints"] == count]
+  if not results:
+    return []
+  lines = [f"{count} keypoints per fragment, SC2; recall (%) of the relative poses of the gt.log "
+           "pairs (RMSE < 0.2 m)", "",
+           "| scene | fragments | 3DMatch reconstruct | chained | pairwise | 3DLoMatch "
+           "reconstruct | chained | pairwise | placed (15 deg / 30 cm) | unplaced | s after "
+           "describing |", "|---|" * 11 + "|"[:0]]
+  lines[-1] = "|" + "---|" * 11
+  cells = {k: [] for k in ("m", "mc", "mp", "l", "lc", "lp", "placed")}
+  for r in results:
+    m, lo = r["3dmatch"], r["3dlomatch"]
+    mp = pairwise_rr(rows_dir, r["scene"], "3dmatch", count)
+    lp = pairwise_rr(rows_dir, r["scene"], "3dlomatch", count)
+    for key, value in zip(cells, (m["recall"], m["recall_chained"], mp, lo["recall"],
+                                  lo["recall_chained"], lp, r["placed_within_15deg_30cm"])):
+      cells[key].append(value)
+    lines.append(f"| {r['scene']} | {r['fragments']} | {100 * m['recall']:.1f} | "
+                 f"{100 * m['recall_chained']:.1f} | {100 * mp:.1f} | {100 * lo['recall']:.1f} | "
+                 f"{100 * lo['recall_chained']:.1f} | {100 * lp:.1f} | "
+                 f"{100 * r['placed_within_15deg_30cm']:.1f} | {len(r['unplaced'])} | "
+                 f"{r['seconds_after_describing']:.0f} |")
+  mean = {k: float(np.nanmean(v)) for k, v in cells.items()}
+  lines.append(f"| mean over {len(results)} scenes | | {100 * mean['m']:.1f} | "
+               f"{100 * mean['mc']:.1f} | {100 * mean['mp']:.1f} | {100 * mean['l']:.1f} | "
+               f"{100 * mean['lc']:.1f} | {100 * mean['lp']:.1f} | {100 * mean['placed']:.1f} "
+               "| | |")
+  return lines
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument("--data", type=pathlib.Path, default=DATA)
+  parser.add_argument("--cache_dir", type=pathlib.Path, default=None)
+  parser.add_argument("--work", type=pathlib.Path, default=pathlib.Path("/tmp/scenes_layout"),
+                      help="where the benchmark layout (symbolic links) goes")
+  parser.add_argument("--out", type=pathlib.Path, default=OUT)
+  parser.add_argument("--rows_dir", type=pathlib.Path,
+                      default=REPO / "benchmarks" / "evaluation" / "six_scenes")
+  parser.add_argument("--scenes", default=None)
+  parser.add_argument("--num_keypoints", type=int, default=250)
+  parser.add_argument("--pairs", default="auto", choices=("auto", "all"))
+  parser.add_argument("--overwrite", action="store_true")
+  parser.add_argument("--table_only", action="store_true")
+  args = parser.parse_args()
+  logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")  # an entry point
+  if not args.table_only:
+    # pylint: disable=g-import-not-at-top
+    from spinnet_jax import files
+    from spinnet_jax.datasets import threedmatch
+    layout = threedmatch.layout_from_predator(args.data / "test_2p5cm", args.data / "benchmarks",
+                                              args.work)
+    scenes = args.scenes.split(",") if args.scenes else sorted(
+        p.name for p in (args.data / "test_2p5cm").iterdir() if p.is_dir())
+    for scene in scenes:
+      path = args.out / f"{scene}.json"
+      if path.exists() and not args.overwrite:
+        print(f"{path}: exists, kept (--overwrite to redo)")
+        continue
+      files.write_json(path, run_scene(scene, args, layout), indent=1)
+      print(f"{scene}: -> {path}", flush=True)
+  print("\n".join(table(args.out, args.rows_dir, args.num_keypoints)))
+
+
+if __name__ == "__main__":
+  main()
