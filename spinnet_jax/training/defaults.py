@@ -74,6 +74,12 @@ def default_config(preset_name: str) -> ml_collections.ConfigDict:
   # Validation, and so the choice of the best checkpoint, runs every eval.every_steps (-1: once
   # per epoch, as the published trainer evaluates) and at the last step.
   config.keep_checkpoints = 3          # the latest few; the best by validation loss is kept too
+  # Resuming a workdir on other data (other training or validation pairs than its checkpoint's:
+  # another pairs_sha256 or pair count; the same pairs under another data.root are the same data)
+  # is refused, since the pair count sets the epoch length and so the learning-rate schedule and
+  # the batch stream. True continues anyway, with a warning, and the checkpoints from then on
+  # record the switch (the step and the previous data) in their data manifest (data_switches).
+  config.resume_on_other_data = False
   # Validation batches: -1 is one pass over the validation pairs; the draws are fixed (seeded).
   config.eval = ml_collections.ConfigDict(dict(num_batches=-1, seed_offset=1, every_steps=-1))
   return config

@@ -259,6 +259,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict[str, 
         train_state={"opt_state": trainer.state["opt_state"], "step": trainer.state["step"]},
         check_config=lambda stored, step: resume_lib.check_resumed_config(
             stored, _config_json(config), workdir, step))
+    if start:
+      # The pairs themselves, wherever data.root now points (what the checkpoints save from here).
+      manifest = resume_lib.check_resumed_data(
+          restored["manifest"], manifest, stored_root=restored["config"].get("data", {}).get(
+              "root", ""), root=d.root, allow=config.get("resume_on_other_data", False),
+          workdir=workdir, step=start)
   except Exception:
     manager.close()
     raise

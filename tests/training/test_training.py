@@ -12,6 +12,7 @@ import json
 import logging
 import os
 import pathlib
+import re
 import shutil
 import subprocess
 import sys
@@ -29,6 +30,7 @@ from spinnet_jax.descriptor import model as model_lib
 from spinnet_jax.descriptor import patches as patches_lib
 from spinnet_jax.descriptor import presets
 from spinnet_jax.datasets.base import DatasetLayoutError
+from spinnet_jax.errors import InputError
 from spinnet_jax.training import defaults as base
 from spinnet_jax.training import data as data_lib
 from spinnet_jax.training import fragments as fragments_lib
@@ -226,6 +228,135 @@ def test_resume_with_another_batch_size_is_refused_and_changes_nothing(dataset_r
     assert checkpoints.verify_checksums(run / "checkpoints" / str(step))
   assert not (run / checkpoints.DAMAGED_SUBDIR).exists()
 
+
+# What resumes on other data on purpose (searched for as a whole: a tmp_path holds its test's name).
+FLAG = "--config.resume_on_other_data=True"
+
+
+@pytest.fixture(scope="module")
+def more_pairs_root(tmp_path_factory) -> pathlib.Path:
+  """The tiny data set with a fifth fragment in each training scene: 20 training pairs, not 12
+  (so another epoch length), and the same validation scene."""
+  root = tmp_path_factory.mktemp("more_pairs")
+  centres = [(0.9, 0.9), (1.3, 0.9), (1.3, 1.3), (0.9, 1.4), (1.1, 1.15)]
+  write_scene(root, "scene_a", 1, centres)
+  write_scene(root, "scene_b", 2, centres)
+  write_scene(root, "scene_val", 3, centres[:3])
+  return root
+
+
+def _train_manifest(root: pathlib.Path, cache: pathlib.Path) -> dict:
+  return data_lib.pairs_manifest(fragments_lib.ThreeDMatchFragments(
+      root, ["scene_a", "scene_b"], cache_dir=cache))
+
+
+def _stored_manifest(workdir: pathlib.Path, step: int) -> dict:
+  """The data manifest saved with a checkpoint step (read with Orbax, arrays left alone)."""
+  import orbax.checkpoint as ocp  # pylint: disable=g-import-not-at-top
+  manager = ocp.CheckpointManager(workdir / checkpoints.CHECKPOINT_SUBDIR,
+                                  item_names=(checkpoints.MANIFEST_ITEM,))
+  try:
+    return manager.restore(step, args=ocp.args.Composite(**{
+        checkpoints.MANIFEST_ITEM: ocp.args.JsonRestore()}))[checkpoints.MANIFEST_ITEM]
+  finally:
+    manager.close()
+
+
+def test_resume_on_other_data_is_refused_naming_both_data_sets(dataset_root, more_pairs_root,
+                                                              whole_run, tmp_path):
+  """Issue 34: data.root may change, the pairs may not (their count sets the epoch length, so
+  the learning-rate schedule and the batch stream)."""
+  workdir, cache, _ = whole_run
+  run = pathlib.Path(shutil.copytree(workdir, tmp_path / "run"))
+  before = (run / "metrics.jsonl").read_text()
+  old, new = _train_manifest(dataset_root, cache), _train_manifest(more_pairs_root, cache)
+  assert (old["num_pairs"], new["num_pairs"]) == (12, 20)
+  with pytest.raises(InputError) as refused:
+    loop.train_and_evaluate(tiny_config(more_pairs_root, cache, num_train_steps=6), run)
+  message = str(refused.value)
+  assert "\n" not in message, message
+  for data in (old, new):  # both data sets: root, pair count and short hash
+    assert data["root"] in message and f"{data['num_pairs']} pairs" in message, message
+    assert data["pairs_sha256"][:8] in message, message
+  assert message.index(old["root"]) < message.index(new["root"]), message  # checkpoint's first
+  assert f"--workdir {run}-2" in message and FLAG in message
+  with checkpoints.TrainCheckpoints(run) as manager:
+    assert manager.all_steps() == [2, 4]
+  for step in (2, 4):
+    assert checkpoints.verify_checksums(run / "checkpoints" / str(step))
+  assert (run / "metrics.jsonl").read_text() == before
+
+
+def test_resume_on_other_data_on_purpose_warns_and_records_the_switch(
+    dataset_root, more_pairs_root, whole_run, tmp_path, caplog):
+  workdir, cache, _ = whole_run
+  run = pathlib.Path(shutil.copytree(workdir, tmp_path / "run"))
+  old, new = _train_manifest(dataset_root, cache), _train_manifest(more_pairs_root, cache)
+  caplog.set_level(logging.WARNING)
+  summary = loop.train_and_evaluate(
+      tiny_config(more_pairs_root, cache, num_train_steps=6, resume_on_other_data=True), run)
+  assert summary["start_step"] == 4 and summary["steps"] == 6
+  switched = [r.getMessage() for r in caplog.records
+              if r.levelno == logging.WARNING and FLAG in r.getMessage()]
+  assert len(switched) == 1, caplog.text
+  assert old["root"] in switched[0] and new["root"] in switched[0] and "step 4" in switched[0]
+  stored = _stored_manifest(run, 6)
+  assert stored["train"]["pairs_sha256"] == new["pairs_sha256"]
+  # The checkpoint says the run switched data at step 4, and from what.
+  [switch] = stored["data_switches"]
+  assert switch["step"] == 4 and switch["changed"] == ["train"]
+  assert switch["from"]["train"]["pairs_sha256"] == old["pairs_sha256"]
+  assert switch["from"]["train"]["num_pairs"] == 12 and switch["from"]["train"]["root"] == old[
+      "root"]
+  # Later resumes on the new data need no flag (and keep the record); the old data is now other.
+  caplog.clear()
+  again = loop.train_and_evaluate(tiny_config(more_pairs_root, cache, num_train_steps=6), run)
+  assert again["start_step"] == 6
+  assert FLAG not in caplog.text
+  with pytest.raises(InputError, match=re.escape(FLAG)):
+    loop.train_and_evaluate(tiny_config(dataset_root, cache, num_train_steps=8), run)
+
+
+def test_resume_on_the_same_data_moved_to_another_folder_is_silent(dataset_root, whole_run,
+                                                                  tmp_path, caplog):
+  """Same pairs (hash and count) under another root: data.root alone is a harmless change."""
+  workdir, cache, _ = whole_run
+  run = pathlib.Path(shutil.copytree(workdir, tmp_path / "run"))
+  moved = pathlib.Path(shutil.copytree(dataset_root, tmp_path / "moved"))
+  caplog.set_level(logging.WARNING)
+  summary = loop.train_and_evaluate(tiny_config(moved, cache), run)
+  assert summary["start_step"] == 4
+  warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+  assert all(m.startswith(("Resuming from step 4", "The run in")) for m in warnings), warnings
+  assert str(dataset_root) not in caplog.text and str(moved) not in caplog.text
+
+
+def test_train_py_refuses_other_data_in_one_line(dataset_root, more_pairs_root, whole_run,
+                                                 tmp_path):
+  workdir, cache, _ = whole_run
+  run = pathlib.Path(shutil.copytree(workdir, tmp_path / "run"))
+  config_file = tmp_path / "tiny_config.py"
+  config_file.write_text(textwrap.dedent(f"""
+      import sys
+      sys.path[:0] = {[str(REPO / "tests" / "training"), str(REPO / "tests")]!r}
+      from test_training import tiny_config
+
+      def get_config():
+        return tiny_config({str(dataset_root)!r}, {str(cache)!r}, num_train_steps=6)
+      """))
+  env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+  done = subprocess.run(
+      [sys.executable, str(REPO / "train.py"), "--config", str(config_file),
+       f"--config.data.root={more_pairs_root}", f"--workdir={run}"],
+      capture_output=True, text=True, timeout=600, check=False, cwd=tmp_path, env=env)
+  assert done.returncode == 2, done.stderr[-3000:]
+  errors = [line for line in done.stderr.splitlines() if "error" in line.lower()]
+  assert len(errors) == 1, done.stderr[-3000:]
+  assert errors[0].startswith("train.py: error: ")
+  assert str(dataset_root) in errors[0] and str(more_pairs_root) in errors[0]
+  assert FLAG in errors[0]
+  with checkpoints.TrainCheckpoints(run) as manager:
+    assert manager.all_steps() == [2, 4]
 
 def test_non_finite_loss_stops_with_the_step(dataset_root, tmp_path):
   config = tiny_config(dataset_root, tmp_path / "cache", **{"optim.learning_rate": 1e30,
