@@ -55,7 +55,9 @@ def _entries_geotransformer(metadata, path: pathlib.Path) -> list[tuple[str, str
     missing = [k for k in needed if k not in entry]
     if missing:
       raise InputError(f"{path}: entry {i} lacks {missing} (GeoTransformer metadata has {needed}).")
-  # pcd0 = pcd1 @ R.T + t: pcd1 is the source.
+  # GeoTransformer's ThreeDMatchPairDataset loads pcd0 as ref_points and pcd1 as src_points, with
+  # ref_points = src_points @ rotation.T + translation (its threedmatch/dataset.py, lines 71 and
+  # 105-106 at 73e1439): pcd1 is the source, and (R, t) maps it into pcd0's frame.
   return [(m["pcd1"], m["pcd0"], m["rotation"], m["translation"], m["overlap"]) for m in metadata]
 
 

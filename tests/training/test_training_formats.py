@@ -9,6 +9,7 @@ official `<split>/<split>_anc&pos_<P>_<n>_<F>_<index>.pkl` files.
 
 from __future__ import annotations
 
+import pathlib
 import pickle
 import subprocess
 import sys
@@ -36,10 +37,54 @@ def raw(tmp_path_factory):
                        for split, scenes in SCENES.items()}
 
 
+def _nearest_distance(queries: np.ndarray, points: np.ndarray) -> np.ndarray:
+  """Distance from each query to its nearest point (brute force: the fixture's clouds are small)."""
+  return np.concatenate([np.sqrt(np.min(np.sum((chunk[:, None] - points[None]) ** 2, -1), 1))
+                         for chunk in np.array_split(queries, max(1, len(queries) // 256))])
+
+
+def _fragment_pose(root, scene: str, name: str) -> np.ndarray:
+  """The fragment-to-scene pose the fixture wrote (`cloud_bin_<i>.info.txt`: a header, then 4x4)."""
+  return np.loadtxt(root / scene / f"{name}.info.txt", skiprows=1)
+
+
+def geotransformer_entry(root, scene: str, ref: str, src: str, overlap: float) -> dict:
+  """One entry of GeoTransformer's metadata/<split>.pkl, written as its own loader reads it.
+
+  From qinzheng93/GeoTransformer at 73e1439a7a61cced595b67712f70e472bcbf76a4,
+  geotransformer/datasets/registration/threedmatch/dataset.py (ThreeDMatchPairDataset):
+  lines 105-106 load metadata['pcd0'] as ref_points and metadata['pcd1'] as src_points (paths
+  under <root>/data, line 36); lines 96-97 make frag_id0 the ref frame and frag_id1 the src
+  frame; lines 101-102 and 124 build transform = [rotation | translation] from
+  metadata['rotation'] and metadata['translation'] unchanged; the docstring at line 71 states
+  ref_points = src_points @ rotation.T + translation; line 128 draws the ground-truth
+  correspondences with get_correspondences(ref_points, src_points, transform, radius), which
+  (geotransformer/utils/registration.py) moves src_points with apply_transform
+  (geotransformer/utils/pointcloud.py lines 43-46: points @ rotation.T + translation) and matches
+  them to ref_points. So (rotation, translation) maps pcd1 (src) into pcd0's (ref) frame. Its
+  3DMatch lists name the lower fragment number first (frag_id0 0, frag_id1 6 in
+  7-scenes-redkitchen); so does this fixture: ref = cloud_bin_i, src = cloud_bin_j, i < j.
+
+  The transform comes from the poses the fixture wrote, not from the pairs the code lists:
+  x_scene = P_src x_src = P_ref x_ref, so x_ref = P_ref^-1 P_src x_src.
+  """
+  ref_to_scene, src_to_scene = (_fragment_pose(root, scene, name) for name in (ref, src))
+  src_to_ref = np.linalg.inv(ref_to_scene) @ src_to_scene
+  return {"pcd0": f"train/{scene}/{ref}.pth", "pcd1": f"train/{scene}/{src}.pth",
+          "rotation": src_to_ref[:3, :3].copy(), "translation": src_to_ref[:3, 3].copy(),
+          "overlap": np.float64(overlap), "scene_name": scene,
+          "frag_id0": int(ref.split("_")[-1]), "frag_id1": int(src.split("_")[-1])}
+
+
+def _apply_transform(points: np.ndarray, rotation, translation) -> np.ndarray:
+  """GeoTransformer's apply_transform (pointcloud.py lines 43-46)."""
+  return points @ np.asarray(rotation).T + np.asarray(translation)
+
+
 @pytest.fixture(scope="module")
 def layouts(raw, tmp_path_factory):
-  """GeoTransformer's data/3DMatch and Predator's data folder + configs/indoor, same pairs."""
-  _, _, sets = raw
+  """GeoTransformer's data/3DMatch and Predator's data folder + configs/indoor, same fragments."""
+  root, _, sets = raw
   geo = tmp_path_factory.mktemp("geotransformer") / "3DMatch"
   pred = tmp_path_factory.mktemp("predator")
   for split, dataset in sets.items():
@@ -49,13 +94,17 @@ def layouts(raw, tmp_path_factory):
         (folder / scene).mkdir(parents=True, exist_ok=True)
         helpers.legacy_torch_save(folder / scene / f"{name}.pth", points)
     pairs = dataset.pairs
-    # GeoTransformer: pcd0 = pcd1 @ R.T + t, so pcd1 is our source.
-    listing = [{"pcd0": f"train/{p.scene}/{p.target}.pth",
-                "pcd1": f"train/{p.scene}/{p.source}.pth",
-                "rotation": p.transform[:3, :3].copy(), "translation": p.transform[:3, 3].copy(),
-                "overlap": np.float64(p.overlap), "scene_name": p.scene,
-                "frag_id0": int(p.target.split("_")[-1]), "frag_id1": int(p.source.split("_")[-1])}
-               for p in pairs]
+    # The overlapping fragment pairs, each listed lower number first (GeoTransformer's ref).
+    listed = sorted((p.scene, *sorted((p.source, p.target), key=lambda n: int(n.split("_")[-1])),
+                     p.overlap) for p in pairs)
+    listing = [geotransformer_entry(root, scene, ref, src, overlap)
+               for scene, ref, src, overlap in listed]
+    for entry in listing:  # the listing holds as GeoTransformer defines it: ref = src @ R.T + t
+      load = lambda key: dataset.load_points((entry["scene_name"], pathlib.PurePosixPath(
+          entry[key]).stem))
+      ref, src = load("pcd0"), load("pcd1")
+      moved = _apply_transform(src, entry["rotation"], entry["translation"])
+      assert np.mean(_nearest_distance(ref, moved) < 0.03) > 0.3, entry["pcd1"]
     (geo / "metadata").mkdir(parents=True, exist_ok=True)
     with open(geo / "metadata" / f"{split}.pkl", "wb") as f:
       pickle.dump(listing, f)
@@ -78,21 +127,57 @@ def test_both_layouts_list_the_raw_pairs_with_their_transforms(raw, layouts):
     from_pred = predator.PredatorPairs(pred / "data", split, metadata=str(
         pred / "configs" / "indoor" / "train_info.pkl"))
     assert (from_geo.layout, from_pred.layout) == ("geotransformer", "predator")
+    # Predator's list is the raw pairs (cloud_bin_i -> cloud_bin_j); GeoTransformer's lists each
+    # the other way round: its src, pcd1 = cloud_bin_j, is mapped into pcd0 = cloud_bin_i.
+    assert [p.name for p in from_pred.pairs] == [p.name for p in sets[split].pairs]
+    for ours, truth in zip(from_pred.pairs, sets[split].pairs):
+      np.testing.assert_allclose(ours.transform, truth.transform, atol=1e-12)
+    raw_pairs = {(p.scene, p.source, p.target): p for p in sets[split].pairs}
+    assert sorted((p.scene, p.target, p.source) for p in from_geo.pairs) == sorted(raw_pairs)
+    for ours in from_geo.pairs:
+      truth = raw_pairs[(ours.scene, ours.target, ours.source)]
+      np.testing.assert_allclose(ours.transform, np.linalg.inv(truth.transform), atol=1e-12)
     for dataset in (from_geo, from_pred):
-      assert [p.name for p in dataset.pairs] == [p.name for p in sets[split].pairs]
-      for ours, truth in zip(dataset.pairs, sets[split].pairs):
-        np.testing.assert_allclose(ours.transform, truth.transform, atol=1e-12)
       key = dataset.pairs[0].source_key
       np.testing.assert_allclose(dataset.load_points(key), sets[split].load_points(key), atol=1e-6)
 
 
-def test_predator_batches_equal_the_raw_layouts_batches(raw, layouts):
+def test_geotransformer_positives_correspond_under_the_listed_transform(raw, layouts):
+  """Anchors come from pcd1 (src), positives from pcd0 (ref), and they coincide under the listed
+  (rotation, translation) as GeoTransformer's loader applies it, not under its inverse."""
   _, _, sets = raw
   geo, _ = layouts
+  with open(geo / "metadata" / "train.pkl", "rb") as f:
+    listing = pickle.load(f)
+  dataset = predator.PredatorPairs(geo, "train")
+  assert len(dataset.pairs) == len(listing)  # every fixture pair is above 30 % overlap
+  batches = data_lib.PatchBatches(dataset, TINY_PRESET, batch_size=4, pairs_per_batch=1, seed=0,
+                                  rotation="none")
+  radius = batches.positive_radius
+  for step in range(3):
+    [index] = batches.pairs_of_step(step)
+    entry, batch = listing[index], batches.batch(step)
+    cloud = lambda key: sets["train"].load_points((entry["scene_name"], pathlib.PurePosixPath(
+        entry[key]).stem))
+    anchors, positives = batch["anchor_keypoints"], batch["positive_keypoints"]
+    assert _nearest_distance(anchors, cloud("pcd1")).max() < 1e-5, entry  # points of src
+    assert _nearest_distance(positives, cloud("pcd0")).max() < 1e-5, entry  # points of ref
+    rotation, translation = entry["rotation"], entry["translation"]
+    moved = _apply_transform(anchors, rotation, translation)
+    assert np.linalg.norm(moved - positives, axis=1).max() < radius, entry
+    # The inverse transform (what reading pcd0 -> pcd1 would take) puts them decimetres apart.
+    inverse = _apply_transform(anchors, rotation.T, -rotation.T @ translation)
+    assert np.linalg.norm(inverse - positives, axis=1).min() > 3 * radius, entry
+
+
+def test_predator_batches_equal_the_raw_layouts_batches(raw, layouts):
+  _, _, sets = raw
+  _, pred = layouts
   make = lambda dataset: data_lib.PatchBatches(dataset, TINY_PRESET, batch_size=4,
                                                pairs_per_batch=2, seed=3)
-  chex.assert_trees_all_close(make(predator.PredatorPairs(geo, "train")).batch(1),
-                              make(sets["train"]).batch(1), atol=1e-6)
+  from_pred = predator.PredatorPairs(pred / "data", "train", metadata=str(
+      pred / "configs" / "indoor" / "train_info.pkl"))
+  chex.assert_trees_all_close(make(from_pred).batch(1), make(sets["train"]).batch(1), atol=1e-6)
 
 
 def test_min_overlap_filters_the_listed_pairs(layouts):
