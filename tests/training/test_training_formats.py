@@ -81,6 +81,11 @@ def _apply_transform(points: np.ndarray, rotation, translation) -> np.ndarray:
   return points @ np.asarray(rotation).T + np.asarray(translation)
 
 
+def _listed_cloud(dataset, entry: dict, key: str) -> np.ndarray:
+  """The raw fragment a GeoTransformer entry names under `key` ('pcd0' or 'pcd1')."""
+  return dataset.load_points((entry["scene_name"], pathlib.PurePosixPath(entry[key]).stem))
+
+
 @pytest.fixture(scope="module")
 def layouts(raw, tmp_path_factory):
   """GeoTransformer's data/3DMatch and Predator's data folder + configs/indoor, same fragments."""
@@ -100,9 +105,7 @@ def layouts(raw, tmp_path_factory):
     listing = [geotransformer_entry(root, scene, ref, src, overlap)
                for scene, ref, src, overlap in listed]
     for entry in listing:  # the listing holds as GeoTransformer defines it: ref = src @ R.T + t
-      load = lambda key: dataset.load_points((entry["scene_name"], pathlib.PurePosixPath(
-          entry[key]).stem))
-      ref, src = load("pcd0"), load("pcd1")
+      ref, src = (_listed_cloud(dataset, entry, key) for key in ("pcd0", "pcd1"))
       moved = _apply_transform(src, entry["rotation"], entry["translation"])
       assert np.mean(_nearest_distance(ref, moved) < 0.03) > 0.3, entry["pcd1"]
     (geo / "metadata").mkdir(parents=True, exist_ok=True)
@@ -157,11 +160,10 @@ def test_geotransformer_positives_correspond_under_the_listed_transform(raw, lay
   for step in range(3):
     [index] = batches.pairs_of_step(step)
     entry, batch = listing[index], batches.batch(step)
-    cloud = lambda key: sets["train"].load_points((entry["scene_name"], pathlib.PurePosixPath(
-        entry[key]).stem))
     anchors, positives = batch["anchor_keypoints"], batch["positive_keypoints"]
-    assert _nearest_distance(anchors, cloud("pcd1")).max() < 1e-5, entry  # points of src
-    assert _nearest_distance(positives, cloud("pcd0")).max() < 1e-5, entry  # points of ref
+    src, ref = (_listed_cloud(sets["train"], entry, key) for key in ("pcd1", "pcd0"))
+    assert _nearest_distance(anchors, src).max() < 1e-5, entry  # anchors are points of src
+    assert _nearest_distance(positives, ref).max() < 1e-5, entry  # positives of ref
     rotation, translation = entry["rotation"], entry["translation"]
     moved = _apply_transform(anchors, rotation, translation)
     assert np.linalg.norm(moved - positives, axis=1).max() < radius, entry
