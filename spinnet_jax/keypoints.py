@@ -29,8 +29,10 @@ import numpy as np
 from spinnet_jax.errors import InputError
 
 METHODS = ("random", "voxel", "fps")
-SPEC_HELP = ("random:COUNT, voxel:VOXEL_SIZE:COUNT (metres), fps:COUNT, or a file of keypoint "
-             "indices (one integer a line) or coordinates (x y z a line; .txt, .npy)")
+SPEC_HELP = ("random:COUNT, voxel:VOXEL_SIZE:COUNT (metres), fps:COUNT, adaptive:START:CAP "
+             "(registration: random keypoints, doubled from START up to CAP until the verdict "
+             "calls the result likely correct), or a file of keypoint indices (one integer a "
+             "line) or coordinates (x y z a line; .txt, .npy)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,13 +43,25 @@ class KeypointSpec:
   count: int = 0
   voxel_size: Optional[float] = None
   path: Optional[str] = None
+  start: int = 0  # "adaptive": the first round's count (`count` is the cap)
 
   def sample(self, points: np.ndarray, *, seed: int = 0) -> np.ndarray:
-    """The keypoints of `points` this spec names."""
+    """The keypoints of `points` this spec names ("adaptive": all `count` it may use)."""
     if self.method == "file":
       return read_keypoint_file(self.path, points)
-    return sample_keypoints(points, self.count, self.method, seed=seed,
-                            voxel_size=self.voxel_size)
+    method = "random" if self.method == "adaptive" else self.method
+    return sample_keypoints(points, self.count, method, seed=seed, voxel_size=self.voxel_size)
+
+  @property
+  def rounds(self) -> tuple[int, ...]:
+    """The counts an adaptive registration tries: start, doubled, ..., the cap (else `count`)."""
+    if self.method != "adaptive":
+      return (self.count,)
+    counts, k = [], self.start
+    while k < self.count:
+      counts.append(k)
+      k *= 2
+    return tuple(counts + [self.count])
 
   @property
   def order(self) -> str:
@@ -55,6 +69,8 @@ class KeypointSpec:
     two specs of one order name prefixes of the same sequence (`random:250` of `random:1000`)."""
     if self.method == "file":
       return f"file:{self.path}"
+    if self.method == "adaptive":
+      return "random"  # the rounds are prefixes of one random order
     return f"voxel:{self.voxel_size:.9g}" if self.method == "voxel" else self.method
 
   def __str__(self) -> str:
@@ -62,6 +78,8 @@ class KeypointSpec:
       return str(self.path)
     if self.method == "voxel":
       return f"voxel:{self.voxel_size:g}:{self.count}"
+    if self.method == "adaptive":
+      return f"adaptive:{self.start}:{self.count}"
     return f"{self.method}:{self.count}"
 
 
@@ -176,6 +194,15 @@ def parse_spec(spec: str) -> KeypointSpec:
   """
   text = str(spec).strip()
   parts = text.split(":")
+  if parts[0] == "adaptive":
+    try:
+      start, cap = int(parts[1]), int(parts[2])
+      if len(parts) != 3 or not 3 <= start <= cap:
+        raise ValueError
+    except (ValueError, IndexError):
+      raise InputError(f"Cannot read keypoints {text!r}: adaptive keypoints are "
+                       "adaptive:START:CAP with 3 <= START <= CAP, e.g. adaptive:250:2000.") from None
+    return KeypointSpec("adaptive", cap, start=start)
   if parts[0] in METHODS:
     try:
       if parts[0] == "voxel":

@@ -103,12 +103,13 @@ class Describer:
     self.preset = self.model.preset
     self.voxel = self.preset.support_radius / 12  # 2.5 cm at 3DMatch's radius
     self.batch_size, self.precision = batch_size, precision
-    self.cache, self._backend = None, None
-    if cache_dir is not None:
-      from spinnet_jax.storage import backends  # pylint: disable=g-import-not-at-top
-      from spinnet_jax.storage import descriptor_cache  # pylint: disable=g-import-not-at-top
-      self.cache = descriptor_cache.DescriptorCache(cache_dir)
-      self._backend = backends.spinnet_backend(self.model, batch_size=batch_size,
+    self.patches_described = 0  # patches this describer computed (cache hits and prefixes: 0)
+    from spinnet_jax.storage import backends  # pylint: disable=g-import-not-at-top
+    from spinnet_jax.storage import descriptor_cache  # pylint: disable=g-import-not-at-top
+    # On disk with cache_dir (evaluate.py's entries), else in memory: either way a cloud asked
+    # for more keypoints of the same order describes only the new ones.
+    self.cache = descriptor_cache.DescriptorCache(cache_dir, memory=cache_dir is None)
+    self._backend = backends.spinnet_backend(self.model, batch_size=batch_size,
                                              precision=precision)
 
   def __call__(self, points: np.ndarray, keypoints: np.ndarray, seed: int,
@@ -120,19 +121,16 @@ class Describer:
     describe = lambda p, k, s: np.asarray(api.describe(
         p, k, model=self.model, seed=s, sensor=sensor, batch_size=self.batch_size,
         precision=self.precision))
-    cached = False
-    if self.cache is None:
-      descriptors = describe(points, keypoints, seed)
-    else:
-      from spinnet_jax.storage import backends  # pylint: disable=g-import-not-at-top
-      # The sensor changes the descriptors, so it is part of the cache key (none: evaluate.py's).
-      where = "" if not np.any(sensor) else "|sensor=" + ",".join(f"{v:.9g}" for v in sensor)
-      backend = backends.DescriptorBackend(
-          identity=self._backend.identity + where, describe=describe, name="spinnet",
-          preset=self.preset, precision=self.precision)
-      hits = self.cache.hits
-      descriptors = self.cache.get_or_compute(backend, points, keypoints, seed, order=order)
-      cached = self.cache.hits > hits
+    from spinnet_jax.storage import backends  # pylint: disable=g-import-not-at-top
+    # The sensor changes the descriptors, so it is part of the cache key (none: evaluate.py's).
+    where = "" if not np.any(sensor) else "|sensor=" + ",".join(f"{v:.9g}" for v in sensor)
+    backend = backends.DescriptorBackend(
+        identity=self._backend.identity + where, describe=describe, name="spinnet",
+        preset=self.preset, precision=self.precision)
+    hits, described = self.cache.hits, self.cache.described
+    descriptors = self.cache.get_or_compute(backend, points, keypoints, seed, order=order)
+    cached = self.cache.hits > hits
+    self.patches_described += self.cache.described - described
     return DescribedCloud(points, keypoints, descriptors, self.downsample(points),
                           time.perf_counter() - start, cached)
 

@@ -116,9 +116,11 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
     target: (M, 3) cloud that stays.
     model: preset name, weights/checkpoint path or loaded model (see `spinnet_jax.describe`).
     keypoints: a spec ("random:1000", the default, "voxel:0.05:1000", "fps:1000"; see
-      `spinnet_jax.sample_keypoints`), "SOURCE_FILE,TARGET_FILE" (indices or coordinates), or a
-      pair of (K, 3) arrays. With `descriptors`, a spec takes the first rows of the files
-      (default: every stored keypoint).
+      `spinnet_jax.sample_keypoints`), "adaptive:START:CAP" (random keypoints in rounds: START a
+      cloud, doubled, describing only the new ones, until the verdict calls the result likely
+      correct or CAP is reached; `keypoint_rounds` and `patches_described` say what it took),
+      "SOURCE_FILE,TARGET_FILE" (indices or coordinates), or a pair of (K, 3) arrays. With
+      `descriptors`, a spec takes the first rows of the files (default: every stored keypoint).
     sensor: each cloud's sensor position in its own frame (None: the origin); one (x, y, z) for
       both, or a pair. Scans far from their frame's origin need it (see `describe`).
     seed: seeds keypoints, patches and RANSAC; each cloud draws with a seed made of this one and
@@ -150,9 +152,19 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
   """
   _icp_method(icp)
   estimation.check_estimator(estimator)
+  source, target = np.asarray(source), np.asarray(target)
+  if descriptors is None and clouds_lib.keypoint_order(
+      DEFAULT_KEYPOINTS if keypoints is None else keypoints) is not None:
+    # A sampling spec (adaptive ones included): the clouds' own keypoints, as register_many draws.
+    sensor_source, sensor_target = clouds_lib.sensors(sensor)
+    pair = CloudSet({"source": source, "target": target}, model=model, keypoints=keypoints,
+                    sensors={"source": sensor_source, "target": sensor_target}, seed=seed,
+                    preset=preset, batch_size=batch_size, precision=precision,
+                    cache_dir=cache_dir)
+    return pair.align("source", "target", icp=icp, ransac_iterations=ransac_iterations,
+                      estimator=estimator)
   describer = clouds_lib.Describer(model, preset=preset, batch_size=batch_size, precision=precision,
                          cache_dir=cache_dir)
-  source, target = np.asarray(source), np.asarray(target)
   if descriptors is not None:
     if isinstance(descriptors, dict):
       descriptors = tuple(descriptors.values())
@@ -235,15 +247,11 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
   described = CloudSet(named, model=model, keypoints=keypoints, sensors=sensors, seed=seed,
                        preset=preset, batch_size=batch_size, precision=precision,
                        cache_dir=cache_dir, descriptors=descriptors)
-  describer, get = described.describer, described.get
-
   results, pose = [], np.eye(4)
   for source_name, target_name in pairs:
     try:
-      (source, s_seconds), (target, t_seconds) = get(source_name), get(target_name)
-      result = _align(source, target, preset=describer.preset, seed=seed, icp=icp,
-                      ransac_iterations=ransac_iterations, estimator=estimator)
-      result.timings.update(describe_source=s_seconds, describe_target=t_seconds)
+      result = described.align(source_name, target_name, icp=icp,
+                               ransac_iterations=ransac_iterations, estimator=estimator)
       error = None
     except RegistrationError as e:
       result, error = None, str(e)
@@ -255,7 +263,8 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
       logger.info("%s -> %s: %s", source_name, target_name, result.verdict.line())
     else:
       logger.warning("%s -> %s: failed: %s", source_name, target_name, error)
-  logger.info("%d pairs from %d clouds, each described once.", len(pairs), len(described.done))
+  logger.info("%d pairs from %d clouds, each described once (%d patches).", len(pairs),
+              len(described._points), described.describer.patches_described)
   return results
 
 
@@ -282,27 +291,64 @@ class CloudSet:
     self.spec = clouds_lib.keypoint_spec(DEFAULT_KEYPOINTS if keypoints is None else keypoints)
     self.describer = clouds_lib.Describer(model, preset=preset, batch_size=batch_size,
                                           precision=precision, cache_dir=cache_dir)
-    self.done: dict[str, DescribedCloud] = {}
+    self.done: dict[tuple[str, int], DescribedCloud] = {}
+    self._points: dict[str, np.ndarray] = {}
+    self._keypoints: dict[str, np.ndarray] = {}
 
-  def get(self, name: str) -> tuple[DescribedCloud, float]:
-    """(the described cloud, seconds spent now: 0 when described before)."""
+  def points(self, name: str) -> np.ndarray:
     from spinnet_jax.storage import io  # pylint: disable=g-import-not-at-top
-    if name in self.done:
-      return self.done[name], 0.0
-    cloud = self.named[name]
-    points = np.asarray(io.read_point_cloud(cloud) if isinstance(cloud, (str, bytes)) or
-                        hasattr(cloud, "__fspath__") else cloud)
+    if name not in self._points:
+      cloud = self.named[name]
+      self._points[name] = np.asarray(io.read_point_cloud(cloud) if isinstance(
+          cloud, (str, bytes)) or hasattr(cloud, "__fspath__") else cloud)
+    return self._points[name]
+
+  def get(self, name: str, count: Optional[int] = None) -> tuple[DescribedCloud, float]:
+    """(the cloud described at `count` keypoints (default the spec's; an adaptive spec's first
+    round), seconds spent now: 0 when it held them)."""
+    count = self.spec.rounds[0] if count is None else count
+    if (name, count) in self.done:
+      return self.done[name, count], 0.0
+    points = self.points(name)
     if self.descriptors and name in self.descriptors:
-      self.done[name] = self.describer.stored(points, self.descriptors[name], self.keypoints,
-                                              self.seed)
-      return self.done[name], self.done[name].seconds
+      self.done[name, count] = self.describer.stored(points, self.descriptors[name],
+                                                     self.keypoints, self.seed)
+      return self.done[name, count], self.done[name, count].seconds
     seed_of_cloud = cloud_seed(self.seed, points)
+    if name not in self._keypoints:
+      self._keypoints[name] = self.spec.sample(points, seed=seed_of_cloud)
     sensor = (np.zeros(3) if not self.sensors or name not in self.sensors else
               np.asarray(self.sensors[name], np.float64))
-    self.done[name] = self.describer(points, self.spec.sample(points, seed=seed_of_cloud),
-                                     seed_of_cloud, sensor, self.spec.order)
-    logger.info("Described %s once: %d keypoints, %s in %.1f s (%d of %d clouds).", name,
-                len(self.done[name].keypoints),
-                "from the cache" if self.done[name].cached else "computed",
-                self.done[name].seconds, len(self.done), len(self.named))
-    return self.done[name], self.done[name].seconds
+    self.done[name, count] = self.describer(points, self._keypoints[name][:count],
+                                            seed_of_cloud, sensor, self.spec.order)
+    described = self.done[name, count]
+    logger.info("Described %s: %d keypoints, %s in %.1f s.", name, len(described.keypoints),
+                "from the cache" if described.cached else "computed", described.seconds)
+    return described, described.seconds
+
+  def align(self, source: str, target: str, **options) -> Registration:
+    """Registers two of the clouds: once at the spec's count or, for an adaptive spec, in rounds
+    of doubling keypoints until the verdict calls the result likely correct (or the cap).
+
+    Each round describes only the keypoints the clouds do not hold yet (nested keypoints, the
+    describer's cache). The result's `keypoint_rounds` lists the counts tried and
+    `patches_described` the patches a registration of this pair alone describes (both clouds at
+    the last round's count).
+
+    Raises:
+      RegistrationError: the last round found no transform.
+    """
+    rounds, tried, failure = self.spec.rounds, [], None
+    for count in rounds:
+      tried.append(count)
+      (s, s_seconds), (t, t_seconds) = self.get(source, count), self.get(target, count)
+      try:
+        result = _align(s, t, preset=self.describer.preset, seed=self.seed, **options)
+      except RegistrationError as e:
+        result, failure = None, e
+      if result is not None:
+        result.timings.update(describe_source=s_seconds, describe_target=t_seconds)
+        if result.verdict.likely_correct or count == rounds[-1]:
+          return dataclasses.replace(result, keypoint_rounds=tuple(tried),
+                                     patches_described=len(s.keypoints) + len(t.keypoints))
+    raise failure

@@ -93,6 +93,10 @@ class Registration:
       the identity), "num_samples" (drawn), "num_validated" (passed the checkers and scored);
       SC2-PCR "num_seeds" (hypotheses evaluated), "num_inliers".
     inliers: SC2-PCR: (M,) bool, the correspondences within its inlier distance.
+    keypoint_rounds: `register`: the keypoint counts a cloud it tried (one, or an adaptive
+      spec's rounds up to the one returned).
+    patches_described: `register`: the patches a registration of this pair alone describes
+      (both clouds at the last round's count; a cloud described before still counts).
   """
 
   transform: np.ndarray
@@ -109,13 +113,17 @@ class Registration:
   estimator: str = ""
   search: dict = dataclasses.field(default_factory=dict)
   inliers: Optional[np.ndarray] = None
+  keypoint_rounds: tuple = ()
+  patches_described: int = 0
 
   def __repr__(self) -> str:  # the arrays would fill a screen
     parts = [f"estimator={self.estimator!r}", f"fitness={self.fitness:.3f}",
              f"inlier_rmse={self.inlier_rmse:.4f}", f"num_matches={self.num_matches}"]
     if self.source_keypoints is not None and self.target_keypoints is not None:
       parts.append(f"keypoints={len(self.source_keypoints)}/{len(self.target_keypoints)}")
-    parts += [f"{k}={v}" for k, v in self.search.items()]
+    parts += [f"{k}={v}" for k, v in self.search.items() if k != "runner_up"]
+    if len(self.keypoint_rounds) > 1:
+      parts.append(f"rounds={list(self.keypoint_rounds)}")
     if self.verdict is not None:
       parts.append(f"probability={self.verdict.probability:.2f} "
                    f"({'likely correct' if self.verdict.likely_correct else 'LIKELY WRONG'})")

@@ -166,9 +166,8 @@ def reconstruct(clouds, *, model="3dmatch", keypoints=None, sensors=None, seed: 
   registered = []
   for source, target in progress(candidates, desc="registering pairs"):
     try:
-      result = pipeline._align(  # pylint: disable=protected-access
-          described[source], described[target], preset=preset, seed=seed, icp=icp,
-          ransac_iterations=50_000, estimator=estimator)
+      result = cloud_set.align(source, target, icp=icp, ransac_iterations=50_000,
+                               estimator=estimator)
       registered.append((source, target, result, None))
     except RegistrationError as e:
       registered.append((source, target, None, str(e).split(". Check that")[0]))

@@ -155,8 +155,12 @@ class DescriptorCache:
   described (the keypoints passed to the backend), so a caller can say what a run cost.
   """
 
-  def __init__(self, root: Optional[pathlib.Path]):
+  def __init__(self, root: Optional[pathlib.Path], *, memory: bool = False):
+    """`root`: the folder of entries; None with `memory` keeps them in this object (one
+    process's registrations: a cloud described at 250 keypoints grows to 1,000 without
+    describing the 250 again); None without it describes every call anew."""
     self.root = None if root is None else pathlib.Path(root)
+    self._memory = {} if self.root is None and memory else None
     self.hits = 0
     self.extended = 0
     self.recomputed = 0
@@ -203,13 +207,18 @@ class DescriptorCache:
         are their own order (reused only when asked for exactly).
     """
     keypoints = np.asarray(keypoints)
-    if self.root is None:
+    if self.root is None and self._memory is None:
       return self._describe(backend, points, keypoints, seed)
-    path = self.path(backend, points, keypoints, seed, order=order)
+    if self._memory is not None:
+      path = self.key(backend, points, keypoints, seed, order=order)
+      exists = path in self._memory
+    else:
+      path = self.path(backend, points, keypoints, seed, order=order)
+      exists = path.exists()
     stored = None
-    if path.exists():
+    if exists:
       try:
-        stored = self._read(path)
+        stored = self._memory[path] if self._memory is not None else self._read(path)
         held = len(stored["keypoints"])
         common = min(held, len(keypoints))
         if not np.array_equal(stored["keypoints"][:common],
@@ -229,5 +238,9 @@ class DescriptorCache:
       descriptors = np.concatenate([stored["descriptors"], new], axis=0)
     else:
       descriptors = self._describe(backend, points, keypoints, seed)
-    self._write(path, descriptors, keypoints)
+    if self._memory is not None:
+      self._memory[path] = {"keypoints": np.asarray(keypoints, np.float32),
+                            "descriptors": descriptors}
+    else:
+      self._write(path, descriptors, keypoints)
     return descriptors

@@ -183,8 +183,8 @@ def test_the_low_overlap_pair_wrong_outcome_is_reported_likely_wrong():
   assert right.probability > wrong.probability
 
 
-def _fake_registration(transform):
-  judged = verdict.Verdict(0.9, True, 15.0, 0.3, _figures())
+def _fake_registration(transform, probability=0.9):
+  judged = verdict.Verdict(probability, probability >= 0.5, 15.0, 0.3, _figures())
   kp = np.arange(12, dtype=np.float64).reshape(4, 3)
   return pipeline.Registration(transform, 0.6, 0.01, 4, transform, 0.2, kp, kp + 1.0, judged,
                                np.array([[0, 0], [1, 1], [2, 3]]),
@@ -336,3 +336,43 @@ def test_describing_first_registers_as_registering_directly(tmp_path, monkeypatc
     pipeline.register(*clouds, model=model, keypoints="random:60", seed=3, descriptors=files)
   with pytest.raises(ValueError, match="drawn with seed 3"):
     pipeline.register(*clouds, model=model, keypoints="random:25", seed=4, descriptors=files)
+
+
+def test_adaptive_keypoints_double_until_likely_correct_and_describe_no_patch_twice(monkeypatch):
+  """adaptive:START:CAP: rounds of START, 2 START, ... keypoints a cloud, each describing only the
+  new ones, stopping at the first likely-correct verdict; the same result alone and in
+  register_many."""
+  from helpers import (  # pylint: disable=g-import-not-at-top
+      random_model, small_preset, surface_cloud)
+  rng = np.random.default_rng(4)
+  model = random_model(small_preset(points_per_patch=64))
+  clouds = [surface_cloud(rng, 1500, 1.0) for _ in range(3)]
+  described_rows = []
+  real = api.describe
+  monkeypatch.setattr(api, "describe", lambda p, k, **kw: described_rows.append(len(k)) or
+                      real(p, k, **kw))
+  counts = []
+
+  def fake_align(s, t, **k):
+    counts.append(len(s.keypoints))
+    # Likely correct from 40 keypoints a cloud on.
+    return _fake_registration(np.eye(4), probability=0.9 if len(s.keypoints) >= 40 else 0.1)
+
+  monkeypatch.setattr(pipeline, "_align", fake_align)
+  alone = pipeline.register(clouds[0], clouds[1], model=model, keypoints="adaptive:10:80")
+  assert counts == [10, 20, 40] and alone.keypoint_rounds == (10, 20, 40)
+  assert alone.patches_described == 80
+  # 10 + 10 + 20 new patches a cloud: none twice.
+  assert sorted(described_rows) == [10, 10, 10, 10, 20, 20]
+  assert "rounds=[10, 20, 40]" in repr(alone)
+  counts.clear()
+  many = pipeline.register_many(clouds, [(0, 1), (2, 1)], model=model, keypoints="adaptive:10:80")
+  assert [r.registration.keypoint_rounds for r in many] == [(10, 20, 40), (10, 20, 40)]
+  assert many[0].registration.patches_described == alone.patches_described
+  # Never likely correct: every round up to the cap, the last one returned.
+  monkeypatch.setattr(pipeline, "_align", lambda s, t, **k: _fake_registration(
+      np.eye(4), probability=0.1))
+  capped = pipeline.register(clouds[0], clouds[1], model=model, keypoints="adaptive:10:50")
+  assert capped.keypoint_rounds == (10, 20, 40, 50) and capped.patches_described == 100
+  with pytest.raises(ValueError, match="adaptive:START:CAP"):
+    pipeline.register(clouds[0], clouds[1], model=model, keypoints="adaptive:300:200")
