@@ -219,6 +219,11 @@ def main() -> None:
   print(f"\nlikely correct from probability {threshold:.2f}"
         f"{' (--threshold)' if args.threshold is not None else f' (held-out precision >= {args.precision} over all)'}\n")
   print("\n".join(report(samples, p, threshold)))
+  overall = _rates(y, p, threshold)
+  per_count = {str(count): {k: round(v, 3) for k, v in _rates(
+      y[mask], p[mask], threshold).items() if k in ("precision", "recall")}
+      for count in sorted({s["keypoints"] for s in samples})
+      for mask in [np.array([s["keypoints"] == count for s in samples])]}
   x, y = _arrays(samples, features)
   labelled = "ICP-refined transform" if args.labels == "refined" else "estimate"
   model = {"features": list(features), **verdict.fit_logistic(x, y, l2=args.l2),
@@ -234,6 +239,9 @@ def main() -> None:
                        f"of the {labelled}",
                "threshold_rule": (f"held-out precision >= {args.precision}"
                                   if args.threshold is None else "given"),
+               # Leave-one-scene-out, at the stored threshold (README and docs cite these).
+               "held_out": {"precision": round(overall["precision"], 3),
+                            "recall": round(overall["recall"], 3), "per_count": per_count},
                "scenes": scenes, "script": "benchmarks/registration/fit_verdict.py"}}
   for name, w in zip(features, model["weights"]):
     print(f"  {name:>32}: {w:+.3f}")

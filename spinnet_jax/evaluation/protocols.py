@@ -129,6 +129,9 @@ class Protocol:
       keypoint's nearest target descriptor and each target keypoint's nearest source one, its
       distances scaled from 0.10 m at radius 0.30 m;
       the default protocol only).
+    keypoint_rounds: adaptive keypoints (`adaptive:START:CAP`): the counts a pair tries, each
+      the first keypoints of its fragments, until the verdict calls it likely correct (empty:
+      one round with every keypoint).
     refine_ground_truth: refine KITTI-style ground truth with the KITTI script's ICP where the
       data set has no refined transform of its own (`spinnet_jax.registration.ground_truth`).
     keypoints_with_replacement: draw sampled keypoints with replacement (KITTI script; data
@@ -162,6 +165,7 @@ class Protocol:
   refine_ground_truth: bool = False
   keypoints_with_replacement: bool = False
   shared_subsets: bool = False
+  keypoint_rounds: tuple = ()
 
   def __post_init__(self):
     for field, allowed in (("ir_pairs", ("all", "matched")),
@@ -194,6 +198,10 @@ class Protocol:
     subsets = "; keypoint-file subsets shared per pair" if self.shared_subsets else ""
     count = ("every keypoint of each file" if self.num_keypoints is None else
              f"{self.num_keypoints} per fragment")
+    if self.keypoint_rounds:
+      count = (f"adaptive: rounds of {', '.join(map(str, self.keypoint_rounds))} per fragment "
+               "(the first keypoints of each), the next round only where the verdict is not "
+               "'likely correct'")
     out = [f"Protocol '{self.name}': {data['dataset']} ({data['num_pairs']} pairs, "
            f"{len(data['scenes'])} scenes)",
            f"  descriptor: {backend.identity}",
@@ -242,7 +250,7 @@ class Protocol:
 def make_protocol(name: str, dataset, preset=None, *, num_keypoints: Optional[int] = 5000,
                   seed: int = 0, tau_1: float = metrics.TAU_1, tau_2: float = metrics.TAU_2,
                   register: bool = True, ransac_iterations: Optional[int] = None,
-                  estimator: str = "ransac") -> Protocol:
+                  estimator: str = "ransac", keypoint_rounds: tuple = ()) -> Protocol:
   """The named protocol for `dataset`.
 
   Args:
@@ -269,7 +277,11 @@ def make_protocol(name: str, dataset, preset=None, *, num_keypoints: Optional[in
   if estimator != "ransac" and name == "published":
     raise InputError("--protocol published runs the official scripts' RANSAC; --estimator sc2 "
                      "needs --protocol default.")
+  if keypoint_rounds and name == "published":
+    raise InputError("adaptive keypoints need the verdict of --protocol default's registration; "
+                     "the published protocol describes a fixed count.")
   common = dict(name=name, num_keypoints=num_keypoints, seed=seed, tau_1=tau_1, tau_2=tau_2,
+                keypoint_rounds=tuple(keypoint_rounds),
                 register=register)
   # The scripts' RANSACConvergenceCriteria(50000, 1000) under open3d 0.10/0.11.
   published = dict(ransac_iterations=50_000, ransac_validations=1000, ransac_confidence=1.0,

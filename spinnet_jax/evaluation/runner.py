@@ -125,6 +125,24 @@ def evaluate_pair(pair, described: dict, protocol: Protocol, criterion: str,
   success thresholds, from what the registration itself sees.
   """
   src_kp, src_desc, tgt_kp, tgt_desc, truth, moved = _pair_keypoints(pair, described, protocol)
+  rounds = protocol.keypoint_rounds or (max(len(src_kp), len(tgt_kp)),)
+  for count in rounds:
+    # Adaptive keypoints (register's adaptive:START:CAP): the first `count` of each fragment's
+    # nested keypoints, doubled until the verdict calls the result likely correct.
+    row, residuals = _evaluate_prefix(pair, src_kp[:count], src_desc[:count], tgt_kp[:count],
+                                      tgt_desc[:count], truth, moved, protocol, criterion,
+                                      clouds, preset)
+    if row.get("verdict_likely_correct") or count == rounds[-1]:
+      break
+  if protocol.keypoint_rounds:
+    row.update(keypoint_rounds=[k for k in rounds if k <= count],
+               patches_described=int(min(count, len(src_kp)) + min(count, len(tgt_kp))))
+  return row, residuals
+
+
+def _evaluate_prefix(pair, src_kp, src_desc, tgt_kp, tgt_desc, truth, moved, protocol, criterion,
+                     clouds, preset) -> tuple[dict, np.ndarray]:
+  """`evaluate_pair` on these keypoints (and descriptors) of the source and target."""
   matches = metrics.mutual_nearest_neighbours(src_desc, tgt_desc)
   residuals = metrics.match_residuals(src_kp, tgt_kp, matches, truth)
   row = {"scene": pair.scene, "source": pair.source, "target": pair.target,
