@@ -3,7 +3,10 @@
 One entry point, `read_point_cloud(path)`, turns every format the SpinNet ecosystem ships into an
 (N, 3) float64 array in the file's own units: `.ply`/`.pcd` (and the other formats open3d reads),
 `.npz` with a `points` array, `.npy`, Predator's `.pth` (a legacy torch pickle of one numpy array,
-read here without torch through a restricted unpickler) and KITTI Velodyne `.bin` (N x 4 float32).
+read here without torch through a restricted unpickler), KITTI Velodyne `.bin` (N x 4 float32) and
+LAS/LAZ (`.las`/`.laz`, through the optional laspy extra: `pip install "spinnet-jax[las]"`).
+`read_file_unit(path)` says which linear unit a LAS/LAZ header's coordinate reference system
+names (`UNITS` lists the ones with a short name, such as `spinnet-register --units` takes).
 Failures say what was wrong with which file: missing, empty, or not a point cloud at all. A
 `.ply`/`.pcd` whose header declares more points than the file holds (a cut-off copy, which open3d
 would fill with zeros) and a `.bin` whose records are implausible for KITTI's layout are errors.
@@ -12,11 +15,13 @@ Rigid transforms (4x4 text matrices, as `spinnet-register --out` writes them) li
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import pathlib
 import pickle
-from typing import Union
+import re
+from typing import Optional, Union
 
 import numpy as np
 
@@ -27,7 +32,16 @@ logger = logging.getLogger(__name__)
 PathLike = Union[str, os.PathLike]
 
 _OPEN3D_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts")
-SUPPORTED_SUFFIXES = _OPEN3D_SUFFIXES + (".npz", ".npy", ".pth", ".bin")
+_LAS_SUFFIXES = (".las", ".laz")
+SUPPORTED_SUFFIXES = _OPEN3D_SUFFIXES + (".npz", ".npy", ".pth", ".bin") + _LAS_SUFFIXES
+# What a user without the optional extra is told to run.
+LAS_EXTRA_HINT = 'pip install "spinnet-jax[las]"'
+
+# Linear units with a short name (`--units`): metres per unit. The international foot is exactly
+# 0.3048 m; the US survey foot (many US State Plane systems) is 1200/3937 m, 2 ppm longer.
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "ft": 0.3048, "us-ft": 1200 / 3937}
+UNIT_NAMES = {"m": "metres", "cm": "centimetres", "mm": "millimetres", "ft": "feet",
+              "us-ft": "US survey feet"}
 
 
 class PointCloudError(InputError):
@@ -42,14 +56,18 @@ def read_point_cloud(path: PathLike) -> np.ndarray:
 
   Args:
     path: a `.ply`, `.pcd` (or `.xyz`/`.pts`), `.npz` (array `points`, or its only array),
-      `.npy`, Predator `.pth` or KITTI Velodyne `.bin` file.
+      `.npy`, Predator `.pth`, KITTI Velodyne `.bin` or `.las`/`.laz` file (LAS needs the
+      optional extra, `pip install "spinnet-jax[las]"`; x, y, z with the header's scale and
+      offset applied).
 
   Returns:
-    (N, 3) float64 coordinates, N >= 1, in the file's own units.
+    (N, 3) float64 coordinates, N >= 1, in the file's own units (`read_file_unit` says which,
+    where a LAS/LAZ header names them).
 
   Raises:
     FileNotFoundError: the file does not exist.
-    PointCloudError: the file is empty, holds no points or is not a readable point cloud.
+    PointCloudError: the file is empty, holds no points or is not a readable point cloud (or a
+      .las/.laz without laspy installed).
   """
   path = pathlib.Path(path)
   if not path.exists():
@@ -69,6 +87,8 @@ def read_point_cloud(path: PathLike) -> np.ndarray:
     points = _read_predator_pth(path)
   elif suffix == ".bin":
     points = _read_kitti_bin(path)
+  elif suffix in _LAS_SUFFIXES:
+    points = _read_las(path)
   else:
     raise PointCloudError(f"{path}: unsupported point cloud format {suffix or '(no suffix)'!r}; "
                           f"supported: {', '.join(SUPPORTED_SUFFIXES)}.")
@@ -395,3 +415,190 @@ def _read_kitti_bin(path: pathlib.Path) -> np.ndarray:
         "file is probably another layout (float64, or N x 3 without reflectance); save such "
         "points as .npy or .ply, or convert them to N x 4 float32.")
   return records[:, :3]
+
+
+def _laspy(path: pathlib.Path):
+  """The laspy module, or a one-line error naming the optional extra that provides it."""
+  try:
+    import laspy  # pylint: disable=g-import-not-at-top
+  except ImportError:
+    raise PointCloudError(f"{path}: reading {path.suffix} files needs laspy, an optional extra "
+                          f"of spinnet-jax: {LAS_EXTRA_HINT}") from None
+  return laspy
+
+
+def _open_las(path: pathlib.Path, read_points: bool):
+  laspy = _laspy(path)
+  try:
+    with laspy.open(path) as reader:
+      return reader.read() if read_points else reader.header
+  except laspy.errors.LaspyException as e:
+    if "backend" in str(e).lower():  # a .laz without a LAZ decompressor
+      raise PointCloudError(f"{path}: decompressing .laz needs lazrs (or laszip): "
+                            f"{LAS_EXTRA_HINT} ({e})") from e
+    raise PointCloudError(f"{path} is not a readable LAS/LAZ file ({e}).") from e
+  except (OSError, ValueError, EOFError) as e:
+    raise PointCloudError(f"{path} is not a readable LAS/LAZ file ({type(e).__name__}: "
+                          f"{e}).") from e
+
+
+def _read_las(path: pathlib.Path) -> np.ndarray:
+  las = _open_las(path, read_points=True)
+  # x, y, z (not X, Y, Z): the stored integers with the header's scale and offset applied.
+  return np.column_stack([np.asarray(las.x, np.float64), np.asarray(las.y, np.float64),
+                          np.asarray(las.z, np.float64)])
+
+
+@dataclasses.dataclass(frozen=True)
+class FileUnit:
+  """The linear unit a file's coordinates are in, and where that was read.
+
+  Attributes:
+    name: a key of `UNITS` ("m", "ft", "us-ft", ...), or the CRS's own name for any other unit.
+    metres: metres per unit (the factor that turns the file's coordinates into metres).
+    source: where it was read, for a log line ("its WKT CRS record 'NAD83 / ...'").
+  """
+
+  name: str
+  metres: float
+  source: str
+
+
+def read_file_unit(path: PathLike) -> Optional[FileUnit]:
+  """The linear unit a LAS/LAZ header's coordinate reference system names, else None.
+
+  Read from the header only (no points): with pyproj installed, through laspy's
+  `header.parse_crs()`; otherwise from the WKT CRS record's text (its projected and vertical
+  systems' UNIT) or the GeoTIFF keys' ProjLinearUnitsGeoKey and VerticalUnitsGeoKey. Nothing is
+  guessed: None for other formats, a header without a CRS, a geographic CRS (x, y in degrees), a
+  CRS whose unit only pyproj could look up, or x, y and z in different units (logged).
+
+  Raises:
+    PointCloudError: a .las/.laz without laspy installed, or an unreadable one.
+  """
+  path = pathlib.Path(path)
+  if path.suffix.lower() not in _LAS_SUFFIXES:
+    return None
+  return las_header_unit(_open_las(path, read_points=False), path)
+
+
+# GeoTIFF keys (GeoTIFF 1.1, OGC 19-008r4) and the EPSG codes of the units with a short name.
+_GEOKEY_MODEL_TYPE, _GEOKEY_PROJECTED_CRS = 1024, 3072
+_GEOKEY_LINEAR_UNITS, _GEOKEY_VERTICAL_UNITS = 3076, 4099
+_EPSG_UNITS = {9001: "m", 9002: "ft", 9003: "us-ft", 1025: "mm", 1033: "cm"}
+# Substrings of angular unit names (a geographic CRS: x, y in degrees).
+_ANGULAR = ("degree", "radian", "grad", "gon", "arc")
+
+
+def las_header_unit(header, path: PathLike = "LAS file") -> Optional[FileUnit]:
+  """`read_file_unit` of a laspy header (anything with `vlrs`, `evlrs` and `parse_crs()`)."""
+  records = list(getattr(header, "vlrs", None) or []) + list(getattr(header, "evlrs", None) or [])
+  wkt = [r.string for r in records if type(r).__name__ == "WktCoordinateSystemVlr"
+         and getattr(r, "string", "")]
+  geokeys = {k.id: k.value_offset for r in records if type(r).__name__ == "GeoKeyDirectoryVlr"
+             for k in r.geo_keys if k.tiff_tag_location == 0}
+  vertical = _EPSG_UNITS.get(geokeys.get(_GEOKEY_VERTICAL_UNITS))
+  found = []  # (source, [(unit name, metres per unit) of each linear axis])
+  try:
+    crs = header.parse_crs()
+  except ImportError:  # no pyproj: read the records' text below
+    crs = None
+  except Exception as e:  # pylint: disable=broad-except  (pyproj's errors on a bad CRS)
+    logger.info("%s: its CRS could not be parsed (%s); reading the records' text.", path, e)
+    crs = None
+  if crs is not None:
+    axes = [(a.unit_name, float(a.unit_conversion_factor)) for a in crs.axis_info]
+    if any(word in name.lower() for name, _ in axes for word in _ANGULAR):
+      logger.info("%s: its CRS %r is geographic (x, y in degrees): no linear unit to use.", path,
+                  crs.name)
+      return None
+    found.append((f"its CRS {crs.name!r} (pyproj)", axes))
+  if not found and wkt:
+    if _wkt_is_geographic(wkt[0]):
+      logger.info("%s: its WKT CRS is geographic (x, y in degrees): no linear unit to use.", path)
+      return None
+    if _wkt_units(wkt[0]):
+      found.append((f"its WKT CRS record {_wkt_name(wkt[0])!r}", _wkt_units(wkt[0])))
+  if not found and geokeys:
+    if geokeys.get(_GEOKEY_MODEL_TYPE) == 2:
+      logger.info("%s: its GeoTIFF keys name a geographic CRS (x, y in degrees): no linear unit "
+                  "to use.", path)
+      return None
+    code = geokeys.get(_GEOKEY_LINEAR_UNITS)
+    if code in _EPSG_UNITS:
+      found.append((f"its GeoTIFF ProjLinearUnitsGeoKey ({code})",
+                    [(_EPSG_UNITS[code], UNITS[_EPSG_UNITS[code]])]))
+    elif code is not None or _GEOKEY_PROJECTED_CRS in geokeys:
+      what = (f"unit code {code}" if code is not None else
+              f"EPSG:{geokeys[_GEOKEY_PROJECTED_CRS]}, whose unit only pyproj can look up")
+      logger.info("%s: its GeoTIFF keys name %s: not guessing its unit (pip install pyproj, or "
+                  "give the unit).", path, what)
+  if not found or not found[0][1]:
+    return None
+  source, axes = found[0]
+  if vertical is not None:
+    axes = axes + [(vertical, UNITS[vertical])]
+  factors = {round(metres, 12) for _, metres in axes}
+  if len(factors) > 1:
+    logger.warning("%s: %s gives the axes different units (%s); one scale cannot convert them: "
+                   "convert the file, or give the unit.", path, source,
+                   ", ".join(dict.fromkeys(name for name, _ in axes)))
+    return None
+  name, metres = axes[0]
+  key = unit_key(metres)
+  return FileUnit(key or name, UNITS[key] if key else metres, source)
+
+
+def unit_key(metres: float) -> Optional[str]:
+  """The key of `UNITS` with this many metres per unit (to 1e-8: feet and US feet differ by
+  2e-6), or None."""
+  return next((key for key, value in UNITS.items() if abs(metres / value - 1) < 1e-8), None)
+
+
+# WKT groups whose units are not the coordinate axes': the geodetic base (angles, the ellipsoid's
+# metres), the projection's parameters (false easting may carry its own unit), datums.
+_WKT_SKIPPED = ("GEOGCS", "GEOGCRS", "GEODCRS", "BASEGEOGCRS", "BASEGEODCRS", "GEOCCS", "DATUM",
+                "VERT_DATUM", "VDATUM", "VERTICALDATUM", "ELLIPSOID", "SPHEROID", "PRIMEM",
+                "PARAMETER", "CONVERSION", "METHOD", "PROJECTION", "USAGE")
+_WKT_UNIT = re.compile(r'(?<![A-Z_])(?:LENGTH)?UNIT\s*[\[(]\s*"([^"]*)"\s*,\s*([-+0-9.eE]+)')
+
+
+def _wkt_group_end(text: str, start: int) -> int:
+  """The index just past the group whose opening bracket ends at `start` (quotes skipped)."""
+  depth, quoted, i = 1, False, start
+  while i < len(text) and depth:
+    if text[i] == '"':
+      quoted = not quoted
+    elif not quoted and text[i] in "[(":
+      depth += 1
+    elif not quoted and text[i] in "])":
+      depth -= 1
+    i += 1
+  return i
+
+
+def _wkt_units(text: str) -> list[tuple[str, float]]:
+  """The linear UNITs of a WKT (1 or 2) CRS's coordinate systems, in order of appearance."""
+  skipped = re.compile(r"\b(" + "|".join(_WKT_SKIPPED) + r")\s*[\[(]")
+  kept, i = [], 0
+  while (match := skipped.search(text, i)) is not None:
+    kept.append(text[i:match.start()])
+    i = _wkt_group_end(text, match.end())
+  kept.append(text[i:])
+  units = []
+  for name, value in _WKT_UNIT.findall("".join(kept)):
+    try:
+      units.append((name, float(value)))
+    except ValueError:
+      continue
+  return units
+
+
+def _wkt_is_geographic(text: str) -> bool:
+  return (re.search(r"\bPROJ(CS|CRS|ECTEDCRS)\s*[\[(]", text) is None
+          and re.search(r"\b(GEOGCS|GEOGCRS|GEODCRS|GEOGRAPHICCRS)\s*[\[(]", text) is not None)
+
+
+def _wkt_name(text: str) -> str:
+  match = re.match(r'\s*\w+\s*[\[(]\s*"([^"]*)"', text)
+  return match.group(1) if match else text[:40]
