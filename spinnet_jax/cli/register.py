@@ -28,14 +28,15 @@ from spinnet_jax.errors import InputError, RegistrationError
 from spinnet_jax.descriptor.network import PRECISIONS
 
 
-def scale_warning(points: np.ndarray, support_radius: float, name: str = "cloud") -> Optional[str]:
-  """A sentence when the cloud's size does not fit a descriptor radius, else None.
+def scale_warning(points: np.ndarray, preset, name: str = "cloud",
+                  units: Optional[str] = None) -> Optional[str]:
+  """A sentence when the cloud's point spacing or size does not fit the preset, else None.
 
-  The same hint `describe` gives (`input_checks.scale_hint`), but for every cloud up front,
-  before any keypoint is described.
+  The same hint `describe` gives (`input_checks.scale_hint`: what was measured, what to pass),
+  but for every cloud up front, before any keypoint is described. `preset` is a `Preset` or its
+  support radius; `units` what converted the cloud ("--scale 0.3048"), None if nothing did.
   """
-  return input_checks.scale_hint(input_checks.cloud_extent(points), support_radius,
-                                 name) or None
+  return input_checks.scale_hint(points, preset, name, units=units) or None
 
 
 def _position(text: str) -> np.ndarray:
@@ -232,7 +233,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
       raise InputError(f"--save_aligned {args.save_aligned}: use a .ply or .pcd file.")
     model = _load_model(args)
     for cloud, name in ((source, f"source {args.clouds[0]}"), (target, f"target {args.clouds[1]}")):
-      warning = scale_warning(cloud * scale, model.preset.support_radius, name)
+      warning = scale_warning(cloud * scale, model.preset, name,
+                              None if args.scale is None else f"--scale {args.scale:g}")
       if warning:
         logging.warning("%s", warning)
     result = pipeline.register(
@@ -303,7 +305,8 @@ def _register_many(args, keypoints, sensor, scale, icp) -> int:
   model = _load_model(args)
   clouds = {name: io.read_point_cloud(name) * scale for name in names}
   for name, cloud in clouds.items():
-    warning = scale_warning(cloud, model.preset.support_radius, name)
+    warning = scale_warning(cloud, model.preset, name,
+                            None if args.scale is None else f"--scale {args.scale:g}")
     if warning:
       logging.warning("%s", warning)
   sensors = None if sensor is None else {name: scale * sensor[0] for name in names}

@@ -7,30 +7,40 @@ eager path.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from spinnet_jax.errors import OptionError, ScaleError, ShapeError
-from spinnet_jax.descriptor.presets import Preset
+from spinnet_jax.descriptor.presets import PRESETS, Preset
 
 logger = logging.getLogger(__name__)
 
-# A scene a preset is made for spans roughly this many support radii (a 3DMatch fragment of ~3 m
-# at R = 0.3 m); unit hints pick the factor that lands nearest it on a log scale. The boundary
-# between centimetres and millimetres is then a span of 3,160 radii: 950 units at R = 0.3 (a 5 m
-# room in cm spans ~770, a 1.4 m scan in mm 1,400). Depth cameras write millimetres far more often
-# than anything writes centimetres, hence the small value; it misreads a 100 m KITTI scan in
-# centimetres (5,000 radii at R = 2) as millimetres.
-_TYPICAL_SPAN_IN_RADII = 10.0
-# A cloud spanning more radii than this, or fewer than two (one patch diameter), gets a hint.
-_LARGE_SPAN_IN_RADII = 300.0
+# Whether a cloud's units fit a preset is read from its point spacing, which a crop or a larger
+# scene leaves alone and a unit changes by the unit's factor: the median distance from a point to
+# its nearest neighbour, in the cloud thinned to one point per voxel of a tenth of the support
+# radius (so that duplicate points and over-dense scan lines do not hide the spacing elsewhere).
+# Measured at their presets it is 0.03-0.12 support radii: 3DMatch fragments (full resolution and
+# 2.5 cm) 0.045-0.066, the KITTI scans 0.070 (0.12 at the 3dmatch radius), a Stanford bunny scan
+# 0.042, the synthetic rooms and LiDAR scenes 0.07-0.08. Above a third of a radius a patch on a
+# surface holds about pi * 3^2 = 28 points or fewer of the 2048 it samples, and the cloud gets a
+# hint; above one radius (a patch holds about 3) a keypoint without neighbours stops `describe`.
+_THINNING = 10.0
+_SPARSE_SPACING_IN_RADII = 1 / 3
+_UNFIT_SPACING_IN_RADII = 1.0
+# A cloud under two support radii (one patch diameter) across gets a hint too.
 _SMALL_SPAN_IN_RADII = 2.0
-# Units a metre preset may be given by mistake on a too-large cloud: factor to metres, name.
-_TOO_LARGE_UNITS = ((100.0, "centimetres"), (1000.0, "millimetres"))
+# The units a hint offers for a cloud in the wrong one (--units name, metres per unit, words),
+# the nearest to the metre first.
+_HINT_UNITS = (("ft", 0.3048, "feet"), ("cm", 0.01, "centimetres"),
+               ("mm", 0.001, "millimetres"))
+# The presets a hint offers for sparser data (the two cross-data-set ones are for experiments).
+_HINT_PRESETS = ("3dmatch", "eth", "kitti")
 
 
 def check_shape(x, what: str, *, rows: str = "N") -> None:
@@ -95,28 +105,162 @@ def cloud_extent(points: np.ndarray) -> float:
   return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
 
 
-def scale_hint(extent: float, support_radius: float, what: str = "cloud") -> str:
-  """A sentence when a cloud spanning `extent` does not fit `support_radius`, else ''.
+def point_spacing(points: np.ndarray, voxel: float, sample: int = 20_000) -> float:
+  """The median nearest-neighbour distance of the cloud thinned to one point per `voxel`.
 
-  It names the likely unit mistake and how to fix it: centimetres or millimetres for a cloud
-  spanning more than 300 radii (whichever brings it nearest a typical scene), kilometres for one
-  under two radii (a patch diameter), and the other preset that may fit instead. `describe`
-  appends it to its unit errors and warnings, `spinnet-register` warns with it up front.
+  Measured from up to `sample` thinned points (a seeded draw, so the same cloud gives the same
+  value) to their nearest other thinned point, in the cloud's units; inf for a cloud of one voxel.
   """
-  span = extent / support_radius
-  if span > _LARGE_SPAN_IN_RADII:
-    factor, unit = min(_TOO_LARGE_UNITS, key=lambda unit: abs(
-        math.log(span / unit[0] / _TYPICAL_SPAN_IN_RADII)))
-    return (f"The {what} spans {extent:.4g} units, {span:.0f} support radii "
-            f"({support_radius:g} m); this looks like {unit}: divide the coordinates by "
-            f"{factor:g} (spinnet-register and evaluate.py: --scale {1 / factor:g}), or "
-            "choose a preset for larger scenes (such as kitti).")
-  if span < _SMALL_SPAN_IN_RADII:
-    return (f"The {what} spans only {extent:.4g} units, under two support radii "
-            f"({support_radius:g} m): every patch holds the whole cloud. If it is in kilometres: "
-            "multiply the coordinates by 1000; for small objects use a preset with a smaller "
-            "radius.")
-  return ""
+  from scipy import spatial  # pylint: disable=g-import-not-at-top  (installed with jax)
+  points = np.asarray(points, np.float64)
+  grid = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
+  span = grid.max(axis=0) + 1
+  if float(np.prod(span.astype(np.float64))) < 2.0**62:  # one integer key per voxel: a fast sort
+    keys = (grid[:, 0] * span[1] + grid[:, 1]) * span[2] + grid[:, 2]
+    _, first = np.unique(keys, return_index=True)
+  else:
+    _, first = np.unique(grid, axis=0, return_index=True)
+  thinned = points[np.sort(first)]
+  if len(thinned) < 2:
+    return math.inf
+  rng = np.random.default_rng(0)
+  queries = thinned if len(thinned) <= sample else thinned[rng.choice(len(thinned), sample,
+                                                                      replace=False)]
+  distances, _ = spatial.cKDTree(thinned).query(queries, k=2)
+  return float(np.median(distances[:, 1]))
+
+
+@dataclasses.dataclass(frozen=True)
+class CloudScale:
+  """What the unit check measured on a cloud, in the cloud's units.
+
+  Attributes:
+    extent: the diagonal of its bounding box.
+    spacing: `point_spacing` at `voxel`.
+    voxel: the thinning voxel, a tenth of the support radius.
+    support_radius: the preset's radius the cloud is checked against (metres).
+  """
+
+  extent: float
+  spacing: float
+  voxel: float
+  support_radius: float
+
+  @property
+  def spacing_in_radii(self) -> float:
+    return self.spacing / self.support_radius
+
+  @property
+  def small(self) -> bool:
+    """Under two support radii across: every patch holds the whole cloud."""
+    return self.extent < _SMALL_SPAN_IN_RADII * self.support_radius
+
+  @property
+  def sparse(self) -> bool:
+    """Points more than a third of a support radius apart: patches hold a few points."""
+    return not self.small and self.spacing_in_radii > _SPARSE_SPACING_IN_RADII
+
+  @property
+  def unfit(self) -> bool:
+    """Small, or points more than a support radius apart: the units cannot be right."""
+    return self.small or self.spacing_in_radii > _UNFIT_SPACING_IN_RADII
+
+
+def measure_scale(points: np.ndarray, support_radius: float) -> CloudScale:
+  """The extent and point spacing of a cloud, against a preset's support radius."""
+  points = np.asarray(points, np.float64)
+  extent = cloud_extent(points)
+  voxel = support_radius / _THINNING
+  # A cloud under two radii across gets the extent's hint: its spacing is not needed.
+  spacing = (math.nan if extent < _SMALL_SPAN_IN_RADII * support_radius
+             else point_spacing(points, voxel))
+  return CloudScale(extent, spacing, voxel, float(support_radius))
+
+
+def scale_hint(points, preset: "Preset | float", what: str = "cloud",
+               units: Optional[str] = None, scale: Optional[CloudScale] = None) -> str:
+  """A sentence when a cloud's point spacing or size does not fit a preset, else ''.
+
+  It says what was measured and what to pass. A cloud whose points are more than a third of a
+  support radius apart (`point_spacing`, median of the thinned cloud) is either in a unit smaller
+  than the metre or too sparse for the preset: the hint names each unit that would bring the
+  spacing within reach of a preset (millimetres, centimetres, feet, with the --units to pass) and
+  the presets for larger scenes that fit the spacing in metres. A cloud under two radii across
+  gets the kilometre and smaller-preset hint.
+
+  Args:
+    points: (N, 3) the cloud, in metres as far as the caller knows.
+    preset: the `Preset` (or its support radius in metres) the cloud is checked against.
+    what: how the cloud is named ("source scan_1.las").
+    units: what the user gave to convert the cloud (e.g. "--units ft" or "--scale 0.3048"): the
+      cloud is then in metres and the hint offers presets, not units. None: nothing was given.
+    scale: the `measure_scale` of `points` when the caller has it already.
+  """
+  radius = preset.support_radius if isinstance(preset, Preset) else float(preset)
+  name = f" of preset {preset.name}" if isinstance(preset, Preset) else ""
+  scale = scale or measure_scale(points, radius)
+  unit = "m" if units else "units"
+  if scale.small:
+    fix = ("" if units else "If it is in kilometres: multiply the coordinates by 1000; ")
+    return (f"The {what} spans only {scale.extent:.4g} {unit}{_given(units)}, under two support "
+            f"radii ({radius:g} m): every patch holds the whole cloud. {fix}for small objects "
+            "use a preset with a smaller radius.")
+  if not scale.sparse:
+    return ""
+  text = (f"The {what}'s points are {scale.spacing:.3g} {unit} apart{_given(units)} (the median "
+          f"nearest-neighbour spacing of the cloud thinned to one point per voxel of "
+          f"{scale.voxel:.3g} {unit}), {scale.spacing_in_radii:.2g} support radii{name} "
+          f"(R = {radius:g} m): its patches would hold only a few points.")
+  options = []
+  if not units:
+    # The spacing says which units would fit, not which one is right (a cloud dense enough in
+    # one unit is dense enough in any smaller one): every fitting unit, in a fixed order.
+    for key, metres, words in _HINT_UNITS:
+      fit = _fit(points, metres, [radius] + _larger_radii(radius))
+      if fit is not None:
+        options.append(_unit_option(key, metres, words, fit, radius))
+  larger = [r for r in _larger_radii(radius) if _fit(points, 1.0, [r]) is not None]
+  if options:
+    text += " If the file is not in metres, give its unit: " + "; ".join(options) + "."
+  if larger:
+    names = [_PRESET_OF_RADIUS[r] for r in larger]
+    text += (" If it is in metres, c" if not units else " C") + (
+        "hoose a preset for larger scenes: " +
+        ", ".join(f"{n} (R = {r:g} m)" for n, r in zip(names, larger)) +
+        f" (--preset {names[0]}, or --model {names[0]}).")
+  elif not options:
+    text += " No preset's radius fits points this far apart: check the units."
+  return text
+
+
+def _given(units: Optional[str]) -> str:
+  return f" after {units}" if units else ""
+
+
+_PRESET_OF_RADIUS = {PRESETS[n].support_radius: n for n in _HINT_PRESETS}
+
+
+def _larger_radii(radius: float) -> list[float]:
+  """The offered presets' radii above `radius`, smallest first."""
+  return sorted(r for r in _PRESET_OF_RADIUS if r > radius)
+
+
+def _fit(points: np.ndarray, metres: float, radii: list[float]) -> Optional[float]:
+  """The first of `radii` the cloud fits once multiplied by `metres`, its spacing measured as
+  for that radius (thinned at a tenth of it); None if none fits."""
+  for radius in radii:
+    spacing = point_spacing(points, radius / _THINNING / metres) * metres
+    if spacing <= _SPARSE_SPACING_IN_RADII * radius:
+      return radius
+  return None
+
+
+def _unit_option(key: str, metres: float, words: str, fitted: float, radius: float) -> str:
+  change = (f"divide the coordinates by {1 / metres:g}" if 1 / metres == round(1 / metres)
+            else f"multiply the coordinates by {metres:g}")
+  us = " or --units us-ft for US survey feet" if key == "ft" else ""
+  then = "" if fitted == radius else f", with preset {_PRESET_OF_RADIUS[fitted]}"
+  return f"{words}: {change} (--units {key}{us}, or --scale {metres:g}){then}"
 
 
 def check_scale(points: np.ndarray, counts: np.ndarray, preset: Preset) -> None:
@@ -124,26 +268,27 @@ def check_scale(points: np.ndarray, counts: np.ndarray, preset: Preset) -> None:
 
   One rule per keypoint, whatever the other keypoints of the call: a keypoint without a
   neighbour within the support radius (count <= 1: at most itself) gets a warning and a finite
-  descriptor of a patch holding only the keypoint, unless the cloud's own size says its units
-  are wrong for the preset (`scale_hint`), in which case it is a `ScaleError` naming the fix.
-  Both conditions are properties of the cloud and of that keypoint, so a keypoint gives the same
-  outcome alone, among others, or in any chunk of a longer list.
+  descriptor of a patch holding only the keypoint, unless the cloud's own spacing or size says
+  its units cannot be right for the preset (`CloudScale.unfit`: points more than a support radius
+  apart, or a cloud under two radii across), in which case it is a `ScaleError` naming the fix
+  (`scale_hint`). Both conditions are properties of the cloud and of that keypoint, so a keypoint
+  gives the same outcome alone, among others, or in any chunk of a longer list.
 
   Args:
     points: the whole (N, 3) cloud.
     counts: (K,) neighbours within the support radius of every keypoint of the call.
     preset: the geometry the descriptors are computed with.
   """
-  extent = cloud_extent(points)
-  hint = scale_hint(extent, preset.support_radius)
+  scale = measure_scale(points, preset.support_radius)
+  hint = scale_hint(points, preset, scale=scale)
   lonely = counts <= 1
-  if lonely.any() and hint:
+  if lonely.any() and hint and scale.unfit:
     raise ScaleError(
         f"{int(lonely.sum())} of {counts.size} keypoints (rows "
         f"{np.flatnonzero(lonely)[:5].tolist()}...) have no neighbour within the support radius "
-        f"{preset.support_radius} of preset {preset.name!r}, and the cloud's size does not fit "
-        f"it. {hint}")
-  if hint and extent < _SMALL_SPAN_IN_RADII * preset.support_radius:
+        f"{preset.support_radius} of preset {preset.name!r}, and the cloud does not fit it. "
+        f"{hint}")
+  if hint and scale.small:
     logger.warning("Descriptors of this cloud carry little information for preset %r. %s",
                    preset.name, hint)
   elif hint and float(np.median(counts)) < 0.05 * preset.points_per_patch:
