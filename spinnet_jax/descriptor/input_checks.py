@@ -294,8 +294,20 @@ def check_scale(points: np.ndarray, counts: np.ndarray, preset: Preset) -> None:
   elif hint and float(np.median(counts)) < 0.05 * preset.points_per_patch:
     logger.warning("Median neighbour count %.0f is low for preset %r. %s",
                    float(np.median(counts)), preset.name, hint)
-  if lonely.any():
-    logger.warning("%d of %d keypoints have no neighbour within %.3g (rows %s...); their patches "
-                   "hold only the keypoint and their descriptors carry no information. Check "
-                   "that the keypoints lie on the cloud.", int(lonely.sum()), counts.size,
-                   preset.support_radius, np.flatnonzero(lonely)[:5].tolist())
+  # A keypoint that is a point of the cloud counts itself (distance 0): a count of 1 is a point
+  # the package drew (or a keypoint file named) that stands alone, a count of 0 one off the cloud.
+  isolated, off = counts == 1, counts == 0
+  if isolated.any():
+    logger.warning("%d of %d keypoints have no neighbour within %.3g but themselves (rows "
+                   "%s...): isolated points of the cloud, such as stray returns or the sparse "
+                   "edge of a scan. Their patches hold only the keypoint, so their descriptors "
+                   "are uninformative and rarely match: those keypoints add nothing to a "
+                   "registration (more keypoints, or a larger radius, make up for them).",
+                   int(isolated.sum()), counts.size, preset.support_radius,
+                   np.flatnonzero(isolated)[:5].tolist())
+  if off.any():
+    logger.warning("%d of %d keypoints have no neighbour within %.3g (rows %s...) and are no "
+                   "point of the cloud; their patches hold only the keypoint and their "
+                   "descriptors carry no information. Check that the keypoints lie on the cloud "
+                   "(in its frame and units).", int(off.sum()), counts.size,
+                   preset.support_radius, np.flatnonzero(off)[:5].tolist())

@@ -78,3 +78,25 @@ def test_a_user_error_from_inside_still_reads_as_one(tmp_path, weights_home):
   assert result.returncode == 2, result.stderr[-3000:]
   assert "spinnet-register: error: refused: bad input found deep inside" in result.stderr
   assert "Traceback" not in result.stderr
+
+
+def test_lonely_keypoints_drawn_from_the_cloud_are_not_called_off_the_cloud(caplog):
+  """Issue 34, 7: "no neighbour within 2 ... Check that the keypoints lie on the cloud" was
+  printed for isolated points the package had drawn from the cloud itself. A keypoint that is a
+  point of the cloud counts itself (count 1); one off the cloud counts nothing (count 0)."""
+  import logging  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.descriptor import input_checks, presets  # pylint: disable=g-import-not-at-top
+  from helpers import surface_cloud  # pylint: disable=g-import-not-at-top
+  cloud = surface_cloud(np.random.default_rng(0), 3000, 0.5)
+  preset = presets.get_preset("3dmatch")
+  with caplog.at_level(logging.WARNING):
+    input_checks.check_scale(cloud, np.array([1, 1, 900, 1200]), preset)
+  text = caplog.text
+  assert "2 of 4 keypoints have no neighbour within 0.3 but themselves" in text, text
+  assert "uninformative and rarely match" in text
+  assert "lie on the cloud" not in text
+  caplog.clear()
+  with caplog.at_level(logging.WARNING):
+    input_checks.check_scale(cloud, np.array([0, 900, 1200]), preset)
+  assert "1 of 3 keypoints have no neighbour within 0.3" in caplog.text
+  assert "Check that the keypoints lie on the cloud" in caplog.text
