@@ -1,19 +1,28 @@
-"""What every entry point shares: quiet start-up, plain log lines, one-line user errors.
+"""What every entry point shares: quiet start-up, plain log lines, one-line user errors, units.
 
 `spinnet-register`, `spinnet-describe`, `train.py` and `evaluate.py` call these at start-up; they
 change process-wide logging, which is why only entry points use them. Nothing here acts at
-import.
+import, and nothing here imports JAX or open3d: a command parses and checks its arguments
+before it pays for them.
 """
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import logging
+import math
 import os
 import sys
 import traceback
+from typing import Optional, Sequence
 
 from spinnet_jax.errors import InputError
 
+# The network's precisions, as `spinnet_jax.descriptor.network.PRECISIONS` names them (that module
+# imports JAX, which a command line is parsed without; tests/cli/test_startup.py keeps the two
+# equal).
+PRECISIONS = ("float32", "bfloat16")
 # How the entry points' --precision is documented (spinnet-register here, evaluate.py).
 PRECISION_HELP = ("float32 (default; parity with the published model) or bfloat16 (opt-in, "
                   "for GPUs' tensor cores; not faster on CPU; descriptors within cosine ~0.9999 "
@@ -138,3 +147,81 @@ def report_user_error(prog: str, error: BaseException, verbose: bool) -> None:
   print(f"{prog}: error: {error}", file=sys.stderr)
   if not verbose:
     print(f"{prog}: rerun with --verbose for the traceback.", file=sys.stderr)
+
+
+def add_unit_arguments(parser: argparse.ArgumentParser, converted: str) -> None:
+  """--units NAME or --scale FACTOR (not both): the unit of the files a command reads.
+
+  `converted` says what the factor multiplies besides the clouds (for the --help text).
+  """
+  from spinnet_jax.storage import io  # pylint: disable=g-import-not-at-top  (numpy only)
+  group = parser.add_mutually_exclusive_group()
+  group.add_argument("--units", choices=tuple(io.UNITS), default=None,
+                     help="the unit of the files' coordinates: m, cm, mm, ft (international "
+                          "foot, 0.3048 m) or us-ft (US survey foot, 1200/3937 m); the same as "
+                          "--scale with that factor, and the printed and written figures say "
+                          "the unit. Default: the unit a LAS/LAZ header's CRS names, else "
+                          "metres (the presets' unit)")
+  group.add_argument("--scale", type=float, default=None, metavar="FACTOR",
+                     help=f"multiply {converted} by FACTOR first (0.001 for millimetres), for "
+                          "a unit --units does not name; the printed and written figures stay "
+                          "in the files' units ('file units')")
+
+
+def check_unit_arguments(parser: argparse.ArgumentParser, args) -> None:
+  if args.scale is not None and not (math.isfinite(args.scale) and args.scale > 0):
+    parser.error(f"--scale {args.scale}: give a positive factor (0.001 turns millimetres into "
+                 "metres; --units ft and --units us-ft convert feet).")
+
+
+@dataclasses.dataclass(frozen=True)
+class FileScale:
+  """How a command's files are turned into metres.
+
+  Attributes:
+    factor: metres per file unit (what every coordinate the user gives is multiplied by).
+    label: the files' unit as printed and written: "m", "ft", ..., or "file units" (--scale).
+    given: how the unit was set, for the unit check's messages ("--units ft", "--scale 0.5", a
+      LAS header's unit); None when nothing set it (the files are taken to be in metres).
+  """
+
+  factor: float = 1.0
+  label: str = "m"
+  given: Optional[str] = None
+
+
+def file_scale(args, paths: Sequence[str]) -> FileScale:
+  """--units, --scale, or else the unit the clouds' LAS/LAZ headers name (logged), or metres.
+
+  A header unit is used only when every header that names one names the same: one factor
+  converts every cloud of a run (and the transforms between them). Clouds of other formats carry
+  no unit and are taken to be in the headers' unit.
+
+  Raises:
+    InputError: the headers name different units.
+  """
+  from spinnet_jax.storage import io  # pylint: disable=g-import-not-at-top  (numpy only)
+  if getattr(args, "units", None):
+    return FileScale(io.UNITS[args.units], args.units, f"--units {args.units}")
+  if args.scale is not None:
+    return FileScale(args.scale, "file units", f"--scale {args.scale:g}")
+  found = {str(p): unit for p in paths
+           if (unit := io.read_file_unit(p)) is not None}
+  if not found:
+    return FileScale()
+  factors = {round(unit.metres, 12) for unit in found.values()}
+  if len(factors) > 1:
+    raise InputError("the LAS/LAZ headers name different units: " + ", ".join(
+        f"{p} {u.name}" for p, u in found.items()) + "; convert the files to one unit (one "
+        "factor converts every cloud of a run), or give --units or --scale.")
+  for path, unit in found.items():
+    logging.info("%s: coordinates in %s (%s), read from %s; converting to metres (x %.10g). "
+                 "--units or --scale overrides it.", path, io.UNIT_NAMES.get(unit.name, unit.name),
+                 unit.name, unit.source, unit.metres)
+  unit = next(iter(found.values()))
+  others = [str(p) for p in paths if str(p) not in found]
+  if others:
+    logging.info("%s carr%s no unit: taken to be in %s too.", ", ".join(others[:3]) +
+                 (" ..." if len(others) > 3 else ""), "ies" if len(others) == 1 else "y",
+                 unit.name)
+  return FileScale(unit.metres, unit.name, f"converting from {unit.name} (the LAS header's unit)")

@@ -1,16 +1,19 @@
 """`spinnet-describe`: SpinNet descriptors of many clouds into a folder, resumable, on N processes.
 
   spinnet-describe INPUT... --output_dir DIR [--keypoints random:N|voxel:S:N|fps:N|TEMPLATE]
-                   [--model M] [--seed S] [--precision P] [--batch_size B]
+                   [--model M] [--units m|cm|mm|ft|us-ft | --scale F] [--seed S]
+                   [--precision P] [--batch_size B]
                    [--coordinator_address A --num_processes N --process_id I | --distributed
                     | --shard I/N]
   spinnet-describe --dataset NAME --data_dir D --output_dir DIR [...]
 
-INPUT: cloud files (.ply/.pcd/.xyz/.npz/.npy/.pth/.bin), quoted globs ('scans/*.bin'), or list
-files (.txt/.lst, one path a line). Writes DIR/<cloud stem>.npz per cloud (keypoints,
-descriptors, model, preset, seed, precision, package version); a rerun skips clouds whose file
-verifies. On N processes each describes its share; docs/scaling.md has the commands. Exit
-status: 0 done, 2 bad input. Also `python -m spinnet_jax.cli.describe`.
+INPUT: cloud files (.ply/.pcd/.xyz/.npz/.npy/.pth/.bin, .las/.laz with pip install
+"spinnet-jax[las]"), quoted globs ('scans/*.bin'), or list files (.txt/.lst, one path a line),
+in metres for the published models: --units or --scale converts them (a LAS/LAZ header's CRS unit
+is used when neither is given). Writes DIR/<cloud stem>.npz per cloud (keypoints in metres,
+descriptors, model, preset, seed, precision, the scale applied and the unit it converts, package
+version); a rerun skips clouds whose file verifies. On N processes each describes its share;
+docs/scaling.md has the commands. Exit status: 0 done, 2 bad input. Also `python -m spinnet_jax.cli.describe`.
 """
 
 from __future__ import annotations
@@ -21,10 +24,10 @@ import os
 import sys
 from typing import Optional, Sequence
 
+# Only modules that import neither JAX nor open3d: arguments are checked before those load.
 from spinnet_jax import distributed
 from spinnet_jax.cli import common as cli
 from spinnet_jax.errors import InputError
-from spinnet_jax.descriptor.network import PRECISIONS
 
 PROG = "spinnet-describe"
 
@@ -62,7 +65,9 @@ def _parser() -> argparse.ArgumentParser:
   parser.add_argument("--seed", type=int, default=0,
                       help="keypoint draws and patch sampling (with each cloud's points, as "
                            "spinnet-register draws them)")
-  parser.add_argument("--precision", choices=PRECISIONS, default="float32",
+  cli.add_unit_arguments(parser, "every cloud (and keypoint files of coordinates; index files "
+                              "need nothing)")
+  parser.add_argument("--precision", choices=cli.PRECISIONS, default="float32",
                       help="the network's arithmetic: " + cli.PRECISION_HELP)
   parser.add_argument("--batch_size", type=int, default=None,
                       help="patches per network call (default: the device's)")
@@ -89,7 +94,9 @@ def _inputs(args):
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-  args = _parser().parse_args(argv)
+  parser = _parser()
+  args = parser.parse_args(argv)
+  cli.check_unit_arguments(parser, args)
   cli.quiet_startup_noise()
   logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                       format="%(levelname)s %(message)s")
@@ -103,18 +110,21 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from spinnet_jax.storage import describe_many  # pylint: disable=g-import-not-at-top
     spinnet_jax.enable_persistent_cache()
     inputs = _inputs(args)
+    units = cli.file_scale(args, [c.source for c in inputs])
     result = describe_many.describe_files(
         inputs, args.output_dir, keypoints=args.keypoints, model=args.model, seed=args.seed,
-        precision=args.precision, batch_size=args.batch_size, shard=args.shard)
+        precision=args.precision, batch_size=args.batch_size, shard=args.shard,
+        scale=units.factor, units=units.label)
   except cli.user_errors() as e:
     cli.report_user_error(PROG, e, args.verbose)
     return 2
   import jax  # pylint: disable=g-import-not-at-top
   who = (f"process {jax.process_index()} of {jax.process_count()}: "
          if jax.process_count() > 1 else "")
+  converted = "" if units.factor == 1 else f", clouds in {units.label} x {units.factor:.10g}"
   print(f"{who}{len(result.written)} described, {len(result.skipped)} already done "
-        f"(verified) of {result.share} clouds in {result.seconds:.1f} s; {result.total} in all "
-        f"-> {os.path.join(args.output_dir, '')}")
+        f"(verified) of {result.share} clouds in {result.seconds:.1f} s; {result.total} in all"
+        f"{converted} -> {os.path.join(args.output_dir, '')}")
   return 0
 
 

@@ -17,15 +17,15 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from spinnet_jax.descriptor import input_checks
+# Only modules that import neither JAX nor open3d: the command line is parsed and checked
+# first, so that a mistyped flag costs a second, not the seconds JAX and open3d take to import.
 from spinnet_jax.storage import io
 from spinnet_jax.registration import metrics
-from spinnet_jax.cli import register_output
-from spinnet_jax.cli.common import (PRECISION_HELP, plain_log_lines, quiet_startup_noise,
-                                    report_user_error, user_errors)
+from spinnet_jax.cli import common, register_output
+from spinnet_jax.cli.common import (PRECISION_HELP, PRECISIONS, plain_log_lines,
+                                    quiet_startup_noise, report_user_error, user_errors)
 from spinnet_jax.cli.register_output import plot_before_after, unscale_transform, write_aligned
 from spinnet_jax.errors import InputError, RegistrationError
-from spinnet_jax.descriptor.network import PRECISIONS
 
 
 def scale_warning(points: np.ndarray, preset, name: str = "cloud",
@@ -34,8 +34,9 @@ def scale_warning(points: np.ndarray, preset, name: str = "cloud",
 
   The same hint `describe` gives (`input_checks.scale_hint`: what was measured, what to pass),
   but for every cloud up front, before any keypoint is described. `preset` is a `Preset` or its
-  support radius; `units` what converted the cloud ("--scale 0.3048"), None if nothing did.
+  support radius; `units` what converted the cloud ("--units ft"), None if nothing did.
   """
+  from spinnet_jax.descriptor import input_checks  # pylint: disable=g-import-not-at-top
   return input_checks.scale_hint(points, preset, name, units=units) or None
 
 
@@ -53,19 +54,23 @@ def _position(text: str) -> np.ndarray:
 USAGE = """Aligns point clouds with SpinNet descriptors, SC2-PCR and ICP; says how far to trust it.
 
   spinnet-register source.ply target.ply --out T.txt --plot before_after.png
-  spinnet-register scan_mm_1.ply scan_mm_2.ply --scale 0.001     # clouds in millimetres
+  spinnet-register scan_mm_1.ply scan_mm_2.ply --units mm        # clouds in millimetres
+  spinnet-register tile_1.laz tile_2.laz --preset kitti --keypoints random:5000   # airborne
   spinnet-register --pairs pairs.txt --table results.csv         # lines "source target"
   spinnet-register --sequence scan_*.ply --table poses.json      # each scan onto the previous
   spinnet-register a.ply b.ply --descriptors desc/               # spinnet-describe's output
 
-Reads .ply, .pcd, .npz, .npy, .pth and KITTI .bin files, in metres for the published models
-(--scale converts), and prints the 4x4 transform that moves the source into the target's frame
-(in the files' own units), its fitness and inlier RMSE, and a verdict: the probability that the
-transform is within the benchmark's success thresholds (RRE < 15 deg and RTE < 30 cm; KITTI
-presets RRE < 5 deg and RTE < 2 m), calibrated on held-out 3DMatch scenes (docs/registration.md).
-The estimator is SC2-PCR (--estimator ransac: RANSAC). With --pairs or --sequence every cloud is
-described once, however many pairs it is in; with --descriptors DIR the keypoints and descriptors
-of `spinnet-describe ... --output_dir DIR` are read instead (DIR/<stem>.npz, verified).
+Reads .ply, .pcd, .npz, .npy, .pth, KITTI .bin and .las/.laz (pip install "spinnet-jax[las]")
+files, in metres for the published models: --units (m, cm, mm, ft, us-ft) or --scale converts
+every coordinate you give (the clouds, --sensor, keypoint files of coordinates), and a LAS/LAZ
+header's CRS unit is used when neither is given. It prints the 4x4 transform that moves the
+source into the target's frame, its fitness and inlier RMSE, all in the files' own units (the
+lines say which), and a verdict: the probability that the transform is within the benchmark's
+success thresholds (RRE < 15 deg and RTE < 30 cm; KITTI presets RRE < 5 deg and RTE < 2 m),
+calibrated on held-out 3DMatch scenes (docs/registration.md; outdoor and aerial data: its section
+on them). The estimator is SC2-PCR (--estimator ransac: RANSAC). With --pairs or --sequence every
+cloud is described once, however many pairs it is in; with --descriptors DIR the keypoints and
+descriptors of `spinnet-describe ... --output_dir DIR` are read instead (DIR/<stem>.npz, verified).
 
 Exit status: 0 registered and likely correct; 3 registered but likely wrong (or, for many pairs,
 any pair likely wrong or failed); 1 no transform found; 2 bad input (one error line; --verbose
@@ -86,7 +91,8 @@ def _parser() -> argparse.ArgumentParser:
                    formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("clouds", nargs="*", metavar="CLOUD",
                       help="source (the cloud to move) and target (the one that stays); with "
-                           "--sequence, the scans in order (.ply/.pcd/.npz/.npy/.pth/.bin)")
+                           "--sequence, the scans in order (.ply/.pcd/.npz/.npy/.pth/.bin/.las/"
+                           ".laz)")
   parser.add_argument("--pairs", default=None, metavar="FILE",
                       help="register many pairs: a text file of 'source target' lines (paths "
                            "relative to the file's folder; # starts a comment)")
@@ -109,9 +115,11 @@ def _parser() -> argparse.ArgumentParser:
   parser.add_argument("--save_aligned", default=None,
                       help="write both clouds, coloured, in the target frame (.ply/.pcd)")
   parser.add_argument("--keypoints", default=None,
-                      help="random:COUNT, voxel:SIZE:COUNT, fps:COUNT, or SOURCE_FILE,TARGET_FILE "
-                           "of indices or coordinates (default random:1000; about 0.1 s per "
-                           "keypoint on a 2-core CPU)")
+                      help="random:COUNT, voxel:SIZE:COUNT (SIZE in metres, after --units or "
+                           "--scale), fps:COUNT, or SOURCE_FILE,TARGET_FILE of indices or "
+                           "coordinates (coordinates in the clouds' units: --units and --scale "
+                           "convert them too) (default random:1000; about 0.1 s per keypoint on "
+                           "a 2-core CPU)")
   parser.add_argument("--num_keypoints", type=int, default=None,
                       help="shorthand for --keypoints random:COUNT")
   parser.add_argument("--sensor", type=_position, default=None, metavar="X,Y,Z",
@@ -119,10 +127,9 @@ def _parser() -> argparse.ArgumentParser:
                            "--target_sensor); default the origin")
   parser.add_argument("--target_sensor", type=_position, default=None, metavar="X,Y,Z",
                       help="sensor position in the target's frame (default: --sensor)")
-  parser.add_argument("--scale", type=float, default=None, metavar="FACTOR",
-                      help="multiply the clouds by FACTOR before registering (0.001 for "
-                           "millimetres); the printed and written transforms stay in the files' "
-                           "units, and so does --ground_truth")
+  common.add_unit_arguments(parser, "every coordinate you give (the clouds, --sensor and "
+                             "--target_sensor, keypoint files of coordinates; index files need "
+                             "nothing; --ground_truth stays in the files' units)")
   parser.add_argument("--seed", type=int, default=0,
                       help="seeds keypoints, patches and RANSAC (each cloud's draw also depends "
                            "on its points, so a pair gives the same result alone or in --pairs)")
@@ -147,7 +154,12 @@ def _parser() -> argparse.ArgumentParser:
                       help="descriptor cache folder to read and fill (evaluate.py's, e.g. "
                            "$SPINNET_JAX_HOME/descriptor_cache); default: describe anew")
   parser.add_argument("--ground_truth", default=None,
-                      help="optional 4x4 ground truth (text): also print RRE and RTE")
+                      help="optional 4x4 ground truth (text, in the files' units): also print "
+                           "RRE and RTE, the RTE measured where the points are: the distance "
+                           "between where the estimate and the truth move the source cloud's "
+                           "centroid (of its voxel-downsampled points), not between the two "
+                           "translation columns, which a small rotation error moves far for "
+                           "clouds far from their origin")
   parser.add_argument("--verbose", action="store_true",
                       help="show tracebacks, debug logs and JAX's own messages")
   return parser
@@ -159,9 +171,7 @@ def _check_arguments(parser, args) -> None:
     parser.error("give --keypoints or --num_keypoints, not both.")
   if args.num_keypoints is not None and args.num_keypoints < 1:
     parser.error(f"--num_keypoints {args.num_keypoints}: give a positive count (default 1000).")
-  if args.scale is not None and not (np.isfinite(args.scale) and args.scale > 0):
-    parser.error(f"--scale {args.scale}: give a positive factor (0.001 turns millimetres into "
-                 "metres).")
+  common.check_unit_arguments(parser, args)
   many = args.pairs is not None or args.sequence
   if args.pairs is not None and (args.sequence or args.clouds):
     parser.error("--pairs reads the clouds from its file: give no CLOUD and no --sequence.")
@@ -217,59 +227,64 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   if args.sensor is not None or args.target_sensor is not None:
     src_sensor = np.zeros(3) if args.sensor is None else args.sensor
     sensor = (src_sensor, src_sensor if args.target_sensor is None else args.target_sensor)
-  scale = 1.0 if args.scale is None else args.scale
   icp = False if args.no_icp else args.icp
-  from spinnet_jax.registration import (  # pylint: disable=g-import-not-at-top  (open3d)
-      pipeline)
+  from spinnet_jax.registration import pipeline  # pylint: disable=g-import-not-at-top  (JAX)
   try:
     if args.table and pathlib.Path(args.table).suffix.lower() not in (".csv", ".json"):
       raise InputError(f"--table {args.table}: use a .csv or .json file.")
     if args.pairs is not None or args.sequence:
-      return _register_many(args, keypoints, sensor, scale, icp)
+      return _register_many(args, keypoints, sensor, icp)
     source, target = (io.read_point_cloud(p) for p in args.clouds)
+    units = common.file_scale(args, args.clouds)
+    scale = units.factor
     truth = io.read_transform(args.ground_truth) if args.ground_truth else None
     if args.save_aligned and pathlib.Path(args.save_aligned).suffix.lower() not in (".ply",
                                                                                       ".pcd"):
       raise InputError(f"--save_aligned {args.save_aligned}: use a .ply or .pcd file.")
     model = _load_model(args)
     for cloud, name in ((source, f"source {args.clouds[0]}"), (target, f"target {args.clouds[1]}")):
-      warning = scale_warning(cloud * scale, model.preset, name,
-                              None if args.scale is None else f"--scale {args.scale:g}")
+      warning = scale_warning(cloud * scale, model.preset, name, units.given)
       if warning:
         logging.warning("%s", warning)
     result = pipeline.register(
-        source * scale, target * scale, model=model, keypoints=keypoints,
+        source * scale, target * scale, model=model,
+        keypoints=_keypoints_in_metres(keypoints, source, target, scale),
         sensor=None if sensor is None else tuple(scale * p for p in sensor), seed=args.seed,
         icp=icp, precision=args.precision, cache_dir=args.cache_dir, estimator=args.estimator,
-        descriptors=_stored(args, args.clouds).get("descriptors"))
+        descriptors=_stored(args, args.clouds, scale).get("descriptors"))
   except RegistrationError as e:
     report_user_error("spinnet-register", e, args.verbose)
     return 1
   except user_errors() as e:
     report_user_error("spinnet-register", e, args.verbose)
     return 2
-  transform = unscale_transform(result.transform, scale)  # in the files' units
+  # Everything printed and written is in the files' units (`label`), as the user gave them.
+  label = units.label
+  transform = unscale_transform(result.transform, scale)
   np.set_printoptions(precision=6, suppress=True)
-  print("Transform (source -> target" + ("" if scale == 1 else ", in the files' units") + "):")
+  print(f"Transform (source -> target; translation in {label}):")
   print(transform)
-  units = "" if scale == 1 else " (scaled units)"
-  print(f"fitness {result.fitness:.4f}  inlier RMSE {result.inlier_rmse:.4f}{units}  "
+  print(f"fitness {result.fitness:.4f}  inlier RMSE {result.inlier_rmse / scale:.4f} {label}  "
         f"mutual matches {result.num_matches}")
   print(result.verdict.line())
   if truth is not None:
-    print(f"RRE {metrics.rotation_error_deg(transform, truth):.3f} deg  "
-          f"RTE {100 * scale * metrics.translation_error(transform, truth):.2f} cm")
+    # Measured where the points are, not at the files' origin (translation_error_at).
+    centre = register_output.source_centroid(source * scale, model.preset.support_radius) / scale
+    rte = register_output.translation_error_at(transform, truth, centre)
+    print(f"RRE {metrics.rotation_error_deg(transform, truth):.3f} deg  RTE {rte:.4g} {label} "
+          f"({100 * scale * rte:.2f} cm; at the source cloud's centroid)")
   if args.out:
     print(f"wrote {io.write_transform(args.out, transform)}")
   if args.plot:
-    print(f"wrote {plot_before_after(source, target, transform, args.plot)}")
+    print(f"wrote {plot_before_after(source, target, transform, args.plot, units=label)}")
   if args.save_aligned:
     print(f"wrote {write_aligned(args.save_aligned, source, target, transform)}")
   if args.table:
     one = pipeline.PairResult(args.clouds[0], args.clouds[1], result)
-    print(f"wrote {register_output.write_table([one], args.table, scale)}")
+    print(f"wrote {register_output.write_table([one], args.table, scale, units=label)}")
   if args.correspondences:
-    print(f"wrote {register_output.write_correspondences(result, args.correspondences, scale)}")
+    written = register_output.write_correspondences(result, args.correspondences, scale)
+    print(f"wrote {written} (coordinates in {label})")
   if not result.verdict.likely_correct:
     print("spinnet-register: the transform is likely wrong (exit status 3): check the overlap "
           "and units, give the sensor positions, or try more keypoints.", file=sys.stderr)
@@ -277,15 +292,44 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   return 0
 
 
-def _stored(args, paths) -> dict:
-  """register's `descriptors=` for --descriptors DIR: {path: DIR/<stem>.npz}, or nothing."""
+def _keypoints_in_metres(keypoints, source: np.ndarray, target: np.ndarray, scale: float):
+  """--keypoints, with SOURCE_FILE,TARGET_FILE read here and converted as the clouds are.
+
+  Coordinates in a keypoint file are in the clouds' units, so they are multiplied by the same
+  factor; an index picks the same point of the cloud either way. Specs pass through (they are
+  drawn from the converted clouds).
+  """
+  if not keypoints or "," not in keypoints:
+    return keypoints
+  from spinnet_jax import keypoints as keypoints_lib  # pylint: disable=g-import-not-at-top
+  files = [f.strip() for f in keypoints.split(",")]
+  if len(files) != 2:
+    raise InputError(f"--keypoints {keypoints}: give two files, SOURCE_FILE,TARGET_FILE.")
+  return tuple(keypoints_lib.read_keypoint_file(f, cloud) * scale
+               for f, cloud in zip(files, (source, target)))
+
+
+def _stored(args, paths, scale: float) -> dict:
+  """register's `descriptors=` for --descriptors DIR: {path: DIR/<stem>.npz}, or nothing.
+
+  Each file must have been described from its cloud multiplied by this run's factor (what
+  spinnet-describe records), since its keypoints are in those units.
+  """
   if args.descriptors is None:
     return {}
+  from spinnet_jax.storage import describe_many  # pylint: disable=g-import-not-at-top
   folder = pathlib.Path(args.descriptors)
   if not folder.is_dir():
     raise FileNotFoundError(f"--descriptors {folder}: no such folder (spinnet-describe "
                             "--output_dir writes it).")
-  return {"descriptors": {str(p): folder / f"{pathlib.Path(p).stem}.npz" for p in paths}}
+  files = {str(p): folder / f"{pathlib.Path(p).stem}.npz" for p in paths}
+  for path, file in files.items():
+    recorded = describe_many.recorded_scale(file) if file.is_file() else None
+    if recorded is not None and abs(recorded / scale - 1) > 1e-9:
+      raise InputError(f"{file} was described from {path} multiplied by {recorded:g}, and this "
+                       f"run multiplies it by {scale:g}: give both commands the same --units "
+                       "or --scale.")
+  return {"descriptors": files}
 
 
 def _load_model(args):
@@ -294,7 +338,7 @@ def _load_model(args):
   return spinnet_jax.load_pretrained(args.model or args.preset or "3dmatch", preset=args.preset)
 
 
-def _register_many(args, keypoints, sensor, scale, icp) -> int:
+def _register_many(args, keypoints, sensor, icp) -> int:
   """--pairs and --sequence: every cloud described once; a table, and exit 3 if any pair fails."""
   from spinnet_jax.registration import pipeline  # pylint: disable=g-import-not-at-top
   pairs = _read_pairs(args.pairs) if args.pairs is not None else None
@@ -302,18 +346,19 @@ def _register_many(args, keypoints, sensor, scale, icp) -> int:
   for name in names:
     if not pathlib.Path(name).is_file():
       raise FileNotFoundError(f"{name}: file not found.")
+  units = common.file_scale(args, names)
+  scale = units.factor
   model = _load_model(args)
   clouds = {name: io.read_point_cloud(name) * scale for name in names}
   for name, cloud in clouds.items():
-    warning = scale_warning(cloud, model.preset, name,
-                            None if args.scale is None else f"--scale {args.scale:g}")
+    warning = scale_warning(cloud, model.preset, name, units.given)
     if warning:
       logging.warning("%s", warning)
   sensors = None if sensor is None else {name: scale * sensor[0] for name in names}
   results = pipeline.register_many(clouds, pairs, sequence=args.sequence, model=model,
                                    keypoints=keypoints, sensors=sensors, seed=args.seed, icp=icp,
                                    precision=args.precision, cache_dir=args.cache_dir,
-                                   estimator=args.estimator, **_stored(args, names))
+                                   estimator=args.estimator, **_stored(args, names, scale))
   trusted = 0
   np.set_printoptions(precision=6, suppress=True)
   for r in results:
@@ -323,16 +368,18 @@ def _register_many(args, keypoints, sensor, scale, icp) -> int:
     trusted += r.registration.verdict.likely_correct
     print(f"{r.source} -> {r.target}: {r.registration.verdict.line()}")
     print(unscale_transform(r.registration.transform, scale))
-  print(f"{trusted} of {len(results)} pairs registered and likely correct.")
+  print(f"{trusted} of {len(results)} pairs registered and likely correct (translations in "
+        f"{units.label}).")
   if args.table:
-    print(f"wrote {register_output.write_table(results, args.table, scale)}")
+    print(f"wrote {register_output.write_table(results, args.table, scale, units=units.label)}")
   if args.correspondences:
     folder = pathlib.Path(args.correspondences)
     for n, r in enumerate(results):
       if r.registration is not None:
         name = f"{n:04d}_{pathlib.Path(r.source).stem}_{pathlib.Path(r.target).stem}.csv"
         register_output.write_correspondences(r.registration, folder / name, scale)
-    print(f"wrote the correspondences of {len(results)} pairs to {folder}/")
+    print(f"wrote the correspondences of {len(results)} pairs to {folder}/ (coordinates in "
+          f"{units.label})")
   return 0 if trusted == len(results) else 3
 
 

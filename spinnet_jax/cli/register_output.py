@@ -2,10 +2,12 @@
 
 `write_table` stores one row per `spinnet_jax.registration.pipeline.PairResult`: the pair, whether
 it registered, the verdict (probability, likely correct), the fit figures, the seconds per stage,
-the 4x4 transform (and, for a sequence, the chained pose), row-major. `write_correspondences` stores
-one pair's mutual matches as keypoint coordinates with their residual under the transform.
-`plot_before_after` draws both clouds before and after; `write_aligned` stores them, coloured, in
-the target frame.
+the 4x4 transform (and, for a sequence, the chained pose), row-major, and the unit of its lengths.
+`write_correspondences` stores one pair's mutual matches as keypoint coordinates with their
+residual under the transform. `plot_before_after` draws both clouds before and after;
+`write_aligned` stores them, coloured, in the target frame. Everything is in the files' own units:
+`scale` (metres per file unit) undoes the conversion the registration ran in.
+`translation_error_at` is the RTE `--ground_truth` prints: where the points are.
 """
 
 from __future__ import annotations
@@ -29,13 +31,32 @@ def unscale_transform(transform, scale: float):
   return out
 
 
-def rows(results, scale: float = 1.0) -> list[dict]:
-  """One flat dict per pair (transforms in the clouds' own units when `scale` was applied)."""
+def source_centroid(points: np.ndarray, support_radius: float) -> np.ndarray:
+  """The mean of the cloud voxel-downsampled as registration reads it (radius / 12)."""
+  from spinnet_jax import keypoints  # pylint: disable=g-import-not-at-top  (JAX)
+  return keypoints.voxel_downsample(points, support_radius / 12).mean(axis=0)
+
+
+def translation_error_at(estimate: np.ndarray, truth: np.ndarray, point: np.ndarray) -> float:
+  """How far apart the two transforms put `point`: the translation error in a frame centred on
+  it (the source cloud's centroid, for `--ground_truth`).
+
+  The distance between the translation columns is this error at the frame's origin, which for
+  clouds far from it (projected coordinates: 8e5 ft) a tiny rotation error inflates: 0.001 deg
+  there moves the origin's image by 14 ft while the points move by thousandths of a foot.
+  """
+  point = np.asarray(point, np.float64).reshape(1, 3)
+  return float(np.linalg.norm(metrics.transform_points(estimate, point) -
+                              metrics.transform_points(truth, point)))
+
+
+def rows(results, scale: float = 1.0, units: str = "m") -> list[dict]:
+  """One flat dict per pair, lengths in the clouds' own units (`units`) when `scale` was applied."""
   out = []
   for r in results:
     reg = r.registration
     row = {"source": r.source, "target": r.target, "status": "registered" if reg else "failed",
-           "error": r.error or ""}
+           "error": r.error or "", "units": units}
     if reg is not None:
       row.update(probability=round(reg.verdict.probability, 4),
                  likely_correct=reg.verdict.likely_correct, fitness=round(reg.fitness, 4),
@@ -52,10 +73,11 @@ def rows(results, scale: float = 1.0) -> list[dict]:
   return out
 
 
-def write_table(results, path, scale: float = 1.0) -> pathlib.Path:
-  """The results table as .json (a list of rows) or .csv (transform as t00..t33 columns)."""
+def write_table(results, path, scale: float = 1.0, units: str = "m") -> pathlib.Path:
+  """The results table as .json (a list of rows) or .csv (transform as t00..t33 columns); the
+  `units` column names the unit of the translations and the inlier RMSE."""
   path = pathlib.Path(path)
-  table = rows(results, scale)
+  table = rows(results, scale, units)
   path.parent.mkdir(parents=True, exist_ok=True)
   if path.suffix.lower() == ".json":
     path.write_text(json.dumps(table, indent=1) + "\n")
@@ -96,8 +118,9 @@ def write_correspondences(registration, path, scale: float = 1.0) -> pathlib.Pat
 
 
 def plot_before_after(source: np.ndarray, target: np.ndarray, transform: np.ndarray,
-                      path, max_points: int = 20_000) -> pathlib.Path:
-  """Two panels (identity, estimate) projected on the target's two main axes, same ranges."""
+                      path, max_points: int = 20_000, units: str = "m") -> pathlib.Path:
+  """Two panels (identity, estimate) projected on the target's two main axes, same ranges;
+  `units` labels the axes (the clouds' own units)."""
   from matplotlib.figure import Figure  # pylint: disable=g-import-not-at-top
   rng = np.random.default_rng(0)
   pick = lambda p: p[rng.choice(len(p), size=min(max_points, len(p)), replace=False)]
@@ -124,8 +147,8 @@ def plot_before_after(source: np.ndarray, target: np.ndarray, transform: np.ndar
     ax.set_ylim(low[1] - pad, high[1] + pad)
     ax.set_aspect("equal")
     ax.set_title(title)
-    ax.set_xlabel("target's 1st principal axis (m)")
-    ax.set_ylabel("target's 2nd principal axis (m)")
+    ax.set_xlabel(f"target's 1st principal axis ({units})")
+    ax.set_ylabel(f"target's 2nd principal axis ({units})")
     ax.legend(markerscale=20, loc="upper right")
   fig.suptitle("Orthographic projection onto the target cloud's two main axes", fontsize=10)
   fig.tight_layout()

@@ -5,14 +5,17 @@ of paths, one a line) or a data set's fragments (`dataset_inputs`). Each cloud g
 `output_dir/<stem>.npz` with
 
   keypoints (K, 3) float64, descriptors (K, 32) float32, and the metadata: source, model,
-  preset, keypoints (the spec), seed, precision, spinnet_jax_version, checksum
+  preset, keypoints (the spec), seed, precision, scale, units, spinnet_jax_version, checksum
 
+(`scale`: what the cloud's coordinates were multiplied by, metres per file unit, so that the
+keypoints are in metres; `units`: the files' unit it converts, "m" when nothing converted them)
 written atomically (a temporary file, then a rename), so a killed run leaves whole files only.
 A cloud whose file is already there is skipped only when it verifies: every field present, the
-same model, preset, keypoint spec, seed, precision and source, shapes that agree, finite values
-and the recorded checksum of both arrays; anything else is described again, except that a file
-of the same sampling method at another count is grown (describing only the new keypoints) or, if
-it holds more, kept. Keypoints and patches are drawn with each cloud's own seed
+same model, preset, keypoint spec, seed, precision, scale and source, shapes that agree, finite
+values and the recorded checksum of both arrays (files of earlier releases, without scale and
+units, count as unconverted); anything else is described again, except that a file of the same
+sampling method at another count is grown (describing only the new keypoints) or, if it holds
+more, kept. Keypoints and patches are drawn with each cloud's own seed
 (`keypoints.cloud_seed`), as `register` draws them. In a job of several
 processes (`spinnet_jax.distributed`) each process takes every N-th cloud of the sorted list, so
 the folder ends up with exactly the files one process would write, each computed the same way.
@@ -27,6 +30,7 @@ import logging
 import os
 import pathlib
 import time
+import zipfile
 from typing import Callable, Iterable, Optional, Sequence
 
 import numpy as np
@@ -119,6 +123,24 @@ def dataset_inputs(dataset) -> list[CloudInput]:
           for scene, fragment in dataset.fragments]
 
 
+# Fields files of earlier releases lack, and what they mean there (nothing converted the cloud).
+_EARLIER_DEFAULTS = {"scale": "1.0", "units": "m"}
+
+
+def _field(stored: dict, name: str):
+  return stored.get(name, _EARLIER_DEFAULTS.get(name))
+
+
+def recorded_scale(path) -> Optional[float]:
+  """The factor a descriptor file's cloud was multiplied by (1.0 for files that predate the
+  field), or None when the file cannot be read (its verification says why)."""
+  try:
+    with np.load(path, allow_pickle=False) as data:
+      return float(str(data["scale"])) if "scale" in data.files else 1.0
+  except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+    return None
+
+
 def verify(path: pathlib.Path, expected: dict) -> Optional[str]:
   """None when `path` is a whole, matching output; else why it must be described again."""
   try:
@@ -126,8 +148,8 @@ def verify(path: pathlib.Path, expected: dict) -> Optional[str]:
   except descriptor_files.DescriptorFileError as e:
     return str(e)
   for name, value in expected.items():
-    if str(stored[name]) != str(value):
-      return f"{name} is {stored[name]!s}, this run's is {value!s}"
+    if str(_field(stored, name)) != str(value):
+      return f"{name} is {_field(stored, name)!s}, this run's is {value!s}"
   if stored["descriptors"].shape[1] != 32:
     return f"descriptors of dimension {stored['descriptors'].shape[1]}, not 32"
   return None
@@ -152,7 +174,8 @@ def _grows(stored_spec: str, spec: keypoints_lib.KeypointSpec) -> bool:
 def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir, *,
                    keypoints: str = "random:1000", model="3dmatch", seed: int = 0,
                    precision: str = "float32", batch_size: Optional[int] = None,
-                   shard: Optional[tuple[int, int]] = None) -> DescribeFilesResult:
+                   shard: Optional[tuple[int, int]] = None, scale: float = 1.0,
+                   units: str = "m") -> DescribeFilesResult:
   """Describes every cloud of `inputs` into `output_dir/<name>.npz` (see the module docstring).
 
   Args:
@@ -171,6 +194,10 @@ def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir,
     shard: (index, count): describe only every count-th cloud from index, for independent jobs
       that never talk to each other (a SLURM job array); default: this process's share of a
       `jax.distributed` job (all clouds in a plain run).
+    scale: multiplies every cloud (and the coordinates of keypoint files, which are in the
+      clouds' units; indices need nothing) first: metres per file unit, as
+      `spinnet-describe --units/--scale` gives it. Recorded in each file, with `units`.
+    units: the files' unit that `scale` converts, as recorded ("ft", "file units"; "m").
 
   Returns:
     This process's `DescribeFilesResult`.
@@ -209,7 +236,7 @@ def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir,
       # come from other code, so they are described again.
       expected = dict(source=cloud.source, model=loaded.source, preset=loaded.preset.name,
                       keypoint_spec=keypoints, seed=seed, precision=precision,
-                      spinnet_jax_version=__version__)
+                      scale=repr(float(scale)), units=units, spinnet_jax_version=__version__)
       spec = _spec_of(keypoints, cloud)
       why = verify(path, expected) if path.exists() else "not described yet"
       held = _held_prefix(path, expected, spec) if why is not None and path.exists() else None
@@ -219,11 +246,15 @@ def describe_files(inputs: Sequence[CloudInput | str | os.PathLike], output_dir,
         if path.exists() and held is None:
           logger.warning("%s: %s; describing it again.", path, why)
         tick = time.perf_counter()
-        points = cloud.load()
+        raw = cloud.load()
+        points = raw * scale if scale != 1 else raw
         # The cloud's own seed, as register's: describing here then registering from the file
         # gives what registering directly gives.
         cloud_seed = keypoints_lib.cloud_seed(seed, points)
-        kp = np.asarray(spec.sample(points, seed=cloud_seed), np.float64)
+        if spec.method == "file":  # coordinates in the cloud's units, converted as the cloud is
+          kp = np.asarray(spec.sample(raw), np.float64) * scale
+        else:
+          kp = np.asarray(spec.sample(points, seed=cloud_seed), np.float64)
         start_row = 0
         if held is not None:
           start_row = len(held["keypoints"])
@@ -259,7 +290,8 @@ def _held_prefix(path: pathlib.Path, expected: dict, spec) -> Optional[dict]:
     stored = descriptor_files.check(path, required=_FIELDS)
   except descriptor_files.DescriptorFileError:
     return None
-  same = all(str(stored[k]) == str(v) for k, v in expected.items() if k != "keypoint_spec")
+  same = all(str(_field(stored, k)) == str(v) for k, v in expected.items()
+             if k != "keypoint_spec")
   return stored if same and _grows(str(stored["keypoint_spec"]), spec) else None
 
 
