@@ -12,12 +12,12 @@ import sys
 
 from absl import app, flags
 
-import spinnet_jax
+# Only modules that import neither JAX nor open3d: the flags are parsed first, so that a mistyped
+# one is reported at once. The evaluation modules (and their lists of data sets and protocols)
+# come once the flags parsed (_check_names), or for --help.
 from spinnet_jax import distributed
-from spinnet_jax.evaluation import protocols, report, runner
 from spinnet_jax.cli import common as cli
 from spinnet_jax.errors import InputError
-from spinnet_jax.descriptor.network import PRECISIONS
 
 FLAGS = flags.FLAGS
 USAGE = """Evaluates SpinNet and FPFH descriptors side by side under the published protocols.
@@ -35,8 +35,8 @@ Descriptors are cached per fragment in $SPINNET_JAX_HOME/descriptor_cache (--noc
 recompute), so a rerun with other thresholds is matching only. A bad flag or input ends with one
 error line and exit status 2 (--verbose adds the traceback and absl's log format).
 """
-flags.DEFINE_enum("dataset", "synthetic", list(runner.DATASETS),
-                  "Benchmark to run; its --data_dir layout is listed below the flags.")
+flags.DEFINE_string("dataset", "synthetic", "Benchmark to run, one of the data sets listed "
+                    "below the flags with their --data_dir layouts.")
 flags.DEFINE_string("data_dir", None, "Folder of the data set (not needed for synthetic).")
 flags.DEFINE_string("model", None, "Preset name, official .pkl or training checkpoint "
                     "(default: the data set's preset).")
@@ -52,11 +52,8 @@ flags.DEFINE_string("keypoints", None, "How keypoints are chosen where the bench
 flags.DEFINE_integer("seed", 0, "Seeds keypoints, patches, rotations, RANSAC and synthetic data.")
 flags.DEFINE_float("tau_1", 0.10, "Inlier distance threshold (m).")
 flags.DEFINE_float("tau_2", 0.05, "Inlier ratio threshold of feature matching recall.")
-flags.DEFINE_enum("protocol", "default", list(protocols.PROTOCOLS),
-                  "Evaluation rules: 'published' follows the official SpinNet scripts rule by "
-                  "rule, with open3d 0.10/0.11's RANSAC loops reimplemented; what still differs "
-                  "from the scripts: " + protocols.DIFFERENCES_HELP + ". 'default' departs from "
-                  "'published' in: " + protocols.DEFAULT_DIFFERENCES_HELP)
+flags.DEFINE_string("protocol", "default", "<default|published>: evaluation rules (--help "
+                    "lists how they differ).")
 flags.DEFINE_enum("estimator", "ransac", ["ransac", "sc2"],
                   "How registration recall's transform is estimated: ransac (the protocol's "
                   "RANSAC) or sc2 (SC2-PCR on the nearest descriptors both ways, "
@@ -93,13 +90,32 @@ _JOIN_JOB = distributed.define_absl_flags()  # several processes: docs/scaling.m
 _DESCRIPTORS = ("spinnet", "fpfh")
 
 
+def _protocol_help(protocols) -> str:
+  return ("<default|published>: evaluation rules: 'published' follows the official SpinNet "
+          "scripts rule by rule, with open3d 0.10/0.11's RANSAC loops reimplemented; what still "
+          "differs from the scripts: " + protocols.DIFFERENCES_HELP + ". 'default' departs from "
+          "'published' in: " + protocols.DEFAULT_DIFFERENCES_HELP)
+
+
+def _check_names() -> None:
+  """--dataset and --protocol against the names the evaluation modules define, once parsed."""
+  from spinnet_jax.evaluation import protocols, runner  # pylint: disable=g-import-not-at-top
+  for name, allowed in (("dataset", runner.DATASETS), ("protocol", protocols.PROTOCOLS)):
+    if FLAGS[name].value not in allowed:
+      raise flags.IllegalFlagValueError(f"flag --{name}={FLAGS[name].value}: value should be "
+                                        f"one of <{'|'.join(allowed)}>")
+
+
 def _help_text() -> str:
+  from spinnet_jax.evaluation import protocols, runner  # pylint: disable=g-import-not-at-top
+  FLAGS["protocol"].help = _protocol_help(protocols)
   layouts = "\n".join(f"  {name}: {text}" for name, text in runner.DATA_LAYOUTS.items())
   return (f"{USAGE}\nData set layouts (--data_dir):\n{layouts}\n\nFlags:\n"
           f"{FLAGS.main_module_help()}")
 
 
 def _backends(dataset):
+  from spinnet_jax.evaluation import runner  # pylint: disable=g-import-not-at-top
   unknown = [d for d in FLAGS.descriptor if d not in _DESCRIPTORS]
   if unknown or not FLAGS.descriptor:
     raise InputError(f"--descriptor {','.join(FLAGS.descriptor)}: choose among "
@@ -156,12 +172,14 @@ def _outputs(dataset_name: str):
 
 
 def _check_precision() -> None:
-  if FLAGS.precision not in PRECISIONS:
-    raise InputError(f"--precision {FLAGS.precision}: choose {' or '.join(PRECISIONS)} (float32, "
-                     "the default, is the parity mode; bfloat16 the faster opt-in).")
+  if FLAGS.precision not in cli.PRECISIONS:
+    raise InputError(f"--precision {FLAGS.precision}: choose {' or '.join(cli.PRECISIONS)} "
+                     "(float32, the default, is the parity mode; bfloat16 the faster opt-in).")
 
 
 def run() -> pathlib.Path:
+  # pylint: disable-next=g-import-not-at-top
+  from spinnet_jax.evaluation import protocols, report, runner
   _check_precision()  # before any data is read
   dataset = runner.make_dataset(FLAGS.dataset, FLAGS.data_dir, seed=FLAGS.seed,
                                 scenes=FLAGS.scenes)
@@ -226,6 +244,7 @@ def main(argv):
     return 2
   try:
     _JOIN_JOB()  # before anything runs on JAX
+    import spinnet_jax  # pylint: disable=g-import-not-at-top
     spinnet_jax.enable_persistent_cache()
     run()
   except cli.user_errors() as e:
@@ -240,7 +259,7 @@ def _entry():
     FLAGS(sys.argv[:1])  # parse nothing: only the flag definitions are needed for the help
     print(_help_text())
     sys.exit(0)  # absl's own --help exits 1
-  app.run(main, flags_parser=cli.absl_flags_parser("evaluate.py"))
+  app.run(main, flags_parser=cli.absl_flags_parser("evaluate.py", check=_check_names))
 
 
 if __name__ == "__main__":
