@@ -208,3 +208,53 @@ def fpfh_descriptors(points: np.ndarray, keypoints: np.ndarray, *, support_radiu
     histograms = histograms[indices]
   norms = np.linalg.norm(histograms, axis=1, keepdims=True)
   return histograms / np.maximum(norms, 1e-12)
+
+
+def information_matrix(source_down: np.ndarray, target_down: np.ndarray, transform: np.ndarray,
+                       max_distance: float) -> np.ndarray:
+  """The 6x6 information matrix of a pairwise registration for a pose graph (open3d's
+  `get_information_matrix_from_point_clouds`: the correspondences within `max_distance`)."""
+  return np.asarray(_reg.get_information_matrix_from_point_clouds(
+      source=_cloud(source_down), target=_cloud(target_down),
+      max_correspondence_distance=max_distance, transformation=np.asarray(transform, np.float64)))
+
+
+def optimise_pose_graph(poses: list, edges: list, max_distance: float, *,
+                        edge_prune_threshold: float = 0.25,
+                        preference_loop_closure: float = 1.0) -> tuple[list, list]:
+  """Open3D's global optimisation of a pose graph, every option stated.
+
+  Args:
+    poses: a (4, 4) first pose per node, mapping its frame into the world (node 0 is kept fixed:
+      the reference node).
+    edges: (source node, target node, transform mapping source into target, 6x6 information,
+      uncertain) per edge: certain edges are trusted, uncertain ones (loop closures) weighted by
+      the line process (Choi et al. 2015) and pruned below `edge_prune_threshold`.
+    max_distance: the correspondence distance the line process's residuals are scaled by.
+
+  Returns:
+    (the optimised poses, for each edge whether it survived the pruning).
+  """
+  graph = _reg.PoseGraph()
+  for pose in poses:
+    graph.nodes.append(_reg.PoseGraphNode(np.asarray(pose, np.float64)))
+  for source, target, transform, information, uncertain in edges:
+    graph.edges.append(_reg.PoseGraphEdge(source, target, np.asarray(transform, np.float64),
+                                          np.asarray(information, np.float64),
+                                          uncertain=bool(uncertain)))
+  # The criteria have no keyword constructor: every field is set on the default one. The
+  # option's keyword and default constructors disagree (0.03 against 0.075 m correspondences),
+  # so each of its fields is given.
+  criteria = _reg.GlobalOptimizationConvergenceCriteria()
+  for name, value in dict(max_iteration=100, min_relative_increment=1e-6,
+                          min_relative_residual_increment=1e-6, min_right_term=1e-6,
+                          min_residual=1e-6, max_iteration_lm=20, upper_scale_factor=2.0 / 3.0,
+                          lower_scale_factor=1.0 / 3.0).items():
+    setattr(criteria, name, value)
+  option = _reg.GlobalOptimizationOption(
+      max_correspondence_distance=max_distance, edge_prune_threshold=edge_prune_threshold,
+      preference_loop_closure=preference_loop_closure, reference_node=0)
+  _reg.global_optimization(graph, _reg.GlobalOptimizationLevenbergMarquardt(), criteria, option)
+  survived = {(e.source_node_id, e.target_node_id) for e in graph.edges}
+  return ([np.asarray(n.pose) for n in graph.nodes],
+          [(source, target) in survived for source, target, *_ in edges])

@@ -17,7 +17,7 @@ and the verdict), and turns the pairs into poses:
 4. **The pose graph**: Open3D's `global_optimization` (Levenberg-Marquardt with the line process
    of Choi et al. 2015) on the tree edges (certain) and the agreeing loop closures (uncertain),
    information matrices from `get_information_matrix_from_point_clouds`, every option stated
-   (`graph_options`); loop closures the line process prunes are reported.
+   (`alignment.optimise_pose_graph`); loop closures the line process prunes are reported.
 
 Scans that no chain of edges links to the reference scan are unplaced; each group of linked
 scans is returned with its own poses. Poses map each scan's frame into the reference scan's.
@@ -103,23 +103,6 @@ class SceneResult:
     return (f"SceneResult({len(self.poses)} of {len(self.poses) + len(self.unplaced)} scans "
             f"placed in {self.reference!r}'s frame, {len(self.groups)} group(s), {used} of "
             f"{len(self.edges)} registered pairs used)")
-
-
-def graph_options(voxel: float):
-  """The Open3D options of the pose graph, every one stated (the keyword and the default
-  constructors of GlobalOptimizationOption disagree: 0.03 against 0.075 m correspondences)."""
-  import open3d as o3d  # pylint: disable=g-import-not-at-top
-  reg = o3d.pipelines.registration
-  # The criteria have no keyword constructor: set every field on the default one.
-  criteria = reg.GlobalOptimizationConvergenceCriteria()
-  for name, value in dict(max_iteration=100, min_relative_increment=1e-6,
-                          min_relative_residual_increment=1e-6, min_right_term=1e-6,
-                          min_residual=1e-6, max_iteration_lm=20, upper_scale_factor=2.0 / 3.0,
-                          lower_scale_factor=1.0 / 3.0).items():
-    setattr(criteria, name, value)
-  return (reg.GlobalOptimizationLevenbergMarquardt(), criteria,
-          dict(max_correspondence_distance=2 * voxel, edge_prune_threshold=0.25,
-               preference_loop_closure=1.0))
 
 
 def reconstruct(clouds, *, model="3dmatch", keypoints=None, sensors=None, seed: int = 0,
@@ -393,28 +376,17 @@ def _optimise(group: list, tree: "_Tree", edges: list, downs: dict,
   poses, _ = tree.poses(group[0], edges)
   if len(group) == 1:
     return poses, set()
-  import open3d as o3d  # pylint: disable=g-import-not-at-top
-  reg = o3d.pipelines.registration
+  from spinnet_jax.registration import alignment  # pylint: disable=g-import-not-at-top (open3d)
   voxel = support_radius / 12
   index = {name: i for i, name in enumerate(group)}
-  graph = reg.PoseGraph()
-  for name in group:
-    graph.nodes.append(reg.PoseGraphNode(poses[name]))
   members = [k for k, e in enumerate(edges) if e[0] in index]
-  cloud = lambda p: o3d.geometry.PointCloud(  # noqa: E731
-      o3d.utility.Vector3dVector(np.asarray(p, np.float64)))
-  for k in members:
-    s, t, transform = edges[k][0], edges[k][1], edges[k][2]
-    information = reg.get_information_matrix_from_point_clouds(
-        source=cloud(downs[s]), target=cloud(downs[t]), max_correspondence_distance=2 * voxel,
-        transformation=transform)
-    graph.edges.append(reg.PoseGraphEdge(index[s], index[t], transform, information,
-                                         uncertain=k not in tree.tree))
-  method, criteria, options = graph_options(voxel)
-  reg.global_optimization(graph, method, criteria,
-                          reg.GlobalOptimizationOption(reference_node=0, **options))
-  survived = {(e.source_node_id, e.target_node_id) for e in graph.edges}
-  pruned = {k for k in members if (index[edges[k][0]], index[edges[k][1]]) not in survived}
+  graph_edges = [(index[edges[k][0]], index[edges[k][1]], edges[k][2],
+                  alignment.information_matrix(downs[edges[k][0]], downs[edges[k][1]],
+                                               edges[k][2], 2 * voxel), k not in tree.tree)
+                 for k in members]
+  optimised, survived = alignment.optimise_pose_graph([poses[name] for name in group],
+                                                      graph_edges, 2 * voxel)
+  pruned = {k for k, keep in zip(members, survived) if not keep}
   # Node 0 (the group's first scan) is the reference: its pose stays the identity.
-  first = np.linalg.inv(np.asarray(graph.nodes[0].pose))
-  return {name: first @ np.asarray(graph.nodes[index[name]].pose) for name in group}, pruned
+  first = np.linalg.inv(optimised[0])
+  return {name: first @ optimised[index[name]] for name in group}, pruned

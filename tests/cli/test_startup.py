@@ -32,10 +32,6 @@ else:
   runpy.run_module(target, run_name="__main__", alter_sys=True)
 """
 
-# The package's __init__ imports spinnet_jax.api (and with it JAX) whenever any of its modules is
-# imported, the commands' included; its names must load on first use for these to pass.
-_EAGER_INIT = "from spinnet_jax.api import" in (REPO / "spinnet_jax" / "__init__.py").read_text()
-
 CASES = [
     ("spinnet_jax.cli.register", "--no_such_flag"),
     ("spinnet_jax.cli.register", "--help"),
@@ -47,9 +43,6 @@ CASES = [
 ]
 
 
-@pytest.mark.xfail(_EAGER_INIT, strict=True,
-                   reason="spinnet_jax/__init__.py imports spinnet_jax.api (JAX) eagerly: any "
-                          "`import spinnet_jax.<module>` pays for JAX before a flag is read")
 @pytest.mark.parametrize("command", CASES, ids=[" ".join(c).replace(str(REPO) + "/", "")
                                                 for c in CASES])
 def test_a_command_line_is_checked_before_jax_and_open3d_load(tmp_path, command):

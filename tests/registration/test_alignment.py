@@ -95,13 +95,14 @@ def test_registration_is_the_only_open3d_pipelines_user():
 
 
 def test_scale_warning_names_the_likely_unit():
-  room = np.random.default_rng(0).uniform(0, 1, size=(1000, 3)) * [5.0, 4.0, 2.5]
+  # Dense enough for the spacing check (20,000 points in a 5 m room: 0.1 R apart at 0.3 m).
+  room = np.random.default_rng(0).uniform(0, 1, size=(20000, 3)) * [5.0, 4.0, 2.5]
   assert cli.scale_warning(room, 0.3) is None
   assert "centimetres: divide the coordinates by 100" in cli.scale_warning(room * 100, 0.3)
   assert "millimetres: divide the coordinates by 1000" in cli.scale_warning(room * 1000, 0.3)
   small = cli.scale_warning(room / 1000, 0.3)
   assert "under two support radii" in small and "kilometres: multiply" in small
-  assert cli.scale_warning(room * 20, 2.0) is None  # a 100 m scan for the KITTI radius
+  assert cli.scale_warning(room * 5, 2.0) is None  # a 25 m scan for the KITTI radius
   tiny = cli.scale_warning(room * 0.05, 2.0)  # a 25 cm object given to the KITTI preset
   assert "under two support radii" in tiny and "smaller radius" in tiny
 
