@@ -225,3 +225,19 @@ def file_scale(args, paths: Sequence[str]) -> FileScale:
                  (" ..." if len(others) > 3 else ""), "ies" if len(others) == 1 else "y",
                  unit.name)
   return FileScale(unit.metres, unit.name, f"converting from {unit.name} (the LAS header's unit)")
+
+
+def read_scaled_clouds(args, names, load_model, scale_warning, sensor):
+  """(units, model, {name: cloud in metres}, {name: sensor} or None) for many clouds' commands:
+  each file read, converted by --units/--scale (or its LAS unit), and checked against the
+  preset's spacing (a warning each)."""
+  from spinnet_jax.storage import io  # pylint: disable=g-import-not-at-top
+  units = file_scale(args, names)
+  model = load_model(args)
+  clouds = {name: io.read_point_cloud(name) * units.factor for name in names}
+  for name, cloud in clouds.items():
+    warning = scale_warning(cloud, model.preset, name, units.given)
+    if warning:
+      logging.warning("%s", warning)
+  sensors = None if sensor is None else {name: units.factor * sensor[0] for name in names}
+  return units, model, clouds, sensors

@@ -21,7 +21,7 @@ import numpy as np
 # first, so that a mistyped flag costs a second, not the seconds JAX and open3d take to import.
 from spinnet_jax.storage import io
 from spinnet_jax.registration import metrics
-from spinnet_jax.cli import common, register_output
+from spinnet_jax.cli import common, register_output, register_pairs, scene
 from spinnet_jax.cli.common import (PRECISION_HELP, PRECISIONS, plain_log_lines,
                                     quiet_startup_noise, report_user_error, user_errors)
 from spinnet_jax.cli.register_output import plot_before_after, unscale_transform, write_aligned
@@ -66,15 +66,19 @@ every coordinate you give (the clouds, --sensor, keypoint files of coordinates),
 header's CRS unit is used when neither is given. It prints the 4x4 transform that moves the
 source into the target's frame, its fitness and inlier RMSE, all in the files' own units (the
 lines say which), and a verdict: the probability that the transform is within the benchmark's
-success thresholds (RRE < 15 deg and RTE < 30 cm; KITTI presets RRE < 5 deg and RTE < 2 m),
-calibrated on held-out 3DMatch scenes (docs/registration.md; outdoor and aerial data: its section
-on them). The estimator is SC2-PCR (--estimator ransac: RANSAC). With --pairs or --sequence every
+success thresholds (RRE < 15 deg and RTE < one support radius: 30 cm for the 3dmatch preset),
+calibrated on held-out 3DMatch scenes and not validated for the outdoor presets
+(docs/registration.md; outdoor and aerial data: its section on them). --keypoints
+adaptive:250:2000 describes 250 keypoints a cloud first and doubles them only while the verdict
+is unsure. The estimator is SC2-PCR (--estimator ransac: RANSAC). With --pairs or --sequence every
 cloud is described once, however many pairs it is in; with --descriptors DIR the keypoints and
 descriptors of `spinnet-describe ... --output_dir DIR` are read instead (DIR/<stem>.npz, verified).
 
+  spinnet-register --scene 'scans/*.ply' --out poses.json --merged scene.ply --plot scene.png
+
 Exit status: 0 registered and likely correct; 3 registered but likely wrong (or, for many pairs,
-any pair likely wrong or failed); 1 no transform found; 2 bad input (one error line; --verbose
-adds the traceback).
+any pair likely wrong or failed; for --scene, some scans not placed); 1 no transform found; 2 bad
+input (one error line; --verbose adds the traceback).
 """
 
 
@@ -99,6 +103,14 @@ def _parser() -> argparse.ArgumentParser:
   parser.add_argument("--sequence", action="store_true",
                       help="register each CLOUD onto the previous one and chain the poses into "
                            "the first one's frame")
+  parser.add_argument("--scene", nargs="+", default=None, metavar="SCANS",
+                      help="place every scan of a scene in one frame (quoted globs, paths or "
+                           "list files): candidate pairs registered, a pose graph, one pose per "
+                           "scan into the first scan's frame; with --out poses.json (or .log, "
+                           "3DMatch's pair format), --merged, --plot (a view from above)")
+  parser.add_argument("--merged", default=None, metavar="FILE",
+                      help="with --scene: the placed scans as one cloud (.ply/.pcd), coloured "
+                           "by scan, thinned to the preset's voxel")
   parser.add_argument("--table", default=None, metavar="FILE",
                       help="write the results (transform, verdict, timings per pair) as .csv or "
                            ".json")
@@ -116,7 +128,9 @@ def _parser() -> argparse.ArgumentParser:
                       help="write both clouds, coloured, in the target frame (.ply/.pcd)")
   parser.add_argument("--keypoints", default=None,
                       help="random:COUNT, voxel:SIZE:COUNT (SIZE in metres, after --units or "
-                           "--scale), fps:COUNT, or SOURCE_FILE,TARGET_FILE of indices or "
+                           "--scale), fps:COUNT, adaptive:START:CAP (START a cloud, doubled up "
+                           "to CAP while the verdict is unsure), or SOURCE_FILE,TARGET_FILE of "
+                           "indices or "
                            "coordinates (coordinates in the clouds' units: --units and --scale "
                            "convert them too) (default random:1000; about 0.1 s per keypoint on "
                            "a 2-core CPU)")
@@ -172,6 +186,20 @@ def _check_arguments(parser, args) -> None:
   if args.num_keypoints is not None and args.num_keypoints < 1:
     parser.error(f"--num_keypoints {args.num_keypoints}: give a positive count (default 1000).")
   common.check_unit_arguments(parser, args)
+  if args.scene:
+    clash = [flag for flag, given in (("CLOUD", args.clouds), ("--pairs", args.pairs),
+                                      ("--sequence", args.sequence),
+                                      ("--save_aligned", args.save_aligned),
+                                      ("--ground_truth", args.ground_truth),
+                                      ("--target_sensor", args.target_sensor),
+                                      ("--table", args.table),
+                                      ("--correspondences", args.correspondences)) if given]
+    if clash:
+      parser.error(f"--scene reads its scans itself and writes --out, --merged and --plot: "
+                   f"give no {', '.join(clash)}.")
+    return
+  if args.merged:
+    parser.error("--merged is for --scene.")
   many = args.pairs is not None or args.sequence
   if args.pairs is not None and (args.sequence or args.clouds):
     parser.error("--pairs reads the clouds from its file: give no CLOUD and no --sequence.")
@@ -195,24 +223,6 @@ def _check_arguments(parser, args) -> None:
                    "many pairs use --table and --correspondences.")
 
 
-def _read_pairs(path) -> list[tuple[str, str]]:
-  """The (source, target) paths of a --pairs file, relative to its folder."""
-  path = pathlib.Path(path)
-  pairs = []
-  for number, line in enumerate(path.read_text().splitlines(), start=1):
-    fields = line.split("#", 1)[0].split()
-    if not fields:
-      continue
-    if len(fields) != 2:
-      raise InputError(f"--pairs {path}, line {number}: expected 'source target', got "
-                       f"{line.strip()!r}.")
-    pairs.append(tuple(str(p if p.is_absolute() else path.parent / p)
-                       for p in map(pathlib.Path, fields)))
-  if not pairs:
-    raise InputError(f"--pairs {path}: no 'source target' lines.")
-  return pairs
-
-
 def main(argv: Optional[Sequence[str]] = None) -> int:
   parser = _parser()
   args = parser.parse_args(argv)
@@ -232,8 +242,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   try:
     if args.table and pathlib.Path(args.table).suffix.lower() not in (".csv", ".json"):
       raise InputError(f"--table {args.table}: use a .csv or .json file.")
+    if args.scene:
+      return scene.run(args, keypoints, sensor, icp, _load_model, scale_warning)
     if args.pairs is not None or args.sequence:
-      return _register_many(args, keypoints, sensor, icp)
+      return register_pairs.run(args, keypoints, sensor, icp, _load_model, scale_warning,
+                                _stored)
     source, target = (io.read_point_cloud(p) for p in args.clouds)
     units = common.file_scale(args, args.clouds)
     scale = units.factor
@@ -266,6 +279,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   print(transform)
   print(f"fitness {result.fitness:.4f}  inlier RMSE {result.inlier_rmse / scale:.4f} {label}  "
         f"mutual matches {result.num_matches}")
+  if keypoints and str(keypoints).startswith("adaptive"):
+    print(f"keypoints a cloud: {' -> '.join(map(str, result.keypoint_rounds))} "
+          f"({result.patches_described} patches described)")
   print(result.verdict.line())
   if truth is not None:
     # Measured where the points are, not at the files' origin (translation_error_at).
@@ -336,51 +352,6 @@ def _load_model(args):
   import spinnet_jax  # pylint: disable=g-import-not-at-top  (JAX only once inputs are good)
   spinnet_jax.enable_persistent_cache()
   return spinnet_jax.load_pretrained(args.model or args.preset or "3dmatch", preset=args.preset)
-
-
-def _register_many(args, keypoints, sensor, icp) -> int:
-  """--pairs and --sequence: every cloud described once; a table, and exit 3 if any pair fails."""
-  from spinnet_jax.registration import pipeline  # pylint: disable=g-import-not-at-top
-  pairs = _read_pairs(args.pairs) if args.pairs is not None else None
-  names = list(dict.fromkeys(p for pair in pairs for p in pair)) if pairs else args.clouds
-  for name in names:
-    if not pathlib.Path(name).is_file():
-      raise FileNotFoundError(f"{name}: file not found.")
-  units = common.file_scale(args, names)
-  scale = units.factor
-  model = _load_model(args)
-  clouds = {name: io.read_point_cloud(name) * scale for name in names}
-  for name, cloud in clouds.items():
-    warning = scale_warning(cloud, model.preset, name, units.given)
-    if warning:
-      logging.warning("%s", warning)
-  sensors = None if sensor is None else {name: scale * sensor[0] for name in names}
-  results = pipeline.register_many(clouds, pairs, sequence=args.sequence, model=model,
-                                   keypoints=keypoints, sensors=sensors, seed=args.seed, icp=icp,
-                                   precision=args.precision, cache_dir=args.cache_dir,
-                                   estimator=args.estimator, **_stored(args, names, scale))
-  trusted = 0
-  np.set_printoptions(precision=6, suppress=True)
-  for r in results:
-    if r.registration is None:
-      print(f"{r.source} -> {r.target}: failed: {r.error}")
-      continue
-    trusted += r.registration.verdict.likely_correct
-    print(f"{r.source} -> {r.target}: {r.registration.verdict.line()}")
-    print(unscale_transform(r.registration.transform, scale))
-  print(f"{trusted} of {len(results)} pairs registered and likely correct (translations in "
-        f"{units.label}).")
-  if args.table:
-    print(f"wrote {register_output.write_table(results, args.table, scale, units=units.label)}")
-  if args.correspondences:
-    folder = pathlib.Path(args.correspondences)
-    for n, r in enumerate(results):
-      if r.registration is not None:
-        name = f"{n:04d}_{pathlib.Path(r.source).stem}_{pathlib.Path(r.target).stem}.csv"
-        register_output.write_correspondences(r.registration, folder / name, scale)
-    print(f"wrote the correspondences of {len(results)} pairs to {folder}/ (coordinates in "
-          f"{units.label})")
-  return 0 if trusted == len(results) else 3
 
 
 if __name__ == "__main__":
