@@ -47,7 +47,9 @@ flags.DEFINE_integer("num_keypoints", None, "Keypoints per fragment (default 500
                      "synthetic benchmark so it runs in minutes on a CPU).", lower_bound=1)
 flags.DEFINE_string("keypoints", None, "How keypoints are chosen where the benchmark ships no "
                     "keypoint files (and instead of them when given): random:COUNT, "
-                    "voxel:SIZE:COUNT, fps:COUNT, or a path template of files of indices or "
+                    "voxel:SIZE:COUNT, fps:COUNT, adaptive:START:CAP (register's rounds: each "
+                    "pair the first START keypoints, doubled while its verdict is not 'likely "
+                    "correct'; --protocol default), or a path template of files of indices or "
                     "coordinates with {scene} and {fragment}. Default random:--num_keypoints.")
 flags.DEFINE_integer("seed", 0, "Seeds keypoints, patches, rotations, RANSAC and synthetic data.")
 flags.DEFINE_float("tau_1", 0.10, "Inlier distance threshold (m).")
@@ -190,10 +192,15 @@ def run() -> pathlib.Path:
     dataset = ScaledDataset(dataset, FLAGS.scale)
   dataset, num_keypoints = _keypoints(dataset)
   backends, preset = _backends(dataset)
+  rounds = ()
+  if FLAGS.keypoints and FLAGS.keypoints.startswith("adaptive"):
+    from spinnet_jax import keypoints  # pylint: disable=g-import-not-at-top
+    rounds = keypoints.parse_spec(FLAGS.keypoints).rounds
   protocol = protocols.make_protocol(
       FLAGS.protocol, dataset, preset, num_keypoints=num_keypoints, seed=FLAGS.seed,
       tau_1=FLAGS.tau_1, tau_2=FLAGS.tau_2, register=FLAGS.register,
-      ransac_iterations=FLAGS.ransac_iterations, estimator=FLAGS.estimator)
+      ransac_iterations=FLAGS.ransac_iterations, estimator=FLAGS.estimator,
+      keypoint_rounds=rounds)
   print(f"Protocol in force: {FLAGS.protocol}" + (" (the official scripts' rules)"
                                                   if FLAGS.protocol == "published" else ""))
   if "spinnet" in FLAGS.descriptor:
