@@ -145,7 +145,12 @@ def voxel_rows(points: np.ndarray, voxel_size: float) -> np.ndarray:
   if len(points) == 0:
     return np.zeros(0, np.int64)
   grid = np.floor((points - points.min(axis=0)) / voxel_size).astype(np.int64)
-  _, first = np.unique(grid, axis=0, return_index=True)
+  span = grid.max(axis=0) + 1
+  if float(np.prod(span.astype(np.float64))) < 2.0**62:  # one integer key per voxel: a fast sort
+    keys = (grid[:, 0] * span[1] + grid[:, 1]) * span[2] + grid[:, 2]
+    _, first = np.unique(keys, return_index=True)
+  else:
+    _, first = np.unique(grid, axis=0, return_index=True)
   return np.sort(first).astype(np.int64)
 
 

@@ -112,15 +112,9 @@ def point_spacing(points: np.ndarray, voxel: float, sample: int = 20_000) -> flo
   value) to their nearest other thinned point, in the cloud's units; inf for a cloud of one voxel.
   """
   from scipy import spatial  # pylint: disable=g-import-not-at-top  (installed with jax)
+  from spinnet_jax import keypoints  # pylint: disable=g-import-not-at-top
   points = np.asarray(points, np.float64)
-  grid = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
-  span = grid.max(axis=0) + 1
-  if float(np.prod(span.astype(np.float64))) < 2.0**62:  # one integer key per voxel: a fast sort
-    keys = (grid[:, 0] * span[1] + grid[:, 1]) * span[2] + grid[:, 2]
-    _, first = np.unique(keys, return_index=True)
-  else:
-    _, first = np.unique(grid, axis=0, return_index=True)
-  thinned = points[np.sort(first)]
+  thinned = points[keypoints.voxel_rows(points, voxel)]
   if len(thinned) < 2:
     return math.inf
   rng = np.random.default_rng(0)

@@ -266,3 +266,30 @@ def test_the_checker_reports_a_cycle_inside_a_unit_lazy_and_type_only_imports_in
 def test_the_checker_reports_a_unit_in_no_layer():
   fake = {"spinnet_jax.newthing.x": ("import numpy\n", False)}
   assert any("in no layer" in p for p in check(fake)), check(fake)
+
+
+def _calls(name: str) -> list[str]:
+  """Modules of the package that call `name(` (definitions and docstrings aside)."""
+  found = []
+  for path in sorted(PACKAGE.rglob("*.py")):
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):
+      if isinstance(node, ast.Call):
+        func = node.func
+        called = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
+        if called == name:
+          found.append(path.relative_to(PACKAGE).as_posix())
+  return sorted(set(found))
+
+
+def test_one_home_for_each_registration_step():
+  """The estimator is called in one place (`estimation.estimate`, which register and the
+  benchmarks run: the runner once wrote its own SC2 call), and clouds are thinned by voxels in
+  one place (`keypoints.voxel_rows`: clouds.py and the runner each had a copy)."""
+  assert _calls("sc2_pcr") == ["registration/estimation.py"]
+  assert set(_calls("estimate")) >= {"registration/pipeline.py", "evaluation/runner.py"}
+  grids = [path.relative_to(PACKAGE).as_posix() for path in sorted(PACKAGE.rglob("*.py"))
+           if "return_index=True" in path.read_text() and "voxel" in path.read_text()]
+  assert grids == ["keypoints.py"], grids
+  import spinnet_jax  # pylint: disable=g-import-not-at-top
+  assert issubclass(spinnet_jax.RegistrationError, RuntimeError)  # catchable by a public name

@@ -166,3 +166,13 @@ def test_cli_summary_names_the_folder_once(tmp_path, capsys, monkeypatch):
   assert describe_cli.main(["x.ply", "--output_dir", folder]) == 0
   out = capsys.readouterr().out
   assert out.rstrip().endswith(f"-> {folder}") and "//" not in out.replace(str(tmp_path), ""), out
+
+
+def test_one_default_keypoint_count_for_describing_and_registering():
+  """spinnet-describe defaulted to random:5000 and spinnet-register to random:1000, so the
+  describe-once route registered other keypoints than registering directly."""
+  import inspect  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.registration import pipeline  # pylint: disable=g-import-not-at-top
+  default = pipeline.DEFAULT_KEYPOINTS
+  assert describe_cli._parser().get_default("keypoints") == default  # pylint: disable=protected-access
+  assert inspect.signature(spinnet_jax.describe_files).parameters["keypoints"].default == default
