@@ -205,8 +205,8 @@ def parse_spec(spec: str) -> KeypointSpec:
       if len(parts) != 3 or not 3 <= start <= cap:
         raise ValueError
     except (ValueError, IndexError):
-      raise InputError(f"Cannot read keypoints {text!r}: adaptive keypoints are "
-                       "adaptive:START:CAP with 3 <= START <= CAP, e.g. adaptive:250:2000.") from None
+      raise InputError(f"Cannot read keypoints {text!r}: adaptive keypoints are adaptive:START:CAP "
+                       "with 3 <= START <= CAP, e.g. adaptive:250:2000.") from None
     return KeypointSpec("adaptive", cap, start=start)
   if parts[0] in METHODS:
     try:

@@ -1,7 +1,8 @@
 """Fits the registration verdict (spinnet_jax/registration/verdict_model.json) and prints how well
 it holds.
 
-  python benchmarks/registration/fit_verdict.py [--rows 'benchmarks/evaluation/six_scenes/*.json.gz']
+  python benchmarks/registration/fit_verdict.py \\
+      [--rows 'benchmarks/evaluation/six_scenes/*.json.gz']
       [--features NAME,...] [--precision 0.95] [--write]
 
 Reads the rows benchmarks/evaluation/six_scenes.py commits for each scene (every 3DMatch and
@@ -216,8 +217,9 @@ def main() -> None:
   print("\n".join(threshold_table(samples, p)))
   threshold = (args.threshold if args.threshold is not None else
                choose_threshold(y, p, args.precision))
-  print(f"\nlikely correct from probability {threshold:.2f}"
-        f"{' (--threshold)' if args.threshold is not None else f' (held-out precision >= {args.precision} over all)'}\n")
+  rule = (" (--threshold)" if args.threshold is not None else
+          f" (held-out precision >= {args.precision} over all)")
+  print(f"\nlikely correct from probability {threshold:.2f}{rule}\n")
   print("\n".join(report(samples, p, threshold)))
   overall = _rates(y, p, threshold)
   per_count = {str(count): {k: round(v, 3) for k, v in _rates(

@@ -13,7 +13,8 @@ in metres for the published models: --units or --scale converts them (a LAS/LAZ 
 is used when neither is given). Writes DIR/<cloud stem>.npz per cloud (keypoints in metres,
 descriptors, model, preset, seed, precision, the scale applied and the unit it converts, package
 version); a rerun skips clouds whose file verifies. On N processes each describes its share;
-docs/scaling.md has the commands. Exit status: 0 done, 2 bad input. Also `python -m spinnet_jax.cli.describe`.
+docs/scaling.md has the commands. Exit status: 0 done, 2 bad input. Also
+`python -m spinnet_jax.cli.describe`.
 """
 
 from __future__ import annotations

@@ -179,7 +179,8 @@ class DescriptorCache:
 
   def path(self, backend, points, keypoints, seed: int, *,
            order: Optional[str] = None) -> pathlib.Path:
-    return self.root / backend.name / f"{self.key(backend, points, keypoints, seed, order=order)}.npz"
+    key = self.key(backend, points, keypoints, seed, order=order)
+    return self.root / backend.name / f"{key}.npz"
 
   def _read(self, path: pathlib.Path, num_keypoints: Optional[int] = None) -> dict:
     """The verified keypoints and descriptors of an entry; ValueError saying what is wrong."""

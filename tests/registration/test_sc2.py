@@ -179,7 +179,8 @@ def test_above_the_cap_no_region_loses_its_rows():
   # A priority keeps the highest, wherever they stand.
   priority = np.where(far, 1.0, 0.0) + np.linspace(0, 0.1, 600)
   kept = sc2.sc2_pcr(source, target, settings, priority=priority)
-  assert kept.search["kept_by"] == "priority" and (kept.inliers & far).sum() == (inliers & far).sum()
+  assert kept.search["kept_by"] == "priority"
+  assert (kept.inliers & far).sum() == (inliers & far).sum()
   with pytest.raises(ValueError, match="priority has 5 values"):
     sc2.sc2_pcr(source, target, settings, priority=np.ones(5))
 

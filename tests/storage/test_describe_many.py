@@ -174,5 +174,6 @@ def test_one_default_keypoint_count_for_describing_and_registering():
   import inspect  # pylint: disable=g-import-not-at-top
   from spinnet_jax.registration import pipeline  # pylint: disable=g-import-not-at-top
   default = pipeline.DEFAULT_KEYPOINTS
-  assert describe_cli._parser().get_default("keypoints") == default  # pylint: disable=protected-access
+  parser = describe_cli._parser()  # pylint: disable=protected-access
+  assert parser.get_default("keypoints") == default
   assert inspect.signature(spinnet_jax.describe_files).parameters["keypoints"].default == default
