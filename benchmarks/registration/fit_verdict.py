@@ -80,9 +80,9 @@ def _label(row: dict, labels: str, path) -> bool:
   if labels == "estimate":
     return bool(row["rre"] < 15 and row["rte"] < 0.30)
   if "refined_rre" not in row:
-    raise SystemExit(f"{path}: pair {row['source']}-{row['target']} has no refined errors; run "
-                     "benchmarks/registration/refine_labels.py --rows on it first, or fit with "
-                     "--labels estimate.")
+    raise SystemExit(f"{path}: pair {row['source']}-{row['target']} has no refined errors (rows "
+                     "written before the runner recorded them): rerun six_scenes.py on that "
+                     "scene, or fit with --labels estimate.")
   return bool(row["refined_rre"] < 15 and row["refined_rte"] < 0.30)
 
 
