@@ -1,0 +1,135 @@
+"""Anytime registration: RR against patches described per pair, fixed counts against adaptive.
+
+  python benchmarks/evaluation/adaptive.py [--rows 'benchmarks/evaluation/six_scenes/*.json.gz']
+      [--run default:sc2] [--plot docs/adaptive_rr.png] [--patch_seconds 0.0556]
+
+From the six-scene rows (benchmarks/evaluation/six_scenes.py: every pair at 250, 500 and 1,000
+keypoints a fragment, from nested descriptions, so the 250 of a row at 500 are the 250 of the
+row at 250). `register(..., keypoints="adaptive:250:1000")` registers a pair at 250 keypoints a
+cloud, stops if the verdict calls it likely correct, else describes 250 more a cloud and
+registers at 500, then at 1,000: on those rows its outcome is the first row (250, 500, 1,000)
+whose verdict says likely correct, or the 1,000 row, with the verdict the committed model gives
+on each row's figures. Patches per pair count both clouds at the last round, as a user
+registering that pair alone would describe them. Seconds per pair: the patches at
+--patch_seconds each (docs/speed.md: 18.0 patches/s end to end on the 2-core AMD VM, idle), each
+round's estimator seconds from the rows, and --round_seconds per round for ICP and the verdict
+(timed on the same VM, docs/evaluation.md). Prints one table per benchmark (mean RR over
+scenes, mean patches, mean seconds) and, with --plot, RR against patches as a PNG.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import pathlib
+import sys
+
+import numpy as np
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks" / "evaluation"))
+
+COUNTS = (250, 500, 1000)
+
+
+def pairs_by_count(paths: list[str], run: str, benchmark: str) -> dict:
+  """{scene: {pair: {count: row}}} for the rows of `run` on `benchmark`."""
+  import six_scenes  # pylint: disable=g-import-not-at-top
+  out = {}
+  for path in paths:
+    data = six_scenes.read_rows(pathlib.Path(path))
+    for count in COUNTS:
+      found = data["runs"].get(six_scenes.run_key(benchmark, run, count))
+      if found is None:
+        continue
+      for row in six_scenes.expand(found):
+        if not row.get("eligible"):
+          continue
+        key = (row["source"], row["target"])
+        out.setdefault(data["scene"], {}).setdefault(key, {})[count] = row
+  return out
+
+
+def judged_likely_correct(row: dict, estimator: str) -> bool:
+  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.registration import verdict
+  if "verdict_figures" not in row:
+    return False
+  figures = {**row["verdict_figures"], "estimator": estimator}
+  return verdict.probability(figures) >= verdict.likely_correct_threshold()
+
+
+def policies(rows: dict, estimator: str, round_seconds: float) -> dict:
+  """{policy: (registered, patches, seconds besides describing)} of one pair under each policy."""
+  out = {}
+  for count in COUNTS:
+    row = rows[count]
+    out[f"fixed {count}"] = (bool(row.get("registered")), 2 * count,
+                             row.get("estimate_s", 0.0) + round_seconds)
+  for cap in (500, 1000):
+    seconds = 0.0
+    for count in [c for c in COUNTS if c <= cap]:
+      row = rows[count]
+      seconds += row.get("estimate_s", 0.0) + round_seconds
+      if judged_likely_correct(row, estimator) or count == cap:
+        out[f"adaptive 250:{cap}"] = (bool(row.get("registered")), 2 * count, seconds)
+        break
+  return out
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument("--rows", default=str(REPO / "benchmarks" / "evaluation" / "six_scenes" /
+                                            "*.json.gz"))
+  parser.add_argument("--run", default="default:sc2")
+  parser.add_argument("--patch_seconds", type=float, default=1 / 18.0)
+  parser.add_argument("--round_seconds", type=float, default=0.15,
+                      help="ICP and the verdict per round (seconds)")
+  parser.add_argument("--plot", type=pathlib.Path, default=None)
+  args = parser.parse_args()
+  paths = sorted(glob.glob(args.rows))
+  estimator = args.run.split(":")[1]
+  curves = {}
+  for benchmark in ("3dmatch", "3dlomatch"):
+    by_scene = pairs_by_count(paths, args.run, benchmark)
+    table = {}
+    for scene, pairs in by_scene.items():
+      for rows in pairs.values():
+        if set(rows) != set(COUNTS):
+          continue
+        for policy, values in policies(rows, estimator, args.round_seconds).items():
+          table.setdefault(policy, {}).setdefault(scene, []).append(values)
+    print(f"\n{benchmark}, {args.run}, {len(by_scene)} scenes ({', '.join(sorted(by_scene))})\n")
+    print("| keypoints a cloud | RR (mean over scenes) | patches per pair | seconds per pair |")
+    print("|---|---|---|---|")
+    curves[benchmark] = []
+    for policy, scenes in table.items():
+      rr = np.mean([np.mean([v[0] for v in values]) for values in scenes.values()])
+      patches = np.mean([v[1] for values in scenes.values() for v in values])
+      seconds = np.mean([v[1] * args.patch_seconds + v[2] for values in scenes.values()
+                         for v in values])
+      curves[benchmark].append((policy, patches, rr))
+      print(f"| {policy} | {100 * rr:.1f} | {patches:.0f} | {seconds:.0f} |")
+  if args.plot:
+    from matplotlib.figure import Figure  # pylint: disable=g-import-not-at-top
+    fig = Figure(figsize=(9, 4))
+    for n, (benchmark, points) in enumerate(curves.items()):
+      ax = fig.add_subplot(1, 2, n + 1)
+      fixed = [p for p in points if p[0].startswith("fixed")]
+      ax.plot([p[1] for p in fixed], [100 * p[2] for p in fixed], "o-", label="fixed")
+      for policy, patches, rr in points:
+        if policy.startswith("adaptive"):
+          ax.plot(patches, 100 * rr, "s", label=policy)
+      ax.set_xlabel("patches described per pair")
+      ax.set_ylabel("registration recall (%)")
+      ax.set_title(benchmark)
+      ax.legend()
+    fig.tight_layout()
+    args.plot.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.plot, dpi=110)
+    print(f"wrote {args.plot}")
+
+
+if __name__ == "__main__":
+  main()
