@@ -65,8 +65,12 @@ def test_register_at_a_utm_offset_matches_the_origin_run(pair, estimator):
   assert metrics.rotation_error_deg(back, origin.transform) < 0.2
   assert utm.verdict.likely_correct == origin.verdict.likely_correct
   assert utm.verdict.probability == pytest.approx(origin.verdict.probability, abs=1e-6)
+  assert utm.verdict.figures.keys() == origin.verdict.figures.keys()
   for key, value in origin.verdict.figures.items():
-    assert utm.verdict.figures[key] == pytest.approx(value, rel=1e-4, abs=1e-4), key
+    if isinstance(value, (str, bool)):  # the estimator's name, whether a runner-up was found
+      assert utm.verdict.figures[key] == value, key
+    else:
+      assert utm.verdict.figures[key] == pytest.approx(value, rel=1e-4, abs=1e-4), key
   # The keypoints come back in the user's frame.
   np.testing.assert_array_equal(utm.source_keypoints, kp_s + OFFSET)
 
