@@ -21,6 +21,13 @@ transform the verdict is about: the estimate refined by ICP as `spinnet_jax.regi
   all judgements, then precision and recall per count, run and benchmark at it, with a
   calibration table;
 * the final model is fitted on everything and, with --write, stored in the package.
+
+  python benchmarks/registration/fit_verdict.py --judge [MODEL.json]
+
+judges the rows with a stored model instead (default: the one in the package), fitting nothing:
+the same tables, at the model's own threshold. With rows of one scene only there is no
+leave-one-scene-out, so this is what such rows can say (and a scene the model was fitted on is
+not held out: the table says which scenes the model saw).
 """
 
 from __future__ import annotations
@@ -174,6 +181,31 @@ def choose_threshold(y: np.ndarray, p: np.ndarray, precision: float) -> float:
   return best[1]
 
 
+def judge(args) -> None:
+  """The tables of `report` for a stored model's probabilities on the rows."""
+  model = json.loads(pathlib.Path(args.judge).read_text())
+  samples = load_samples(args.rows, args.labels)
+  if args.keypoints:
+    counts = {int(k) for k in args.keypoints.split(",")}
+    samples = [s for s in samples if s["keypoints"] in counts]
+  if not samples:
+    raise SystemExit(f"no registered pairs with verdict figures in {args.rows}")
+  seen = model.get("fitted_on", {})
+  scenes = sorted({s["scene"] for s in samples})
+  overlap = sorted(set(scenes) & set(seen.get("scenes", [])))
+  print(f"{len(samples)} registrations ({sum(s['correct'] for s in samples)} correct) of "
+        f"{scenes}, keypoints {sorted({s['keypoints'] for s in samples})}, judged by "
+        f"{args.judge} (fitted {seen.get('date')} on {seen.get('samples')} registrations at "
+        f"keypoints {seen.get('keypoints')}; features {model['features']})")
+  print("scenes the model was fitted on (not held out): " + (", ".join(overlap) or "none"))
+  p = np.array([verdict.probability(s, model) for s in samples])
+  threshold = verdict.likely_correct_threshold(model)
+  print(f"\nlikely correct from probability {threshold:.2f} (the model's)\n")
+  print("\n".join(threshold_table(samples, p)))
+  print()
+  print("\n".join(report(samples, p, threshold)))
+
+
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--rows", nargs="+",
@@ -196,7 +228,15 @@ def main() -> None:
   parser.add_argument("--keypoints", default=None,
                       help="only rows at these counts (comma separated)")
   parser.add_argument("--write", action="store_true", help=f"write {OUT.relative_to(REPO)}")
+  parser.add_argument("--judge", nargs="?", const=str(OUT), default=None, metavar="MODEL",
+                      help="judge the rows with a stored model (default: the package's) "
+                           "instead of fitting one")
   args = parser.parse_args()
+  if args.judge is not None:
+    if args.write:
+      raise SystemExit("--judge fits nothing, so there is nothing to --write")
+    judge(args)
+    return
   features = tuple(args.features.split(","))
   unknown = [f for f in features if f not in verdict.FEATURE_FUNCTIONS]
   if unknown:
