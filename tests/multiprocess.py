@@ -19,6 +19,11 @@ from typing import Sequence
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 
+# A job still running after this long is taken as hung and killed. The jobs of the multi-process
+# tests take well under it; on this 2-core machine at load average 10-15 (other jobs beside the
+# suite) the slowest took about 3 minutes.
+HUNG_S = 420
+
 
 def free_port() -> int:
   with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_STREAM)) as s:
