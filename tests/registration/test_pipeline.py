@@ -338,25 +338,41 @@ def test_describing_first_registers_as_registering_directly(tmp_path, monkeypatc
     pipeline.register(*clouds, model=model, keypoints="random:25", seed=4, descriptors=files)
 
 
-def test_adaptive_keypoints_double_until_likely_correct_and_describe_no_patch_twice(monkeypatch):
+def test_adaptive_keypoints_double_until_likely_correct_and_describe_no_patch_twice(
+    tmp_path, monkeypatch):
   """adaptive:START:CAP: rounds of START, 2 START, ... keypoints a cloud, each describing only the
-  new ones, stopping at the first likely-correct verdict; the same result alone and in
-  register_many."""
+  new ones, stopping at the first likely-correct verdict; every round of a pair hands the
+  estimator the same keypoints, descriptors and seed alone, in register_many beside another pair
+  and through spinnet-register --pairs, so the same result on each route."""
   from helpers import (  # pylint: disable=g-import-not-at-top
       random_model, small_preset, surface_cloud)
+  from spinnet_jax.cli import register as register_cli  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.cli import register_pairs  # pylint: disable=g-import-not-at-top
   rng = np.random.default_rng(4)
   model = random_model(small_preset(points_per_patch=64))
-  clouds = [surface_cloud(rng, 1500, 1.0) for _ in range(3)]
+  names = [tmp_path / f"scan{n}.npy" for n in range(3)]
+  for name in names:
+    np.save(name, surface_cloud(rng, 1500, 1.0))
+  clouds = [np.load(name) for name in names]
   described_rows = []
   real = api.describe
   monkeypatch.setattr(api, "describe", lambda p, k, **kw: described_rows.append(len(k)) or
                       real(p, k, **kw))
-  counts = []
+  counts, inputs = [], []
 
   def fake_align(s, t, **k):
     counts.append(len(s.keypoints))
+    inputs.append((s.keypoints.copy(), s.descriptors.copy(), t.keypoints.copy(),
+                   t.descriptors.copy(), k.get("seed"), k.get("estimator")))
     # Likely correct from 40 keypoints a cloud on.
     return _fake_registration(np.eye(4), probability=0.9 if len(s.keypoints) >= 40 else 0.1)
+
+  def same_rounds(route, want):
+    assert len(route) == len(want)
+    for got, expected in zip(route, want):
+      for x, y in zip(got[:4], expected[:4]):
+        np.testing.assert_array_equal(x, y)
+      assert got[4:] == expected[4:]
 
   monkeypatch.setattr(pipeline, "_align", fake_align)
   alone = pipeline.register(clouds[0], clouds[1], model=model, keypoints="adaptive:10:80")
@@ -365,10 +381,21 @@ def test_adaptive_keypoints_double_until_likely_correct_and_describe_no_patch_tw
   # 10 + 10 + 20 new patches a cloud: none twice.
   assert sorted(described_rows) == [10, 10, 10, 10, 20, 20]
   assert "rounds=[10, 20, 40]" in repr(alone)
+  alone_inputs = list(inputs)
   counts.clear()
-  many = pipeline.register_many(clouds, [(0, 1), (2, 1)], model=model, keypoints="adaptive:10:80")
+  inputs.clear()
+  many = pipeline.register_many(clouds, [(2, 1), (0, 1)], model=model, keypoints="adaptive:10:80")
   assert [r.registration.keypoint_rounds for r in many] == [(10, 20, 40), (10, 20, 40)]
-  assert many[0].registration.patches_described == alone.patches_described
+  assert many[1].registration.patches_described == alone.patches_described
+  same_rounds(inputs[3:], alone_inputs)  # the second pair's rounds
+  inputs.clear()
+  (tmp_path / "pairs.txt").write_text(f"{names[2]} {names[1]}\n{names[0]} {names[1]}\n")
+  args = register_cli._parser().parse_args(  # pylint: disable=protected-access
+      ["--pairs", str(tmp_path / "pairs.txt"), "--keypoints", "adaptive:10:80"])
+  assert register_pairs.run(args, "adaptive:10:80", None, args.icp, lambda a: model,
+                            lambda *a, **k: None,
+                            register_cli._stored) == 0  # pylint: disable=protected-access
+  same_rounds(inputs[3:], alone_inputs)
   # Never likely correct: every round up to the cap, the last one returned.
   monkeypatch.setattr(pipeline, "_align", lambda s, t, **k: _fake_registration(
       np.eye(4), probability=0.1))
