@@ -29,10 +29,16 @@ import numpy as np
 from spinnet_jax.errors import InputError
 
 METHODS = ("random", "voxel", "fps")
-SPEC_HELP = ("random:COUNT, voxel:VOXEL_SIZE:COUNT (metres), fps:COUNT, adaptive:START:CAP "
-             "(registration: random keypoints, doubled from START up to CAP until the verdict "
-             "calls the result likely correct), or a file of keypoint indices (one integer a "
-             "line) or coordinates (x y z a line; .txt, .npy)")
+# The verdict probability that ends an adaptive registration's rounds. Chosen on the nested
+# six-scene rows (benchmarks/evaluation/adaptive.py --stop, docs/evaluation.md): at 0.8 SC2's
+# adaptive 250:1,000 matched fixed 1,000's RR within 0.2 points on redkitchen's 3DMatch and
+# 3DLoMatch pairs with a third and three quarters of its patches; at the likely-correct threshold
+# (0.5) it stopped early on pairs it got wrong, 1.3 and 2.5 points short.
+ADAPTIVE_STOP = 0.8
+SPEC_HELP = ("random:COUNT, voxel:VOXEL_SIZE:COUNT (metres), fps:COUNT, adaptive:START:CAP[:STOP] "
+             "(registration: random keypoints, doubled from START up to CAP until the verdict's "
+             f"probability reaches STOP, default {ADAPTIVE_STOP}), or a file of keypoint indices "
+             "(one integer a line) or coordinates (x y z a line; .txt, .npy)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +50,7 @@ class KeypointSpec:
   voxel_size: Optional[float] = None
   path: Optional[str] = None
   start: int = 0  # "adaptive": the first round's count (`count` is the cap)
+  stop: float = ADAPTIVE_STOP  # "adaptive": the verdict probability that ends the rounds
 
   def sample(self, points: np.ndarray, *, seed: int = 0) -> np.ndarray:
     """The keypoints of `points` this spec names ("adaptive": all `count` it may use)."""
@@ -79,7 +86,8 @@ class KeypointSpec:
     if self.method == "voxel":
       return f"voxel:{self.voxel_size:g}:{self.count}"
     if self.method == "adaptive":
-      return f"adaptive:{self.start}:{self.count}"
+      stop = "" if self.stop == ADAPTIVE_STOP else f":{self.stop:g}"
+      return f"adaptive:{self.start}:{self.count}{stop}"
     return f"{self.method}:{self.count}"
 
 
@@ -202,12 +210,15 @@ def parse_spec(spec: str) -> KeypointSpec:
   if parts[0] == "adaptive":
     try:
       start, cap = int(parts[1]), int(parts[2])
-      if len(parts) != 3 or not 3 <= start <= cap:
+      stop = float(parts[3]) if len(parts) == 4 else ADAPTIVE_STOP
+      if len(parts) not in (3, 4) or not 3 <= start <= cap or not 0.0 < stop < 1.0:
         raise ValueError
     except (ValueError, IndexError):
-      raise InputError(f"Cannot read keypoints {text!r}: adaptive keypoints are adaptive:START:CAP "
-                       "with 3 <= START <= CAP, e.g. adaptive:250:2000.") from None
-    return KeypointSpec("adaptive", cap, start=start)
+      raise InputError(f"Cannot read keypoints {text!r}: adaptive keypoints are "
+                       "adaptive:START:CAP[:STOP] with 3 <= START <= CAP and 0 < STOP < 1 (the "
+                       "verdict probability that ends the rounds, default "
+                       f"{ADAPTIVE_STOP}), e.g. adaptive:250:2000.") from None
+    return KeypointSpec("adaptive", cap, start=start, stop=stop)
   if parts[0] in METHODS:
     try:
       if parts[0] == "voxel":

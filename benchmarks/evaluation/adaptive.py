@@ -1,15 +1,15 @@
 """Anytime registration: RR against patches described per pair, fixed counts against adaptive.
 
   python benchmarks/evaluation/adaptive.py [--rows 'benchmarks/evaluation/six_scenes/*.json.gz']
-      [--run default:sc2] [--plot docs/adaptive_rr.png] [--patch_seconds 0.0556]
+      [--run default:sc2] [--stop 0.8] [--plot docs/adaptive_rr.png] [--patch_seconds 0.0556]
 
 From the six-scene rows (benchmarks/evaluation/six_scenes.py: every pair at 250, 500 and 1,000
 keypoints a fragment, from nested descriptions, so the 250 of a row at 500 are the 250 of the
 row at 250). `register(..., keypoints="adaptive:250:1000")` registers a pair at 250 keypoints a
-cloud, stops if the verdict calls it likely correct, else describes 250 more a cloud and
-registers at 500, then at 1,000: on those rows its outcome is the first row (250, 500, 1,000)
-whose verdict says likely correct, or the 1,000 row, with the verdict the committed model gives
-on each row's figures. Patches per pair count both clouds at the last round, as a user
+cloud, stops if the verdict's probability reaches the stop (keypoints.ADAPTIVE_STOP, 0.8),
+else describes 250 more a cloud and registers at 500, then at 1,000: on those rows its outcome
+is the first row (250, 500, 1,000) whose probability under the committed model reaches the stop
+(--stop for another), or the 1,000 row. Patches per pair count both clouds at the last round, as a user
 registering that pair alone would describe them. Seconds per pair: the patches at
 --patch_seconds each (docs/speed.md: 18.0 patches/s end to end on the 2-core AMD VM, idle), each
 round's estimator seconds from the rows, and --round_seconds per round for ICP and the verdict
@@ -51,16 +51,21 @@ def pairs_by_count(paths: list[str], run: str, benchmark: str) -> dict:
   return out
 
 
-def judged_likely_correct(row: dict, estimator: str) -> bool:
+def stops_here(row: dict, estimator: str, stop: float | None = None) -> bool:
+  """Whether the committed verdict ends the rounds at this row: its probability at least `stop`
+  (default `keypoints.ADAPTIVE_STOP`, where `register` stops)."""
   # pylint: disable=g-import-not-at-top
+  from spinnet_jax import keypoints
   from spinnet_jax.registration import verdict
   if "verdict_figures" not in row:
     return False
   figures = {**row["verdict_figures"], "estimator": estimator}
-  return verdict.probability(figures) >= verdict.likely_correct_threshold()
+  stop = keypoints.ADAPTIVE_STOP if stop is None else stop
+  return verdict.probability(figures) >= stop
 
 
-def policies(rows: dict, estimator: str, round_seconds: float) -> dict:
+def policies(rows: dict, estimator: str, round_seconds: float,
+             stop: float | None = None) -> dict:
   """{policy: (registered, patches, seconds besides describing)} of one pair under each policy."""
   out = {}
   for count in COUNTS:
@@ -72,7 +77,7 @@ def policies(rows: dict, estimator: str, round_seconds: float) -> dict:
     for count in [c for c in COUNTS if c <= cap]:
       row = rows[count]
       seconds += row.get("estimate_s", 0.0) + round_seconds
-      if judged_likely_correct(row, estimator) or count == cap:
+      if stops_here(row, estimator, stop) or count == cap:
         out[f"adaptive 250:{cap}"] = (bool(row.get("registered")), 2 * count, seconds)
         break
   return out
@@ -86,6 +91,9 @@ def main() -> None:
   parser.add_argument("--patch_seconds", type=float, default=1 / 18.0)
   parser.add_argument("--round_seconds", type=float, default=0.15,
                       help="ICP and the verdict per round (seconds)")
+  parser.add_argument("--stop", type=float, default=None,
+                      help="end the adaptive rounds from this verdict probability (default: "
+                           "keypoints.ADAPTIVE_STOP, as register does)")
   parser.add_argument("--plot", type=pathlib.Path, default=None)
   args = parser.parse_args()
   paths = sorted(glob.glob(args.rows))
@@ -98,7 +106,8 @@ def main() -> None:
       for rows in pairs.values():
         if set(rows) != set(COUNTS):
           continue
-        for policy, values in policies(rows, estimator, args.round_seconds).items():
+        for policy, values in policies(rows, estimator, args.round_seconds,
+                                       args.stop).items():
           table.setdefault(policy, {}).setdefault(scene, []).append(values)
     print(f"\n{benchmark}, {args.run}, {len(by_scene)} scenes ({', '.join(sorted(by_scene))})\n")
     print("| keypoints a cloud | RR (mean over scenes) | patches per pair | seconds per pair |")

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional
 
+from spinnet_jax import keypoints as keypoints_lib
 from spinnet_jax.registration import metrics, ransac
 from spinnet_jax.errors import InputError
 
@@ -129,9 +130,10 @@ class Protocol:
       keypoint's nearest target descriptor and each target keypoint's nearest source one, its
       distances scaled from 0.10 m at radius 0.30 m;
       the default protocol only).
-    keypoint_rounds: adaptive keypoints (`adaptive:START:CAP`): the counts a pair tries, each
-      the first keypoints of its fragments, until the verdict calls it likely correct (empty:
-      one round with every keypoint).
+    keypoint_rounds: adaptive keypoints (`adaptive:START:CAP[:STOP]`): the counts a pair tries,
+      each the first keypoints of its fragments, until the verdict's probability reaches
+      `keypoint_stop` (empty: one round with every keypoint).
+    keypoint_stop: the verdict probability that ends the adaptive rounds.
     refine_ground_truth: refine KITTI-style ground truth with the KITTI script's ICP where the
       data set has no refined transform of its own (`spinnet_jax.registration.ground_truth`).
     keypoints_with_replacement: draw sampled keypoints with replacement (KITTI script; data
@@ -166,6 +168,7 @@ class Protocol:
   keypoints_with_replacement: bool = False
   shared_subsets: bool = False
   keypoint_rounds: tuple = ()
+  keypoint_stop: float = keypoints_lib.ADAPTIVE_STOP
 
   def __post_init__(self):
     for field, allowed in (("ir_pairs", ("all", "matched")),
@@ -200,8 +203,8 @@ class Protocol:
              f"{self.num_keypoints} per fragment")
     if self.keypoint_rounds:
       count = (f"adaptive: rounds of {', '.join(map(str, self.keypoint_rounds))} per fragment "
-               "(the first keypoints of each), the next round only where the verdict is not "
-               "'likely correct'")
+               "(the first keypoints of each), the next round only where the verdict's "
+               f"probability is below {self.keypoint_stop:g}")
     out = [f"Protocol '{self.name}': {data['dataset']} ({data['num_pairs']} pairs, "
            f"{len(data['scenes'])} scenes)",
            f"  descriptor: {backend.identity}",
@@ -250,7 +253,8 @@ class Protocol:
 def make_protocol(name: str, dataset, preset=None, *, num_keypoints: Optional[int] = 5000,
                   seed: int = 0, tau_1: float = metrics.TAU_1, tau_2: float = metrics.TAU_2,
                   register: bool = True, ransac_iterations: Optional[int] = None,
-                  estimator: str = "ransac", keypoint_rounds: tuple = ()) -> Protocol:
+                  estimator: str = "ransac", keypoint_rounds: tuple = (),
+                  keypoint_stop: float = keypoints_lib.ADAPTIVE_STOP) -> Protocol:
   """The named protocol for `dataset`.
 
   Args:
@@ -266,6 +270,8 @@ def make_protocol(name: str, dataset, preset=None, *, num_keypoints: Optional[in
     ransac_iterations: overrides the protocol's own RANSAC max_iteration (None keeps it).
     estimator: "ransac" or "sc2" (the default protocol only: the published one is the scripts'
       RANSAC).
+    keypoint_rounds: adaptive keypoints' counts (`KeypointSpec.rounds`; empty: a fixed count).
+    keypoint_stop: the verdict probability that ends the adaptive rounds (`KeypointSpec.stop`).
 
   Returns:
     The Protocol.
@@ -281,7 +287,7 @@ def make_protocol(name: str, dataset, preset=None, *, num_keypoints: Optional[in
     raise InputError("adaptive keypoints need the verdict of --protocol default's registration; "
                      "the published protocol describes a fixed count.")
   common = dict(name=name, num_keypoints=num_keypoints, seed=seed, tau_1=tau_1, tau_2=tau_2,
-                keypoint_rounds=tuple(keypoint_rounds),
+                keypoint_rounds=tuple(keypoint_rounds), keypoint_stop=keypoint_stop,
                 register=register)
   # The scripts' RANSACConvergenceCriteria(50000, 1000) under open3d 0.10/0.11.
   published = dict(ransac_iterations=50_000, ransac_validations=1000, ransac_confidence=1.0,

@@ -127,12 +127,12 @@ def evaluate_pair(pair, described: dict, protocol: Protocol, criterion: str,
   src_kp, src_desc, tgt_kp, tgt_desc, truth, moved = _pair_keypoints(pair, described, protocol)
   rounds = protocol.keypoint_rounds or (max(len(src_kp), len(tgt_kp)),)
   for count in rounds:
-    # Adaptive keypoints (register's adaptive:START:CAP): the first `count` of each fragment's
-    # nested keypoints, doubled until the verdict calls the result likely correct.
+    # Adaptive keypoints (register's adaptive:START:CAP[:STOP]): the first `count` of each
+    # fragment's nested keypoints, doubled until the verdict's probability reaches the stop.
     row, residuals = _evaluate_prefix(pair, src_kp[:count], src_desc[:count], tgt_kp[:count],
                                       tgt_desc[:count], truth, moved, protocol, criterion,
                                       clouds, preset)
-    if row.get("verdict_likely_correct") or count == rounds[-1]:
+    if row.get("verdict_probability", 0.0) >= protocol.keypoint_stop or count == rounds[-1]:
       break
   if protocol.keypoint_rounds:
     row.update(keypoint_rounds=[k for k in rounds if k <= count],

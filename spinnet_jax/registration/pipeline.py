@@ -116,9 +116,10 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
     target: (M, 3) cloud that stays.
     model: preset name, weights/checkpoint path or loaded model (see `spinnet_jax.describe`).
     keypoints: a spec ("random:1000", the default, "voxel:0.05:1000", "fps:1000"; see
-      `spinnet_jax.sample_keypoints`), "adaptive:START:CAP" (random keypoints in rounds: START a
-      cloud, doubled, describing only the new ones, until the verdict calls the result likely
-      correct or CAP is reached; `keypoint_rounds` and `patches_described` say what it took),
+      `spinnet_jax.sample_keypoints`), "adaptive:START:CAP[:STOP]" (random keypoints in rounds:
+      START a cloud, doubled, describing only the new ones, until the verdict's probability
+      reaches STOP, default `keypoints.ADAPTIVE_STOP` = 0.8, or CAP is reached;
+      `keypoint_rounds` and `patches_described` say what it took),
       "SOURCE_FILE,TARGET_FILE" (indices or coordinates), or a pair of (K, 3) arrays. With
       `descriptors`, a spec takes the first rows of the files (default: every stored keypoint).
     sensor: each cloud's sensor position in its own frame (None: the origin); one (x, y, z) for
@@ -328,7 +329,8 @@ class CloudSet:
 
   def align(self, source: str, target: str, **options) -> Registration:
     """Registers two of the clouds: once at the spec's count or, for an adaptive spec, in rounds
-    of doubling keypoints until the verdict calls the result likely correct (or the cap).
+    of doubling keypoints until the verdict's probability reaches the spec's stop (default
+    `keypoints.ADAPTIVE_STOP`) or the cap.
 
     Each round describes only the keypoints the clouds do not hold yet (nested keypoints, the
     describer's cache). The result's `keypoint_rounds` lists the counts tried and
@@ -348,7 +350,7 @@ class CloudSet:
         result, failure = None, e
       if result is not None:
         result.timings.update(describe_source=s_seconds, describe_target=t_seconds)
-        if result.verdict.likely_correct or count == rounds[-1]:
+        if result.verdict.probability >= self.spec.stop or count == rounds[-1]:
           return dataclasses.replace(result, keypoint_rounds=tuple(tried),
                                      patches_described=len(s.keypoints) + len(t.keypoints))
     raise failure

@@ -240,9 +240,9 @@ def test_the_results_say_which_precision_described_them():
   assert {"scene", "source", "target", "inlier_ratio", "matched"} <= set(results["pairs"][0])
 
 
-def test_adaptive_rounds_stop_at_the_first_likely_correct_verdict(monkeypatch):
+def test_adaptive_rounds_stop_at_the_first_verdict_above_the_stop(monkeypatch):
   """Protocol.keypoint_rounds: each pair tries the first 4, then 8 keypoints of its fragments and
-  keeps the first round the verdict calls likely correct (a-b at once; the failures go on)."""
+  keeps the first round whose verdict probability reaches keypoint_stop (the failures go on)."""
   protocol = protocols.Protocol(num_keypoints=10, ransac_distance=0.05, keypoint_rounds=(4, 8))
   results = runner.evaluate(HandDataset(), _hand_backend([]), protocol)
   pairs = {(r["source"], r["target"]): r for r in results["pairs"]}
@@ -250,8 +250,9 @@ def test_adaptive_rounds_stop_at_the_first_likely_correct_verdict(monkeypatch):
     assert row["keypoint_rounds"] in ([4], [4, 8])
     last = row["keypoint_rounds"][-1]
     assert 0 < row["patches_described"] <= 2 * last
-    # A pair stopped early only on a likely-correct verdict; one that went on was not.
-    assert (last == 4) == bool(row.get("verdict_likely_correct")) or last == 8
+    # A pair stopped early only on a verdict at the stop or above.
+    if last == 4:
+      assert row["verdict_probability"] >= protocol.keypoint_stop
   assert {len(r["keypoint_rounds"]) for r in pairs.values()} <= {1, 2}
   with pytest.raises(ValueError, match="adaptive keypoints need"):
     protocols.make_protocol("published", HandDataset(), None, keypoint_rounds=(4, 8))

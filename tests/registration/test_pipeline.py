@@ -364,8 +364,9 @@ def test_adaptive_keypoints_double_until_likely_correct_and_describe_no_patch_tw
     counts.append(len(s.keypoints))
     inputs.append((s.keypoints.copy(), s.descriptors.copy(), t.keypoints.copy(),
                    t.descriptors.copy(), k.get("seed"), k.get("estimator")))
-    # Likely correct from 40 keypoints a cloud on.
-    return _fake_registration(np.eye(4), probability=0.9 if len(s.keypoints) >= 40 else 0.1)
+    # Likely correct from 20 keypoints a cloud on, sure enough to stop (0.8) from 40.
+    probability = 0.9 if len(s.keypoints) >= 40 else 0.6 if len(s.keypoints) >= 20 else 0.1
+    return _fake_registration(np.eye(4), probability=probability)
 
   def same_rounds(route, want):
     assert len(route) == len(want)
@@ -396,10 +397,15 @@ def test_adaptive_keypoints_double_until_likely_correct_and_describe_no_patch_tw
                             lambda *a, **k: None,
                             register_cli._stored) == 0  # pylint: disable=protected-access
   same_rounds(inputs[3:], alone_inputs)
+  # A stop of 0.5 ends at the first likely-correct round.
+  counts.clear()
+  early = pipeline.register(clouds[0], clouds[1], model=model, keypoints="adaptive:10:80:0.5")
+  assert counts == [10, 20] and early.keypoint_rounds == (10, 20)
   # Never likely correct: every round up to the cap, the last one returned.
   monkeypatch.setattr(pipeline, "_align", lambda s, t, **k: _fake_registration(
       np.eye(4), probability=0.1))
   capped = pipeline.register(clouds[0], clouds[1], model=model, keypoints="adaptive:10:50")
   assert capped.keypoint_rounds == (10, 20, 40, 50) and capped.patches_described == 100
-  with pytest.raises(ValueError, match="adaptive:START:CAP"):
-    pipeline.register(clouds[0], clouds[1], model=model, keypoints="adaptive:300:200")
+  for bad in ("adaptive:300:200", "adaptive:10:80:1.5", "adaptive:10:80:0.5:1"):
+    with pytest.raises(ValueError, match="adaptive:START:CAP"):
+      pipeline.register(clouds[0], clouds[1], model=model, keypoints=bad)
