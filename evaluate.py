@@ -192,16 +192,16 @@ def run() -> pathlib.Path:
     dataset = ScaledDataset(dataset, FLAGS.scale)
   dataset, num_keypoints = _keypoints(dataset)
   backends, preset = _backends(dataset)
-  rounds, stop = (), None
+  adaptive = {}
   if FLAGS.keypoints and FLAGS.keypoints.startswith("adaptive"):
     from spinnet_jax import keypoints  # pylint: disable=g-import-not-at-top
     spec = keypoints.parse_spec(FLAGS.keypoints)
-    rounds, stop = spec.rounds, spec.stop
+    adaptive = {"keypoint_rounds": spec.rounds, "keypoint_stop": spec.stop}
   protocol = protocols.make_protocol(
       FLAGS.protocol, dataset, preset, num_keypoints=num_keypoints, seed=FLAGS.seed,
       tau_1=FLAGS.tau_1, tau_2=FLAGS.tau_2, register=FLAGS.register,
       ransac_iterations=FLAGS.ransac_iterations, estimator=FLAGS.estimator,
-      keypoint_rounds=rounds, **({} if stop is None else {"keypoint_stop": stop}))
+      **adaptive)
   print(f"Protocol in force: {FLAGS.protocol}" + (" (the official scripts' rules)"
                                                   if FLAGS.protocol == "published" else ""))
   if "spinnet" in FLAGS.descriptor:

@@ -9,8 +9,8 @@ row at 250). `register(..., keypoints="adaptive:250:1000")` registers a pair at 
 cloud, stops if the verdict's probability reaches the stop (keypoints.ADAPTIVE_STOP, 0.8),
 else describes 250 more a cloud and registers at 500, then at 1,000: on those rows its outcome
 is the first row (250, 500, 1,000) whose probability under the committed model reaches the stop
-(--stop for another), or the 1,000 row. Patches per pair count both clouds at the last round, as a user
-registering that pair alone would describe them. Seconds per pair: the patches at
+(--stop for another), or the 1,000 row. Patches per pair count both clouds at the last round, as
+a user registering that pair alone would describe them. Seconds per pair: the patches at
 --patch_seconds each (docs/speed.md: 18.0 patches/s end to end on the 2-core AMD VM, idle), each
 round's estimator seconds from the rows, and --round_seconds per round for ICP and the verdict
 (timed on the same VM, docs/evaluation.md). Prints one table per benchmark (mean RR over

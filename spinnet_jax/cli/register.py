@@ -71,8 +71,9 @@ calibrated on held-out 3DMatch scenes and not validated for the outdoor presets
 (docs/registration.md; outdoor and aerial data: its section on them). --keypoints
 adaptive:250:2000 describes 250 keypoints a cloud first and doubles them only while the verdict's
 probability is below 0.8 (adaptive:250:2000:STOP for another). The estimator is SC2-PCR
-(--estimator ransac: RANSAC). With --pairs or --sequence every cloud is described once, however many pairs it is in; with --descriptors DIR the keypoints and
-descriptors of `spinnet-describe ... --output_dir DIR` are read instead (DIR/<stem>.npz, verified).
+(--estimator ransac: RANSAC). With --pairs or --sequence every cloud is described once, however
+many pairs it is in; with --descriptors DIR the keypoints and descriptors of
+`spinnet-describe ... --output_dir DIR` are read instead (DIR/<stem>.npz, verified).
 
   spinnet-register --scene 'scans/*.ply' --out poses.json --merged scene.ply --plot scene.png
 
@@ -130,8 +131,7 @@ def _parser() -> argparse.ArgumentParser:
                       help="random:COUNT, voxel:SIZE:COUNT (SIZE in metres, after --units or "
                            "--scale), fps:COUNT, adaptive:START:CAP[:STOP] (START a cloud, "
                            "doubled up to CAP while the verdict's probability is below STOP, "
-                           "default 0.8), or SOURCE_FILE,TARGET_FILE of "
-                           "indices or "
+                           "default 0.8), or SOURCE_FILE,TARGET_FILE of indices or "
                            "coordinates (coordinates in the clouds' units: --units and --scale "
                            "convert them too) (default random:1000; about 0.1 s per keypoint on "
                            "a 2-core CPU)")
