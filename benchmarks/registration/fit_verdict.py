@@ -181,15 +181,21 @@ def choose_threshold(y: np.ndarray, p: np.ndarray, precision: float) -> float:
   return best[1]
 
 
-def judge(args) -> None:
-  """The tables of `report` for a stored model's probabilities on the rows."""
-  model = json.loads(pathlib.Path(args.judge).read_text())
+def _selected_samples(args) -> list[dict]:
+  """The rows' samples at --keypoints' counts (all counts without it); exits if none."""
   samples = load_samples(args.rows, args.labels)
   if args.keypoints:
     counts = {int(k) for k in args.keypoints.split(",")}
     samples = [s for s in samples if s["keypoints"] in counts]
   if not samples:
     raise SystemExit(f"no registered pairs with verdict figures in {args.rows}")
+  return samples
+
+
+def judge(args) -> None:
+  """The tables of `report` for a stored model's probabilities on the rows."""
+  model = json.loads(pathlib.Path(args.judge).read_text())
+  samples = _selected_samples(args)
   seen = model.get("fitted_on", {})
   scenes = sorted({s["scene"] for s in samples})
   overlap = sorted(set(scenes) & set(seen.get("scenes", [])))
@@ -241,13 +247,12 @@ def main() -> None:
   unknown = [f for f in features if f not in verdict.FEATURE_FUNCTIONS]
   if unknown:
     raise SystemExit(f"unknown features {unknown}; choose from {sorted(verdict.FEATURE_FUNCTIONS)}")
-  samples = load_samples(args.rows, args.labels)
-  if args.keypoints:
-    counts = {int(k) for k in args.keypoints.split(",")}
-    samples = [s for s in samples if s["keypoints"] in counts]
-  if not samples:
-    raise SystemExit(f"no registered pairs with verdict figures in {args.rows}")
+  samples = _selected_samples(args)
   scenes = sorted({s["scene"] for s in samples})
+  if len(scenes) < 2:
+    raise SystemExit(f"rows of {scenes} only: leave-one-scene-out needs at least two scenes "
+                     "(fit on one, judge the other); --judge scores these rows with the shipped "
+                     "model instead.")
   print(f"{len(samples)} registrations ({sum(s['correct'] for s in samples)} correct) of "
         f"{len(scenes)} scenes, runs {sorted({s['run'] for s in samples})}, keypoints "
         f"{sorted({s['keypoints'] for s in samples})}")
