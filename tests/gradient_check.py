@@ -16,8 +16,8 @@ descriptor, so the check picks its segments rather than searching for them:
    Moving it also turns the reference axis, which moves every other point (~1e-4 of eps); eps is
    cut so they move under 1e-7 m, and a direction that would carry one of them across a surface
    (float64 replay of the alignment) is left out.
-2. The scalar is w . descriptor with w the unit vector of the descriptor's forward-mode
-   derivative along the direction (the projection that changes most; any fixed w is a valid
+2. The scalar is w . descriptor with w the unit vector of the descriptor's derivative along
+   the direction (the projection that changes most; any fixed w is a valid
    test function). A direction is compared when eps * derivative >= `min_change`, enough for
    the noise to move the fitted slope by < 0.3 %.
 3. At K points of the segment the integer structure (patch rows, voxel hits and counts) is
@@ -91,6 +91,10 @@ def _aligned64(offsets: np.ndarray, keypoint: np.ndarray) -> np.ndarray:
   return offsets @ rotation.T
 
 
+def _unit(v: np.ndarray) -> np.ndarray:
+  return v / np.linalg.norm(v)
+
+
 def _in_chunks(fn, size: int, *arrays):
   """fn over the leading axis in chunks of exactly `size` (the last padded), so each jitted
   function compiles once, whatever the number of samples; numpy results."""
@@ -108,7 +112,7 @@ def _in_chunks(fn, size: int, *arrays):
 class PointGradientCheck:
   """The descriptor of a real 3DMatch patch as a function of its points, and its pieces."""
 
-  def __init__(self, patch: np.ndarray, model="3dmatch"):
+  def __init__(self, patch: np.ndarray, model="3dmatch", weight_grad: bool = False):
     self.cloud = np.unique(patch, axis=0).astype(np.float32)
     self.keypoint = patch[-1:].astype(np.float32)
     model = spinnet_jax.load_pretrained(model)
@@ -144,21 +148,30 @@ class PointGradientCheck:
     projected_grads = jax.jit(jax.vmap(projected_grad, in_axes=(None, 0, 0)))
     structures = jax.jit(jax.vmap(structure))
     self.scalar = scalar
+    self.scalar_weights = np.asarray(weights[0], np.float64)
     self.structures = lambda clouds: _in_chunks(structures, 8, clouds)
     self.forwards = lambda clouds, tangents: _in_chunks(
         lambda c, t: forwards(self.params, c, t), 8, clouds, tangents)
     self.projected_grads = lambda clouds, ws: _in_chunks(
         lambda c, w: projected_grads(self.params, c, w), 4, clouds, ws)
-    self.grad = np.asarray(jax.jit(jax.grad(scalar, argnums=1))(self.params, self.cloud))
+    # jax.grad of the scalar w.r.t. the points (`grad`) and, with `weight_grad`, the weights
+    # (`weight_grad`, test_gradients.py) from the same program: each takes tens of seconds to
+    # compile, and the one for both little more than the one for the points.
+    if weight_grad:
+      weights_grad, grad = jax.jit(jax.grad(scalar, argnums=(0, 1)))(self.params, self.cloud)
+      self.weight_grad = jax.tree.map(np.asarray, weights_grad)
+    else:
+      grad = jax.jit(jax.grad(scalar, argnums=1))(self.params, self.cloud)
+    self.grad = np.asarray(grad)
     self._measure_surfaces()
 
   def point_jacobians(self, points: list[int]) -> np.ndarray:
-    """(len(points), 32, 3) Jacobians of the descriptor w.r.t. each listed point (forward mode)."""
-    tangents = np.zeros((3 * len(points),) + self.cloud.shape, np.float32)
-    for i, point in enumerate(points):
-      tangents[3 * i:3 * i + 3, point] = np.eye(3)
-    _, columns = self.forwards(np.repeat(self.cloud[None], len(tangents), 0), tangents)
-    return columns.astype(np.float64).reshape(len(points), 3, 32).transpose(0, 2, 1)
+    """(len(points), 32, 3) Jacobians of the descriptor w.r.t. each listed point.
+
+    Reverse mode, one pass per descriptor entry (32), gives every point's rows at once; forward
+    mode would take three passes per point (96 for the search's 32 candidates)."""
+    rows = self.projected_grads(np.repeat(self.cloud[None], 32, 0), np.eye(32, dtype=np.float32))
+    return rows.astype(np.float64)[:, points].transpose(1, 0, 2)
 
   def _measure_surfaces(self) -> None:
     """Each cloud row's distance (m) to its nearest voxel-ball or support-ball surface
@@ -248,7 +261,7 @@ class PointGradientCheck:
         u = rng.normal(size=3)
         u /= np.linalg.norm(u)
         eps = min(max_eps, margins[point] / 3)
-        # The descriptor's derivative along u (forward mode) picks the scalar w . descriptor.
+        # The descriptor's derivative along u (its Jacobian) picks the scalar w . descriptor.
         tangent = jacobians[point] @ u
         if eps * np.linalg.norm(tangent) < min_change:
           found.weak += 1
@@ -267,24 +280,33 @@ class PointGradientCheck:
         break
       clouds = np.stack([cloud[None] + (eps * samples.astype(np.float32))[:, None, None] *
                          direction[None] for _, eps, direction, _ in drawn])  # (D, K, N, 3)
-      flat = clouds.reshape(-1, *cloud.shape)
       structures = jax.tree.map(lambda s: s.reshape(len(drawn), num_samples, -1),
-                                self.structures(flat))
-      values, slopes = self.forwards(flat, np.repeat(
-          np.stack([direction for _, _, direction, _ in drawn]), num_samples, 0))
-      values = values.astype(np.float64).reshape(len(drawn), num_samples, -1)
-      slopes = slopes.astype(np.float64).reshape(len(drawn), num_samples, -1)
-      accepted = []
-      for row, (_, _, _, tangent) in enumerate(drawn):
-        if not all((s[row] == s[row, :1]).all() for s in structures):
-          found.crossings += 1
-          continue
-        w = tangent / np.linalg.norm(tangent)
-        along = slopes[row] @ w
-        if np.abs(along - along[middle]).max() > max_kink * abs(along[middle]):
-          found.kinks += 1
-          continue
-        accepted.append((row, w))
+                                self.structures(clouds.reshape(-1, *cloud.shape)))
+      # The network runs on a segment in two steps: its ends and centre first (most segments
+      # have a kink, and one shows there), then the other samples of the segments still kink-free,
+      # so each segment meets the same test on all K samples as if all had run at once.
+      ws = [_unit(tangent) for *_, tangent in drawn]
+      values = np.zeros((len(drawn), num_samples, len(ws[0])))
+      slopes = np.zeros_like(values)
+      ends = np.array(sorted({0, middle, num_samples - 1}))
+      rows = [row for row in range(len(drawn))
+              if all((s[row] == s[row, :1]).all() for s in structures)]
+      found.crossings += len(drawn) - len(rows)
+
+      def kinked(row, subset):
+        along, centre = slopes[row, subset] @ ws[row], slopes[row, middle] @ ws[row]
+        return np.abs(along - centre).max() > max_kink * abs(centre)
+
+      for subset in (ends, np.setdiff1d(np.arange(num_samples), ends)):
+        if rows and len(subset):
+          v, d = self.forwards(clouds[rows][:, subset].reshape(-1, *cloud.shape), np.repeat(
+              np.stack([drawn[row][2] for row in rows]), len(subset), 0))
+          values[np.ix_(rows, subset)] = v.reshape(len(rows), len(subset), -1)
+          slopes[np.ix_(rows, subset)] = d.reshape(len(rows), len(subset), -1)
+        kept = [row for row in rows if not kinked(row, np.concatenate([ends, subset]))]
+        found.kinks += len(rows) - len(kept)
+        rows = kept
+      accepted = [(row, ws[row]) for row in rows]
       accepted = accepted[:wanted - len(found.segments)]
       if not accepted:
         continue

@@ -18,7 +18,8 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def check(weights_home, golden):
   del weights_home
-  return PointGradientCheck(golden("3dmatch")["patches"][0])  # a real 3DMatch patch
+  # A real 3DMatch patch; the weights' gradient too (test_gradient_with_respect_to_the_weights).
+  return PointGradientCheck(golden("3dmatch")["patches"][0], weight_grad=True)
 
 
 def test_gradient_of_the_3dmatch_model_matches_finite_differences(check):
@@ -38,8 +39,9 @@ def test_forward_and_reverse_mode_agree_on_the_points(check):
   # Not the point at the keypoint: its max-pool tie is a kink at the input (gradient_check.py).
   direction[(check.cloud == check.keypoint).all(axis=1)] = 0
   direction /= np.linalg.norm(direction)
-  _, forward = jax.jit(lambda d: jax.jvp(lambda p: check.scalar(check.params, p),
-                                         (check.cloud,), (d,)))(direction)
+  # The search's forward-mode program (the descriptor's derivative), projected as the scalar is.
+  _, derivative = check.forwards(check.cloud[None], direction[None])
+  forward = float(derivative[0].astype(np.float64) @ check.scalar_weights)
   reverse = float(np.sum(check.grad.astype(np.float64) * direction))
   scale = float(np.sum(np.abs(check.grad * direction)))
   assert abs(float(forward) - reverse) < 1e-4 * scale, (forward, reverse, scale)
@@ -47,7 +49,7 @@ def test_forward_and_reverse_mode_agree_on_the_points(check):
 
 def test_gradient_with_respect_to_the_weights_matches_finite_differences(check):
   params, cloud = check.params, check.cloud
-  grad = jax.jit(jax.grad(check.scalar))(params, cloud)
+  grad = check.weight_grad  # jax.grad of the scalar w.r.t. the weights (with the points' own)
   leaves = jax.tree.leaves(grad)
   assert all(np.isfinite(np.asarray(g)).all() for g in leaves)
   assert any(np.abs(np.asarray(g)).max() > 0 for g in leaves)
