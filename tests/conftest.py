@@ -157,6 +157,19 @@ def keys():
   return lambda: jax.random.fold_in(base, next(counter))
 
 
+def pytest_collection_modifyitems(config, items):
+  """Test files holding a `slow` test run first, the others after, each file whole and in order.
+
+  With `--no-loadscope-reorder` (pyproject.toml) the two workers take files in this order, so
+  they start on the long files and finish on short ones. xdist's own order (most tests first)
+  left the gradient checks, long files of few tests, to the end: one worker ran them alone for
+  minutes while the other had nothing left.
+  """
+  del config
+  slow = {item.path for item in items if item.get_closest_marker("slow")}
+  items.sort(key=lambda item: item.path not in slow)  # a stable sort keeps each file together
+
+
 def pytest_terminal_summary(terminalreporter):
   """Skips grouped by reason, one line each (pytest's -rs repeats a reason for every test)."""
   reasons = {}

@@ -114,6 +114,7 @@ def test_descriptors_match_from_raw_patches(golden, models, name, preset, min_wi
   assert (worst < 1e-4).sum() >= min_within, f"only {(worst < 1e-4).sum()} of 48 within 1e-4"
 
 
+@pytest.mark.slow
 def test_rotated_golden_patches_keep_published_invariance(golden, models):
   """Random SO(3) rotations about the sensor: the published model reaches mean cosine 0.9986."""
   g = golden("3dmatch")

@@ -180,6 +180,7 @@ def test_cylindrical_volume_shape():
   assert volume.shape == (2, 9, 30, 60, 30, 3)
 
 
+@pytest.mark.slow
 def test_real_fragment_describe_and_jit(weights_home, shared_dir):
   """The released weights on a real 3DMatch fragment through the public API."""
   from spinnet_jax import io  # pylint: disable=g-import-not-at-top

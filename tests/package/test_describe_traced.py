@@ -20,6 +20,7 @@ def _cosines(a, b) -> np.ndarray:
   return np.sum(a * b, axis=1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
 
 
+@pytest.mark.slow
 def test_describe_under_jit_agrees_with_the_eager_call(model, cloud):
   eager = spinnet_jax.describe(cloud, cloud[:6], model=model, seed=3)
   jitted = jax.jit(lambda p, k: spinnet_jax.describe(p, k, model=model, seed=3))(
@@ -31,6 +32,7 @@ def test_describe_under_jit_agrees_with_the_eager_call(model, cloud):
   np.testing.assert_allclose(np.asarray(keyed), np.asarray(jitted), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_describe_under_vmap_over_clouds(model, cloud):
   points = jnp.asarray(cloud, jnp.float32)
   clouds = jnp.stack([points, points[::-1]])
@@ -98,6 +100,7 @@ def test_small_calls_run_at_a_small_bucket(model, cloud, monkeypatch):
   assert shapes == [(32, 256, 3)]
 
 
+@pytest.mark.slow
 def test_vmap_over_padded_clouds_of_different_sizes_equals_each_cloud_alone(model, cloud):
   fn = spinnet_jax.make_describe_fn(model, batch_size=4)
   key = jax.random.key(11)

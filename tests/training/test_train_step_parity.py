@@ -35,6 +35,7 @@ def measured(shared_dir, weights_home):
   return parity, golden, parity.measure(golden, "3dmatch")
 
 
+@pytest.mark.slow
 def test_the_step_is_within_every_bound_of_the_official_one(measured):
   parity, golden, ours = measured
   rows = parity.compare(golden, ours)

@@ -179,6 +179,7 @@ def _step_variables(workdir: pathlib.Path, step: int) -> dict:
       model_lib.restore_model(workdir / "checkpoints" / str(step)).network)
 
 
+@pytest.mark.slow
 def test_resume_gives_the_parameters_of_an_uninterrupted_run(dataset_root, whole_run, tmp_path):
   workdir, cache, whole = whole_run
   assert whole["steps"] == 4 and whole["start_step"] == 0
@@ -358,6 +359,7 @@ def test_train_py_refuses_other_data_in_one_line(dataset_root, more_pairs_root, 
   with checkpoints.TrainCheckpoints(run) as manager:
     assert manager.all_steps() == [2, 4]
 
+@pytest.mark.slow
 def test_non_finite_loss_stops_with_the_step(dataset_root, tmp_path):
   config = tiny_config(dataset_root, tmp_path / "cache", **{"optim.learning_rate": 1e30,
                                                             "checkpoint_every_steps": 100})
@@ -438,6 +440,7 @@ _TWO_DEVICES = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_one_step_on_two_devices_matches_one_device(dataset_root, tmp_path):
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
              PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
@@ -639,6 +642,7 @@ def test_a_training_step_from_a_loaded_model_leaves_the_cached_one_unchanged(
   chex.assert_trees_all_equal(jax.tree.map(np.asarray, again.params), before)
 
 
+@pytest.mark.slow
 def test_validation_runs_once_per_epoch_and_snapshots_every_half_epoch(dataset_root, tmp_path):
   # The published trainer evaluates once per epoch (evaluate_interval 1) and snapshots every
   # half epoch; only validated steps can be chosen as the best.

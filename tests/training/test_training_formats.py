@@ -325,6 +325,7 @@ def _patch_root(raw, tmp_path):
   return root
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("data_format", ["spinnet_patches", "geotransformer", "predator"])
 def test_each_format_trains_and_resumes_exactly(raw, layouts, tmp_path, data_format):
   root, cache, _ = raw
