@@ -11,6 +11,7 @@ compiled once per test session instead of once per process.
 
 from __future__ import annotations
 
+import fcntl
 import os
 import pathlib
 import shutil
@@ -147,6 +148,19 @@ def golden(shared_dir):
     return cache[name]
 
   return load
+
+
+@pytest.fixture
+def one_multiprocess_job_at_a_time():
+  """Holds a lock shared by the session's test workers while a test runs its multi-process job.
+
+  Two such jobs at once (five JAX processes beside the other worker, on 2 cores) slowed one
+  process enough for its partner's gloo rendezvous to give up after its fixed 30 s (a CI run of
+  2026-12-23 failed so); one at a time, each gets the cores the test was written for.
+  """
+  with open(_session_home[-1] / "multiprocess.lock", "w") as lock:
+    fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+    yield
 
 
 @pytest.fixture

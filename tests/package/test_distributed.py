@@ -20,7 +20,8 @@ import multiprocess as mp
 from spinnet_jax.descriptor import checkpoints
 from spinnet_jax import distributed
 
-pytestmark = pytest.mark.slow
+# One multi-process job at a time across the test workers (tests/conftest.py says why).
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_multiprocess_job_at_a_time")]
 
 _HUNG_S = mp.HUNG_S
 

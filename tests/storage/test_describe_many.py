@@ -1,6 +1,6 @@
 """`spinnet_jax.describe_files` and `spinnet-describe` in one process: outputs, resume, errors.
 
-The 2-process run that must give the same folder is in tests/package/test_distributed_evaluation.py.
+The 2-process run that must give the same folder is in tests/evaluation/test_distributed_evaluation.py.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Describing and evaluating on several processes (127.0.0.1, one CPU device each) give one
-process's files and results (the training job: test_distributed.py, a file of its own so the two
-slowest multi-process files can run on different test workers)."""
+process's files and results (the training job: tests/package/test_distributed.py; the two files'
+jobs never run at once: tests/conftest.py, `one_multiprocess_job_at_a_time`)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,8 @@ import multiprocess as mp
 
 _HUNG_S = mp.HUNG_S
 
-pytestmark = pytest.mark.slow
+# One multi-process job at a time across the test workers (tests/conftest.py says why).
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_multiprocess_job_at_a_time")]
 
 
 def test_spinnet_describe_on_two_processes_writes_the_one_process_folder(tmp_path, weights_home):
