@@ -64,6 +64,18 @@ def stops_here(row: dict, estimator: str, stop: float | None = None) -> bool:
   return verdict.probability(figures) >= stop
 
 
+def rounds_taken(rows: dict, estimator: str, cap: int = COUNTS[-1],
+                 stop: float | None = None) -> list[int]:
+  """The counts adaptive 250:cap registers one pair at: up to the first row whose verdict reaches
+  the stop, or the cap."""
+  taken = []
+  for count in [c for c in COUNTS if c <= cap]:
+    taken.append(count)
+    if stops_here(rows[count], estimator, stop):
+      break
+  return taken
+
+
 def policies(rows: dict, estimator: str, round_seconds: float,
              stop: float | None = None) -> dict:
   """{policy: (registered, patches, seconds besides describing)} of one pair under each policy."""
@@ -73,13 +85,9 @@ def policies(rows: dict, estimator: str, round_seconds: float,
     out[f"fixed {count}"] = (bool(row.get("registered")), 2 * count,
                              row.get("estimate_s", 0.0) + round_seconds)
   for cap in (500, 1000):
-    seconds = 0.0
-    for count in [c for c in COUNTS if c <= cap]:
-      row = rows[count]
-      seconds += row.get("estimate_s", 0.0) + round_seconds
-      if stops_here(row, estimator, stop) or count == cap:
-        out[f"adaptive 250:{cap}"] = (bool(row.get("registered")), 2 * count, seconds)
-        break
+    taken = rounds_taken(rows, estimator, cap, stop)
+    seconds = sum(rows[count].get("estimate_s", 0.0) + round_seconds for count in taken)
+    out[f"adaptive 250:{cap}"] = (bool(rows[taken[-1]].get("registered")), 2 * taken[-1], seconds)
   return out
 
 

@@ -36,15 +36,6 @@ FIXED = ("random:250", "random:500", "random:1000")
 ADAPTIVE = "adaptive:250:1000"
 
 
-def rounds_on_rows(rows: dict, estimator: str = "sc2") -> int:
-  """How many rounds adaptive 250:1,000 takes on one pair's rows (adaptive.py's rule)."""
-  import adaptive  # pylint: disable=g-import-not-at-top
-  for n, count in enumerate(adaptive.COUNTS, 1):
-    if adaptive.stops_here(rows[count], estimator) or n == len(adaptive.COUNTS):
-      return n
-  raise AssertionError("unreachable")
-
-
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--scene", default="7-scenes-redkitchen")
@@ -80,7 +71,8 @@ def main() -> None:
     by_rounds = {}
     for key in sorted(pairs, key=lambda k: (int(k[0].split("_")[-1]), int(k[1].split("_")[-1]))):
       if set(pairs[key]) == set(adaptive.COUNTS):
-        by_rounds.setdefault(rounds_on_rows(pairs[key]), []).append(key)
+        # How many rounds adaptive 250:1,000 takes on this pair's rows (adaptive.py's rule).
+        by_rounds.setdefault(len(adaptive.rounds_taken(pairs[key], "sc2")), []).append(key)
     total = sum(len(v) for v in by_rounds.values())
     shares[benchmark] = {n: len(v) / total for n, v in sorted(by_rounds.items())}
     for n, keys in sorted(by_rounds.items()):
