@@ -156,22 +156,30 @@ class PointGradientCheck:
         lambda c, w: projected_grads(self.params, c, w), 4, clouds, ws)
     # jax.grad of the scalar w.r.t. the points (`grad`) and, with `weight_grad`, the weights
     # (`weight_grad`, test_gradients.py) from the same program: each takes tens of seconds to
-    # compile, and the one for both little more than the one for the points.
+    # compile, and the one for both little more than the one for the points. Without the
+    # weights, the points' gradient is a projected gradient (w = the scalar's weights), from the
+    # program the search compiles anyway.
     if weight_grad:
       weights_grad, grad = jax.jit(jax.grad(scalar, argnums=(0, 1)))(self.params, self.cloud)
       self.weight_grad = jax.tree.map(np.asarray, weights_grad)
     else:
-      grad = jax.jit(jax.grad(scalar, argnums=1))(self.params, self.cloud)
+      grad = self.projected_grads(self.cloud[None], np.asarray(weights, np.float32))[0]
     self.grad = np.asarray(grad)
     self._measure_surfaces()
 
   def point_jacobians(self, points: list[int]) -> np.ndarray:
     """(len(points), 32, 3) Jacobians of the descriptor w.r.t. each listed point.
 
-    Reverse mode, one pass per descriptor entry (32), gives every point's rows at once; forward
-    mode would take three passes per point (96 for the search's 32 candidates)."""
-    rows = self.projected_grads(np.repeat(self.cloud[None], 32, 0), np.eye(32, dtype=np.float32))
-    return rows.astype(np.float64)[:, points].transpose(1, 0, 2)
+    Forward mode, one pass per point and axis (96 for the search's 32 candidates), with the
+    search's own compiled program: a forward pass costs about a quarter of a reverse one here
+    (measured on the KITTI model, 2-core EPYC), so 96 of them cost less than the 32 reverse
+    passes (one per descriptor entry) that give every point's rows at once."""
+    tangents = np.zeros((len(points), 3) + self.cloud.shape, np.float32)
+    for n, point in enumerate(points):
+      tangents[n, :, point] = np.eye(3, dtype=np.float32)
+    tangents = tangents.reshape(-1, *self.cloud.shape)
+    _, columns = self.forwards(np.repeat(self.cloud[None], len(tangents), 0), tangents)
+    return columns.astype(np.float64).reshape(len(points), 3, -1).transpose(0, 2, 1)
 
   def _measure_surfaces(self) -> None:
     """Each cloud row's distance (m) to its nearest voxel-ball or support-ball surface
@@ -258,8 +266,7 @@ class PointGradientCheck:
       while len(drawn) < 3 * (wanted - len(found.segments)) and found.tried < max_tries:
         found.tried += 1
         point = int(rng.choice(order))
-        u = rng.normal(size=3)
-        u /= np.linalg.norm(u)
+        u = _unit(rng.normal(size=3))
         eps = min(max_eps, margins[point] / 3)
         # The descriptor's derivative along u (its Jacobian) picks the scalar w . descriptor.
         tangent = jacobians[point] @ u
