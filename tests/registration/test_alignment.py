@@ -162,12 +162,20 @@ def _redkitchen_pair(shared_dir):
           np.array(rows[0][2:18], float).reshape(4, 4))
 
 
+@pytest.fixture(scope="module")
+def redkitchen_cache(tmp_path_factory):
+  """One descriptor cache for the real pair's tests: the first to run describes both clouds
+  (random:250, seed 0), the others read them, by the function or by spinnet-register, which key
+  the cache the same way."""
+  return tmp_path_factory.mktemp("redkitchen_cache")
+
+
 @pytest.mark.slow
-def test_register_function_aligns_a_real_3dmatch_pair(shared_dir, weights_home, tmp_path):
+def test_register_function_aligns_a_real_3dmatch_pair(shared_dir, weights_home, redkitchen_cache):
   import spinnet_jax  # pylint: disable=g-import-not-at-top
   source, target, truth = _redkitchen_pair(shared_dir)
   clouds = io.read_point_cloud(source), io.read_point_cloud(target)
-  cache = tmp_path / "cache"
+  cache = redkitchen_cache
   result = spinnet_jax.register(*clouds, keypoints="random:250", cache_dir=cache)
   # Measured: RRE 0.44 deg, RTE 1.3 cm after ICP (JAX RANSAC alone 1.3 deg, 3.6 cm), 95 matches.
   assert metrics.rotation_error_deg(result.transform, truth) < 3.0
@@ -189,13 +197,14 @@ def test_register_function_aligns_a_real_3dmatch_pair(shared_dir, weights_home, 
 
 
 @pytest.mark.slow
-def test_register_cli_aligns_and_writes_its_outputs(tmp_path, shared_dir, weights_home):
+def test_register_cli_aligns_and_writes_its_outputs(tmp_path, shared_dir, weights_home,
+                                                    redkitchen_cache):
   source, target, truth = _redkitchen_pair(shared_dir)
   io.write_transform(tmp_path / "gt.txt", truth)
   result = _run_register(source, target, "--keypoints", "random:250", "--sensor", "0,0,0",
                          "--out", tmp_path / "T.txt", "--plot", tmp_path / "before_after.png",
                          "--save_aligned", tmp_path / "aligned.ply",
-                         "--ground_truth", tmp_path / "gt.txt")
+                         "--ground_truth", tmp_path / "gt.txt", "--cache_dir", redkitchen_cache)
   assert result.returncode == 0, result.stderr[-3000:]
   assert "Traceback" not in result.stderr and "Unable to initialize backend" not in result.stderr
   estimate = io.read_transform(tmp_path / "T.txt")
