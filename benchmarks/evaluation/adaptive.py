@@ -1,15 +1,18 @@
 """Anytime registration: RR against patches described per pair, fixed counts against adaptive.
 
   python benchmarks/evaluation/adaptive.py [--rows 'benchmarks/evaluation/six_scenes/*.json.gz']
-      [--run default:sc2] [--stop 0.8] [--plot docs/adaptive_rr.png] [--patch_seconds 0.0556]
+      [--run default:sc2] [--stop 0.8] [--verdict held_out|shipped] [--plot docs/adaptive_rr.png]
+      [--patch_seconds 0.0556]
 
 From the six-scene rows (benchmarks/evaluation/six_scenes.py: every pair at 250, 500 and 1,000
 keypoints a fragment, from nested descriptions, so the 250 of a row at 500 are the 250 of the
 row at 250). `register(..., keypoints="adaptive:250:1000")` registers a pair at 250 keypoints a
-cloud, stops if the verdict's probability reaches the stop (keypoints.ADAPTIVE_STOP, 0.8),
+cloud, stops if the verdict's probability reaches the stop (keypoints.ADAPTIVE_STOP, 0.99),
 else describes 250 more a cloud and registers at 500, then at 1,000: on those rows its outcome
-is the first row (250, 500, 1,000) whose probability under the committed model reaches the stop
-(--stop for another), or the 1,000 row. Patches per pair count both clouds at the last round, as
+is the first row (250, 500, 1,000) whose verdict probability reaches the stop (--stop for
+another), or the 1,000 row. The verdict is, for each scene, one fitted as fit_verdict.py fits the
+package's on the other scenes' rows (held out; `--verdict shipped`: the package's model, fitted on
+every committed scene, so in-sample). Patches per pair count both clouds at the last round, as
 a user registering that pair alone would describe them. Seconds per pair: the patches at
 --patch_seconds each (docs/speed.md: 18.0 patches/s end to end on the 2-core AMD VM, idle), each
 round's estimator seconds from the rows, and --round_seconds per round for ICP and the verdict
@@ -51,9 +54,10 @@ def pairs_by_count(paths: list[str], run: str, benchmark: str) -> dict:
   return out
 
 
-def stops_here(row: dict, estimator: str, stop: float | None = None) -> bool:
-  """Whether the committed verdict ends the rounds at this row: its probability at least `stop`
-  (default `keypoints.ADAPTIVE_STOP`, where `register` stops)."""
+def stops_here(row: dict, estimator: str, stop: float | None = None,
+               model: dict | None = None) -> bool:
+  """Whether the verdict (`model`, default the committed one) ends the rounds at this row: its
+  probability at least `stop` (default `keypoints.ADAPTIVE_STOP`, where `register` stops)."""
   # pylint: disable=g-import-not-at-top
   from spinnet_jax import keypoints
   from spinnet_jax.registration import verdict
@@ -61,34 +65,61 @@ def stops_here(row: dict, estimator: str, stop: float | None = None) -> bool:
     return False
   figures = {**row["verdict_figures"], "estimator": estimator}
   stop = keypoints.ADAPTIVE_STOP if stop is None else stop
-  return verdict.probability(figures) >= stop
+  return verdict.probability(figures, model) >= stop
 
 
 def rounds_taken(rows: dict, estimator: str, cap: int = COUNTS[-1],
-                 stop: float | None = None) -> list[int]:
+                 stop: float | None = None, model: dict | None = None) -> list[int]:
   """The counts adaptive 250:cap registers one pair at: up to the first row whose verdict reaches
   the stop, or the cap."""
   taken = []
   for count in [c for c in COUNTS if c <= cap]:
     taken.append(count)
-    if stops_here(rows[count], estimator, stop):
+    if stops_here(rows[count], estimator, stop, model):
       break
   return taken
 
 
+def _returned_correct(row: dict) -> bool:
+  return bool(row.get("refined_rre", 180.0) < 15.0 and row.get("refined_rte", 1e9) < 0.30)
+
+
 def policies(rows: dict, estimator: str, round_seconds: float,
-             stop: float | None = None) -> dict:
-  """{policy: (registered, patches, seconds besides describing)} of one pair under each policy."""
+             stop: float | None = None, model: dict | None = None) -> dict:
+  """{policy: (registered, patches, seconds besides describing, returned transform correct)} of
+  one pair under each policy; registered is the benchmark's success of the estimate (RMSE over the
+  ground-truth correspondences < 0.2 m), correct is RRE < 15 deg and RTE < 30 cm of the transform
+  `register` returns (the estimate refined by ICP), the verdict's label."""
   out = {}
   for count in COUNTS:
     row = rows[count]
     out[f"fixed {count}"] = (bool(row.get("registered")), 2 * count,
-                             row.get("estimate_s", 0.0) + round_seconds)
+                             row.get("estimate_s", 0.0) + round_seconds, _returned_correct(row))
   for cap in (500, 1000):
-    taken = rounds_taken(rows, estimator, cap, stop)
+    taken = rounds_taken(rows, estimator, cap, stop, model)
     seconds = sum(rows[count].get("estimate_s", 0.0) + round_seconds for count in taken)
-    out[f"adaptive 250:{cap}"] = (bool(rows[taken[-1]].get("registered")), 2 * taken[-1], seconds)
+    last = rows[taken[-1]]
+    out[f"adaptive 250:{cap}"] = (bool(last.get("registered")), 2 * taken[-1], seconds,
+                                  _returned_correct(last))
   return out
+
+
+def held_out_models(paths: list[str]) -> dict:
+  """{scene: a verdict fitted as fit_verdict.py fits the shipped one (its features, l2 = 1), on
+  every other scene's rows}: the verdict a scene's stops would see had it not been fitted on."""
+  sys.path.insert(0, str(REPO / "benchmarks" / "registration"))
+  import fit_verdict  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.registration import verdict  # pylint: disable=g-import-not-at-top
+  samples = fit_verdict.load_samples(paths)
+  scenes = sorted({s["scene"] for s in samples})
+  if len(scenes) < 2:
+    raise SystemExit(f"rows of {scenes} only: --verdict held_out needs two scenes or more")
+  models = {}
+  for scene in scenes:
+    others = [s for s in samples if s["scene"] != scene]
+    x, y = fit_verdict._arrays(others, fit_verdict.FEATURES)  # pylint: disable=protected-access
+    models[scene] = {"features": list(fit_verdict.FEATURES), **verdict.fit_logistic(x, y, l2=1.0)}
+  return models
 
 
 def main() -> None:
@@ -102,9 +133,14 @@ def main() -> None:
   parser.add_argument("--stop", type=float, default=None,
                       help="end the adaptive rounds from this verdict probability (default: "
                            "keypoints.ADAPTIVE_STOP, as register does)")
+  parser.add_argument("--verdict", choices=("held_out", "shipped"), default="held_out",
+                      help="the verdict that ends the rounds: for each scene, one fitted on the "
+                           "other scenes' rows (default), or the package's model (fitted on "
+                           "every committed scene, so not held out)")
   parser.add_argument("--plot", type=pathlib.Path, default=None)
   args = parser.parse_args()
   paths = sorted(glob.glob(args.rows))
+  models = held_out_models(paths) if args.verdict == "held_out" else {}
   estimator = args.run.split(":")[1]
   curves = {}
   for benchmark in ("3dmatch", "3dlomatch"):
@@ -114,12 +150,14 @@ def main() -> None:
       for rows in pairs.values():
         if set(rows) != set(COUNTS):
           continue
-        for policy, values in policies(rows, estimator, args.round_seconds,
-                                       args.stop).items():
+        for policy, values in policies(rows, estimator, args.round_seconds, args.stop,
+                                       models.get(scene)).items():
           table.setdefault(policy, {}).setdefault(scene, []).append(values)
-    print(f"\n{benchmark}, {args.run}, {len(by_scene)} scenes ({', '.join(sorted(by_scene))})\n")
-    print("| keypoints a cloud | RR (mean over scenes) | patches per pair | seconds per pair |")
-    print("|---|---|---|---|")
+    print(f"\n{benchmark}, {args.run}, {len(by_scene)} scenes ({', '.join(sorted(by_scene))}), "
+          f"verdict: {args.verdict}\n")
+    print("| keypoints a cloud | RR (mean over scenes) | returned transform correct | patches per "
+          "pair | seconds per pair |")
+    print("|---|---|---|---|---|")
     curves[benchmark] = []
     for policy, scenes in table.items():
       rr = np.mean([np.mean([v[0] for v in values]) for values in scenes.values()])
@@ -127,7 +165,8 @@ def main() -> None:
       seconds = np.mean([v[1] * args.patch_seconds + v[2] for values in scenes.values()
                          for v in values])
       curves[benchmark].append((policy, patches, rr))
-      print(f"| {policy} | {100 * rr:.1f} | {patches:.0f} | {seconds:.0f} |")
+      correct = np.mean([np.mean([v[3] for v in values]) for values in scenes.values()])
+      print(f"| {policy} | {100 * rr:.1f} | {100 * correct:.1f} | {patches:.0f} | {seconds:.0f} |")
   if args.plot:
     from matplotlib.figure import Figure  # pylint: disable=g-import-not-at-top
     fig = Figure(figsize=(9, 4))

@@ -70,7 +70,7 @@ success thresholds (RRE < 15 deg and RTE < one support radius: 30 cm for the 3dm
 calibrated on held-out 3DMatch scenes and not validated for the outdoor presets
 (docs/registration.md; outdoor and aerial data: its section on them). --keypoints
 adaptive:250:2000 describes 250 keypoints a cloud first and doubles them only while the verdict's
-probability is below 0.8 (adaptive:250:2000:STOP for another). The estimator is SC2-PCR
+probability is below 0.99 (adaptive:250:2000:STOP for another). The estimator is SC2-PCR
 (--estimator ransac: RANSAC). With --pairs or --sequence every cloud is described once, however
 many pairs it is in; with --descriptors DIR the keypoints and descriptors of
 `spinnet-describe ... --output_dir DIR` are read instead (DIR/<stem>.npz, verified).
@@ -109,6 +109,10 @@ def _parser() -> argparse.ArgumentParser:
                            "list files): candidate pairs registered, a pose graph, one pose per "
                            "scan into the first scan's frame; with --out poses.json (or .log, "
                            "3DMatch's pair format), --merged, --plot (a view from above)")
+  parser.add_argument("--edge_probability", type=float, default=None, metavar="P",
+                      help="with --scene: the verdict probability from which a registered pair "
+                           "joins the pose graph (default 0.85, stricter than 'likely correct': "
+                           "a wrong edge can move a whole group of scans; docs/registration.md)")
   parser.add_argument("--merged", default=None, metavar="FILE",
                       help="with --scene: the placed scans as one cloud (.ply/.pcd), coloured "
                            "by scan, thinned to the preset's voxel")
@@ -198,9 +202,13 @@ def _check_arguments(parser, args) -> None:
     if clash:
       parser.error(f"--scene reads its scans itself and writes --out, --merged and --plot: "
                    f"give no {', '.join(clash)}.")
+    if args.edge_probability is not None and not 0.0 <= args.edge_probability <= 1.0:
+      parser.error(f"--edge_probability {args.edge_probability}: give a probability from 0 to 1.")
     return
   if args.merged:
     parser.error("--merged is for --scene.")
+  if args.edge_probability is not None:
+    parser.error("--edge_probability is for --scene.")
   many = args.pairs is not None or args.sequence
   if args.pairs is not None and (args.sequence or args.clouds):
     parser.error("--pairs reads the clouds from its file: give no CLOUD and no --sequence.")

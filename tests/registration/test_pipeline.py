@@ -14,21 +14,32 @@ from spinnet_jax import api
 from spinnet_jax.evaluation import runner
 from spinnet_jax.registration import pipeline, verdict
 
-# The issue's low-overlap pair: full-resolution 3DMatch redkitchen fragment 7 onto fragment 1,
-# the default random:1000 keypoints. Its RANSAC outcome depends on the RANSAC seed (open3d's
-# RANSAC runs in parallel); over seeds 0-11 six outcomes were right and six wrong
-# (docs/registration.md, "The 157-degree pair"). These are the figures register() measured on
-# 2026-12-17 at RANSAC seed 10 (RRE 109.8 deg, RTE 283 cm) and seed 0 (RRE 2.6 deg, RTE 17 cm).
-WRONG_157 = {"num_keypoints": 1000, "num_matches": 204, "num_inliers": 2,
-             "inlier_ratio": 0.00980392156862745,
-             "keypoint_fitness": 0.156, "fitness": 0.23971409694275933,
-             "inlier_rmse_voxels": 0.9003958893004287, "overlap": 0.18518324332826508,
-             "icp_rotation_deg": 2.7910151144670876, "icp_shift_voxels": 2.4170313758966726}
-RIGHT_157 = {"num_keypoints": 1000, "num_matches": 204, "num_inliers": 11,
-             "inlier_ratio": 0.05392156862745098,
-             "keypoint_fitness": 0.142, "fitness": 0.2466814823713136,
-             "inlier_rmse_voxels": 0.8656142203055236, "overlap": 0.2228280815812929,
-             "icp_rotation_deg": 4.346420785144009, "icp_shift_voxels": 6.227700361234861}
+# Figures `register` measures (`verdict.measure`, the estimator's runner-up included), as the
+# nested benchmark committed them for redkitchen (benchmarks/evaluation/six_scenes/
+# 7-scenes-redkitchen.json.gz; refined errors against the ground truth in the comments).
+# SC2, 3DMatch pair 1 onto 0 at 1,000 keypoints: RRE 0.4 deg, RTE 1.2 cm.
+RIGHT_1000 = {"fitness": 0.818594, "icp_rotation_deg": 0.309807, "icp_shift_voxels": 0.290539,
+              "inlier_ratio": 0.362745, "inlier_rmse_voxels": 0.717254, "keypoint_fitness": 0.434,
+              "num_inliers": 111, "num_keypoints": 1000, "num_matches": 306, "overlap": 0.81781,
+              "runner_up": True, "runner_up_deg": 17.2314, "runner_up_fitness": 0.359627,
+              "runner_up_inliers": 21, "runner_up_keypoint_fitness": 0.159,
+              "runner_up_support_ratio": 0.314754, "runner_up_voxels": 8.0742}
+# RANSAC, 3DLoMatch pair 34 onto 0 at 250 keypoints: RRE 177 deg, RTE 229 cm.
+WRONG_250 = {"fitness": 0.170732, "icp_rotation_deg": 3.09878, "icp_shift_voxels": 3.6367,
+             "inlier_ratio": 0.0408163, "inlier_rmse_voxels": 1.05676, "keypoint_fitness": 0.044,
+             "num_inliers": 2, "num_keypoints": 250, "num_matches": 49, "overlap": 0.127365,
+             "runner_up": True, "runner_up_deg": 173.055, "runner_up_fitness": 0.145351,
+             "runner_up_inliers": 2, "runner_up_keypoint_fitness": 0.044,
+             "runner_up_support_ratio": 1.0, "runner_up_voxels": 46.5927}
+# RANSAC, 3DLoMatch pair 50 onto 8 at 1,000 keypoints, the wrong result of highest fitness in that
+# run (0.55, more than most right ones): RRE 168 deg, RTE 266 cm.
+WRONG_1000_FIT = {"fitness": 0.548731, "icp_rotation_deg": 16.0989, "icp_shift_voxels": 2.23917,
+                  "inlier_ratio": 0.0120482, "inlier_rmse_voxels": 1.06752,
+                  "keypoint_fitness": 0.152, "num_inliers": 2, "num_keypoints": 1000,
+                  "num_matches": 166, "overlap": 0.14689, "runner_up": True,
+                  "runner_up_deg": 44.6955, "runner_up_fitness": 0.374177,
+                  "runner_up_inliers": 3, "runner_up_keypoint_fitness": 0.142,
+                  "runner_up_support_ratio": 0.93421, "runner_up_voxels": 13.2877}
 
 
 def test_fit_logistic_separates_and_calibrates():
@@ -79,15 +90,18 @@ def _figures(**changes):
 
 
 def test_a_clear_success_and_a_clear_failure():
-  good = verdict.judge(_figures(), "3dmatch")
-  # A 3DLoMatch pair (redkitchen 34 onto 0, 250 keypoints) that RANSAC got wrong: RRE 106 deg.
-  bad = verdict.judge(_figures(num_matches=44, num_inliers=2, inlier_ratio=0.0455,
-                               keypoint_fitness=0.044, fitness=0.1634, inlier_rmse_voxels=1.0383,
-                               overlap=0.1338, icp_rotation_deg=6.6953, icp_shift_voxels=6.6221),
-                      "3dmatch")
+  good = verdict.judge(RIGHT_1000, "3dmatch", estimator="sc2")
+  bad = verdict.judge(WRONG_250, "3dmatch", estimator="ransac")
   assert good.likely_correct and good.probability > 0.8, good
   assert not bad.likely_correct and bad.probability < 0.2, bad
   assert "LIKELY WRONG" in bad.line() and "likely correct" in good.line()
+
+
+def test_a_wrong_result_of_high_fitness_at_1000_keypoints_reads_likely_wrong():
+  """Fitness alone would trust it; the few agreeing matches and a near-equal runner-up do not."""
+  wrong = verdict.judge(WRONG_1000_FIT, "3dmatch", estimator="ransac")
+  assert not wrong.likely_correct, wrong.line()
+  assert verdict.judge(RIGHT_1000, "3dmatch", estimator="sc2").probability > wrong.probability
 
 
 @pytest.fixture(scope="module")
@@ -175,12 +189,6 @@ def test_register_cli_many_pairs_table_and_correspondences(room, weights_home, t
       r["status"] == "registered" for r in rows)
   trusted = sum(r.get("likely_correct") == "True" for r in rows)
   assert result.returncode == (0 if trusted == 3 else 3)
-
-
-def test_the_low_overlap_pair_wrong_outcome_is_reported_likely_wrong():
-  wrong, right = verdict.judge(WRONG_157, "3dmatch"), verdict.judge(RIGHT_157, "3dmatch")
-  assert not wrong.likely_correct, wrong.line()
-  assert right.probability > wrong.probability
 
 
 def _fake_registration(transform, probability=0.9):
@@ -364,8 +372,8 @@ def test_adaptive_keypoints_double_until_likely_correct_and_describe_no_patch_tw
     counts.append(len(s.keypoints))
     inputs.append((s.keypoints.copy(), s.descriptors.copy(), t.keypoints.copy(),
                    t.descriptors.copy(), k.get("seed"), k.get("estimator")))
-    # Likely correct from 20 keypoints a cloud on, sure enough to stop (0.8) from 40.
-    probability = 0.9 if len(s.keypoints) >= 40 else 0.6 if len(s.keypoints) >= 20 else 0.1
+    # Likely correct from 20 keypoints a cloud on, sure enough to stop (0.99) from 40.
+    probability = 0.995 if len(s.keypoints) >= 40 else 0.6 if len(s.keypoints) >= 20 else 0.1
     return _fake_registration(np.eye(4), probability=probability)
 
   def same_rounds(route, want):

@@ -1,0 +1,55 @@
+"""The shipped verdict means the same at 250, 500 and 1,000 keypoints.
+
+Judged on the nested benchmark's committed rows (benchmarks/evaluation/six_scenes/*.json.gz: every
+3DMatch and 3DLoMatch pair of each finished scene, three runs, each count a prefix of one
+description), labelled as fit_verdict.py labels them (RRE < 15 deg and RTE < 30 cm of the refined
+transform `register` returns). The model was fitted on these rows, so this is not the held-out
+figure (docs/registration.md has that); it checks that the package's model does not drift with the
+count, as the model fitted at 250 keypoints alone did (recall 0.92 at 250, 0.79 at 500 and 0.66 at
+1,000 on the same rows: correct results at `register`'s default count read likely wrong).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+
+import numpy as np
+import pytest
+
+from spinnet_jax.registration import verdict
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+ROWS = REPO / "benchmarks" / "evaluation" / "six_scenes"
+
+
+def _load_samples() -> list[dict]:
+  spec = importlib.util.spec_from_file_location(
+      "fit_verdict", REPO / "benchmarks" / "registration" / "fit_verdict.py")
+  fit_verdict = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(fit_verdict)
+  return fit_verdict.load_samples([str(ROWS / "*.json.gz")])
+
+
+@pytest.fixture(scope="module")
+def samples():
+  if not list(ROWS.glob("*.json.gz")):
+    pytest.skip(f"no committed benchmark rows in {ROWS}")
+  return _load_samples()
+
+
+def test_precision_and_recall_hold_at_each_count(samples):
+  threshold = verdict.likely_correct_threshold()
+  figures = {}
+  for count in (250, 500, 1000):
+    chosen = [s for s in samples if s["keypoints"] == count]
+    assert len(chosen) > 1000, (count, len(chosen))
+    correct = np.array([s["correct"] for s in chosen])
+    trusted = np.array([verdict.probability(s) for s in chosen]) >= threshold
+    precision = (correct & trusted).sum() / trusted.sum()
+    recall = (correct & trusted).sum() / correct.sum()
+    figures[count] = (round(float(precision), 3), round(float(recall), 3))
+  assert all(p >= 0.93 and r >= 0.90 for p, r in figures.values()), figures
+  precisions, recalls = zip(*figures.values())
+  assert max(precisions) - min(precisions) <= 0.03, figures
+  assert max(recalls) - min(recalls) <= 0.05, figures
