@@ -153,9 +153,10 @@ def run(args, keypoints, sensor, icp, load_model, scale_warning) -> int:
   units, model, clouds, sensors = common.read_scaled_clouds(args, paths, load_model,
                                                            scale_warning, sensor)
   scale = units.factor
+  bar = {} if args.edge_probability is None else {"min_probability": args.edge_probability}
   result = spinnet_jax.reconstruct(clouds, model=model, keypoints=keypoints, sensors=sensors,
                                    seed=args.seed, icp=icp, precision=args.precision,
-                                   cache_dir=args.cache_dir, estimator=args.estimator)
+                                   cache_dir=args.cache_dir, estimator=args.estimator, **bar)
   used = sum(e.used for e in result.edges)
   print(f"{len(result.poses)} of {len(paths)} scans placed in {result.reference}'s frame from "
         f"{used} of {len(result.edges)} registered pairs ({result.candidates}); "

@@ -7,8 +7,10 @@ and the verdict), and turns the pairs into poses:
 1. **Candidates**: every pair for up to `ALL_PAIRS_UP_TO` scans; beyond, each scan's `top`
    best-matching scans by descriptor agreement (the share of its keypoints with a mutual
    nearest-neighbour match in the other scan) and its neighbours in the given order.
-2. **Edges**: a registered pair is an edge if the verdict calls it likely correct; likely wrong
-   or failed pairs are rejected and never reach the graph.
+2. **Edges**: a registered pair is an edge if its verdict probability reaches `min_probability`
+   (default `EDGE_PROBABILITY`, 0.85: stricter than "likely correct", because in a graph a missing
+   edge costs little where other paths link its scans, and a wrong one can move a whole group);
+   likely wrong, failed and less certain pairs are rejected and never reach the graph.
 3. **A consistent tree**: the maximum spanning tree by verdict probability gives first poses;
    every other edge closes a cycle of the tree, and agrees with it when its transform is within
    15 deg and one support radius of the tree's. A tree edge that more cycles contradict than
@@ -43,6 +45,12 @@ logger = logging.getLogger(__name__)
 ALL_PAIRS_UP_TO = 20  # scans: every pair is a candidate up to this many
 TOP = 6  # best-matching scans per scan beyond it
 MAX_ROTATION_DEG = 15.0  # an edge agrees with the tree within these (and one support radius)
+# The verdict probability from which a registered pair is an edge. Chosen on two staged scenes
+# (benchmarks/registration/scenes.py, docs/registration.md): the held-out precision of the
+# verdict is 0.986 there (recall 0.84), against 0.95 at its likely-correct threshold; home_at's
+# relative-pose recall went from 92.5 / 71.4 % (3DMatch / 3DLoMatch) at the likely-correct
+# threshold to 99.1 / 92.2 %, redkitchen's from 100.0 / 98.3 % to 100.0 / 100.0 %.
+EDGE_PROBABILITY = 0.85
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,7 +63,8 @@ class SceneEdge:
     probability: the verdict's (NaN when it failed).
     used: whether the pose graph kept it.
     why: "tree" or "loop closure" when used; else why not: "likely wrong", "failed: ...",
-      "contradicts the graph (... deg, ... m)", "pruned by the pose graph".
+      "below the graph's bar (...)", "contradicts the graph (... deg, ... m)", "pruned by the
+      pose graph".
   """
 
   source: str
@@ -109,7 +118,8 @@ def reconstruct(clouds, *, model="3dmatch", keypoints=None, sensors=None, seed: 
                 icp=True, preset=None, batch_size: Optional[int] = None,
                 precision: str = "float32", cache_dir=None, estimator: str = "sc2",
                 descriptors: Optional[dict] = None, reference: Optional[str] = None,
-                pairs="auto", top: int = TOP) -> SceneResult:
+                pairs="auto", top: int = TOP,
+                min_probability: float = EDGE_PROBABILITY) -> SceneResult:
   """Registers a scene's scans into one frame (see the module docstring).
 
   Args:
@@ -120,6 +130,9 @@ def reconstruct(clouds, *, model="3dmatch", keypoints=None, sensors=None, seed: 
     pairs: "auto" (every pair up to ALL_PAIRS_UP_TO scans, else the best-matching ones),
       "all", or a list of (source, target) names.
     top: best-matching scans per scan under "auto" beyond ALL_PAIRS_UP_TO scans.
+    min_probability: the verdict probability from which a registered pair is an edge (default
+      `EDGE_PROBABILITY`); pairs below it, but likely correct, are rejected as "below the
+      graph's bar".
 
   Returns:
     A `SceneResult`.
@@ -130,6 +143,7 @@ def reconstruct(clouds, *, model="3dmatch", keypoints=None, sensors=None, seed: 
   if len(names) < 2:
     raise InputError(f"reconstruct needs at least two scans, got {len(names)}.")
   reference = names[0] if reference is None else str(reference)
+  _check_probability(min_probability)
   if reference not in named:
     raise InputError(f"reference {reference!r} is not one of the scans.")
   estimation_check = pipeline.estimation.check_estimator
@@ -157,7 +171,7 @@ def reconstruct(clouds, *, model="3dmatch", keypoints=None, sensors=None, seed: 
   timings["register"] = time.perf_counter() - start
   start = time.perf_counter()
   downs = {name: described[name].down for name in names}
-  result = solve(names, registered, downs, preset.support_radius, reference)
+  result = solve(names, registered, downs, preset.support_radius, reference, min_probability)
   timings["graph"] = time.perf_counter() - start
   return dataclasses.replace(result, candidates=rule, timings=timings)
 
@@ -294,8 +308,14 @@ class _Tree:
     return set(edges_a) | set(edges_b)
 
 
+def _check_probability(value) -> None:
+  if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
+    raise InputError(f"min_probability {value!r}: give a verdict probability from 0 to 1 "
+                     f"(default {EDGE_PROBABILITY}).")
+
+
 def solve(names: list, registered: list, downs: dict, support_radius: float,
-          reference: str) -> SceneResult:
+          reference: str, min_probability: float = EDGE_PROBABILITY) -> SceneResult:
   """Poses from registered pairs (see the module docstring, steps 2 to 4).
 
   Args:
@@ -304,7 +324,9 @@ def solve(names: list, registered: list, downs: dict, support_radius: float,
     downs: {scan: voxel-downsampled points} (information matrices, discrepancies).
     support_radius: the preset's (distances scale with it: voxel = radius / 12).
     reference: the scan of the result's frame.
+    min_probability: the verdict probability from which a pair is an edge.
   """
+  _check_probability(min_probability)
   edges_out: dict[int, SceneEdge] = {}
   edges = []  # (source, target, transform, probability, index into registered)
   for index, (source, target, result, error) in enumerate(registered):
@@ -314,6 +336,11 @@ def solve(names: list, registered: list, downs: dict, support_radius: float,
       edges_out[index] = SceneEdge(source, target, result.transform, result.verdict.probability,
                                    False, f"likely wrong (probability "
                                           f"{result.verdict.probability:.2f})")
+    elif result.verdict.probability < min_probability:
+      edges_out[index] = SceneEdge(source, target, result.transform, result.verdict.probability,
+                                   False, f"below the graph's bar (probability "
+                                          f"{result.verdict.probability:.2f} < "
+                                          f"{min_probability:g})")
     else:
       edges.append((source, target, result.transform, result.verdict.probability, index))
   centres = {n: np.asarray(downs[n], np.float64).mean(axis=0) for n in names}

@@ -58,7 +58,7 @@ def test_a_wrong_edge_with_the_highest_score_is_rejected_and_the_poses_hold():
   registered = []
   for k, (i, j) in enumerate((i, j) for i in range(6) for j in range(i + 1, 6)):
     registered.append((names[j], names[i], _registration(_true(poses, names[j], names[i], seed=k),
-                                                         0.8), None))
+                                                         0.9), None))
   # s5 onto s2: a symmetric room's wrong answer, 120 deg off, scored above every right one.
   wrong = _pose(99) @ np.linalg.inv(poses["s2"]) @ poses["s5"]
   registered = [r for r in registered if (r[0], r[1]) != ("s5", "s2")]
@@ -92,6 +92,25 @@ def test_a_scene_in_two_groups_returns_both_and_names_the_unplaced():
   why = {(e.source, e.target): e.why for e in result.edges}
   assert why["s3", "s0"].startswith("failed: SC2 found no consensus")
   assert why["s4", "s2"] == "likely wrong (probability 0.20)"
+
+
+def test_likely_correct_pairs_below_the_graphs_bar_are_not_edges():
+  poses, downs = _scene(3, seed=5)
+  registered = [("s1", "s0", _registration(_true(poses, "s1", "s0"), 0.95), None),
+                ("s2", "s1", _registration(_true(poses, "s2", "s1"), 0.7), None),
+                ("s2", "s0", _registration(_true(poses, "s2", "s0"), 0.6), None)]
+  result = scene.solve(list(poses), registered, downs, 0.30, "s0")
+  assert result.unplaced == ["s2"] and scene.EDGE_PROBABILITY == 0.85
+  why = {(e.source, e.target): e.why for e in result.edges}
+  assert why["s2", "s1"] == "below the graph's bar (probability 0.70 < 0.85)"
+  assert why["s2", "s0"] == "below the graph's bar (probability 0.60 < 0.85)"
+  lenient = scene.solve(list(poses), registered, downs, 0.30, "s0", min_probability=0.5)
+  assert lenient.unplaced == [] and all(e.used for e in lenient.edges)
+  errors = _errors_to_truth(lenient, poses)
+  assert all(deg < 15 and m < 0.30 for deg, m in errors.values()), errors
+  for bad in (1.5, -0.1, "0.9"):
+    with pytest.raises(ValueError, match="min_probability"):
+      scene.solve(list(poses), registered, downs, 0.30, "s0", min_probability=bad)
 
 
 def test_candidates_are_every_pair_of_a_small_scene_and_the_best_matching_of_a_large_one():
