@@ -59,11 +59,17 @@ def test_default_run_writes_a_run_folder_with_both_descriptors(tmp_path, weights
   assert len(spinnet["pairs"]) == 2
   assert {p.name for p in run.glob("*.png")} == {"fmr_over_tau_1.png", "fmr_over_tau_2.png"}
   assert (run / "table.txt").read_text().strip() in table
+  assert "mean" in table and spinnet["timing"]["cached_fragments"] == 0
+  # Again with another threshold: the cache is keyed by what describes (not by the thresholds),
+  # so both descriptors read every fragment from it.
   rerun = _evaluate_py("--max_pairs", 2, "--num_keypoints", 24, "--ransac_iterations", 2000,
-                       "--descriptor", "fpfh", "--cache_dir", tmp_path / "cache",
+                       "--tau_1", 0.2, "--cache_dir", tmp_path / "cache",
                        "--run_dir", tmp_path / "again", cwd=tmp_path, home=weights_home)
   assert rerun.returncode == 0, rerun.stderr[-3000:]
   assert "from the descriptor cache" in rerun.stdout and "--nocache" in rerun.stdout
+  for name in ("results.json", "results_fpfh.json"):
+    timing = json.loads((tmp_path / "again" / name).read_text())["timing"]
+    assert timing["fragments"] > 0 and timing["cached_fragments"] == timing["fragments"], name
 
 
 def test_help_lists_layouts_and_exits_0(tmp_path):

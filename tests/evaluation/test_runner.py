@@ -209,24 +209,6 @@ def test_evaluate_py_fpfh_on_synthetic(tmp_path):
   assert (tmp_path / "plots" / "fmr_over_tau_2.png").exists()
 
 
-@pytest.mark.slow
-def test_evaluate_py_spinnet_on_synthetic_end_to_end(tmp_path, weights_home):
-  # Four pairs and 2,000 RANSAC iterations: what is checked (JSON, mean row, descriptor cache)
-  # does not depend on the benchmark's size, and 50,000 iterations per pair cost seconds each.
-  quick = ("--num_keypoints", "40", "--max_pairs", "4", "--ransac_iterations", "2000",
-           "--cache_dir", tmp_path / "cache")
-  result = _evaluate_py(*quick, "--output", tmp_path / "r.json", home=weights_home)
-  assert result.returncode == 0, result.stderr[-3000:]
-  results = json.loads((tmp_path / "r.json").read_text())
-  assert results["protocol"]["descriptor"].startswith("spinnet:official 3DMatch_best.pkl")
-  assert len(results["pairs"]) == 4 and "mean" in result.stdout
-  rerun = _evaluate_py(*quick, "--tau_1", "0.2", "--output", tmp_path / "s.json",
-                       home=weights_home)
-  assert rerun.returncode == 0, rerun.stderr[-3000:]
-  timing = json.loads((tmp_path / "s.json").read_text())["timing"]
-  assert timing["cached_fragments"] == timing["fragments"]
-
-
 def test_the_results_say_which_precision_described_them():
   protocol = protocols.Protocol(num_keypoints=10, register=False)
   plain = runner.evaluate(HandDataset(), _hand_backend([]), protocol)
