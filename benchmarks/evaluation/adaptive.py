@@ -109,17 +109,11 @@ def held_out_models(paths: list[str]) -> dict:
   every other scene's rows}: the verdict a scene's stops would see had it not been fitted on."""
   sys.path.insert(0, str(REPO / "benchmarks" / "registration"))
   import fit_verdict  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.registration import verdict  # pylint: disable=g-import-not-at-top
   samples = fit_verdict.load_samples(paths)
   scenes = sorted({s["scene"] for s in samples})
   if len(scenes) < 2:
     raise SystemExit(f"rows of {scenes} only: --verdict held_out needs two scenes or more")
-  models = {}
-  for scene in scenes:
-    others = [s for s in samples if s["scene"] != scene]
-    x, y = fit_verdict._arrays(others, fit_verdict.FEATURES)  # pylint: disable=protected-access
-    models[scene] = {"features": list(fit_verdict.FEATURES), **verdict.fit_logistic(x, y, l2=1.0)}
-  return models
+  return fit_verdict.scene_models(samples, 1.0, fit_verdict.FEATURES)
 
 
 def main() -> None:

@@ -109,16 +109,19 @@ def _rates(y, p, threshold=verdict.LIKELY_CORRECT) -> dict:
           "wrong_precision": div(tn, tn + fn), "wrong_recall": div(tn, tn + fp)}
 
 
-def held_out(samples, l2: float, features) -> np.ndarray:
-  """Each sample's probability from a model fitted without its scene (both benchmarks)."""
+def scene_models(samples, l2: float, features) -> dict:
+  """{scene: the model fitted on every other scene's samples (both benchmarks)}."""
   x, y = _arrays(samples, features)
   groups = np.array([s["scene"] for s in samples])
-  p = np.zeros(len(samples))
-  for group in np.unique(groups):
-    test = groups == group
-    model = {"features": list(features), **verdict.fit_logistic(x[~test], y[~test], l2=l2)}
-    p[test] = [verdict.probability(s, model) for s, t in zip(samples, test) if t]
-  return p
+  return {str(group): {"features": list(features),
+                       **verdict.fit_logistic(x[groups != group], y[groups != group], l2=l2)}
+          for group in np.unique(groups)}
+
+
+def held_out(samples, l2: float, features) -> np.ndarray:
+  """Each sample's probability from a model fitted without its scene (both benchmarks)."""
+  models = scene_models(samples, l2, features)
+  return np.array([verdict.probability(s, models[s["scene"]]) for s in samples])
 
 
 THRESHOLDS = tuple(np.round(np.arange(0.5, 0.951, 0.05), 2))

@@ -31,6 +31,7 @@ import dataclasses
 import itertools
 import logging
 import math
+import numbers
 import time
 from typing import Optional
 
@@ -309,7 +310,7 @@ class _Tree:
 
 
 def _check_probability(value) -> None:
-  if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
+  if isinstance(value, bool) or not (isinstance(value, numbers.Real) and 0.0 <= value <= 1.0):
     raise InputError(f"min_probability {value!r}: give a verdict probability from 0 to 1 "
                      f"(default {EDGE_PROBABILITY}).")
 
