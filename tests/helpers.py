@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import importlib.util
 import pathlib
 import pickle
+import types
 
 import chex
 import jax
@@ -17,6 +19,15 @@ from spinnet_jax.descriptor.presets import Preset, get_preset
 
 # The repository's root, for test files in any folder under tests/ (helpers.py stays in tests/).
 REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def load_file(path: pathlib.Path, name: str | None = None) -> types.ModuleType:
+  """A Python file outside the package (a config, a benchmark script) as a module, as train.py
+  loads its configs."""
+  spec = importlib.util.spec_from_file_location(name or pathlib.Path(path).stem, path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module
 
 
 def small_preset(base: str = "3dmatch", **changes) -> Preset:

@@ -11,11 +11,11 @@ count, as the model fitted at 250 keypoints alone did (recall 0.92 at 250, 0.79 
 
 from __future__ import annotations
 
-import importlib.util
 import pathlib
 
 import numpy as np
 import pytest
+from helpers import load_file
 
 from spinnet_jax.registration import verdict
 
@@ -24,10 +24,7 @@ ROWS = REPO / "benchmarks" / "evaluation" / "six_scenes"
 
 
 def _load_samples() -> list[dict]:
-  spec = importlib.util.spec_from_file_location(
-      "fit_verdict", REPO / "benchmarks" / "registration" / "fit_verdict.py")
-  fit_verdict = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(fit_verdict)
+  fit_verdict = load_file(REPO / "benchmarks" / "registration" / "fit_verdict.py")
   return fit_verdict.load_samples([str(ROWS / "*.json.gz")])
 
 

@@ -86,12 +86,8 @@ def test_unknown_schedule_is_refused():
 
 
 def _config_file(name: str):
-  import importlib.util  # pylint: disable=g-import-not-at-top
-  path = REPO_ROOT / "configs" / f"{name}.py"
-  spec = importlib.util.spec_from_file_location(f"config_{name}", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config()
+  from helpers import load_file  # pylint: disable=g-import-not-at-top
+  return load_file(REPO_ROOT / "configs" / f"{name}.py", f"config_{name}").get_config()
 
 
 def test_published_configs_print_the_spec_schedule():

@@ -9,22 +9,18 @@ after the steps and the BatchNorm running statistics with issue 26's bounds.
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 
 import numpy as np
 import pytest
-from helpers import REPO_ROOT
+from helpers import REPO_ROOT, load_file
 
 _SCRIPT = REPO_ROOT / "benchmarks" / "training" / "train_step_parity.py"
 
 
 def _module():
-  spec = importlib.util.spec_from_file_location("train_step_parity", _SCRIPT)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module
+  return load_file(_SCRIPT)
 
 
 @pytest.fixture(scope="module")

@@ -548,11 +548,8 @@ def test_freeze_batch_stats_keeps_the_running_averages(dataset_root, tmp_path, f
 
 def _published_config(name: str) -> ml_collections.ConfigDict:
   """configs/<name>.py, loaded as train.py loads it."""
-  import importlib.util  # pylint: disable=g-import-not-at-top
-  spec = importlib.util.spec_from_file_location(f"config_{name}", REPO / "configs" / f"{name}.py")
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config()
+  from helpers import load_file  # pylint: disable=g-import-not-at-top
+  return load_file(REPO / "configs" / f"{name}.py", f"config_{name}").get_config()
 
 
 def test_3dmatch_config_batches_span_the_pairs_as_published(dataset_root, tmp_path):
