@@ -57,3 +57,14 @@ def test_a_command_line_is_checked_before_jax_and_open3d_load(tmp_path, command)
 def test_the_commands_precisions_are_the_networks():
   from spinnet_jax.descriptor import network  # pylint: disable=g-import-not-at-top
   assert common.PRECISIONS == network.PRECISIONS
+
+
+def test_the_register_help_names_the_packages_defaults():
+  # --help is written before JAX loads, so its defaults are literals; they must be the package's.
+  from spinnet_jax import keypoints  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.cli import register  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.registration import pipeline, scene  # pylint: disable=g-import-not-at-top
+  text = " ".join(register._parser().format_help().split())  # pylint: disable=protected-access
+  assert f"probability is below {keypoints.ADAPTIVE_STOP} " in text, text
+  assert f"(default {scene.EDGE_PROBABILITY}, stricter" in text, text
+  assert f"(default {pipeline.DEFAULT_KEYPOINTS};" in text, text
