@@ -76,6 +76,8 @@ def load_samples(patterns: list[str], labels: str = "refined") -> list[dict]:
           samples.append({"benchmark": benchmark, "scene": row["scene"], "run": run,
                           "keypoints": keypoints, "pair": f"{row['source']}-{row['target']}",
                           "rre": row["rre"], "rte": row["rte"],
+                          "refined_rre": row.get("refined_rre", row["rre"]),
+                          "refined_rte": row.get("refined_rte", row["rte"]),
                           "correct": _label(row, labels, path),
                           "num_keypoints": keypoints, **row["verdict_figures"],
                           "estimator": run.split(":")[1]})
@@ -168,6 +170,32 @@ def report(samples, p, threshold: float = verdict.LIKELY_CORRECT) -> list[str]:
     mask = (p >= lo) & (p < hi)
     if mask.any():
       lines.append(f"| {lo:.1f}-{min(hi, 1):.1f} | {int(mask.sum())} | {y[mask].mean():.3f} |")
+  return lines
+
+
+def false_positives(samples, p, threshold: float, precision: float) -> list[str]:
+  """What the wrong registrations called likely correct are, per benchmark (errors of the
+  transform the label is about), and the threshold each benchmark alone would need for
+  `precision`, with its recall."""
+  y = np.array([s["correct"] for s in samples], np.float64)
+  lines = [f"| benchmark | called likely correct, wrong | distinct pairs | near miss (RRE < 25 deg, "
+           f"RTE < 50 cm) | RRE >= 60 deg | of those within 20 deg of 90 or 180 | threshold "
+           f"for precision {precision} alone | recall there |", "|---|---|---|---|---|---|---|---|"]
+  for benchmark in ("3dmatch", "3dlomatch"):
+    mask = np.array([s["benchmark"] == benchmark for s in samples])
+    if not mask.any():
+      continue
+    wrong = [s for s, pi, m in zip(samples, p, mask) if m and pi >= threshold and not s["correct"]]
+    rre = np.array([s["refined_rre"] for s in wrong])
+    rte = np.array([s["refined_rte"] for s in wrong])
+    far = rre >= 60
+    right_angle = far & (np.abs((rre + 45) % 90 - 45) < 20)
+    own = choose_threshold(y[mask], p[mask], precision)
+    r = _rates(y[mask], p[mask], own)
+    lines.append(f"| {benchmark} | {len(wrong)} | {len({(s['scene'], s['pair']) for s in wrong})} "
+                 f"| {int(np.sum((rre < 25) & (rte < 0.5)))} | {int(far.sum())} | "
+                 f"{int(right_angle.sum())} | {own:.2f} ({r['precision']:.3f}) | "
+                 f"{r['recall']:.3f} |")
   return lines
 
 
@@ -269,6 +297,8 @@ def main() -> None:
           f" (held-out precision >= {args.precision} over all)")
   print(f"\nlikely correct from probability {threshold:.2f}{rule}\n")
   print("\n".join(report(samples, p, threshold)))
+  print("\nthe held-out false positives, and each benchmark's own threshold:\n")
+  print("\n".join(false_positives(samples, p, threshold, args.precision)))
   overall = _rates(y, p, threshold)
   per_count = {str(count): {k: round(v, 3) for k, v in _rates(
       y[mask], p[mask], threshold).items() if k in ("precision", "recall")}
