@@ -160,8 +160,16 @@ class PointGradientCheck:
     # weights, the points' gradient is a projected gradient (w = the scalar's weights), from the
     # program the search compiles anyway.
     if weight_grad:
-      weights_grad, grad = jax.jit(jax.grad(scalar, argnums=(0, 1)))(self.params, self.cloud)
+      def both_grads(params, points, w):
+        return jax.grad(lambda p, q: jnp.dot(describe(p, q), w), argnums=(0, 1))(params, points)
+
+      both_grads = jax.jit(both_grads)
+      weights_grad, grad = both_grads(self.params, self.cloud, weights[0])
       self.weight_grad = jax.tree.map(np.asarray, weights_grad)
+      # The search's few centres then take this program too (one cloud a call) rather than
+      # compiling the batched projected gradient for them: 30-45 s of compiling saved.
+      self.projected_grads = lambda clouds, ws: np.stack([np.asarray(
+          both_grads(self.params, c, w)[1]) for c, w in zip(clouds, ws)])
     else:
       grad = self.projected_grads(self.cloud[None], np.asarray(weights, np.float32))[0]
     self.grad = np.asarray(grad)

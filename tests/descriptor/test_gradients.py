@@ -27,8 +27,11 @@ def test_gradient_of_the_3dmatch_model_matches_finite_differences(check):
   # by ~1e-4 of its own step, and float32's eigh leaves ~1e-5 of noise in the scalar, so fewer,
   # stronger directions fit a CI run (benchmarks/descriptor/gradient_check.py: 20, and the figures).
   # Seven samples per segment, as for KITTI (11 took 40 % longer; measured max error 0.0021).
+  # Directions move the 16 points of largest gradient (measured: 118 tries, 9 kinks, max error
+  # 0.0011, 25 % less time than 32 candidates, whose 96 forward passes for the Jacobians cost
+  # more than the search; 8 candidates took 1,444 tries).
   assert np.isfinite(check.grad).all() and np.abs(check.grad).max() > 0
-  found = check.search(wanted=3, max_tries=2000, min_change=4e-4, num_samples=7)
+  found = check.search(wanted=3, max_tries=2000, min_change=4e-4, num_samples=7, candidates=16)
   assert len(found.segments) == 3, found
   assert found.errors.max() < 1e-2, found
 
