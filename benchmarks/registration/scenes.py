@@ -1,7 +1,8 @@
 """Whole scenes from their scans: `spinnet_jax.reconstruct` on every fragment of each staged scene.
 
   python benchmarks/registration/scenes.py --cache_dir CACHE [--scenes a,b] [--num_keypoints 250]
-      [--pairs auto|all] [--out benchmarks/registration/scenes] [--table_only]
+      [--pairs auto|all] [--edge_probability P] [--out benchmarks/registration/scenes]
+      [--rows_dir DIR ...] [--table_only]
 
 For each of the six staged 3DMatch test scenes (`../shared/data/3dmatch/test_2p5cm/`: every
 fragment with its pose), `reconstruct` places all fragments (SC2, --num_keypoints a fragment,
@@ -14,6 +15,9 @@ chains them (each fragment onto the previous one, in index order, from the same 
 and pairwise SC2 from the six-scene rows at the same count; the share of fragments within
 15 deg / 30 cm of their true pose relative to the reference; seconds per scene after describing.
 Each scene's figures go to --out/<scene>.json (committed); the table is built from those files.
+The same registrations are also re-solved at other edge bars (`scene.solve`, as
+`reconstruct(min_probability=...)` would; BARS): `at_bars` in each file, the second table (the
+re-solve at reconstruct's own bar is checked to give reconstruct's figures: `at_bars_check`).
 """
 
 from __future__ import annotations
@@ -76,30 +80,66 @@ def _chained(names: list, edges: list) -> dict:
   return poses
 
 
-def run_scene(scene: str, args, layout: pathlib.Path) -> dict:
+BARS = (0.52, 0.7, 0.8, 0.85, 0.9, 0.95)  # edge bars re-solved from each scene's registrations
+
+
+def _at_bars(result, files: list, truth: dict, pairs: dict, bars=BARS) -> dict:
+  """The scene re-solved from the same registrations at each edge bar (`scene.solve`, as
+  `reconstruct(min_probability=bar)` would, without registering again): {bar: figures}."""
   # pylint: disable=g-import-not-at-top
+  from types import SimpleNamespace
   import spinnet_jax
-  from spinnet_jax.registration import metrics
-  folder = args.data / "test_2p5cm" / scene
-  files = sorted(folder.glob("cloud_bin_*.npz"), key=lambda p: int(p.stem.split("_")[-1]))
+  from spinnet_jax import keypoints
+  from spinnet_jax.registration import scene as scene_lib
+  from spinnet_jax.registration import verdict
+  from spinnet_jax.storage import io
+  threshold = verdict.likely_correct_threshold()
+  registered = [(e.source, e.target, None if e.transform is None else SimpleNamespace(
+      transform=e.transform, verdict=SimpleNamespace(
+          probability=e.probability, likely_correct=e.probability >= threshold)),
+      e.why if e.transform is None else None) for e in result.edges]
+  radius = spinnet_jax.load_pretrained("3dmatch").preset.support_radius
+  downs = {p.stem: keypoints.voxel_downsample(io.read_point_cloud(p), radius / 12) for p in files}
   names = [p.stem for p in files]
-  truth = {p.stem: np.load(p)["pose_fragment_to_scene"] for p in files}
-  start = time.perf_counter()
-  result = spinnet_jax.reconstruct({p.stem: p for p in files}, keypoints=f"random:"
-                                   f"{args.num_keypoints}", cache_dir=args.cache_dir,
-                                   pairs=args.pairs)
-  total = time.perf_counter() - start
-  reference = result.reference
-  placed = 0
+  out = {}
+  for bar in bars:
+    solved = scene_lib.solve(names, registered, downs, radius, result.reference, bar)
+    out[f"{bar:g}"] = {"placed_within_15deg_30cm": _placed(solved, truth),
+                       "unplaced": len(solved.unplaced),
+                       **{b: _recall(p, solved.poses) for b, p in pairs.items()}}
+  return out
+
+
+def _placed(result, truth: dict) -> float:
+  """The share of scans within 15 deg / 30 cm of their true pose relative to the reference."""
+  from spinnet_jax.registration import metrics  # pylint: disable=g-import-not-at-top
+  reference, placed = result.reference, 0
   for name, pose in result.poses.items():
     true_pose = np.linalg.inv(truth[reference]) @ truth[name]
     placed += (metrics.rotation_error_deg(pose, true_pose) < 15 and
                metrics.translation_error(pose, true_pose) < 0.30)
+  return placed / len(truth)
+
+
+def run_scene(scene: str, args, layout: pathlib.Path) -> dict:
+  # pylint: disable=g-import-not-at-top
+  import spinnet_jax
+  folder = args.data / "test_2p5cm" / scene
+  files = sorted(folder.glob("cloud_bin_*.npz"), key=lambda p: int(p.stem.split("_")[-1]))
+  names = [p.stem for p in files]
+  truth = {p.stem: np.load(p)["pose_fragment_to_scene"] for p in files}
+  from spinnet_jax.registration import scene as scene_lib
+  bar = scene_lib.EDGE_PROBABILITY if args.edge_probability is None else args.edge_probability
+  start = time.perf_counter()
+  result = spinnet_jax.reconstruct({p.stem: p for p in files}, keypoints=f"random:"
+                                   f"{args.num_keypoints}", cache_dir=args.cache_dir,
+                                   pairs=args.pairs, min_probability=bar)
+  total = time.perf_counter() - start
   chained = _chained(names, result.edges)
   out = {"scene": scene, "fragments": len(names), "num_keypoints": args.num_keypoints,
-         "candidates": result.candidates, "registered_pairs": len(result.edges),
+         "edge_probability": bar, "candidates": result.candidates, "registered_pairs": len(result.edges),
          "used_edges": sum(e.used for e in result.edges), "groups": len(result.groups),
-         "unplaced": result.unplaced, "placed_within_15deg_30cm": placed / len(names),
+         "unplaced": result.unplaced, "placed_within_15deg_30cm": _placed(result, truth),
          "seconds_after_describing": total - result.timings["describe"],
          "seconds_describing": result.timings["describe"], "timings": result.timings,
          "rejected": {}}
@@ -107,24 +147,37 @@ def run_scene(scene: str, args, layout: pathlib.Path) -> dict:
     if not edge.used:
       kind = edge.why.split(" (")[0].split(":")[0]
       out["rejected"][kind] = out["rejected"].get(kind, 0) + 1
-  for benchmark in ("3dmatch", "3dlomatch"):
-    pairs = _pairs(benchmark, scene, layout)
-    out[benchmark] = {"pairs": len(pairs), "recall": _recall(pairs, result.poses),
-                      "recall_chained": _recall(pairs, chained)}
+  pairs = {benchmark: _pairs(benchmark, scene, layout) for benchmark in ("3dmatch", "3dlomatch")}
+  for benchmark, scored in pairs.items():
+    out[benchmark] = {"pairs": len(scored), "recall": _recall(scored, result.poses),
+                      "recall_chained": _recall(scored, chained)}
+  out["at_bars"] = _at_bars(result, files, truth, pairs, bars=sorted({*BARS, bar}))
+  # The re-solve at reconstruct's own bar must give reconstruct's figures (said, not assumed).
+  own = out["at_bars"][f"{bar:g}"]
+  out["at_bars_check"] = bool(
+      own["placed_within_15deg_30cm"] == out["placed_within_15deg_30cm"] and
+      all(own[b] == out[b]["recall"] for b in pairs))
+  if not out["at_bars_check"]:
+    logging.warning("%s: re-solved at %g, the figures differ from reconstruct's: %s", scene,
+                    bar, own)
   return out
 
 
-def pairwise_rr(rows_dir: pathlib.Path, scene: str, benchmark: str, count: int) -> float:
+def pairwise_rr(rows_dirs: list[pathlib.Path], scene: str, benchmark: str, count: int) -> float:
+  """SC2's RR on the scene's pairs from the first of `rows_dirs` whose rows hold that run."""
   import six_scenes  # pylint: disable=g-import-not-at-top
-  path = six_scenes.rows_path(rows_dir, scene)
-  if not path.exists():
-    return float("nan")
-  run = six_scenes.read_rows(path)["runs"].get(six_scenes.run_key(benchmark, "default:sc2",
-                                                                    count))
-  return float("nan") if run is None else run["summary"].get("RR", float("nan"))
+  for rows_dir in rows_dirs:
+    path = six_scenes.rows_path(rows_dir, scene)
+    if not path.exists():
+      continue
+    run = six_scenes.read_rows(path)["runs"].get(six_scenes.run_key(benchmark, "default:sc2",
+                                                                      count))
+    if run is not None:
+      return run["summary"].get("RR", float("nan"))
+  return float("nan")
 
 
-def table(out: pathlib.Path, rows_dir: pathlib.Path, count: int) -> list[str]:
+def table(out: pathlib.Path, rows_dirs: list[pathlib.Path], count: int) -> list[str]:
   results = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))]
   results = [r for r in results if r["num_keypoints"] == count]
   if not results:
@@ -138,8 +191,8 @@ def table(out: pathlib.Path, rows_dir: pathlib.Path, count: int) -> list[str]:
   cells = {k: [] for k in ("m", "mc", "mp", "l", "lc", "lp", "placed")}
   for r in results:
     m, lo = r["3dmatch"], r["3dlomatch"]
-    mp = pairwise_rr(rows_dir, r["scene"], "3dmatch", count)
-    lp = pairwise_rr(rows_dir, r["scene"], "3dlomatch", count)
+    mp = pairwise_rr(rows_dirs, r["scene"], "3dmatch", count)
+    lp = pairwise_rr(rows_dirs, r["scene"], "3dlomatch", count)
     for key, value in zip(cells, (m["recall"], m["recall_chained"], mp, lo["recall"],
                                   lo["recall_chained"], lp, r["placed_within_15deg_30cm"])):
       cells[key].append(value)
@@ -156,6 +209,34 @@ def table(out: pathlib.Path, rows_dir: pathlib.Path, count: int) -> list[str]:
   return lines
 
 
+def bar_table(out: pathlib.Path, count: int) -> list[str]:
+  """3DMatch / 3DLoMatch recall and the placed share (%) of each scene re-solved at each bar."""
+  results = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))]
+  results = [r for r in results if r["num_keypoints"] == count and "at_bars" in r]
+  if not results:
+    return []
+  bars = sorted({float(b) for r in results for b in r["at_bars"]})
+  lines = [f"The same registrations re-solved at each edge bar ({count} keypoints): 3DMatch / "
+           "3DLoMatch relative-pose recall / placed (%)", "",
+           "| scene | " + " | ".join(f"{b:g}" for b in bars) + " |", "|---|" + "---|" * len(bars)]
+  sums = {b: [] for b in bars}
+  for r in results:
+    cells = []
+    for b in bars:
+      f = r["at_bars"].get(f"{b:g}")
+      if f is None:
+        cells.append("")
+        continue
+      sums[b].append((f["3dmatch"], f["3dlomatch"], f["placed_within_15deg_30cm"]))
+      cells.append(f"{100 * f['3dmatch']:.1f} / {100 * f['3dlomatch']:.1f} / "
+                   f"{100 * f['placed_within_15deg_30cm']:.1f}")
+    lines.append(f"| {r['scene']} | " + " | ".join(cells) + " |")
+  means = [" / ".join(f"{100 * v:.1f}" for v in np.mean(sums[b], axis=0)) if sums[b] else ""
+           for b in bars]
+  lines.append(f"| mean over {len(results)} scenes | " + " | ".join(means) + " |")
+  return lines
+
+
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--data", type=pathlib.Path, default=DATA)
@@ -163,11 +244,18 @@ def main() -> None:
   parser.add_argument("--work", type=pathlib.Path, default=pathlib.Path("/tmp/scenes_layout"),
                       help="where the benchmark layout (symbolic links) goes")
   parser.add_argument("--out", type=pathlib.Path, default=OUT)
-  parser.add_argument("--rows_dir", type=pathlib.Path,
-                      default=REPO / "benchmarks" / "evaluation" / "six_scenes")
+  parser.add_argument("--rows_dir", type=pathlib.Path, nargs="+",
+                      default=[REPO / "benchmarks" / "evaluation" / "six_scenes"],
+                      help="six_scenes.py rows folders for the pairwise SC2 column, the first "
+                           "holding a scene's run first (e.g. the committed rows, then those of "
+                           "a `six_scenes.py --runs default:sc2 --num_keypoints 250 --rows_dir "
+                           "DIR` run for scenes whose full rows are not in yet)")
   parser.add_argument("--scenes", default=None)
   parser.add_argument("--num_keypoints", type=int, default=250)
   parser.add_argument("--pairs", default="auto", choices=("auto", "all"))
+  parser.add_argument("--edge_probability", type=float, default=None,
+                      help="reconstruct's min_probability (default scene.EDGE_PROBABILITY); each "
+                           f"scene is also re-solved at {', '.join(map(str, BARS))} (at_bars)")
   parser.add_argument("--overwrite", action="store_true")
   parser.add_argument("--table_only", action="store_true")
   args = parser.parse_args()
@@ -188,6 +276,8 @@ def main() -> None:
       files.write_json(path, run_scene(scene, args, layout), indent=1)
       print(f"{scene}: -> {path}", flush=True)
   print("\n".join(table(args.out, args.rows_dir, args.num_keypoints)))
+  print()
+  print("\n".join(bar_table(args.out, args.num_keypoints)))
 
 
 if __name__ == "__main__":
