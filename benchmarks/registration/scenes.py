@@ -245,11 +245,13 @@ def main() -> None:
                       help="where the benchmark layout (symbolic links) goes")
   parser.add_argument("--out", type=pathlib.Path, default=OUT)
   parser.add_argument("--rows_dir", type=pathlib.Path, nargs="+",
-                      default=[REPO / "benchmarks" / "evaluation" / "six_scenes"],
+                      default=[REPO / "benchmarks" / "evaluation" / "six_scenes", OUT /
+                               "pairwise_sc2_250"],
                       help="six_scenes.py rows folders for the pairwise SC2 column, the first "
                            "holding a scene's run first (e.g. the committed rows, then those of "
                            "a `six_scenes.py --runs default:sc2 --num_keypoints 250 --rows_dir "
-                           "DIR` run for scenes whose full rows are not in yet)")
+                           "DIR` run for scenes whose full rows are not in yet: the default's "
+                           "second folder)")
   parser.add_argument("--scenes", default=None)
   parser.add_argument("--num_keypoints", type=int, default=250)
   parser.add_argument("--pairs", default="auto", choices=("auto", "all"))
