@@ -166,8 +166,9 @@ class PointGradientCheck:
       both_grads = jax.jit(both_grads)
       weights_grad, grad = both_grads(self.params, self.cloud, weights[0])
       self.weight_grad = jax.tree.map(np.asarray, weights_grad)
-      # The search's few centres then take this program too (one cloud a call) rather than
-      # compiling the batched projected gradient for them: 30-45 s of compiling saved.
+      # The search's few centres then take this program too, one cloud a call (about 11 s each
+      # beside other jobs), rather than compiling the batched projected gradient for them (its
+      # first call took about 50 s for three clouds there).
       self.projected_grads = lambda clouds, ws: np.stack([np.asarray(
           both_grads(self.params, c, w)[1]) for c, w in zip(clouds, ws)])
     else:

@@ -180,7 +180,7 @@ def false_positives(samples, p, threshold: float, precision: float) -> list[str]
   y = np.array([s["correct"] for s in samples], np.float64)
   lines = [f"| benchmark | called likely correct, wrong | distinct pairs | near miss (RRE < 25 deg, "
            f"RTE < 50 cm) | RRE >= 60 deg | of those within 20 deg of 90 or 180 | threshold "
-           f"for precision {precision} alone | recall there |", "|---|---|---|---|---|---|---|---|"]
+           f"for precision {precision} alone | recall there |", "|---" * 8 + "|"]
   for benchmark in ("3dmatch", "3dlomatch"):
     mask = np.array([s["benchmark"] == benchmark for s in samples])
     if not mask.any():

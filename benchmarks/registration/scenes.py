@@ -88,8 +88,8 @@ def _at_bars(result, files: list, truth: dict, pairs: dict, bars=BARS) -> dict:
   `reconstruct(min_probability=bar)` would, without registering again): {bar: figures}."""
   # pylint: disable=g-import-not-at-top
   from types import SimpleNamespace
-  import spinnet_jax
   from spinnet_jax import keypoints
+  from spinnet_jax.descriptor import presets
   from spinnet_jax.registration import scene as scene_lib
   from spinnet_jax.registration import verdict
   from spinnet_jax.storage import io
@@ -98,7 +98,8 @@ def _at_bars(result, files: list, truth: dict, pairs: dict, bars=BARS) -> dict:
       transform=e.transform, verdict=SimpleNamespace(
           probability=e.probability, likely_correct=e.probability >= threshold)),
       e.why if e.transform is None else None) for e in result.edges]
-  radius = spinnet_jax.load_pretrained("3dmatch").preset.support_radius
+  radius = presets.get_preset("3dmatch").support_radius  # reconstruct's default model
+  # The clouds at the preset's voxel, as reconstruct thinned them (it does not return them).
   downs = {p.stem: keypoints.voxel_downsample(io.read_point_cloud(p), radius / 12) for p in files}
   names = [p.stem for p in files]
   out = {}
@@ -124,11 +125,11 @@ def _placed(result, truth: dict) -> float:
 def run_scene(scene: str, args, layout: pathlib.Path) -> dict:
   # pylint: disable=g-import-not-at-top
   import spinnet_jax
+  from spinnet_jax.registration import scene as scene_lib
   folder = args.data / "test_2p5cm" / scene
   files = sorted(folder.glob("cloud_bin_*.npz"), key=lambda p: int(p.stem.split("_")[-1]))
   names = [p.stem for p in files]
   truth = {p.stem: np.load(p)["pose_fragment_to_scene"] for p in files}
-  from spinnet_jax.registration import scene as scene_lib
   bar = scene_lib.EDGE_PROBABILITY if args.edge_probability is None else args.edge_probability
   start = time.perf_counter()
   result = spinnet_jax.reconstruct({p.stem: p for p in files}, keypoints=f"random:"
@@ -137,7 +138,8 @@ def run_scene(scene: str, args, layout: pathlib.Path) -> dict:
   total = time.perf_counter() - start
   chained = _chained(names, result.edges)
   out = {"scene": scene, "fragments": len(names), "num_keypoints": args.num_keypoints,
-         "edge_probability": bar, "candidates": result.candidates, "registered_pairs": len(result.edges),
+         "edge_probability": bar, "candidates": result.candidates,
+         "registered_pairs": len(result.edges),
          "used_edges": sum(e.used for e in result.edges), "groups": len(result.groups),
          "unplaced": result.unplaced, "placed_within_15deg_30cm": _placed(result, truth),
          "seconds_after_describing": total - result.timings["describe"],
