@@ -9,15 +9,17 @@ fragment with its pose), `reconstruct` places all fragments (SC2, --num_keypoint
 seed 0: the keypoints and descriptors of benchmarks/evaluation/six_scenes.py, so its descriptor
 cache serves both). From the poses, the relative pose of every gt.log pair (fragment j into i,
 T_i^-1 T_j) is scored as the 3DMatch benchmark scores a pairwise registration: registered when
-its RMSE over the gt.info correspondences is below 0.2 m, recall averaged over scenes; pairs with
-an unplaced fragment fail. Beside it: the same pairs chained as `spinnet-register --sequence`
+its RMSE over the gt.info correspondences is below 0.2 m, recall averaged over scenes. A scene
+that falls apart is scored group by group (a pair in one group from that group's poses, as
+`SceneResult.group_poses` gives them); pairs across groups fail. Beside it: the same pairs chained as `spinnet-register --sequence`
 chains them (each fragment onto the previous one, in index order, from the same registrations)
 and pairwise SC2 from the six-scene rows at the same count; the share of fragments within
 15 deg / 30 cm of their true pose relative to the reference; seconds per scene after describing.
 Each scene's figures go to --out/<scene>.json (committed); the table is built from those files.
 The same registrations are also re-solved at other edge bars (`scene.solve`, as
 `reconstruct(min_probability=...)` would; BARS): `at_bars` in each file, the second table (the
-re-solve at reconstruct's own bar is checked to give reconstruct's figures: `at_bars_check`).
+re-solve at reconstruct's own bar is checked to give reconstruct's figures: `at_bars_check`), and
+at its own bar without the free-space check (`without_free_space`, the third table).
 """
 
 from __future__ import annotations
@@ -45,15 +47,19 @@ def _pairs(benchmark: str, scene: str, layout: pathlib.Path):
   return [p for p in dataset.pairs if p.registration_eligible and p.information is not None]
 
 
-def _recall(pairs, poses: dict) -> float:
-  """The share of pairs whose relative pose from `poses` has RMSE < 0.2 m (unplaced: a miss)."""
+def _recall(pairs, group_poses: list) -> float:
+  """The share of pairs whose relative pose has RMSE < 0.2 m, each pair's pose from the group that
+  holds both its fragments (`SceneResult.group_poses`; a dict is one group); pairs across groups or
+  with an unplaced fragment are misses."""
   # pylint: disable=g-import-not-at-top
   from spinnet_jax.registration import metrics
+  groups = [group_poses] if isinstance(group_poses, dict) else group_poses
   hits = []
   for pair in pairs:
     source, target = pair.source, pair.target
-    if source not in poses or target not in poses or poses[source] is None or \
-        poses[target] is None:
+    poses = next((g for g in groups if g.get(source) is not None and g.get(target) is not None),
+                 None)
+    if poses is None:
       hits.append(False)
       continue
     estimate = np.linalg.inv(poses[target]) @ poses[source]
@@ -83,9 +89,10 @@ def _chained(names: list, edges: list) -> dict:
 BARS = (0.52, 0.7, 0.8, 0.85, 0.9, 0.95)  # edge bars re-solved from each scene's registrations
 
 
-def _at_bars(result, files: list, truth: dict, pairs: dict, bars=BARS) -> dict:
+def _at_bars(result, files: list, truth: dict, pairs: dict, own: float, bars=BARS) -> dict:
   """The scene re-solved from the same registrations at each edge bar (`scene.solve`, as
-  `reconstruct(min_probability=bar)` would, without registering again): {bar: figures}."""
+  `reconstruct(min_probability=bar)` would, without registering again): {bar: figures}, and at
+  reconstruct's own bar without the free-space check ("without_free_space")."""
   # pylint: disable=g-import-not-at-top
   from types import SimpleNamespace
   from spinnet_jax import keypoints
@@ -103,11 +110,13 @@ def _at_bars(result, files: list, truth: dict, pairs: dict, bars=BARS) -> dict:
   downs = {p.stem: keypoints.voxel_downsample(io.read_point_cloud(p), radius / 12) for p in files}
   names = [p.stem for p in files]
   out = {}
-  for bar in bars:
-    solved = scene_lib.solve(names, registered, downs, radius, result.reference, bar)
-    out[f"{bar:g}"] = {"placed_within_15deg_30cm": _placed(solved, truth),
-                       "unplaced": len(solved.unplaced),
-                       **{b: _recall(p, solved.poses) for b, p in pairs.items()}}
+  for bar, free_space in [(b, True) for b in bars] + [(own, False)]:
+    solved = scene_lib.solve(names, registered, downs, radius, result.reference, bar,
+                             free_space=free_space)
+    key = f"{bar:g}" if free_space else "without_free_space"
+    out[key] = {"placed_within_15deg_30cm": _placed(solved, truth),
+                "unplaced": len(solved.unplaced), "groups": len(solved.groups),
+                **{b: _recall(p, solved.group_poses) for b, p in pairs.items()}}
   return out
 
 
@@ -151,9 +160,9 @@ def run_scene(scene: str, args, layout: pathlib.Path) -> dict:
       out["rejected"][kind] = out["rejected"].get(kind, 0) + 1
   pairs = {benchmark: _pairs(benchmark, scene, layout) for benchmark in ("3dmatch", "3dlomatch")}
   for benchmark, scored in pairs.items():
-    out[benchmark] = {"pairs": len(scored), "recall": _recall(scored, result.poses),
+    out[benchmark] = {"pairs": len(scored), "recall": _recall(scored, result.group_poses),
                       "recall_chained": _recall(scored, chained)}
-  out["at_bars"] = _at_bars(result, files, truth, pairs, bars=sorted({*BARS, bar}))
+  out["at_bars"] = _at_bars(result, files, truth, pairs, bar, bars=sorted({*BARS, bar}))
   # The re-solve at reconstruct's own bar must give reconstruct's figures (said, not assumed).
   own = out["at_bars"][f"{bar:g}"]
   out["at_bars_check"] = bool(
@@ -187,8 +196,8 @@ def table(out: pathlib.Path, rows_dirs: list[pathlib.Path], count: int) -> list[
   lines = [f"{count} keypoints per fragment, SC2; recall (%) of the relative poses of the gt.log "
            "pairs (RMSE < 0.2 m)", "",
            "| scene | fragments | 3DMatch reconstruct | chained | pairwise | 3DLoMatch "
-           "reconstruct | chained | pairwise | placed (15 deg / 30 cm) | unplaced | s after "
-           "describing |", "|---|" * 11 + "|"[:0]]
+           "reconstruct | chained | pairwise | placed (15 deg / 30 cm) | unplaced (groups) | s "
+           "after describing |", "|---|" * 11 + "|"[:0]]
   lines[-1] = "|" + "---|" * 11
   cells = {k: [] for k in ("m", "mc", "mp", "l", "lc", "lp", "placed")}
   for r in results:
@@ -201,7 +210,8 @@ def table(out: pathlib.Path, rows_dirs: list[pathlib.Path], count: int) -> list[
     lines.append(f"| {r['scene']} | {r['fragments']} | {100 * m['recall']:.1f} | "
                  f"{100 * m['recall_chained']:.1f} | {100 * mp:.1f} | {100 * lo['recall']:.1f} | "
                  f"{100 * lo['recall_chained']:.1f} | {100 * lp:.1f} | "
-                 f"{100 * r['placed_within_15deg_30cm']:.1f} | {len(r['unplaced'])} | "
+                 f"{100 * r['placed_within_15deg_30cm']:.1f} | {len(r['unplaced'])} "
+                 f"({r['groups']}) | "
                  f"{r['seconds_after_describing']:.0f} |")
   mean = {k: float(np.nanmean(v)) for k, v in cells.items()}
   lines.append(f"| mean over {len(results)} scenes | | {100 * mean['m']:.1f} | "
@@ -211,13 +221,40 @@ def table(out: pathlib.Path, rows_dirs: list[pathlib.Path], count: int) -> list[
   return lines
 
 
+def free_space_table(out: pathlib.Path, count: int) -> list[str]:
+  """Each scene at reconstruct's bar with and without the free-space check (same registrations)."""
+  results = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))]
+  results = [r for r in results if r["num_keypoints"] == count and
+             "without_free_space" in r.get("at_bars", {})]
+  if not results:
+    return []
+  lines = [f"The free-space check on and off ({count} keypoints, the same registrations): 3DMatch / "
+           "3DLoMatch relative-pose recall, placed (%), unplaced scans (groups)", "",
+           "| scene | with free space | placed | unplaced | without | placed | unplaced |",
+           "|---|---|---|---|---|---|---|"]
+  sums = {"on": [], "off": []}
+  for r in results:
+    on = r["at_bars"][f"{r['edge_probability']:g}"]
+    off = r["at_bars"]["without_free_space"]
+    cells = []
+    for key, f in (("on", on), ("off", off)):
+      sums[key].append((f["3dmatch"], f["3dlomatch"], f["placed_within_15deg_30cm"]))
+      cells.append(f"{100 * f['3dmatch']:.1f} / {100 * f['3dlomatch']:.1f} | "
+                   f"{100 * f['placed_within_15deg_30cm']:.1f} | {f['unplaced']} ({f['groups']})")
+    lines.append(f"| {r['scene']} | " + " | ".join(cells) + " |")
+  mean = {k: np.mean(v, axis=0) * 100 for k, v in sums.items()}
+  lines.append(f"| mean over {len(results)} scenes | " + " | ".join(
+      f"{m[0]:.1f} / {m[1]:.1f} | {m[2]:.1f} | " for m in (mean["on"], mean["off"])) + "|")
+  return lines
+
+
 def bar_table(out: pathlib.Path, count: int) -> list[str]:
   """3DMatch / 3DLoMatch recall and the placed share (%) of each scene re-solved at each bar."""
   results = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))]
   results = [r for r in results if r["num_keypoints"] == count and "at_bars" in r]
   if not results:
     return []
-  bars = sorted({float(b) for r in results for b in r["at_bars"]})
+  bars = sorted({float(b) for r in results for b in r["at_bars"] if b != "without_free_space"})
   lines = [f"The same registrations re-solved at each edge bar ({count} keypoints): 3DMatch / "
            "3DLoMatch relative-pose recall / placed (%)", "",
            "| scene | " + " | ".join(f"{b:g}" for b in bars) + " |", "|---|" + "---|" * len(bars)]
@@ -282,6 +319,8 @@ def main() -> None:
   print("\n".join(table(args.out, args.rows_dir, args.num_keypoints)))
   print()
   print("\n".join(bar_table(args.out, args.num_keypoints)))
+  print()
+  print("\n".join(free_space_table(args.out, args.num_keypoints)))
 
 
 if __name__ == "__main__":

@@ -113,6 +113,11 @@ def _parser() -> argparse.ArgumentParser:
                       help="with --scene: the verdict probability from which a registered pair "
                            "joins the pose graph (default 0.85, stricter than 'likely correct': "
                            "a wrong edge can move a whole group of scans; docs/registration.md)")
+  parser.add_argument("--no_free_space", action="store_true",
+                      help="with --scene: keep edges that put one scan's surfaces in the space "
+                           "another's sensor sees through (by default rejected; each scan's "
+                           "sensor is --sensor in its own frame, default the origin): for scans "
+                           "not in their sensors' frames, such as merged or georeferenced tiles")
   parser.add_argument("--merged", default=None, metavar="FILE",
                       help="with --scene: the placed scans as one cloud (.ply/.pcd), coloured "
                            "by scan, thinned to the preset's voxel")
@@ -209,6 +214,8 @@ def _check_arguments(parser, args) -> None:
     parser.error("--merged is for --scene.")
   if args.edge_probability is not None:
     parser.error("--edge_probability is for --scene.")
+  if args.no_free_space:
+    parser.error("--no_free_space is for --scene.")
   many = args.pairs is not None or args.sequence
   if args.pairs is not None and (args.sequence or args.clouds):
     parser.error("--pairs reads the clouds from its file: give no CLOUD and no --sequence.")

@@ -156,7 +156,8 @@ def run(args, keypoints, sensor, icp, load_model, scale_warning) -> int:
   bar = {} if args.edge_probability is None else {"min_probability": args.edge_probability}
   result = spinnet_jax.reconstruct(clouds, model=model, keypoints=keypoints, sensors=sensors,
                                    seed=args.seed, icp=icp, precision=args.precision,
-                                   cache_dir=args.cache_dir, estimator=args.estimator, **bar)
+                                   cache_dir=args.cache_dir, estimator=args.estimator,
+                                   free_space=not args.no_free_space, **bar)
   used = sum(e.used for e in result.edges)
   print(f"{len(result.poses)} of {len(paths)} scans placed in {result.reference}'s frame from "
         f"{used} of {len(result.edges)} registered pairs ({result.candidates}); "

@@ -11,6 +11,14 @@ and the verdict), and turns the pairs into poses:
    (default `EDGE_PROBABILITY`, 0.85: stricter than "likely correct", because in a graph a missing
    edge costs little where other paths link its scans, and a wrong one can move a whole group);
    likely wrong, failed and less certain pairs are rejected and never reach the graph.
+   **Free space**: each scan is in its sensor's frame (the sensor at the origin unless `sensors`
+   says otherwise), so the space between its sensor and the surfaces it sees is empty. An edge
+   that puts more than `FREE_SPACE_CONFLICT` of either scan's points, among those it brings in
+   front of the other scan's sensor, more than `support_radius / 3` in front of the nearest
+   surface that sensor sees along their ray (in 1-degree cells) is rejected: a room's
+   right-angle or half-turn answer scores high on fitness, but its walls cut through the other
+   scan's empty space (`free_space=False` turns the check off for clouds not in their sensors'
+   frames).
 3. **A consistent tree**: the maximum spanning tree by verdict probability gives first poses;
    every other edge closes a cycle of the tree, and agrees with it when its transform is within
    15 deg and one support radius of the tree's. A tree edge that more cycles contradict than
@@ -52,6 +60,12 @@ MAX_ROTATION_DEG = 15.0  # an edge agrees with the tree within these (and one su
 # relative-pose recall went from 92.5 / 71.4 % (3DMatch / 3DLoMatch) at the likely-correct
 # threshold to 99.1 / 92.2 %, redkitchen's from 100.0 / 98.3 % to 100.0 / 100.0 %.
 EDGE_PROBABILITY = 0.85
+# The share of a scan's points (among those in front of the other scan's sensor, in cells where
+# it sees a surface) that an edge may put in that sensor's free space. The 98th percentile of the
+# right registrations' share at the edge bar on five staged scenes, where it rejects 60 of 72
+# wrong ones (docs/registration.md, "Free space").
+FREE_SPACE_CONFLICT = 0.08
+FREE_SPACE_CELL_DEG = 1.0  # the angular cells of a sensor's view
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,8 +78,11 @@ class SceneEdge:
     probability: the verdict's (NaN when it failed).
     used: whether the pose graph kept it.
     why: "tree" or "loop closure" when used; else why not: "likely wrong", "failed: ...",
-      "below the graph's bar (...)", "contradicts the graph (... deg, ... m)", "pruned by the
-      pose graph".
+      "below the graph's bar (...)", "occupies free space (...)", "contradicts the graph
+      (... deg, ... m)", "pruned by the pose graph".
+    free_space: the larger share of either scan's points the transform puts in the other's free
+      space (see the module docstring; NaN where not measured: failed, likely wrong or below
+      the bar, or `free_space=False`).
   """
 
   source: str
@@ -74,10 +91,12 @@ class SceneEdge:
   probability: float
   used: bool
   why: str
+  free_space: float = float("nan")
 
   def to_dict(self) -> dict:
     return {"source": self.source, "target": self.target, "used": self.used, "why": self.why,
             "probability": None if self.probability != self.probability else self.probability,
+            "free_space": None if self.free_space != self.free_space else self.free_space,
             "transform": None if self.transform is None else np.round(self.transform, 9).tolist()}
 
 
@@ -120,7 +139,7 @@ def reconstruct(clouds, *, model="3dmatch", keypoints=None, sensors=None, seed: 
                 precision: str = "float32", cache_dir=None, estimator: str = "sc2",
                 descriptors: Optional[dict] = None, reference: Optional[str] = None,
                 pairs="auto", top: int = TOP,
-                min_probability: float = EDGE_PROBABILITY) -> SceneResult:
+                min_probability: float = EDGE_PROBABILITY, free_space: bool = True) -> SceneResult:
   """Registers a scene's scans into one frame (see the module docstring).
 
   Args:
@@ -134,6 +153,10 @@ def reconstruct(clouds, *, model="3dmatch", keypoints=None, sensors=None, seed: 
     min_probability: the verdict probability from which a registered pair is an edge (default
       `EDGE_PROBABILITY`); pairs below it, but likely correct, are rejected as "below the
       graph's bar".
+    free_space: reject edges that put one scan's surfaces in the space its partner's sensor sees
+      through (see the module docstring; the sensors are `sensors`, default each scan's
+      origin). Turn it off for clouds not in their sensors' frames (merged or georeferenced
+      tiles).
 
   Returns:
     A `SceneResult`.
@@ -172,7 +195,9 @@ def reconstruct(clouds, *, model="3dmatch", keypoints=None, sensors=None, seed: 
   timings["register"] = time.perf_counter() - start
   start = time.perf_counter()
   downs = {name: described[name].down for name in names}
-  result = solve(names, registered, downs, preset.support_radius, reference, min_probability)
+  result = solve(names, registered, downs, preset.support_radius, reference, min_probability,
+                 sensors=sensors,
+                 free_space=free_space)
   timings["graph"] = time.perf_counter() - start
   return dataclasses.replace(result, candidates=rule, timings=timings)
 
@@ -309,6 +334,57 @@ class _Tree:
     return set(edges_a) | set(edges_b)
 
 
+class _View:
+  """What a scan's sensor sees: the nearest surface's distance in each angular cell."""
+
+  _COLUMNS = int(round(180 / FREE_SPACE_CELL_DEG)) + 1
+
+  def __init__(self, points: np.ndarray, sensor: np.ndarray):
+    self.sensor = sensor
+    cells, distance = self._cells(points)
+    self.nearest = np.full(int(round(360 / FREE_SPACE_CELL_DEG)) * self._COLUMNS + self._COLUMNS,
+                           np.inf)
+    np.minimum.at(self.nearest, cells, distance)
+
+  def _cells(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    q = np.asarray(points, np.float64) - self.sensor
+    distance = np.linalg.norm(q, axis=1)
+    azimuth = np.degrees(np.arctan2(q[:, 0], q[:, 2])) + 180.0  # [0, 360]
+    elevation = np.degrees(np.arctan2(q[:, 1], np.hypot(q[:, 0], q[:, 2]))) + 90.0  # [0, 180]
+    cells = (np.floor(azimuth / FREE_SPACE_CELL_DEG).astype(np.int64) * self._COLUMNS +
+             np.floor(elevation / FREE_SPACE_CELL_DEG).astype(np.int64))
+    return cells, distance
+
+  def in_free_space(self, points: np.ndarray, margin: float) -> tuple[int, int]:
+    """(points more than `margin` in front of the nearest surface, points in cells with one)."""
+    cells, distance = self._cells(points)
+    nearest = self.nearest[cells]
+    seen = np.isfinite(nearest)
+    return int(np.count_nonzero(distance[seen] < nearest[seen] - margin)), int(seen.sum())
+
+
+def free_space_share(source_points: np.ndarray, target_points: np.ndarray,
+                     transform: np.ndarray, support_radius: float,
+                     source_sensor=(0.0, 0.0, 0.0), target_sensor=(0.0, 0.0, 0.0),
+                     views: Optional[tuple] = None) -> float:
+  """The larger share of either scan's points that `transform` (x_t = T x_s) puts in the other
+  scan's free space: more than support_radius / 3 in front of the nearest surface its sensor
+  sees in that direction, among the points in directions where it sees one (0 when none are)."""
+  if views is None:
+    views = (_View(source_points, np.asarray(source_sensor, np.float64)),
+             _View(target_points, np.asarray(target_sensor, np.float64)))
+  transform = np.asarray(transform, np.float64)
+  inverse = np.linalg.inv(transform)
+  margin = support_radius / 3
+  shares = []
+  for points, move, view in ((source_points, transform, views[1]),
+                             (target_points, inverse, views[0])):
+    moved = np.asarray(points, np.float64) @ move[:3, :3].T + move[:3, 3]
+    front, seen = view.in_free_space(moved, margin)
+    shares.append(front / seen if seen else 0.0)
+  return max(shares)
+
+
 def _check_probability(value) -> None:
   if isinstance(value, bool) or not (isinstance(value, numbers.Real) and 0.0 <= value <= 1.0):
     raise InputError(f"min_probability {value!r}: give a verdict probability from 0 to 1 "
@@ -316,7 +392,8 @@ def _check_probability(value) -> None:
 
 
 def solve(names: list, registered: list, downs: dict, support_radius: float,
-          reference: str, min_probability: float = EDGE_PROBABILITY) -> SceneResult:
+          reference: str, min_probability: float = EDGE_PROBABILITY, *,
+          sensors: Optional[dict] = None, free_space: bool = True) -> SceneResult:
   """Poses from registered pairs (see the module docstring, steps 2 to 4).
 
   Args:
@@ -326,9 +403,20 @@ def solve(names: list, registered: list, downs: dict, support_radius: float,
     support_radius: the preset's (distances scale with it: voxel = radius / 12).
     reference: the scan of the result's frame.
     min_probability: the verdict probability from which a pair is an edge.
+    sensors: {scan: (x, y, z)} sensor positions in the scans' frames (default the origin).
+    free_space: reject edges that put surfaces in a sensor's free space (FREE_SPACE_CONFLICT).
   """
   _check_probability(min_probability)
   edges_out: dict[int, SceneEdge] = {}
+  views: dict = {}
+
+  def view(name):
+    if name not in views:
+      sensor = np.zeros(3) if not sensors or name not in sensors else sensors[name]
+      views[name] = _View(downs[name], np.asarray(sensor, np.float64))
+    return views[name]
+
+  shares: dict[int, float] = {}
   edges = []  # (source, target, transform, probability, index into registered)
   for index, (source, target, result, error) in enumerate(registered):
     if result is None:
@@ -343,7 +431,22 @@ def solve(names: list, registered: list, downs: dict, support_radius: float,
                                           f"{result.verdict.probability:.2f} < "
                                           f"{min_probability:g})")
     else:
+      if free_space:
+        share = shares[index] = free_space_share(downs[source], downs[target], result.transform,
+                                                 support_radius,
+                                                 views=(view(source), view(target)))
+        if share > FREE_SPACE_CONFLICT:
+          edges_out[index] = SceneEdge(
+              source, target, result.transform, result.verdict.probability, False,
+              f"occupies free space ({100 * share:.0f} % of a scan's points in front of the "
+              f"surfaces the other's sensor sees > {100 * FREE_SPACE_CONFLICT:g} %)", share)
+          continue
       edges.append((source, target, result.transform, result.verdict.probability, index))
+  above_bar = len(edges) + sum(e.why.startswith("occupies free space") for e in edges_out.values())
+  if free_space and above_bar >= 4 and len(edges) < above_bar / 2:
+    logger.warning("free space rejected %d of the %d pairs above the graph's bar: are the scans "
+                   "in their sensors' frames? Pass each scan's sensor position (sensors=) or "
+                   "free_space=False.", above_bar - len(edges), above_bar)
   centres = {n: np.asarray(downs[n], np.float64).mean(axis=0) for n in names}
   dropped: dict[int, str] = {}
   while True:
@@ -376,7 +479,7 @@ def solve(names: list, registered: list, downs: dict, support_radius: float,
     dropped[keys[k]] = f"contradicts the graph ({degrees:.1f} deg, {metres:.2f} m off)"
   for k, why in dropped.items():
     s, t, transform, p, index = edges[k]
-    edges_out[index] = SceneEdge(s, t, transform, p, False, why)
+    edges_out[index] = SceneEdge(s, t, transform, p, False, why, shares.get(index, math.nan))
   kept = [k for k in range(len(edges)) if k not in dropped]
   alive = [edges[k] for k in kept]
   tree = _Tree(names, alive)
@@ -389,7 +492,8 @@ def solve(names: list, registered: list, downs: dict, support_radius: float,
       if s in poses:
         why = ("pruned by the pose graph" if k in pruned else
                "tree" if k in tree.tree else "loop closure")
-        edges_out[index] = SceneEdge(s, t, transform, p, k not in pruned, why)
+        edges_out[index] = SceneEdge(s, t, transform, p, k not in pruned, why,
+                                     shares.get(index, math.nan))
   ordered = [edges_out[i] for i in sorted(edges_out)]
   unplaced = [n for group in groups[1:] for n in group]
   if unplaced:

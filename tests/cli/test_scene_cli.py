@@ -58,6 +58,7 @@ def test_scene_writes_poses_merged_cloud_and_picture(scans, tmp_path, monkeypatc
   assert code == 0, capsys.readouterr()
   assert list(seen["clouds"]) == names and seen["keypoints"] == "random:250"
   assert "min_probability" not in seen  # reconstruct's own default
+  assert seen["free_space"] is True
   import open3d as o3d  # pylint: disable=g-import-not-at-top
   merged = o3d.io.read_point_cloud(str(out / "scene.ply"))
   assert len(merged.points) > 1000  # three 3 m scans thinned to 2.5 cm, one colour each
@@ -79,6 +80,8 @@ def test_scene_writes_poses_merged_cloud_and_picture(scans, tmp_path, monkeypatc
   np.testing.assert_allclose(matrix[:3, 3], [0.5, 0.0, 0.0])
   assert cli.main(["--scene", *names, "--edge_probability", "0.6"]) == 0
   assert seen["min_probability"] == 0.6
+  assert cli.main(["--scene", *names, "--no_free_space"]) == 0
+  assert seen["free_space"] is False
 
 
 def test_a_scene_that_falls_apart_exits_3_naming_the_unplaced(scans, monkeypatch, capsys):
@@ -101,6 +104,7 @@ def test_a_scene_that_falls_apart_exits_3_naming_the_unplaced(scans, monkeypatch
     (["a.ply", "b.ply", "--merged", "m.ply"], "--merged is for --scene"),
     (["a.ply", "b.ply", "--edge_probability", "0.9"], "--edge_probability is for --scene"),
     (["--scene", "a.ply", "--edge_probability", "1.5"], "give a probability from 0 to 1"),
+    (["a.ply", "b.ply", "--no_free_space"], "--no_free_space is for --scene"),
 ])
 def test_scene_command_line_errors(argv, message, capsys):
   with pytest.raises(SystemExit) as stop:

@@ -63,7 +63,8 @@ def test_a_wrong_edge_with_the_highest_score_is_rejected_and_the_poses_hold():
   wrong = _pose(99) @ np.linalg.inv(poses["s2"]) @ poses["s5"]
   registered = [r for r in registered if (r[0], r[1]) != ("s5", "s2")]
   registered.append(("s5", "s2", _registration(wrong, 0.99), None))
-  result = scene.solve(names, registered, downs, 0.30, "s0")
+  # These scans are not what a sensor sees (points fill the room): the vote alone is under test.
+  result = scene.solve(names, registered, downs, 0.30, "s0", free_space=False)
   by_pair = {(e.source, e.target): e for e in result.edges}
   assert not by_pair["s5", "s2"].used and "contradicts the graph" in by_pair["s5", "s2"].why
   assert sum(e.used for e in result.edges) == len(registered) - 1
@@ -132,3 +133,69 @@ def test_candidates_are_every_pair_of_a_small_scene_and_the_best_matching_of_a_l
   assert len(large) < 30 * 29 / 2 / 4
   with pytest.raises(ValueError, match="not given"):
     scene.candidate_pairs(names, described, [("s0", "x")], top=2)
+
+
+def _room_scans(sensors: dict, seed: int = 0):
+  """Scans of a 6 x 4 x 3 m room (walls, floor, ceiling, a table): each the surface points within
+  4 m of its sensor, in a frame with the sensor at the origin turned by a yaw of its own."""
+  rng = np.random.default_rng(seed)
+  size = np.array([6.0, 3.0, 4.0])  # x, y (up), z
+  faces = []
+  for axis in range(3):
+    for side in (0.0, 1.0):
+      p = rng.uniform(0, 1, (3000, 3)) * size
+      p[:, axis] = side * size[axis]
+      faces.append(p)
+  table = rng.uniform(0, 1, (800, 3)) * [1.2, 0.0, 0.8] + [1.0, 0.75, 1.0]
+  world = np.concatenate(faces + [table]) - size / 2
+  poses, scans = {}, {}
+  for k, (name, position) in enumerate(sensors.items()):
+    yaw = np.deg2rad(40.0 * k + 10.0)
+    pose = np.eye(4)
+    pose[:3, :3] = [[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]]
+    pose[:3, 3] = position  # the scan's frame (its sensor at the origin) into the room's
+    near = world[np.linalg.norm(world - position, axis=1) < 4.0]
+    poses[name], scans[name] = pose, (near - pose[:3, 3]) @ pose[:3, :3]
+  return poses, scans
+
+
+def _turn(degrees: float) -> np.ndarray:
+  out, a = np.eye(4), np.deg2rad(degrees)
+  out[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+  return out
+
+
+def test_an_edge_that_puts_walls_in_a_sensors_free_space_is_rejected():
+  poses, scans = _room_scans({"a": [-1.0, 0.0, 0.0], "b": [1.0, 0.2, 0.5]})
+  right = np.linalg.inv(poses["a"]) @ poses["b"]  # b into a
+  # A right-angle answer about the room's centre: its walls cut through a's empty room.
+  wrong = np.linalg.inv(poses["a"]) @ _turn(90.0) @ poses["b"]
+  assert scene.free_space_share(scans["b"], scans["a"], right, 0.30) < 0.01
+  assert scene.free_space_share(scans["b"], scans["a"], wrong, 0.30) > 0.2
+  for transform, used in ((right, True), (wrong, False)):
+    result = scene.solve(["a", "b"], [("b", "a", _registration(transform, 0.99), None)], scans,
+                         0.30, "a")
+    (edge,) = result.edges
+    assert edge.used == used and (edge.free_space > scene.FREE_SPACE_CONFLICT) == (not used)
+    if not used:
+      assert edge.why.startswith("occupies free space") and result.unplaced == ["b"]
+      assert edge.to_dict()["free_space"] == pytest.approx(edge.free_space)
+    off = scene.solve(["a", "b"], [("b", "a", _registration(transform, 0.99), None)], scans,
+                      0.30, "a", free_space=False)
+    assert off.edges[0].used and np.isnan(off.edges[0].free_space)
+
+
+def test_free_space_reads_each_scans_sensor_position():
+  poses, scans = _room_scans({"a": [-1.0, 0.0, 0.0], "b": [1.0, 0.2, 0.5]}, seed=1)
+  wrong = np.linalg.inv(poses["a"]) @ _turn(90.0) @ poses["b"]
+  # The same scans in frames whose origin is not the sensor: moved by `shift`, sensors given.
+  shift = {"a": np.array([2.0, -1.0, 3.0]), "b": np.array([-0.5, 0.4, 1.5])}
+  moved = {n: p + shift[n] for n, p in scans.items()}
+  move = lambda n: np.block([[np.eye(3), shift[n][:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
+  wrong_moved = move("a") @ wrong @ np.linalg.inv(move("b"))
+  expected = scene.free_space_share(scans["b"], scans["a"], wrong, 0.30)
+  assert scene.free_space_share(moved["b"], moved["a"], wrong_moved, 0.30, shift["b"],
+                                shift["a"]) == pytest.approx(expected)
+  registered = [("b", "a", _registration(wrong_moved, 0.99), None)]
+  given = scene.solve(["a", "b"], registered, moved, 0.30, "a", sensors=shift)
+  assert given.edges[0].free_space == pytest.approx(expected) and not given.edges[0].used
