@@ -26,8 +26,10 @@ and the verdict), and turns the pairs into poses:
    still contradict the tree are rejected.
 4. **The pose graph**: Open3D's `global_optimization` (Levenberg-Marquardt with the line process
    of Choi et al. 2015) on the tree edges (certain) and the agreeing loop closures (uncertain),
-   information matrices from `get_information_matrix_from_point_clouds`, every option stated
-   (`alignment.optimise_pose_graph`); loop closures the line process prunes are reported.
+   information matrices from `get_information_matrix_from_point_clouds` (correspondences within
+   two voxels), the line process's distance one support radius (the loop closures' agreement
+   tolerance), every option stated (`alignment.optimise_pose_graph`); loop closures the line
+   process prunes are reported.
 
 Scans that no chain of edges links to the reference scan are unplaced; each group of linked
 scans is returned with its own poses. Poses map each scan's frame into the reference scan's.
@@ -66,6 +68,7 @@ EDGE_PROBABILITY = 0.85
 # wrong ones (docs/registration.md, "Free space").
 FREE_SPACE_CONFLICT = 0.08
 FREE_SPACE_CELL_DEG = 1.0  # the angular cells of a sensor's view
+LINE_PROCESS_SCALE = 1.0  # the pose graph's line-process distance, in support radii
 
 
 @dataclasses.dataclass(frozen=True)
@@ -516,8 +519,14 @@ def _optimise(group: list, tree: "_Tree", edges: list, downs: dict,
                   alignment.information_matrix(downs[edges[k][0]], downs[edges[k][1]],
                                                edges[k][2], 2 * voxel), k not in tree.tree)
                  for k in members]
+  # The line process scales residuals by LINE_PROCESS_SCALE support radii: loop closures got here
+  # by agreeing with the tree within 15 deg and one support radius, and the tree itself drifts
+  # along its chains; at the 2 voxels of the information matrices it pruned right loop closures
+  # that correct that drift (home_at: 29 onto 8, 0.8 deg from the truth, pruned while the chain
+  # from 8 to 29 drifted 8-11 deg; docs/registration.md).
   optimised, survived = alignment.optimise_pose_graph([poses[name] for name in group],
-                                                      graph_edges, 2 * voxel)
+                                                      graph_edges,
+                                                      LINE_PROCESS_SCALE * support_radius)
   pruned = {k for k, keep in zip(members, survived) if not keep}
   # Node 0 (the group's first scan) is the reference: its pose stays the identity.
   first = np.linalg.inv(optimised[0])

@@ -199,3 +199,28 @@ def test_free_space_reads_each_scans_sensor_position():
   registered = [("b", "a", _registration(wrong_moved, 0.99), None)]
   given = scene.solve(["a", "b"], registered, moved, 0.30, "a", sensors=shift)
   assert given.edges[0].free_space == pytest.approx(expected) and not given.edges[0].used
+
+
+def test_a_right_loop_closure_corrects_the_trees_drift_instead_of_being_pruned():
+  # Eight scans in a chain, each link 1.2 deg off about the room's vertical (a tree that drifts
+  # by 8.4 deg along it), and the link from the last to the first right: the pose graph must
+  # keep it (its residual is some 0.1 m, beyond the information matrices' 2 voxels) and spread
+  # the drift, not prune it.
+  poses, downs = _scene(8, seed=11)
+  names = list(poses)
+  turn = np.eye(4)
+  a = np.deg2rad(1.2)
+  turn[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+  link = lambda s, t, w: np.linalg.inv(poses[t]) @ w @ poses[s]  # x_t = T x_s, off by w
+  registered = [(names[k + 1], names[k], _registration(link(names[k + 1], names[k], turn), 0.99),
+                 None) for k in range(7)]
+  registered.append((names[7], names[0], _registration(link(names[7], names[0], np.eye(4)), 0.9),
+                     None))
+  drifted = scene.solve(names, registered[:7], downs, 0.30, "s0", free_space=False)
+  result = scene.solve(names, registered, downs, 0.30, "s0", free_space=False)
+  closure = result.edges[-1]
+  assert closure.why == "loop closure" and closure.used, closure.why
+  before = _errors_to_truth(drifted, poses)
+  after = _errors_to_truth(result, poses)
+  assert before["s7"][0] > 8.0  # the chain's drift
+  assert max(deg for deg, _ in after.values()) < 0.5 * before["s7"][0], (before, after)
