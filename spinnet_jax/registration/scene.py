@@ -18,7 +18,8 @@ and the verdict), and turns the pairs into poses:
    surface that sensor sees along their ray (in 1-degree cells) is rejected: a room's
    right-angle or half-turn answer scores high on fitness, but its walls cut through the other
    scan's empty space (`free_space=False` turns the check off for clouds not in their sensors'
-   frames).
+   frames; scans whose points lie beyond `FREE_SPACE_MAX_RANGE` support radii of their sensor,
+   such as georeferenced tiles, are not checked, with a warning).
 3. **A consistent tree**: the maximum spanning tree by verdict probability gives first poses;
    every other edge closes a cycle of the tree, and agrees with it when its transform is within
    15 deg and one support radius of the tree's. A tree edge that more cycles contradict than
@@ -68,6 +69,9 @@ EDGE_PROBABILITY = 0.85
 # wrong ones (docs/registration.md, "Free space").
 FREE_SPACE_CONFLICT = 0.08
 FREE_SPACE_CELL_DEG = 1.0  # the angular cells of a sensor's view
+# Scans whose median point lies farther than this many support radii from the sensor (30 m for
+# 3DMatch's preset) are not taken to be in a sensor's frame: no free-space check for them.
+FREE_SPACE_MAX_RANGE = 100
 LINE_PROCESS_SCALE = 1.0  # the pose graph's line-process distance, in support radii
 
 
@@ -415,8 +419,14 @@ def solve(names: list, registered: list, downs: dict, support_radius: float,
 
   def view(name):
     if name not in views:
-      sensor = np.zeros(3) if not sensors or name not in sensors else sensors[name]
-      views[name] = _View(downs[name], np.asarray(sensor, np.float64))
+      sensor = np.asarray(np.zeros(3) if not sensors or name not in sensors else sensors[name],
+                          np.float64)
+      points = np.asarray(downs[name], np.float64)
+      # A scan whose points lie far beyond any sensor's range from its "sensor" (a georeferenced
+      # tile at the origin of its coordinates) is not in a sensor's frame: no free space.
+      far = float(np.median(np.linalg.norm(points - sensor, axis=1))) > (
+          FREE_SPACE_MAX_RANGE * support_radius)
+      views[name] = None if far else _View(points, sensor)
     return views[name]
 
   shares: dict[int, float] = {}
@@ -434,10 +444,10 @@ def solve(names: list, registered: list, downs: dict, support_radius: float,
                                           f"{result.verdict.probability:.2f} < "
                                           f"{min_probability:g})")
     else:
-      if free_space:
+      pair_views = (view(source), view(target)) if free_space else (None, None)
+      if None not in pair_views:
         share = shares[index] = free_space_share(downs[source], downs[target], result.transform,
-                                                 support_radius,
-                                                 views=(view(source), view(target)))
+                                                 support_radius, views=pair_views)
         if share > FREE_SPACE_CONFLICT:
           edges_out[index] = SceneEdge(
               source, target, result.transform, result.verdict.probability, False,
@@ -445,6 +455,12 @@ def solve(names: list, registered: list, downs: dict, support_radius: float,
               f"surfaces the other's sensor sees > {100 * FREE_SPACE_CONFLICT:g} %)", share)
           continue
       edges.append((source, target, result.transform, result.verdict.probability, index))
+  far = sorted(name for name, v in views.items() if v is None)
+  if far:
+    logger.warning("free space not checked for %d scans whose points lie more than %g m (%d "
+                   "support radii) from their sensor, such as %s: not in a sensor's frame? Pass "
+                   "sensors= to check them.", len(far), FREE_SPACE_MAX_RANGE * support_radius,
+                   FREE_SPACE_MAX_RANGE, far[0])
   above_bar = len(edges) + sum(e.why.startswith("occupies free space") for e in edges_out.values())
   if free_space and above_bar >= 4 and len(edges) < above_bar / 2:
     logger.warning("free space rejected %d of the %d pairs above the graph's bar: are the scans "

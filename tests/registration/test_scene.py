@@ -224,3 +224,32 @@ def test_a_right_loop_closure_corrects_the_trees_drift_instead_of_being_pruned()
   after = _errors_to_truth(result, poses)
   assert before["s7"][0] > 8.0  # the chain's drift
   assert max(deg for deg, _ in after.values()) < 0.5 * before["s7"][0], (before, after)
+
+
+def test_scans_far_from_their_sensor_are_not_checked_for_free_space(caplog):
+  poses, scans = _room_scans({"a": [-1.0, 0.0, 0.0], "b": [1.0, 0.2, 0.5]}, seed=2)
+  wrong = np.linalg.inv(poses["a"]) @ _turn(90.0) @ poses["b"]
+  # Georeferenced: both scans 5 km from the origin of their coordinates, no sensors given.
+  offset = np.array([5000.0, 0.0, 3000.0])
+  far = {n: p + offset for n, p in scans.items()}
+  move = np.eye(4)
+  move[:3, 3] = offset
+  registered = [("b", "a", _registration(move @ wrong @ np.linalg.inv(move), 0.99), None)]
+  result = scene.solve(["a", "b"], registered, far, 0.30, "a")
+  assert result.edges[0].used and np.isnan(result.edges[0].free_space)
+  assert "free space not checked for 2 scans" in caplog.text
+
+
+def test_free_space_says_so_when_it_rejects_most_edges(caplog):
+  # Every edge above the bar rejected by free space: what a user sees when the scans are not in
+  # their sensors' frames (here four right-angle answers), with the way out named.
+  sensors = {"a": [-1.0, 0.0, 0.0], "b": [1.0, 0.2, 0.5], "c": [0.0, 0.1, -1.0], "d": [1.5, 0, 1]}
+  poses, scans = _room_scans(sensors, seed=3)
+  wrong = {n: np.linalg.inv(poses["a"]) @ _turn(90.0) @ poses[n] for n in "bcd"}
+  registered = [(n, "a", _registration(wrong[n], 0.99), None) for n in "bcd"]
+  registered += [("c", "b", _registration(np.linalg.inv(poses["b"]) @ _turn(90.0) @ poses["c"],
+                                          0.99), None)]
+  result = scene.solve(list(sensors), registered, scans, 0.30, "a")
+  assert not any(e.used for e in result.edges)
+  assert "free space rejected 4 of the 4 pairs above the graph's bar" in caplog.text
+  assert "free_space=False" in caplog.text
