@@ -63,10 +63,11 @@ MAX_ROTATION_DEG = 15.0  # an edge agrees with the tree within these (and one su
 # relative-pose recall went from 92.5 / 71.4 % (3DMatch / 3DLoMatch) at the likely-correct
 # threshold to 99.1 / 92.2 %, redkitchen's from 100.0 / 98.3 % to 100.0 / 100.0 %.
 EDGE_PROBABILITY = 0.85
-# The share of a scan's points (among those in front of the other scan's sensor, in cells where
-# it sees a surface) that an edge may put in that sensor's free space. The 98th percentile of the
-# right registrations' share at the edge bar on five staged scenes, where it rejects 60 of 72
-# wrong ones (docs/registration.md, "Free space").
+# The share of a scan's points (among those in cells where the other scan's sensor sees a
+# surface) that an edge may put in that sensor's free space. On the six staged scenes' edges at
+# the bar, about the right ones' 98th percentile (0.084); it rejects 58 of the 71 wrong ones and
+# 25 of the 1,018 right ones, and leave-one-scene-out picks it on every scene from 4-15 %
+# (docs/registration.md, "Free space").
 FREE_SPACE_CONFLICT = 0.08
 FREE_SPACE_CELL_DEG = 1.0  # the angular cells of a sensor's view
 # Scans whose median point lies farther than this many support radii from the sensor (30 m for
