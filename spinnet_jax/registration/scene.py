@@ -13,9 +13,9 @@ and the verdict), and turns the pairs into poses:
    likely wrong, failed and less certain pairs are rejected and never reach the graph.
    **Free space**: each scan is in its sensor's frame (the sensor at the origin unless `sensors`
    says otherwise), so the space between its sensor and the surfaces it sees is empty. An edge
-   that puts more than `FREE_SPACE_CONFLICT` of either scan's points, among those it brings in
-   front of the other scan's sensor, more than `support_radius / 3` in front of the nearest
-   surface that sensor sees along their ray (in 1-degree cells) is rejected: a room's
+   that puts more than `FREE_SPACE_CONFLICT` of either scan's points (among those in directions
+   where the other scan's sensor sees a surface, in 1-degree cells) more than
+   `support_radius / 3` in front of the nearest surface it sees there is rejected: a room's
    right-angle or half-turn answer scores high on fitness, but its walls cut through the other
    scan's empty space (`free_space=False` turns the check off for clouds not in their sensors'
    frames; scans whose points lie beyond `FREE_SPACE_MAX_RANGE` support radii of their sensor,
@@ -204,8 +204,7 @@ def reconstruct(clouds, *, model="3dmatch", keypoints=None, sensors=None, seed: 
   start = time.perf_counter()
   downs = {name: described[name].down for name in names}
   result = solve(names, registered, downs, preset.support_radius, reference, min_probability,
-                 sensors=sensors,
-                 free_space=free_space)
+                 sensors=sensors, free_space=free_space)
   timings["graph"] = time.perf_counter() - start
   return dataclasses.replace(result, candidates=rule, timings=timings)
 
@@ -431,6 +430,7 @@ def solve(names: list, registered: list, downs: dict, support_radius: float,
     return views[name]
 
   shares: dict[int, float] = {}
+  in_free_space = 0  # edges above the bar rejected by free space
   edges = []  # (source, target, transform, probability, index into registered)
   for index, (source, target, result, error) in enumerate(registered):
     if result is None:
@@ -450,6 +450,7 @@ def solve(names: list, registered: list, downs: dict, support_radius: float,
         share = shares[index] = free_space_share(downs[source], downs[target], result.transform,
                                                  support_radius, views=pair_views)
         if share > FREE_SPACE_CONFLICT:
+          in_free_space += 1
           edges_out[index] = SceneEdge(
               source, target, result.transform, result.verdict.probability, False,
               f"occupies free space ({100 * share:.0f} % of a scan's points in front of the "
@@ -462,11 +463,11 @@ def solve(names: list, registered: list, downs: dict, support_radius: float,
                    "support radii) from their sensor, such as %s: not in a sensor's frame? Pass "
                    "sensors= to check them.", len(far), FREE_SPACE_MAX_RANGE * support_radius,
                    FREE_SPACE_MAX_RANGE, far[0])
-  above_bar = len(edges) + sum(e.why.startswith("occupies free space") for e in edges_out.values())
-  if free_space and above_bar >= 4 and len(edges) < above_bar / 2:
+  above_bar = len(edges) + in_free_space
+  if above_bar >= 4 and in_free_space > above_bar / 2:
     logger.warning("free space rejected %d of the %d pairs above the graph's bar: are the scans "
                    "in their sensors' frames? Pass each scan's sensor position (sensors=) or "
-                   "free_space=False.", above_bar - len(edges), above_bar)
+                   "free_space=False.", in_free_space, above_bar)
   centres = {n: np.asarray(downs[n], np.float64).mean(axis=0) for n in names}
   dropped: dict[int, str] = {}
   while True:
