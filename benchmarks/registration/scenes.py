@@ -11,7 +11,8 @@ cache serves both). From the poses, the relative pose of every gt.log pair (frag
 T_i^-1 T_j) is scored as the 3DMatch benchmark scores a pairwise registration: registered when
 its RMSE over the gt.info correspondences is below 0.2 m, recall averaged over scenes. A scene
 that falls apart is scored group by group (a pair in one group from that group's poses, as
-`SceneResult.group_poses` gives them); pairs across groups fail. Beside it: the same pairs chained as `spinnet-register --sequence`
+`SceneResult.group_poses` gives them); pairs across groups fail. Beside it: the same pairs
+chained as `spinnet-register --sequence`
 chains them (each fragment onto the previous one, in index order, from the same registrations)
 and pairwise SC2 from the six-scene rows at the same count; the share of fragments within
 15 deg / 30 cm of their true pose relative to the reference; seconds per scene after describing.
