@@ -229,8 +229,8 @@ def free_space_table(out: pathlib.Path, count: int) -> list[str]:
              "without_free_space" in r.get("at_bars", {})]
   if not results:
     return []
-  lines = [f"The free-space check on and off ({count} keypoints, the same registrations): 3DMatch / "
-           "3DLoMatch relative-pose recall, placed (%), unplaced scans (groups)", "",
+  lines = [f"The free-space check on and off ({count} keypoints, the same registrations): "
+           "3DMatch / 3DLoMatch relative-pose recall, placed (%), unplaced scans (groups)", "",
            "| scene | with free space | placed | unplaced | without | placed | unplaced |",
            "|---|---|---|---|---|---|---|"]
   sums = {"on": [], "off": []}
