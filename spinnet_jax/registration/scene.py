@@ -90,7 +90,7 @@ class SceneEdge:
       (... deg, ... m)", "pruned by the pose graph".
     free_space: the larger share of either scan's points the transform puts in the other's free
       space (see the module docstring; NaN where not measured: failed, likely wrong or below
-      the bar, or `free_space=False`).
+      the bar, `free_space=False`, or a scan too far from its sensor to be in its frame).
   """
 
   source: str
@@ -376,7 +376,9 @@ def free_space_share(source_points: np.ndarray, target_points: np.ndarray,
                      views: Optional[tuple] = None) -> float:
   """The larger share of either scan's points that `transform` (x_t = T x_s) puts in the other
   scan's free space: more than support_radius / 3 in front of the nearest surface its sensor
-  sees in that direction, among the points in directions where it sees one (0 when none are)."""
+  sees in that direction, among the points in directions where it sees one (0 when none are).
+  `views` (each scan's `_View`, built once per scan by `solve`) carry their sensors, so the
+  sensor arguments are read only without them."""
   if views is None:
     views = (_View(source_points, np.asarray(source_sensor, np.float64)),
              _View(target_points, np.asarray(target_sensor, np.float64)))
