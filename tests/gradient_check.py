@@ -44,6 +44,14 @@ from spinnet_jax.descriptor import patches as patches_lib
 from spinnet_jax.descriptor import spatial_transformer
 from spinnet_jax.descriptor import voxel_query
 
+# The released weights on a coarser cylindrical grid, for CI: the network's convolutions read any
+# grid of 9 shells and at least 9 rings (presets.py), so every piece the gradient runs through is
+# the released model's (the ball queries, the reference axis where the preset has one, the
+# published empty-voxel rule, every layer with its released weights) on 12 x 16 voxels of 8
+# points and 512 points a patch instead of 40 x 80 (30 x 60 for KITTI) of 30 and 2,048: about
+# 15 times less time per search (benchmarks/descriptor/gradient_check.py runs the full grid).
+COARSE = {"elevation_rings": 12, "azimuth_sectors": 16, "points_per_voxel": 8,
+          "points_per_patch": 512}
 STEPS = np.linspace(-1.0, 1.0, 21)  # finite differences w.r.t. the weights (test_gradients.py)
 _OTHERS_MOVE = 1e-7  # m: how far the turning reference axis may move the other points
 _NEAR = 1e-6  # m: surfaces nearer than this to a point are replayed per direction
@@ -110,12 +118,20 @@ def _in_chunks(fn, size: int, *arrays):
 
 
 class PointGradientCheck:
-  """The descriptor of a real 3DMatch patch as a function of its points, and its pieces."""
+  """The descriptor of a real 3DMatch patch as a function of its points, and its pieces.
 
-  def __init__(self, patch: np.ndarray, model="3dmatch", weight_grad: bool = False):
+  `geometry` replaces fields of the model's preset (`COARSE`: the grid CI checks on); the
+  weights stay the released ones.
+  """
+
+  def __init__(self, patch: np.ndarray, model="3dmatch", weight_grad: bool = False,
+               geometry: dict | None = None):
     self.cloud = np.unique(patch, axis=0).astype(np.float32)
     self.keypoint = patch[-1:].astype(np.float32)
-    model = spinnet_jax.load_pretrained(model)
+    preset = None
+    if geometry:
+      preset = spinnet_jax.get_preset(model).replace(**geometry)
+    model = spinnet_jax.load_pretrained(model, preset=preset)
     fn = spinnet_jax.make_describe_fn(model, normalize=False)
     self.params = fn.params
     self.preset = preset = model.preset

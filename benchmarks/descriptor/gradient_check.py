@@ -8,9 +8,10 @@ were left out.
 
 Run:  python benchmarks/descriptor/gradient_check.py [--model 3dmatch|kitti] [--wanted 100]
           [--seed 0] [--patch 0] [--min_change 2e-4] [--max_eps M] [--max_kink 2e-3]
-          [--num_samples 11]
-The CI test's settings: --model kitti --wanted 20 --max_eps 1e-4 --min_change 5e-5
-          --max_kink 5e-3 --num_samples 7; and --model 3dmatch --wanted 3 --min_change 4e-4.
+          [--num_samples 11] [--coarse]
+The CI tests' settings (on the coarse grid, tests/gradient_check.py's COARSE): --coarse
+          --model kitti --wanted 20 --max_eps 4e-4 --min_change 5e-5 --max_kink 5e-3; and
+          --coarse --model 3dmatch --wanted 5 --max_eps 2e-4 --min_change 1e-4 --candidates 16.
 """
 
 from __future__ import annotations
@@ -38,16 +39,25 @@ def main() -> None:
                       help="half-length cap (m); default 2e-4 of the support radius")
   parser.add_argument("--max_kink", type=float, default=2e-3)
   parser.add_argument("--num_samples", type=int, default=11)
+  parser.add_argument("--candidates", type=int, default=32,
+                      help="directions move one of this many points of largest gradient")
+  parser.add_argument("--coarse", action="store_true",
+                      help="the released weights on the CI tests' coarser grid (12 x 16 voxels "
+                           "of 8 points, 512 points a patch) instead of the model's own")
   args = parser.parse_args()
   import numpy as np  # pylint: disable=g-import-not-at-top
-  from gradient_check import PointGradientCheck  # pylint: disable=g-import-not-at-top
+  from gradient_check import COARSE, PointGradientCheck  # pylint: disable=g-import-not-at-top
   with np.load(ROOT.parent / f"shared/golden/spinnet_{args.model}_golden.npz") as f:
     patch = f["patches"][args.patch]
   start = time.perf_counter()
-  check = PointGradientCheck(patch, args.model)
+  check = PointGradientCheck(patch, args.model, geometry=COARSE if args.coarse else None)
   setup = time.perf_counter() - start
+  grid = check.preset
+  print(f"{args.model} weights on {grid.elevation_rings} x {grid.azimuth_sectors} voxels of "
+        f"{grid.points_per_voxel} points, {grid.points_per_patch} points a patch", flush=True)
   found = check.search(args.wanted, args.max_tries, seed=args.seed, min_change=args.min_change,
                        max_eps=args.max_eps, max_kink=args.max_kink, num_samples=args.num_samples,
+                       candidates=args.candidates,
                        progress=lambda f: print(f"  {len(f.segments)} compared, {f.tried} drawn, "
                                                 f"{time.perf_counter() - start:.0f} s", flush=True))
   seconds = time.perf_counter() - start

@@ -1,5 +1,6 @@
 """Gradients of descriptors with respect to the points and the weights, against finite differences
-(the method and its limits: tests/gradient_check.py; more directions:
+(the method and its limits: tests/gradient_check.py), with the released 3DMatch weights on the
+coarse grid (gradient_check.COARSE; the model's own grid and more directions:
 benchmarks/descriptor/gradient_check.py)."""
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gradient_check import STEPS, PointGradientCheck
+from gradient_check import COARSE, STEPS, PointGradientCheck
 from spinnet_jax.descriptor import spatial_transformer
 
 pytestmark = pytest.mark.slow
@@ -18,22 +19,32 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def check(weights_home, golden):
   del weights_home
-  # A real 3DMatch patch; the weights' gradient too (test_gradient_with_respect_to_the_weights).
+  return PointGradientCheck(golden("3dmatch")["patches"][0], geometry=COARSE)  # a real patch
+
+
+@pytest.fixture(scope="module")
+def full_grid(weights_home, golden):
+  """The same patch on the model's own grid, with the weights' gradient. The weights keep the
+  full grid: on the coarse one the finite differences over the weights do not settle (relative
+  error 0.5-23 % at steps of 1e-3, 0.2-2 % at 3e-5, where float32 noise takes over; measured
+  over five directions), while on the full grid they agree within 1e-2 at 1e-3."""
+  del weights_home
   return PointGradientCheck(golden("3dmatch")["patches"][0], weight_grad=True)
 
 
 def test_gradient_of_the_3dmatch_model_matches_finite_differences(check):
   # The same through the reference axis. Turning it, a moved point carries every other point
-  # by ~1e-4 of its own step, and float32's eigh leaves ~1e-5 of noise in the scalar, so fewer,
-  # stronger directions fit a CI run (benchmarks/descriptor/gradient_check.py: 20, and the figures).
-  # Seven samples per segment, as for KITTI (11 took 40 % longer; measured max error 0.0021).
-  # Directions move the 16 points of largest gradient (measured: 118 tries, 9 kinks, max error
-  # 0.0011, 25 % less time than 32 candidates, whose 96 forward passes for the Jacobians cost
-  # more than the search; 8 candidates took 1,444 tries).
+  # by ~1e-4 of its own step, and float32's eigh leaves ~1e-5 of noise in the scalar, so only
+  # strong directions resolve (benchmarks/descriptor/gradient_check.py: 20 on the full grid).
+  # On the coarse grid derivatives are smaller: min change 1e-4 over 11 samples, segments up to
+  # 2e-4 m. Directions move the 16 points of largest gradient. Measured: 5 of 121 drawn (97 below
+  # the noise floor, 17 kinks), max error 0.0038, 4 different points.
   assert np.isfinite(check.grad).all() and np.abs(check.grad).max() > 0
-  found = check.search(wanted=3, max_tries=2000, min_change=4e-4, num_samples=7, candidates=16)
-  assert len(found.segments) == 3, found
+  found = check.search(wanted=5, max_tries=2000, max_eps=2e-4, min_change=1e-4, num_samples=11,
+                       candidates=16)
+  assert len(found.segments) == 5, found
   assert found.errors.max() < 1e-2, found
+  assert len({s.point for s in found.segments}) >= 3, found  # not one point's directions
 
 
 def test_forward_and_reverse_mode_agree_on_the_points(check):
@@ -50,7 +61,8 @@ def test_forward_and_reverse_mode_agree_on_the_points(check):
   assert abs(float(forward) - reverse) < 1e-4 * scale, (forward, reverse, scale)
 
 
-def test_gradient_with_respect_to_the_weights_matches_finite_differences(check):
+def test_gradient_with_respect_to_the_weights_matches_finite_differences(full_grid):
+  check = full_grid
   params, cloud = check.params, check.cloud
   grad = check.weight_grad  # jax.grad of the scalar w.r.t. the weights (with the points' own)
   leaves = jax.tree.leaves(grad)
