@@ -26,8 +26,9 @@ def check(weights_home, golden):
 def full_grid(weights_home, golden):
   """The same patch on the model's own grid, with the weights' gradient. The weights keep the
   full grid: on the coarse one the finite differences over the weights do not settle (relative
-  error 0.5-23 % at steps of 1e-3, 0.2-2 % at 3e-5, where float32 noise takes over; measured
-  over five directions), while on the full grid they agree within 1e-2 at 1e-3."""
+  error 0.5-23 % at steps of 1e-3, 0.2-2 % at 3e-5, where float32 noise takes over; 0.2-1.4 % at
+  3e-4 on a grid of 20 x 40 voxels of 16 points; measured over five directions), while on the
+  full grid they agree within 1e-2."""
   del weights_home
   return PointGradientCheck(golden("3dmatch")["patches"][0], weight_grad=True)
 
@@ -69,7 +70,9 @@ def test_gradient_with_respect_to_the_weights_matches_finite_differences(full_gr
   assert all(np.isfinite(np.asarray(g)).all() for g in leaves)
   assert any(np.abs(np.asarray(g)).max() > 0 for g in leaves)
   rng = np.random.default_rng(1)
-  eps = 1e-3
+  # Measured over the first five directions of this seed: relative error 0.0008-0.0093 at steps
+  # of 1e-3 (kinks in weight space: the first is 0.0093, near the bound), 0.0024-0.0053 at 3e-4.
+  eps = 3e-4
   shift = jax.jit(lambda p, d, t: jax.tree.map(lambda a, b: a + t * b, p, d))
   values = jax.jit(check.scalar)
   for _ in range(3):
