@@ -48,8 +48,9 @@ from spinnet_jax.descriptor import voxel_query
 # grid of 9 shells and at least 9 rings (presets.py), so every piece the gradient runs through is
 # the released model's (the ball queries, the reference axis where the preset has one, the
 # published empty-voxel rule, every layer with its released weights) on 12 x 16 voxels of 8
-# points and 512 points a patch instead of 40 x 80 (30 x 60 for KITTI) of 30 and 2,048: about
-# 15 times less time per search (benchmarks/descriptor/gradient_check.py runs the full grid).
+# points and 512 points a patch instead of 40 x 80 (30 x 60 for KITTI) of 30 and 2,048: the KITTI
+# test's search took 51 s instead of 514 s, its file 89 s instead of 656 s, at load average 5-8
+# (benchmarks/descriptor/gradient_check.py runs the full grid).
 COARSE = {"elevation_rings": 12, "azimuth_sectors": 16, "points_per_voxel": 8,
           "points_per_patch": 512}
 STEPS = np.linspace(-1.0, 1.0, 21)  # finite differences w.r.t. the weights (test_gradients.py)
