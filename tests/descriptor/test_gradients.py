@@ -71,7 +71,8 @@ def test_gradient_with_respect_to_the_weights_matches_finite_differences(full_gr
   assert any(np.abs(np.asarray(g)).max() > 0 for g in leaves)
   rng = np.random.default_rng(1)
   # Measured over the first five directions of this seed: relative error 0.0008-0.0093 at steps
-  # of 1e-3 (kinks in weight space: the first is 0.0093, near the bound), 0.0024-0.0053 at 3e-4.
+  # of 1e-3 (the first is 0.0093, near the bound; why larger steps err more was not measured),
+  # 0.0024-0.0053 at 3e-4.
   eps = 3e-4
   shift = jax.jit(lambda p, d, t: jax.tree.map(lambda a, b: a + t * b, p, d))
   values = jax.jit(check.scalar)
