@@ -11,7 +11,6 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx
 
 from spinnet_jax.descriptor import model as model_lib
 from spinnet_jax.descriptor import network as network_lib
@@ -38,7 +37,7 @@ def small_preset(base: str = "3dmatch", **changes) -> Preset:
 
 
 def random_model(preset: Preset, seed: int = 0) -> model_lib.SpinNetModel:
-  network = network_lib.SpinNet(rngs=nnx.Rngs(seed))
+  network = network_lib.random_spinnet(seed)
   # Fresh BatchNorm statistics (variance 1) leave a random network nearly blind to centimetre
   # offsets; the released weights scale them up ~45x in the point layer. Do the same here so that
   # the tests' random networks are sensitive to their input.

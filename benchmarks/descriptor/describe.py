@@ -60,12 +60,11 @@ def best_times(fns: dict, repeats: int) -> dict:
 
 
 def _network(download: bool = False):
-  from flax import nnx  # pylint: disable=g-import-not-at-top
   import spinnet_jax  # pylint: disable=g-import-not-at-top
   try:
     return spinnet_jax.load_pretrained("3dmatch", download=download).network
   except Exception:  # pylint: disable=broad-except
-    network = spinnet_jax.descriptor.network.SpinNet(rngs=nnx.Rngs(0))
+    network = spinnet_jax.descriptor.network.random_spinnet(0)
     network.eval()
     return network
 

@@ -45,7 +45,7 @@ METRICS_FILE = "metrics.jsonl"
 
 def initial_network(config: ml_collections.ConfigDict) -> network_lib.SpinNet:
   """A random SpinNet (seeded), or the weights named by `config.init_from`."""
-  network = network_lib.SpinNet(rngs=nnx.Rngs(config.seed))
+  network = network_lib.random_spinnet(config.seed)
   if config.init_from:
     from spinnet_jax.descriptor import model as model_lib  # pylint: disable=g-import-not-at-top
     model = model_lib.load_pretrained(config.init_from)

@@ -178,7 +178,7 @@ def _ynn_fused_bodies(hlo: str) -> list[str]:
 def test_network_convolutions_stay_out_of_ynnpack_under_default_options():
   # A user's own jax.jit compiles our network with XLA's default options, where YNNPACK fusions
   # are on and ran these convolutions 3-5x slower than XLA's own (network.py `_convolve`).
-  network = network_lib.SpinNet(rngs=nnx.Rngs(0))
+  network = network_lib.random_spinnet(0)
   network.eval()
   graphdef, state = nnx.split(network)
   planes = [jax.ShapeDtypeStruct((1, 9, 40, 80, 30), jnp.float32)] * 3

@@ -15,7 +15,6 @@ import chex
 import jax
 import numpy as np
 import pytest
-from flax import nnx
 
 import fault_injection as faults
 from spinnet_jax.descriptor import checkpoints
@@ -50,7 +49,7 @@ def _copy(workdir: pathlib.Path, tmp_path: pathlib.Path) -> pathlib.Path:
 
 def _targets():
   network_vars = jax.tree.map(np.asarray, checkpoints.network_variables(
-      network_lib.SpinNet(rngs=nnx.Rngs(5))))
+      network_lib.random_spinnet(5)))
   return dict(network_vars=network_vars, train_state={"step": np.zeros_like(np.int64(0))})
 
 

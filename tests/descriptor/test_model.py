@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import chex
 import jax
 import numpy as np
 import pytest
@@ -98,9 +99,20 @@ def test_training_mode_batch_statistics_match_the_released_running_averages(weig
     assert 0.3 < var_ratio.min() and var_ratio.max() < 3.0, (path, var_ratio)
 
 
-def test_batch_norm_variance_is_stable_for_channels_with_a_large_mean():
+def test_random_spinnet_is_the_eagerly_built_network_to_the_bit():
   from flax import nnx  # pylint: disable=g-import-not-at-top
-  network = spinnet_jax.descriptor.network.SpinNet(rngs=nnx.Rngs(0))
+  network_lib = spinnet_jax.descriptor.network
+  for seed in (0, 7):
+    fast, eager = network_lib.random_spinnet(seed), network_lib.SpinNet(rngs=nnx.Rngs(seed))
+    assert nnx.graphdef(fast) == nnx.graphdef(eager)
+    chex.assert_trees_all_equal(nnx.to_pure_dict(nnx.state(fast)),
+                                nnx.to_pure_dict(nnx.state(eager)))
+    chex.assert_trees_all_equal_dtypes(nnx.to_pure_dict(nnx.state(fast)),
+                                       nnx.to_pure_dict(nnx.state(eager)))
+
+
+def test_batch_norm_variance_is_stable_for_channels_with_a_large_mean():
+  network = spinnet_jax.descriptor.network.random_spinnet(0)
   network.train()
   x = 1000.0 + 0.01 * jax.random.normal(jax.random.key(0), (4096, 16))
   y = np.asarray(network.point_norm(x))
