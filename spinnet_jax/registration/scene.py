@@ -341,7 +341,7 @@ class _Tree:
     return set(edges_a) | set(edges_b)
 
 
-class _View:
+class SensorView:
   """What a scan's sensor sees: the nearest surface's distance in each angular cell."""
 
   _COLUMNS = int(round(180 / FREE_SPACE_CELL_DEG)) + 1
@@ -377,11 +377,11 @@ def free_space_share(source_points: np.ndarray, target_points: np.ndarray,
   """The larger share of either scan's points that `transform` (x_t = T x_s) puts in the other
   scan's free space: more than support_radius / 3 in front of the nearest surface its sensor
   sees in that direction, among the points in directions where it sees one (0 when none are).
-  `views` (each scan's `_View`, built once per scan by `solve`) carry their sensors, so the
+  `views` (each scan's `SensorView`, built once per scan by `solve`) carry their sensors, so the
   sensor arguments are read only without them."""
   if views is None:
-    views = (_View(source_points, np.asarray(source_sensor, np.float64)),
-             _View(target_points, np.asarray(target_sensor, np.float64)))
+    views = (SensorView(source_points, np.asarray(source_sensor, np.float64)),
+             SensorView(target_points, np.asarray(target_sensor, np.float64)))
   transform = np.asarray(transform, np.float64)
   inverse = np.linalg.inv(transform)
   margin = support_radius / 3
@@ -428,7 +428,7 @@ def solve(names: list, registered: list, downs: dict, support_radius: float,
       # tile at the origin of its coordinates) is not in a sensor's frame: no free space.
       far = float(np.median(np.linalg.norm(points - sensor, axis=1))) > (
           FREE_SPACE_MAX_RANGE * support_radius)
-      views[name] = None if far else _View(points, sensor)
+      views[name] = None if far else SensorView(points, sensor)
     return views[name]
 
   shares: dict[int, float] = {}
