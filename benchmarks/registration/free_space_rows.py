@@ -15,8 +15,9 @@ the committed rows do not keep), refines each estimate as `register` does
 2.5 cm clouds, each fragment's sensor at its origin (3DMatch fragments are in the frame of their
 first camera). Pairs whose registration failed get the share of the estimate as it is.
 
-Writes benchmarks/evaluation/six_scenes/<scene>.free_space.json.gz: {"runs": {run key: [share
-per row, in the order of that run's committed rows; null for rows without a transform]}}. The
+Writes benchmarks/evaluation/six_scenes_free_space/<scene>.json.gz (a folder of its own: the
+rows' readers take every file in theirs): {"runs": {run key: [share per row, in the order of that
+run's committed rows; null for rows without a transform]}}. The
 file is rewritten after each run and runs already in it are skipped, so the script resumes where
 it stopped (ICP is about 0.2 s a pair on the 2-core EPYC VM: a scene's 27 runs take about 20 min).
 """
@@ -44,8 +45,11 @@ RUNS = ("default:sc2", "default:ransac", "published:ransac")
 COUNTS = (250, 500, 1000)
 
 
-def output_path(rows_dir: pathlib.Path, scene: str) -> pathlib.Path:
-  return rows_dir / f"{scene}.free_space.json.gz"
+OUT = REPO / "benchmarks" / "evaluation" / "six_scenes_free_space"
+
+
+def output_path(out_dir: pathlib.Path, scene: str) -> pathlib.Path:
+  return out_dir / f"{scene}.json.gz"
 
 
 def read(path: pathlib.Path) -> dict:
@@ -98,17 +102,18 @@ def main() -> None:
   parser.add_argument("--results", type=pathlib.Path, required=True,
                       help="six_scenes.py's --out folder (full results with transforms)")
   parser.add_argument("--rows_dir", type=pathlib.Path, default=six_scenes.ROWS)
+  parser.add_argument("--out_dir", type=pathlib.Path, default=OUT)
   parser.add_argument("--data", type=pathlib.Path, default=six_scenes.DATA / "test_2p5cm")
   parser.add_argument("--scenes", default=None, help="comma-separated (default: every scene "
                       "with committed rows)")
   parser.add_argument("--runs", default=",".join(RUNS))
   args = parser.parse_args()
   scenes = (args.scenes.split(",") if args.scenes else
-            sorted(p.name[:-len(".json.gz")] for p in args.rows_dir.glob("*.json.gz")
-                   if not p.name.endswith(".free_space.json.gz")))
+            sorted(p.name[:-len(".json.gz")] for p in args.rows_dir.glob("*.json.gz")))
+  args.out_dir.mkdir(parents=True, exist_ok=True)
   for scene in scenes:
     committed = six_scenes.read_rows(six_scenes.rows_path(args.rows_dir, scene))
-    path = output_path(args.rows_dir, scene)
+    path = output_path(args.out_dir, scene)
     data = read(path)
     for run in args.runs.split(","):
       for benchmark in BENCHMARKS:

@@ -45,11 +45,12 @@ def test_a_right_transform_has_little_free_space_and_a_wall_swap_much(shared_dir
   rows.mkdir()
   with gzip.open(rows / f"{scene}.json.gz", "wt") as f:
     json.dump({"scene": scene, "runs": {key: {"columns": ["source"], "rows": [[0]] * 3}}}, f)
+  out = tmp_path / "shares"
   argv = ["free_space_rows.py", "--results", str(tmp_path / "results"), "--rows_dir", str(rows),
-          "--data", str(data)]
+          "--data", str(data), "--out_dir", str(out)]
   monkeypatch.setattr(sys, "argv", argv)
   script.main()
-  written = script.read(script.output_path(rows, scene))["runs"][key]
+  written = script.read(script.output_path(out, scene))["runs"][key]
   assert written[2] is None
   assert written[0] < 0.05 < 0.2 < written[1], written
   # A second run finds the run in the file and measures nothing again.
@@ -57,7 +58,7 @@ def test_a_right_transform_has_little_free_space_and_a_wall_swap_much(shared_dir
   script.main()
   # Rows that do not line up with the committed run are refused.
   (results / "3dmatch_default_sc2_250.json").write_text(json.dumps({"pairs": pairs[:2]}))
-  script.output_path(rows, scene).unlink()
+  script.output_path(out, scene).unlink()
   try:
     script.main()
   except SystemExit as stop:
