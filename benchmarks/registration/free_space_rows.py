@@ -19,7 +19,8 @@ Writes benchmarks/evaluation/six_scenes_free_space/<scene>.json.gz (a folder of 
 rows' readers take every file in theirs): {"runs": {run key: [share per row, in the order of that
 run's committed rows; null for rows without a transform]}}. The
 file is rewritten after each run and runs already in it are skipped, so the script resumes where
-it stopped (ICP is about 0.2 s a pair on the 2-core EPYC VM: a scene's 27 runs take about 20 min).
+it stopped (ICP and the share take about 0.2 s a pair on the 2-core EPYC VM; redkitchen's runs of
+506 pairs took 150-205 s each beside a describing job, and a scene has 18 runs).
 """
 
 from __future__ import annotations
