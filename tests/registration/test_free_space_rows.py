@@ -8,6 +8,7 @@ import pathlib
 import sys
 
 import numpy as np
+import pytest
 from helpers import load_file
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
@@ -59,9 +60,5 @@ def test_a_right_transform_has_little_free_space_and_a_wall_swap_much(shared_dir
   # Rows that do not line up with the committed run are refused.
   (results / "3dmatch_default_sc2_250.json").write_text(json.dumps({"pairs": pairs[:2]}))
   script.output_path(out, scene).unlink()
-  try:
+  with pytest.raises(SystemExit, match="not the same run"):
     script.main()
-  except SystemExit as stop:
-    assert "not the same run" in str(stop)
-  else:
-    raise AssertionError("a results file of another length was accepted")
