@@ -33,12 +33,14 @@ REPO = pathlib.Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks" / "evaluation"))
 
-COUNTS = (250, 500, 1000)
+# pylint: disable=wrong-import-position
+import six_scenes  # noqa: E402
+
+COUNTS = six_scenes.COUNTS
 
 
 def pairs_by_count(paths: list[str], run: str, benchmark: str) -> dict:
   """{scene: {pair: {count: row}}} for the rows of `run` on `benchmark`."""
-  import six_scenes  # pylint: disable=g-import-not-at-top
   out = {}
   for path in paths:
     data = six_scenes.read_rows(pathlib.Path(path))

@@ -40,6 +40,11 @@ PUBLISHED_RR = {5000: (88.6, 59.8), 2500: (86.6, 54.9), 1000: (85.5, 48.3), 500:
                 250: (70.2, 26.8)}
 
 
+# The keypoint counts of the committed rows (nested: each a prefix of the next one's keypoints);
+# the scripts that read the rows (adaptive.py, free_space_rows.py) take them from here.
+COUNTS = (250, 500, 1000)
+
+
 def result_path(out: pathlib.Path, benchmark: str, run: str, num_keypoints: int) -> pathlib.Path:
   protocol, estimator = run.split(":")
   return out / f"{benchmark}_{protocol}_{estimator}_{num_keypoints}.json"

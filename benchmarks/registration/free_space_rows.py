@@ -43,7 +43,7 @@ import six_scenes  # noqa: E402
 
 BENCHMARKS = ("3dmatch", "3dlomatch")
 RUNS = ("default:sc2", "default:ransac", "published:ransac")
-COUNTS = (250, 500, 1000)
+COUNTS = six_scenes.COUNTS
 
 
 OUT = REPO / "benchmarks" / "evaluation" / "six_scenes_free_space"

@@ -318,10 +318,15 @@ def _initialise():
                  compiler_options={"xla_backend_optimization_level": 1})
 
 
+@functools.cache
+def _graphdef():
+  """SpinNet's structure (immutable: every network `random_spinnet` builds shares it)."""
+  return nnx.graphdef(unfilled_spinnet())
+
+
 def random_spinnet(seed: int) -> SpinNet:
   """`SpinNet(rngs=nnx.Rngs(seed))`, the same values, without its slow eager start-up."""
-  graphdef = nnx.graphdef(unfilled_spinnet())
-  return nnx.merge(graphdef, _initialise()(jnp.asarray(seed, jnp.int32)))
+  return nnx.merge(_graphdef(), _initialise()(jnp.asarray(seed, jnp.int32)))
 
 
 def unfilled_spinnet() -> SpinNet:
