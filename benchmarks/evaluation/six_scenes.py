@@ -55,6 +55,10 @@ def result_path(out: pathlib.Path, benchmark: str, run: str, num_keypoints: int)
 ROW_FIELDS = ("source", "target", "overlap", "num_matches", "num_inliers", "inlier_ratio",
               "matched", "eligible", "registered", "rmse", "rre", "rte", "refined_rre",
               "refined_rte", "estimate_s", "estimator_fitness", "verdict_probability", "failed")
+# The estimator's transform (the results' 4 x 4 `estimated_transform`, kept as its top three rows,
+# as the runner wrote them): what free_space_rows.py refines and measures, so the free-space shares
+# of a scene need its rows only, not the full results of a run that took hours of describing.
+ESTIMATE = "estimated_transform"
 SUMMARY_FIELDS = ("pairs", "FMR", "IR", "RR", "registration_pairs", "RTE_cm", "RRE_deg",
                   "matches", "inliers_matched")
 
@@ -68,12 +72,22 @@ def _rounded(value):
   return value if value != value or value in (0.0,) else float(f"{value:.6g}")
 
 
+def _estimate(value):
+  """A 4 x 4 transform (16 values, row-major) as its top three rows, values unchanged."""
+  if value is None:
+    return None
+  values = [float(v) for v in value]
+  if len(values) != 16 or values[12:] != [0.0, 0.0, 0.0, 1.0]:
+    raise ValueError(f"{ESTIMATE} must be a rigid 4 x 4 transform (16 values), got {value!r}")
+  return values[:12]
+
+
 def compact(result: dict, scene: str) -> dict:
   """One run's results as the rows file keeps them: the scene's summary and one list per pair."""
   figures = sorted({k for r in result["pairs"] for k in r.get("verdict_figures", {})})
   search = sorted({k for r in result["pairs"] for k in r.get("search", {})})
-  columns = list(ROW_FIELDS) + [f"f.{k}" for k in figures] + [f"s.{k}" for k in search]
-  rows = [[_rounded(r.get(k)) for k in ROW_FIELDS] +
+  columns = list(ROW_FIELDS) + [ESTIMATE] + [f"f.{k}" for k in figures] + [f"s.{k}" for k in search]
+  rows = [[_rounded(r.get(k)) for k in ROW_FIELDS] + [_estimate(r.get(ESTIMATE))] +
           [_rounded(r.get("verdict_figures", {}).get(k)) for k in figures] +
           [_rounded(r.get("search", {}).get(k)) for k in search] for r in result["pairs"]]
   summary = result["scenes"][scene]
@@ -91,6 +105,9 @@ def expand(run: dict) -> list[dict]:
         figures[key[2:]] = value
       elif key.startswith("s."):
         search[key[2:]] = value
+      elif key == ESTIMATE:
+        if value is not None:
+          row[key] = list(value) + [0.0, 0.0, 0.0, 1.0]
       elif value is not None:
         row[key] = value
     if row.get("verdict_probability") is not None:

@@ -1,6 +1,6 @@
 """The free-space share of every six-scene row's refined transform, beside the committed rows.
 
-  python benchmarks/registration/free_space_rows.py --results results/six_scenes \\
+  python benchmarks/registration/free_space_rows.py [--results results/six_scenes] \\
       [--scenes 7-scenes-redkitchen,...] [--runs default:sc2,...]
 
 The verdict reads how well the matches and the clouds agree under a transform; it does not read
@@ -9,11 +9,12 @@ whether the transform puts one scan's surfaces in the space the other's sensor s
 script measures that share for every pair of the six-scene benchmark, so a verdict that reads it
 can be fitted and judged from committed files, as fit_verdict.py does with the rows.
 
-It reads six_scenes.py's full results (its --out folder: every pair's estimated transform, which
-the committed rows do not keep), refines each estimate as `register` does
-(`refinement.refine`: point to point, in the clouds' centred frame) and measures the share on the
-2.5 cm clouds, each fragment's sensor at its origin (3DMatch fragments are in the frame of their
-first camera). Pairs whose registration failed get the share of the estimate as it is.
+It reads each pair's estimated transform from the committed rows (rows written since they keep
+the estimate) or, for older rows, from six_scenes.py's full results (its --out folder), refines
+each estimate as `register` does (`refinement.refine`: point to point, in the clouds' centred
+frame) and measures the share on the 2.5 cm clouds, each fragment's sensor at its origin (3DMatch
+fragments are in the frame of their first camera). Pairs whose registration failed get the share
+of the estimate as it is.
 
 Writes benchmarks/evaluation/six_scenes_free_space/<scene>.json.gz (a folder of its own: the
 rows' readers take every file in theirs): {"runs": {run key: [share per row, in the order of that
@@ -98,10 +99,31 @@ def shares_of_run(pairs: list[dict], scene_dir: pathlib.Path) -> list:
   return out
 
 
+def _pairs(args, committed_run: dict, scene: str, benchmark: str, run: str, count: int) -> list:
+  """The run's pairs with their estimates: from the committed rows where they keep them (rows
+  written since the estimate column), else from six_scenes.py's full results (--results)."""
+  if six_scenes.ESTIMATE in committed_run["columns"]:
+    return six_scenes.expand(committed_run)
+  if args.results is None:
+    raise SystemExit(f"the committed rows of {scene} {six_scenes.run_key(benchmark, run, count)} "
+                     "keep no estimates (written before the estimate column): pass --results, "
+                     "six_scenes.py's --out folder for that scene.")
+  result_file = six_scenes.result_path(args.results / scene, benchmark, run, count)
+  if not result_file.exists():
+    raise SystemExit(f"{result_file} is missing: run six_scenes.py --out {args.results} "
+                     f"--scenes {scene} --num_keypoints {count} first.")
+  pairs = json.loads(result_file.read_text())["pairs"]
+  if len(pairs) != len(committed_run["rows"]):
+    raise SystemExit(f"{result_file} has {len(pairs)} pairs, the committed rows "
+                     f"{len(committed_run['rows'])}: not the same run.")
+  return pairs
+
+
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument("--results", type=pathlib.Path, required=True,
-                      help="six_scenes.py's --out folder (full results with transforms)")
+  parser.add_argument("--results", type=pathlib.Path, default=None,
+                      help="six_scenes.py's --out folder (full results with transforms), for "
+                           "rows written before the rows kept the estimate")
   parser.add_argument("--rows_dir", type=pathlib.Path, default=six_scenes.ROWS)
   parser.add_argument("--out_dir", type=pathlib.Path, default=OUT)
   parser.add_argument("--data", type=pathlib.Path, default=six_scenes.DATA / "test_2p5cm")
@@ -122,14 +144,7 @@ def main() -> None:
           key = six_scenes.run_key(benchmark, run, count)
           if key in data["runs"] or key not in committed["runs"]:
             continue
-          result_file = six_scenes.result_path(args.results / scene, benchmark, run, count)
-          if not result_file.exists():
-            raise SystemExit(f"{result_file} is missing: run six_scenes.py --out {args.results} "
-                             f"--scenes {scene} --num_keypoints {count} first.")
-          pairs = json.loads(result_file.read_text())["pairs"]
-          if len(pairs) != len(committed["runs"][key]["rows"]):
-            raise SystemExit(f"{result_file} has {len(pairs)} pairs, the committed rows "
-                             f"{len(committed['runs'][key]['rows'])}: not the same run.")
+          pairs = _pairs(args, committed["runs"][key], scene, benchmark, run, count)
           start = time.time()
           data["runs"][key] = shares_of_run(pairs, args.data / scene)
           _write(path, data)

@@ -62,3 +62,53 @@ def test_a_right_transform_has_little_free_space_and_a_wall_swap_much(shared_dir
   script.output_path(out, scene).unlink()
   with pytest.raises(SystemExit, match="not the same run"):
     script.main()
+
+
+def test_rows_that_keep_the_estimate_need_no_results_and_give_the_same_shares(
+    shared_dir, tmp_path, monkeypatch):
+  script = _script()
+  import six_scenes  # pylint: disable=g-import-not-at-top  (on the path _script() adds)
+  scene = "7-scenes-redkitchen"
+  data = shared_dir / "data" / "3dmatch" / "test_2p5cm"
+  files = {n: np.load(data / scene / f"{n}.npz") for n in ("cloud_bin_0", "cloud_bin_1")}
+  truth = (np.linalg.inv(files["cloud_bin_1"]["pose_fragment_to_scene"]) @
+           files["cloud_bin_0"]["pose_fragment_to_scene"])
+  # The runner's rounding (8 decimals), so the rows' values are the results' values.
+  estimate = truth.round(8).ravel().tolist()
+  pairs = [{"source": "cloud_bin_0", "target": "cloud_bin_1", "estimated_transform": estimate},
+           {"source": "cloud_bin_0", "target": "cloud_bin_1", "failed": True}]
+  key = "3dmatch/default:sc2/250"
+  compacted = six_scenes.compact({"pairs": pairs, "scenes": {scene: {"pairs": 2}}}, scene)
+  expanded = six_scenes.expand(compacted)
+  assert expanded[0]["estimated_transform"] == estimate  # kept to the bit
+  assert "estimated_transform" not in expanded[1]
+  with pytest.raises(ValueError, match="rigid 4 x 4"):
+    six_scenes.compact({"pairs": [{"estimated_transform": [1.0] * 16}], "scenes": {scene: {}}},
+                       scene)
+  rows = tmp_path / "rows"
+  rows.mkdir()
+  with gzip.open(rows / f"{scene}.json.gz", "wt") as f:
+    json.dump({"scene": scene, "runs": {key: compacted}}, f)
+  # From the rows alone ...
+  monkeypatch.setattr(sys, "argv", ["free_space_rows.py", "--rows_dir", str(rows), "--data",
+                                    str(data), "--out_dir", str(tmp_path / "from_rows")])
+  script.main()
+  from_rows = script.read(script.output_path(tmp_path / "from_rows", scene))["runs"][key]
+  # ... and from full results, as before the rows kept the estimate.
+  results = tmp_path / "results" / scene
+  results.mkdir(parents=True)
+  (results / "3dmatch_default_sc2_250.json").write_text(json.dumps({"pairs": pairs}))
+  old_rows = tmp_path / "old_rows"
+  old_rows.mkdir()
+  with gzip.open(old_rows / f"{scene}.json.gz", "wt") as f:
+    json.dump({"scene": scene, "runs": {key: {"columns": ["source"], "rows": [[0]] * 2}}}, f)
+  argv = ["free_space_rows.py", "--rows_dir", str(old_rows), "--data", str(data)]
+  monkeypatch.setattr(sys, "argv", argv + ["--out_dir", str(tmp_path / "none")])
+  with pytest.raises(SystemExit, match="pass --results"):
+    script.main()
+  monkeypatch.setattr(sys, "argv", argv + ["--out_dir", str(tmp_path / "from_results"),
+                                           "--results", str(tmp_path / "results")])
+  script.main()
+  from_results = script.read(script.output_path(tmp_path / "from_results", scene))["runs"][key]
+  assert from_rows == from_results
+  assert from_rows[0] < 0.05 and from_rows[1] is None
