@@ -2,7 +2,7 @@
 
   python benchmarks/evaluation/adaptive.py [--rows 'benchmarks/evaluation/six_scenes/*.json.gz']
       [--run default:sc2] [--stop 0.8] [--verdict held_out|shipped] [--plot docs/adaptive_rr.png]
-      [--patch_seconds 0.0556]
+      [--patch_seconds 0.0556] [--timed 31.0,63.1,128.7,35.4,68.3,137.5]
 
 From the six-scene rows (benchmarks/evaluation/six_scenes.py: every pair at 250, 500 and 1,000
 keypoints a fragment, from nested descriptions, so the 250 of a row at 500 are the 250 of the
@@ -16,8 +16,12 @@ every committed scene, so in-sample). Patches per pair count both clouds at the 
 a user registering that pair alone would describe them. Seconds per pair: the patches at
 --patch_seconds each (docs/speed.md: 18.0 patches/s end to end on the 2-core AMD VM, idle), each
 round's estimator seconds from the rows, and --round_seconds per round for ICP and the verdict
-(timed on the same VM, docs/evaluation.md). Prints one table per benchmark (mean RR over
-scenes, mean patches, mean seconds) and, with --plot, RR against patches as a PNG.
+(timed on the same VM, docs/evaluation.md). With --timed, the seconds `register` took end to end
+(benchmarks/registration/register_seconds.py) instead: three for fixed 250, 500, 1,000, then
+three for an adaptive pair that stops after one, two, three rounds, weighted by how often the
+pairs take each number of rounds. Prints one table per benchmark (mean RR over scenes, mean
+patches, mean seconds, the share of pairs ending after each round) and, with --plot, RR against
+patches as a PNG.
 """
 
 from __future__ import annotations
@@ -88,21 +92,22 @@ def _returned_correct(row: dict) -> bool:
 
 def policies(rows: dict, estimator: str, round_seconds: float,
              stop: float | None = None, model: dict | None = None) -> dict:
-  """{policy: (registered, patches, seconds besides describing, returned transform correct)} of
-  one pair under each policy; registered is the benchmark's success of the estimate (RMSE over the
+  """{policy: (registered, patches, seconds besides describing, returned transform correct,
+  rounds)} of one pair under each policy; registered is the benchmark's success of the estimate (RMSE over the
   ground-truth correspondences < 0.2 m), correct is RRE < 15 deg and RTE < 30 cm of the transform
   `register` returns (the estimate refined by ICP), the verdict's label."""
   out = {}
   for count in COUNTS:
     row = rows[count]
     out[f"fixed {count}"] = (bool(row.get("registered")), 2 * count,
-                             row.get("estimate_s", 0.0) + round_seconds, _returned_correct(row))
+                             row.get("estimate_s", 0.0) + round_seconds, _returned_correct(row),
+                             1)
   for cap in (500, 1000):
     taken = rounds_taken(rows, estimator, cap, stop, model)
     seconds = sum(rows[count].get("estimate_s", 0.0) + round_seconds for count in taken)
     last = rows[taken[-1]]
     out[f"adaptive 250:{cap}"] = (bool(last.get("registered")), 2 * taken[-1], seconds,
-                                  _returned_correct(last))
+                                  _returned_correct(last), len(taken))
   return out
 
 
@@ -133,8 +138,17 @@ def main() -> None:
                       help="the verdict that ends the rounds: for each scene, one fitted on the "
                            "other scenes' rows (default), or the package's model (fitted on "
                            "every committed scene, so not held out)")
+  parser.add_argument("--timed", default=None,
+                      help="end-to-end seconds a pair, comma separated: fixed 250, 500, 1,000, "
+                           "then adaptive after one, two, three rounds (register_seconds.py)")
   parser.add_argument("--plot", type=pathlib.Path, default=None)
   args = parser.parse_args()
+  timed = None
+  if args.timed:
+    timed = [float(t) for t in args.timed.split(",")]
+    if len(timed) != 2 * len(COUNTS):
+      parser.error(f"--timed takes {2 * len(COUNTS)} seconds (fixed {COUNTS}, then adaptive after "
+                   f"1 to {len(COUNTS)} rounds), got {len(timed)}")
   paths = sorted(glob.glob(args.rows))
   models = held_out_models(paths) if args.verdict == "held_out" else {}
   estimator = args.run.split(":")[1]
@@ -152,17 +166,26 @@ def main() -> None:
     print(f"\n{benchmark}, {args.run}, {len(by_scene)} scenes ({', '.join(sorted(by_scene))}), "
           f"verdict: {args.verdict}\n")
     print("| keypoints a cloud | RR (mean over scenes) | returned transform correct | patches per "
-          "pair | seconds per pair |")
-    print("|---|---|---|---|---|")
+          f"pair | seconds per pair{' (timed)' if timed else ''} | pairs ending after round 1 / 2 "
+          "/ 3 (%) |")
+    print("|---|---|---|---|---|---|")
     curves[benchmark] = []
     for policy, scenes in table.items():
       rr = np.mean([np.mean([v[0] for v in values]) for values in scenes.values()])
       patches = np.mean([v[1] for values in scenes.values() for v in values])
-      seconds = np.mean([v[1] * args.patch_seconds + v[2] for values in scenes.values()
-                         for v in values])
+      pooled = [v for values in scenes.values() for v in values]
+      shares = [np.mean([v[4] == n for v in pooled]) for n in range(1, len(COUNTS) + 1)]
+      if timed is None:
+        seconds = np.mean([v[1] * args.patch_seconds + v[2] for v in pooled])
+      elif policy.startswith("fixed"):
+        seconds = timed[COUNTS.index(int(policy.split()[1]))]
+      else:
+        seconds = float(np.dot(shares, timed[len(COUNTS):]))
       curves[benchmark].append((policy, patches, rr))
       correct = np.mean([np.mean([v[3] for v in values]) for values in scenes.values()])
-      print(f"| {policy} | {100 * rr:.1f} | {100 * correct:.1f} | {patches:.0f} | {seconds:.0f} |")
+      ends = " / ".join(f"{100 * s:.1f}" for s in shares)
+      print(f"| {policy} | {100 * rr:.1f} | {100 * correct:.1f} | {patches:.0f} | {seconds:.1f} | "
+            f"{ends} |")
   if args.plot:
     from matplotlib.figure import Figure  # pylint: disable=g-import-not-at-top
     fig = Figure(figsize=(9, 4))
