@@ -70,7 +70,7 @@ success thresholds (RRE < 15 deg and RTE < one support radius: 30 cm for the 3dm
 calibrated on held-out 3DMatch scenes and not validated for the outdoor presets
 (docs/registration.md; outdoor and aerial data: its section on them). --keypoints
 adaptive:250:2000 describes 250 keypoints a cloud first and doubles them only while the verdict's
-probability is below 0.99 (adaptive:250:2000:STOP for another). The estimator is SC2-PCR
+probability is below 0.985 (adaptive:250:2000:STOP for another). The estimator is SC2-PCR
 (--estimator ransac: RANSAC). With --pairs or --sequence every cloud is described once, however
 many pairs it is in; with --descriptors DIR the keypoints and descriptors of
 `spinnet-describe ... --output_dir DIR` are read instead (DIR/<stem>.npz, verified).

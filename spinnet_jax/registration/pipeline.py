@@ -118,7 +118,7 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
     keypoints: a spec ("random:1000", the default, "voxel:0.05:1000", "fps:1000"; see
       `spinnet_jax.sample_keypoints`), "adaptive:START:CAP[:STOP]" (random keypoints in rounds:
       START a cloud, doubled, describing only the new ones, until the verdict's probability
-      reaches STOP, default `keypoints.ADAPTIVE_STOP` = 0.99, or CAP is reached;
+      reaches STOP, default `keypoints.ADAPTIVE_STOP` = 0.985, or CAP is reached;
       `keypoint_rounds` and `patches_described` say what it took),
       "SOURCE_FILE,TARGET_FILE" (indices or coordinates), or a pair of (K, 3) arrays. With
       `descriptors`, a spec takes the first rows of the files (default: every stored keypoint).
