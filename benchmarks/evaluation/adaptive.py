@@ -7,7 +7,7 @@
 From the six-scene rows (benchmarks/evaluation/six_scenes.py: every pair at 250, 500 and 1,000
 keypoints a fragment, from nested descriptions, so the 250 of a row at 500 are the 250 of the
 row at 250). `register(..., keypoints="adaptive:250:1000")` registers a pair at 250 keypoints a
-cloud, stops if the verdict's probability reaches the stop (keypoints.ADAPTIVE_STOP, 0.99),
+cloud, stops if the verdict's probability reaches the stop (keypoints.ADAPTIVE_STOP, 0.985),
 else describes 250 more a cloud and registers at 500, then at 1,000: on those rows its outcome
 is the first row (250, 500, 1,000) whose verdict probability reaches the stop (--stop for
 another), or the 1,000 row. The verdict is, for each scene, one fitted as fit_verdict.py fits the
