@@ -11,9 +11,9 @@ cloud, stops if the verdict's probability reaches the stop (keypoints.ADAPTIVE_S
 else describes 250 more a cloud and registers at 500, then at 1,000: on those rows its outcome
 is the first row (250, 500, 1,000) whose verdict probability reaches the stop (--stop for
 another), or the 1,000 row. The verdict is, for each scene, one fitted as fit_verdict.py fits the
-package's on the other scenes' rows (held out; `--verdict shipped`: the package's model, fitted on
-every committed scene, so in-sample). Patches per pair count both clouds at the last round, as
-a user registering that pair alone would describe them. Seconds per pair: the patches at
+package's on the other scenes' rows (held out; `--verdict shipped`: the package's model, in sample
+on the scenes it was fitted on, `fitted_on.scenes` in verdict_model.json). Patches per pair count
+both clouds at the last round, as a user registering that pair alone would describe them. Seconds per pair: the patches at
 --patch_seconds each (docs/speed.md: 18.0 patches/s end to end on the 2-core AMD VM, idle), each
 round's estimator seconds from the rows, and --round_seconds per round for ICP and the verdict
 (timed on the same VM, docs/evaluation.md). With --timed, the seconds `register` took end to end
@@ -93,9 +93,9 @@ def _returned_correct(row: dict) -> bool:
 def policies(rows: dict, estimator: str, round_seconds: float,
              stop: float | None = None, model: dict | None = None) -> dict:
   """{policy: (registered, patches, seconds besides describing, returned transform correct,
-  rounds)} of one pair under each policy; registered is the benchmark's success of the estimate (RMSE over the
-  ground-truth correspondences < 0.2 m), correct is RRE < 15 deg and RTE < 30 cm of the transform
-  `register` returns (the estimate refined by ICP), the verdict's label."""
+  rounds)} of one pair under each policy; registered is the benchmark's success of the estimate
+  (RMSE over the ground-truth correspondences < 0.2 m), correct is RRE < 15 deg and RTE < 30 cm
+  of the transform `register` returns (the estimate refined by ICP), the verdict's label."""
   out = {}
   for count in COUNTS:
     row = rows[count]
@@ -136,8 +136,8 @@ def main() -> None:
                            "keypoints.ADAPTIVE_STOP, as register does)")
   parser.add_argument("--verdict", choices=("held_out", "shipped"), default="held_out",
                       help="the verdict that ends the rounds: for each scene, one fitted on the "
-                           "other scenes' rows (default), or the package's model (fitted on "
-                           "every committed scene, so not held out)")
+                           "other scenes' rows (default), or the package's model (in sample "
+                           "on the scenes its verdict_model.json names)")
   parser.add_argument("--timed", default=None,
                       help="end-to-end seconds a pair, comma separated: fixed 250, 500, 1,000, "
                            "then adaptive after one, two, three rounds (register_seconds.py)")
@@ -166,8 +166,8 @@ def main() -> None:
     print(f"\n{benchmark}, {args.run}, {len(by_scene)} scenes ({', '.join(sorted(by_scene))}), "
           f"verdict: {args.verdict}\n")
     print("| keypoints a cloud | RR (mean over scenes) | returned transform correct | patches per "
-          f"pair | seconds per pair{' (timed)' if timed else ''} | pairs ending after round 1 / 2 "
-          "/ 3 (%) |")
+          f"pair | seconds per pair{' (timed)' if timed else ''} | pairs ending after round "
+          f"{' / '.join(str(n) for n in range(1, len(COUNTS) + 1))} (%) |")
     print("|---|---|---|---|---|---|")
     curves[benchmark] = []
     for policy, scenes in table.items():
