@@ -14,8 +14,8 @@ another), or the 1,000 row. The verdict is, for each scene, one fitted as fit_ve
 package's on the other scenes' rows (held out; `--verdict shipped`: the package's model, in sample
 on the scenes it was fitted on, `fitted_on.scenes` in verdict_model.json). Patches per pair count
 both clouds at the last round, as a user registering that pair alone would describe them.
-Seconds per pair: the patches at --patch_seconds each (docs/speed.md: 18.0 patches/s end to end on the 2-core AMD VM, idle), each
-round's estimator seconds from the rows, and --round_seconds per round for ICP and the verdict
+Seconds per pair: the patches at --patch_seconds each (docs/speed.md: 18.0 patches/s end to end
+on the 2-core AMD VM, idle), each round's estimator seconds from the rows, and --round_seconds per round for ICP and the verdict
 (timed on the same VM, docs/evaluation.md). With --timed, the seconds `register` took end to end
 (benchmarks/registration/register_seconds.py) instead: three for fixed 250, 500, 1,000, then
 three for an adaptive pair that stops after one, two, three rounds, weighted by how often the
