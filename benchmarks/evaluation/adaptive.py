@@ -5,23 +5,22 @@
       [--patch_seconds 0.0556] [--timed 31.0,63.1,128.7,35.4,68.3,137.5]
 
 From the six-scene rows (benchmarks/evaluation/six_scenes.py: every pair at 250, 500 and 1,000
-keypoints a fragment, from nested descriptions, so the 250 of a row at 500 are the 250 of the
-row at 250). `register(..., keypoints="adaptive:250:1000")` registers a pair at 250 keypoints a
-cloud, stops if the verdict's probability reaches the stop (keypoints.ADAPTIVE_STOP, 0.985),
-else describes 250 more a cloud and registers at 500, then at 1,000: on those rows its outcome
-is the first row (250, 500, 1,000) whose verdict probability reaches the stop (--stop for
-another), or the 1,000 row. The verdict is, for each scene, one fitted as fit_verdict.py fits the
-package's on the other scenes' rows (held out; `--verdict shipped`: the package's model, in sample
-on the scenes it was fitted on, `fitted_on.scenes` in verdict_model.json). Patches per pair count
-both clouds at the last round, as a user registering that pair alone would describe them.
-Seconds per pair: the patches at --patch_seconds each (docs/speed.md: 18.0 patches/s end to end
-on the 2-core AMD VM, idle), each round's estimator seconds from the rows, and --round_seconds per round for ICP and the verdict
+keypoints a fragment, from nested descriptions, so the 250 of a row at 500 are the 250 of the row at
+250). `register(..., keypoints="adaptive:250:1000")` registers a pair at 250 keypoints a cloud,
+stops if the verdict's probability reaches the stop (keypoints.ADAPTIVE_STOP, 0.985), else describes
+250 more a cloud and registers at 500, then at 1,000: on those rows its outcome is the first row
+(250, 500, 1,000) whose verdict probability reaches the stop (--stop for another), or the 1,000 row.
+The verdict is, for each scene, one fitted as fit_verdict.py fits the package's on the other scenes'
+rows (held out; `--verdict shipped`: the package's model, in sample on the scenes it was fitted on,
+`fitted_on.scenes` in verdict_model.json). Patches per pair count both clouds at the last round, as
+a user registering that pair alone would describe them. Seconds per pair: the patches at
+--patch_seconds each (docs/speed.md: 18.0 patches/s end to end on the 2-core AMD VM, idle), each
+round's estimator seconds from the rows, and --round_seconds per round for ICP and the verdict
 (timed on the same VM, docs/evaluation.md). With --timed, the seconds `register` took end to end
-(benchmarks/registration/register_seconds.py) instead: three for fixed 250, 500, 1,000, then
-three for an adaptive pair that stops after one, two, three rounds, weighted by how often the
-pairs take each number of rounds. Prints one table per benchmark (mean RR over scenes, mean
-patches, mean seconds, the share of pairs ending after each round) and, with --plot, RR against
-patches as a PNG.
+(benchmarks/registration/register_seconds.py) instead: three for fixed 250, 500, 1,000, then three
+for an adaptive pair that stops after one, two, three rounds, weighted by how often the pairs take
+each number of rounds. Prints one table per benchmark (mean RR over scenes, mean patches, mean
+seconds, the share of pairs ending after each round) and, with --plot, RR against patches as a PNG.
 """
 
 from __future__ import annotations
