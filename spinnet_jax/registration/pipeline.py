@@ -20,7 +20,8 @@ from typing import Optional, Sequence
 import numpy as np
 
 from spinnet_jax.registration import clouds as clouds_lib
-from spinnet_jax.registration import estimation, frame as frame_lib, metrics, refinement
+from spinnet_jax.registration import estimation, frame as frame_lib, free_space, metrics
+from spinnet_jax.registration import refinement
 from spinnet_jax.registration import verdict as verdict_lib
 # Part of what register_many's callers see (PairResult holds DescribedClouds).
 from spinnet_jax.registration.clouds import DescribedCloud, cloud_seed  # noqa: F401
@@ -44,8 +45,21 @@ def _icp_method(icp) -> Optional[str]:
   return icp
 
 
+def _free_space_share(frame: frame_lib.CentredFrame, transform: np.ndarray, sensors,
+                      support_radius: float) -> Optional[float]:
+  """The free-space share of a transform between the frame's centred clouds, each sensor given in
+  its cloud's own frame (None: the origin); None where a cloud cannot be in its sensor's frame."""
+  centred = [np.zeros(3) - centre if sensor is None else np.asarray(sensor, np.float64) - centre
+             for sensor, centre in zip(sensors, (frame.source_centre, frame.target_centre))]
+  if not all(free_space.in_sensor_frame(points, sensor, support_radius)
+             for points, sensor in zip((frame.source_down, frame.target_down), centred)):
+    return None
+  return free_space.free_space_share(frame.source_down, frame.target_down, transform,
+                                     support_radius, *centred)
+
+
 def _align(source: DescribedCloud, target: DescribedCloud, *, preset, seed: int, icp,
-           ransac_iterations: int, estimator: str = "sc2") -> Registration:
+           ransac_iterations: int, estimator: str = "sc2", sensors=(None, None)) -> Registration:
   """Matches two described clouds, estimates the transform, refines it by ICP, and judges it.
 
   Everything after describing runs on clouds centred on their downsampled points' mean, in
@@ -87,8 +101,9 @@ def _align(source: DescribedCloud, target: DescribedCloud, *, preset, seed: int,
   about = (verdict_lib.ABOUT_RETURNED if method == "point_to_point" else
            "the point-to-point ICP refinement of the estimate, not the returned "
            + ("unrefined estimate" if method is None else "point-to-plane refinement"))
-  judged = verdict_lib.judge_in_frame(frame, matches, estimate, fitted_on, preset,
-                                      search=found.search, estimator=estimator, about=about)
+  judged = verdict_lib.judge_in_frame(
+      frame, matches, estimate, fitted_on, preset, search=found.search, estimator=estimator,
+      about=about, free_space_share=_free_space_share(frame, fitted_on, sensors, radius))
   figures = judged.figures
   timings["verdict"] = time.perf_counter() - start
   logger.info("%d mutual matches; %s: %.3f of the keypoints fit.", len(matches), estimator,
@@ -181,7 +196,8 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
     described = [describer(source, kp_source, cloud_seed(seed, source), sensor_source, order),
                  describer(target, kp_target, cloud_seed(seed, target), sensor_target, order)]
   result = _align(*described, preset=describer.preset, seed=seed, icp=icp,
-                  ransac_iterations=ransac_iterations, estimator=estimator)
+                  ransac_iterations=ransac_iterations, estimator=estimator,
+                  sensors=clouds_lib.sensors(sensor))
   result.timings.update(describe_source=described[0].seconds,
                         describe_target=described[1].seconds)
   return result
@@ -304,6 +320,11 @@ class CloudSet:
           cloud, (str, bytes)) or hasattr(cloud, "__fspath__") else cloud)
     return self._points[name]
 
+  def sensor(self, name: str) -> np.ndarray:
+    """The cloud's sensor position in its own frame (the origin unless `sensors` names it)."""
+    return (np.zeros(3) if not self.sensors or name not in self.sensors else
+            np.asarray(self.sensors[name], np.float64))
+
   def get(self, name: str, count: Optional[int] = None) -> tuple[DescribedCloud, float]:
     """(the cloud described at `count` keypoints (default the spec's; an adaptive spec's first
     round), seconds spent now: 0 when it held them)."""
@@ -318,10 +339,8 @@ class CloudSet:
     seed_of_cloud = cloud_seed(self.seed, points)
     if name not in self._keypoints:
       self._keypoints[name] = self.spec.sample(points, seed=seed_of_cloud)
-    sensor = (np.zeros(3) if not self.sensors or name not in self.sensors else
-              np.asarray(self.sensors[name], np.float64))
     self.done[name, count] = self.describer(points, self._keypoints[name][:count],
-                                            seed_of_cloud, sensor, self.spec.order)
+                                            seed_of_cloud, self.sensor(name), self.spec.order)
     described = self.done[name, count]
     logger.info("Described %s: %d keypoints, %s in %.1f s.", name, len(described.keypoints),
                 "from the cache" if described.cached else "computed", described.seconds)
@@ -345,7 +364,8 @@ class CloudSet:
       tried.append(count)
       (s, s_seconds), (t, t_seconds) = self.get(source, count), self.get(target, count)
       try:
-        result = _align(s, t, preset=self.describer.preset, seed=self.seed, **options)
+        result = _align(s, t, preset=self.describer.preset, seed=self.seed,
+                        sensors=(self.sensor(source), self.sensor(target)), **options)
       except RegistrationError as e:
         result, failure = None, e
       if result is not None:

@@ -50,6 +50,9 @@ import numpy as np
 
 from spinnet_jax.errors import InputError, RegistrationError
 from spinnet_jax.registration import metrics, pipeline
+# The free-space test itself lives with `register`'s steps; named here as reconstruct uses it.
+from spinnet_jax.registration.free_space import (  # pylint: disable=unused-import
+    FREE_SPACE_CELL_DEG, FREE_SPACE_MAX_RANGE, SensorView, free_space_share, in_sensor_frame)
 from spinnet_jax.registration.result import Registration
 
 logger = logging.getLogger(__name__)
@@ -69,10 +72,6 @@ EDGE_PROBABILITY = 0.85
 # 25 of the 1,018 right ones, and leave-one-scene-out picks it on every scene from 4-15 %
 # (docs/registration.md, "Free space").
 FREE_SPACE_CONFLICT = 0.08
-FREE_SPACE_CELL_DEG = 1.0  # the angular cells of a sensor's view
-# Scans whose median point lies farther than this many support radii from the sensor (30 m for
-# 3DMatch's preset) are not taken to be in a sensor's frame: no free-space check for them.
-FREE_SPACE_MAX_RANGE = 100
 LINE_PROCESS_SCALE = 1.0  # the pose graph's line-process distance, in support radii
 
 
@@ -341,59 +340,6 @@ class _Tree:
     return set(edges_a) | set(edges_b)
 
 
-class SensorView:
-  """What a scan's sensor sees: the nearest surface's distance in each angular cell."""
-
-  _COLUMNS = int(round(180 / FREE_SPACE_CELL_DEG)) + 1
-
-  def __init__(self, points: np.ndarray, sensor: np.ndarray):
-    self.sensor = sensor
-    cells, distance = self._cells(points)
-    self.nearest = np.full(int(round(360 / FREE_SPACE_CELL_DEG)) * self._COLUMNS + self._COLUMNS,
-                           np.inf)
-    np.minimum.at(self.nearest, cells, distance)
-
-  def _cells(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    q = np.asarray(points, np.float64) - self.sensor
-    distance = np.linalg.norm(q, axis=1)
-    azimuth = np.degrees(np.arctan2(q[:, 0], q[:, 2])) + 180.0  # [0, 360]
-    elevation = np.degrees(np.arctan2(q[:, 1], np.hypot(q[:, 0], q[:, 2]))) + 90.0  # [0, 180]
-    cells = (np.floor(azimuth / FREE_SPACE_CELL_DEG).astype(np.int64) * self._COLUMNS +
-             np.floor(elevation / FREE_SPACE_CELL_DEG).astype(np.int64))
-    return cells, distance
-
-  def in_free_space(self, points: np.ndarray, margin: float) -> tuple[int, int]:
-    """(points more than `margin` in front of the nearest surface, points in cells with one)."""
-    cells, distance = self._cells(points)
-    nearest = self.nearest[cells]
-    seen = np.isfinite(nearest)
-    return int(np.count_nonzero(distance[seen] < nearest[seen] - margin)), int(seen.sum())
-
-
-def free_space_share(source_points: np.ndarray, target_points: np.ndarray,
-                     transform: np.ndarray, support_radius: float,
-                     source_sensor=(0.0, 0.0, 0.0), target_sensor=(0.0, 0.0, 0.0),
-                     views: Optional[tuple] = None) -> float:
-  """The larger share of either scan's points that `transform` (x_t = T x_s) puts in the other
-  scan's free space: more than support_radius / 3 in front of the nearest surface its sensor
-  sees in that direction, among the points in directions where it sees one (0 when none are).
-  `views` (each scan's `SensorView`, built once per scan by `solve`) carry their sensors, so the
-  sensor arguments are read only without them."""
-  if views is None:
-    views = (SensorView(source_points, np.asarray(source_sensor, np.float64)),
-             SensorView(target_points, np.asarray(target_sensor, np.float64)))
-  transform = np.asarray(transform, np.float64)
-  inverse = np.linalg.inv(transform)
-  margin = support_radius / 3
-  shares = []
-  for points, move, view in ((source_points, transform, views[1]),
-                             (target_points, inverse, views[0])):
-    moved = np.asarray(points, np.float64) @ move[:3, :3].T + move[:3, 3]
-    front, seen = view.in_free_space(moved, margin)
-    shares.append(front / seen if seen else 0.0)
-  return max(shares)
-
-
 def _check_probability(value) -> None:
   if isinstance(value, bool) or not (isinstance(value, numbers.Real) and 0.0 <= value <= 1.0):
     raise InputError(f"min_probability {value!r}: give a verdict probability from 0 to 1 "
@@ -426,9 +372,8 @@ def solve(names: list, registered: list, downs: dict, support_radius: float,
       points = np.asarray(downs[name], np.float64)
       # A scan whose points lie far beyond any sensor's range from its "sensor" (a georeferenced
       # tile at the origin of its coordinates) is not in a sensor's frame: no free space.
-      far = float(np.median(np.linalg.norm(points - sensor, axis=1))) > (
-          FREE_SPACE_MAX_RANGE * support_radius)
-      views[name] = None if far else SensorView(points, sensor)
+      views[name] = (SensorView(points, sensor) if in_sensor_frame(points, sensor, support_radius)
+                     else None)
     return views[name]
 
   shares: dict[int, float] = {}

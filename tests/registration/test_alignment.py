@@ -184,6 +184,9 @@ def test_register_function_aligns_a_real_3dmatch_pair(shared_dir, weights_home, 
   assert result.source_keypoints.shape == (250, 3)
   assert result.verdict.about == "this transform" and result.verdict.estimator == "sc2"
   assert "with the SC2 estimate" in result.verdict.line() and "RANSAC" not in result.verdict.line()
+  # Fragments in their cameras' frames (the sensor at the origin): the right transform puts few
+  # points in either camera's free space (reconstruct rejects edges above 0.08).
+  assert 0.0 <= result.verdict.figures["free_space_share"] < 0.08
   # Without ICP the verdict still reads the point-to-point refinement it was fitted on (the same
   # figures and probability), and says that it is about that refinement, not the estimate.
   raw = spinnet_jax.register(*clouds, keypoints="random:250", cache_dir=cache, icp=False)

@@ -49,12 +49,20 @@ def _described(points, keypoints, descriptors, offset):
 def test_register_at_a_utm_offset_matches_the_origin_run(pair, estimator):
   source, target, kp_s, kp_t, d_s, d_t, truth = pair
   runs = {}
-  for name, offset in (("origin", np.zeros(3)), ("utm", OFFSET)):
+  # Each fragment's sensor moves with it (at the origin of its own frame before the offset).
+  for name, offset, sensors in (("origin", np.zeros(3), (None, None)),
+                                ("utm", OFFSET, (OFFSET, OFFSET)), ("utm, no sensors", OFFSET,
+                                                                    (None, None))):
     runs[name] = pipeline._align(  # pylint: disable=protected-access
         _described(source, kp_s, d_s, offset), _described(target, kp_t, d_t, offset),
         preset=presets.get_preset("3dmatch"), seed=0, icp=True, ransac_iterations=50_000,
-        estimator=estimator)
+        estimator=estimator, sensors=sensors)
   origin, utm = runs["origin"], runs["utm"]
+  # With the sensors at the origin, clouds 4e6 m away cannot be in their sensors' frames: no
+  # free-space share; everything else is the same.
+  assert "free_space_share" in origin.verdict.figures
+  assert runs["utm, no sensors"].verdict.figures.keys() == (
+      origin.verdict.figures.keys() - {"free_space_share"})
   rte_origin = metrics.translation_error(origin.transform, truth)
   # The far result taken back to the origin's frame (float64: exact to ~1e-9 m at 4e6 m); in
   # the far frame itself any rotation error times the 4e6 m lever shows in the translation.
