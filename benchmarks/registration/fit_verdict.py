@@ -35,9 +35,11 @@ from __future__ import annotations
 import argparse
 import datetime
 import glob
+import gzip
 import json
 import pathlib
 import sys
+from typing import Optional
 
 import numpy as np
 
@@ -48,21 +50,57 @@ sys.path.insert(0, str(REPO))
 from spinnet_jax.registration import verdict  # noqa: E402
 
 OUT = REPO / "spinnet_jax" / "registration" / "verdict_model.json"
+FREE_SPACE = REPO / "benchmarks" / "evaluation" / "six_scenes_free_space"
+# The free-space stage re-reads registrations the first stage gives at least this; below it the
+# first stage's probability stands (those are called likely wrong whatever the share).
+FROM_PROBABILITY = 0.4
 
 
-def load_samples(patterns: list[str], labels: str = "refined") -> list[dict]:
-  """One sample per registered pair of the given rows files: its figures, run, count and label."""
+def _free_space_shares(free_space: Optional[pathlib.Path], scene: str) -> dict:
+  """{run key: ([share per committed row], the rows' fingerprint or None)} from
+  free_space_rows.py's file for the scene ({} without one)."""
+  path = None if free_space is None else free_space / f"{scene}.json.gz"
+  if path is None or not path.exists():
+    return {}
+  with gzip.open(path, "rt") as f:
+    data = json.load(f)
+  return {key: (shares, data.get("fingerprints", {}).get(key))
+          for key, shares in data["runs"].items()}
+
+
+def load_samples(patterns: list[str], labels: str = "refined",
+                 free_space: Optional[pathlib.Path] = None) -> list[dict]:
+  """One sample per registered pair of the given rows files: its figures, run, count and label
+  (and, with `free_space`, free_space_rows.py's folder, its free-space share where measured)."""
   sys.path.insert(0, str(REPO / "benchmarks" / "evaluation"))
-  import six_scenes  # pylint: disable=g-import-not-at-top
+  sys.path.insert(0, str(REPO / "benchmarks" / "registration"))
+  # pylint: disable=g-import-not-at-top
+  import free_space_rows
+  import six_scenes
   samples = []
   for pattern in patterns:
     paths = sorted(glob.glob(pattern)) or [pattern]
     for path in paths:
       if str(path).endswith(".json.gz"):
         data = six_scenes.read_rows(pathlib.Path(path))
-        runs = [(key.split("/"), six_scenes.expand(run)) for key, run in data["runs"].items()]
-        scene_rows = [((b, r, int(k)), [{**row, "scene": data["scene"]} for row in rows])
-                      for (b, r, k), rows in runs]
+        shares = _free_space_shares(free_space, data["scene"])
+        scene_rows = []
+        for key, run in data["runs"].items():
+          rows = six_scenes.expand(run)
+          run_shares = [None] * len(rows)
+          if key in shares:
+            run_shares, stamp = shares[key]
+            if len(run_shares) != len(rows) or (
+                stamp is not None and stamp != free_space_rows.fingerprint(rows)):
+              raise SystemExit(f"{free_space}/{data['scene']}.json.gz: the shares of {key} were "
+                               "measured on other rows than the committed ones; delete the file "
+                               "and rerun benchmarks/registration/free_space_rows.py for that "
+                               "scene.")
+          benchmark, run_name, count = key.split("/")
+          scene_rows.append(((benchmark, run_name, int(count)), [
+              {**row, "scene": data["scene"],
+               **({} if share is None else {verdict.FREE_SPACE_FIGURE: share})}
+              for row, share in zip(rows, run_shares)]))
       else:
         results = json.loads(pathlib.Path(path).read_text())
         protocol = results["protocol"]
@@ -80,7 +118,9 @@ def load_samples(patterns: list[str], labels: str = "refined") -> list[dict]:
                           "refined_rte": row.get("refined_rte", row["rte"]),
                           "correct": _label(row, labels, path),
                           "num_keypoints": keypoints, **row["verdict_figures"],
-                          "estimator": run.split(":")[1]})
+                          "estimator": run.split(":")[1],
+                          **({verdict.FREE_SPACE_FIGURE: row[verdict.FREE_SPACE_FIGURE]}
+                             if verdict.FREE_SPACE_FIGURE in row else {})})
   return samples
 
 
@@ -124,6 +164,53 @@ def held_out(samples, l2: float, features) -> np.ndarray:
   """Each sample's probability from a model fitted without its scene (both benchmarks)."""
   models = scene_models(samples, l2, features)
   return np.array([verdict.probability(s, models[s["scene"]]) for s in samples])
+
+
+def _has_share(sample: dict) -> bool:
+  return sample.get(verdict.FREE_SPACE_FIGURE) is not None
+
+
+def free_space_held_out(samples, l2: float, features, from_probability: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+  """Leave-one-scene-out probabilities of the first stage alone and with the free-space stage.
+
+  For each scene S, the first stage is fitted on the other scenes; the free-space stage on the
+  other scenes' registrations that carry a share, each read through a first stage fitted without
+  S and without its own scene (nested, so the stage sees first-stage log-odds of scenes their
+  model did not see, as it will in use). Registrations without a share keep the first stage's
+  probability. Returns (the first stage's log-odds, the probability with both stages), one per
+  sample."""
+  x, y = _arrays(samples, features)
+  groups = np.array([s["scene"] for s in samples])
+  if len(np.unique(groups)) < 3:
+    raise SystemExit(f"rows of {sorted(set(groups))}: the free-space stage's leave-one-scene-out "
+                     "needs three scenes (the stage of a held-out scene reads first-stage "
+                     "log-odds of models that saw neither it nor the scene they judge).")
+  shares = np.array([s[verdict.FREE_SPACE_FIGURE] if _has_share(s) else np.nan for s in samples])
+  measured = ~np.isnan(shares)
+  fit = lambda mask: {"features": list(features), **verdict.fit_logistic(  # noqa: E731
+      x[mask], y[mask], l2=l2)}
+  logit = lambda model, mask: np.array([verdict.first_stage_log_odds(s, model)  # noqa: E731
+                                        for s, m in zip(samples, mask) if m])
+  first_z, both = np.zeros(len(samples)), np.zeros(len(samples))
+  for scene in np.unique(groups):
+    own = groups == scene
+    model = fit(~own)
+    first_z[own] = logit(model, own)
+    inner_z, inner_rows = [], []
+    for other in np.unique(groups[~own & measured]):
+      rows = (groups == other) & measured
+      inner_z.append(logit(fit(~own & (groups != other)), rows))
+      inner_rows.append(np.flatnonzero(rows))
+    if not inner_rows:
+      raise SystemExit(f"no scene but {scene} has free-space shares: the stage cannot be judged "
+                       "on scenes it was not fitted on; run free_space_rows.py on another scene.")
+    inner_rows = np.concatenate(inner_rows)
+    stage = verdict.fit_free_space_stage(np.concatenate(inner_z), shares[inner_rows],
+                                         y[inner_rows], from_probability=from_probability, l2=l2)
+    both[own] = [verdict.probability(s, {**model, "free_space": stage})
+                 for s, m in zip(samples, own) if m]
+  return first_z, both
 
 
 THRESHOLDS = tuple(np.round(np.arange(0.5, 0.951, 0.05), 2))
@@ -214,7 +301,7 @@ def choose_threshold(y: np.ndarray, p: np.ndarray, precision: float) -> float:
 
 def _selected_samples(args) -> list[dict]:
   """The rows' samples at --keypoints' counts (all counts without it); exits if none."""
-  samples = load_samples(args.rows, args.labels)
+  samples = load_samples(args.rows, args.labels, getattr(args, "free_space", None))
   if args.keypoints:
     counts = {int(k) for k in args.keypoints.split(",")}
     samples = [s for s in samples if s["keypoints"] in counts]
@@ -226,6 +313,8 @@ def _selected_samples(args) -> list[dict]:
 def judge(args) -> None:
   """The tables of `report` for a stored model's probabilities on the rows."""
   model = json.loads(pathlib.Path(args.judge).read_text())
+  if "free_space" in model and args.free_space is None:
+    args.free_space = FREE_SPACE  # the model's second stage reads the shares
   samples = _selected_samples(args)
   seen = model.get("fitted_on", {})
   scenes = sorted({s["scene"] for s in samples})
@@ -264,6 +353,14 @@ def main() -> None:
                       help="a fixed threshold instead of choosing one by --precision")
   parser.add_argument("--keypoints", default=None,
                       help="only rows at these counts (comma separated)")
+  parser.add_argument("--free_space", type=pathlib.Path, nargs="?", const=FREE_SPACE,
+                      default=None, metavar="DIR",
+                      help="fit the free-space stage too, on the shares free_space_rows.py "
+                           f"wrote (default folder {FREE_SPACE.relative_to(REPO)}); registrations "
+                           "without one keep the first stage's probability")
+  parser.add_argument("--from_probability", type=float, default=FROM_PROBABILITY,
+                      help="the first-stage probability from which the free-space stage re-reads "
+                           "a registration")
   parser.add_argument("--write", action="store_true", help=f"write {OUT.relative_to(REPO)}")
   parser.add_argument("--judge", nargs="?", const=str(OUT), default=None, metavar="MODEL",
                       help="judge the rows with a stored model (default: the package's) "
@@ -287,8 +384,27 @@ def main() -> None:
   print(f"{len(samples)} registrations ({sum(s['correct'] for s in samples)} correct) of "
         f"{len(scenes)} scenes, runs {sorted({s['run'] for s in samples})}, keypoints "
         f"{sorted({s['keypoints'] for s in samples})}")
-  p = held_out(samples, args.l2, features)
   y = np.array([s["correct"] for s in samples], np.float64)
+  if args.free_space is not None:
+    measured = np.array([_has_share(s) for s in samples])
+    runs = sorted({(s["scene"], s["benchmark"], s["run"], s["keypoints"])
+                   for s, m in zip(samples, measured) if m})
+    print(f"free-space shares ({args.free_space}): {int(measured.sum())} of {len(samples)} "
+          f"registrations, {len(runs)} runs of {len({r[0] for r in runs})} scenes; the stage "
+          f"re-reads those the first stage gives at least {args.from_probability}")
+    first_z, p = free_space_held_out(samples, args.l2, features, args.from_probability)
+    first = 1.0 / (1.0 + np.exp(-np.clip(first_z, -50, 50)))
+    print("\nheld out, on the registrations with a share: the first stage alone, then with the "
+          "free-space stage, each at the threshold its own held-out precision reaches "
+          f"{args.precision} on them:\n")
+    for name, probabilities in (("first stage alone", first), ("with free space", p)):
+      chosen = choose_threshold(y[measured], probabilities[measured], args.precision)
+      print(f"{name}: likely correct from {chosen:.2f}\n")
+      print("\n".join(report([s for s, m in zip(samples, measured) if m],
+                             probabilities[measured], chosen)))
+      print()
+  else:
+    p = held_out(samples, args.l2, features)
   print("held-out precision and recall of 'likely correct' at each threshold:\n")
   print("\n".join(threshold_table(samples, p)))
   threshold = (args.threshold if args.threshold is not None else
@@ -306,7 +422,15 @@ def main() -> None:
       for mask in [np.array([s["keypoints"] == count for s in samples])]}
   x, y = _arrays(samples, features)
   labelled = "ICP-refined transform" if args.labels == "refined" else "estimate"
-  model = {"features": list(features), **verdict.fit_logistic(x, y, l2=args.l2),
+  stage = {}
+  if args.free_space is not None:
+    # The stage in use reads first-stage log-odds of scans the first stage never saw: fit it on
+    # the held-out ones.
+    measured = np.array([_has_share(s) for s in samples])
+    stage = {"free_space": verdict.fit_free_space_stage(
+        first_z[measured], np.array([s[verdict.FREE_SPACE_FIGURE] for s, m in zip(samples, measured) if m]),
+        y[measured], from_probability=args.from_probability, l2=args.l2)}
+  model = {"features": list(features), **verdict.fit_logistic(x, y, l2=args.l2), **stage,
            "likely_correct_threshold": threshold,
            "fitted_on": {
                "date": datetime.date.today().isoformat(), "samples": len(samples),
@@ -322,7 +446,11 @@ def main() -> None:
                # Leave-one-scene-out, at the stored threshold (README and docs cite these).
                "held_out": {"precision": round(overall["precision"], 3),
                             "recall": round(overall["recall"], 3), "per_count": per_count},
-               "scenes": scenes, "script": "benchmarks/registration/fit_verdict.py"}}
+               "scenes": scenes, "script": "benchmarks/registration/fit_verdict.py",
+               **({"free_space": {
+                   "samples": int(measured.sum()),
+                   "scenes": sorted({s["scene"] for s, m in zip(samples, measured) if m}),
+                   "from_probability": args.from_probability}} if stage else {})}}
   for name, w in zip(features, model["weights"]):
     print(f"  {name:>32}: {w:+.3f}")
   if args.write:

@@ -18,8 +18,9 @@ of the estimate as it is.
 
 Writes benchmarks/evaluation/six_scenes_free_space/<scene>.json.gz (a folder of its own: the
 rows' readers take every file in theirs): {"runs": {run key: [share per row, in the order of that
-run's committed rows; null for rows without a transform]}}. The
-file is rewritten after each run and runs already in it are skipped, so the script resumes where
+run's committed rows; null for rows without a transform]}, "fingerprints": {run key: the
+rows' `fingerprint`, so a reader finds shares of rows that were rewritten since}}. The file is
+rewritten after each run and runs already in it are skipped, so the script resumes where
 it stopped (ICP and the share take about 0.2 s a pair on the 2-core EPYC VM; redkitchen's runs of
 506 pairs took 150-205 s each beside a describing job, and a scene has 18 runs).
 """
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import gzip
+import hashlib
 import json
 import pathlib
 import sys
@@ -48,6 +50,14 @@ COUNTS = six_scenes.COUNTS
 
 
 OUT = REPO / "benchmarks" / "evaluation" / "six_scenes_free_space"
+
+
+def fingerprint(rows: list[dict]) -> str:
+  """What ties a run's shares to its rows: each pair's names and errors (six decimals), hashed.
+  Rows rewritten from another description give another fingerprint, so stale shares are found."""
+  key = [(r.get("source"), r.get("target"), None if r.get("rre") is None else round(r["rre"], 6),
+          None if r.get("rte") is None else round(r["rte"], 6)) for r in rows]
+  return hashlib.sha256(json.dumps(key).encode()).hexdigest()[:16]
 
 
 def output_path(out_dir: pathlib.Path, scene: str) -> pathlib.Path:
@@ -147,6 +157,8 @@ def main() -> None:
           pairs = _pairs(args, committed["runs"][key], scene, benchmark, run, count)
           start = time.time()
           data["runs"][key] = shares_of_run(pairs, args.data / scene)
+          data.setdefault("fingerprints", {})[key] = fingerprint(
+              six_scenes.expand(committed["runs"][key]))
           _write(path, data)
           print(f"{scene} {key}: {len(pairs)} rows in {time.time() - start:.0f} s", flush=True)
 

@@ -178,20 +178,80 @@ def fitted_model() -> dict:
   """The committed coefficients: {"features", "mean", "scale", "weights", "bias", "fitted_on"}."""
   path = importlib.resources.files("spinnet_jax.registration") / "verdict_model.json"
   model = json.loads(path.read_text())
-  unknown = [n for n in model["features"] if n not in FEATURE_FUNCTIONS]
+  unknown = [n for n in model["features"] if n not in FEATURE_FUNCTIONS] + [
+      n for n in model.get("free_space", {}).get("features", []) if n not in FREE_SPACE_FEATURES]
   if unknown:
     raise RuntimeError(f"verdict_model.json names features {unknown} this code does not compute; "
                        "refit with benchmarks/registration/fit_verdict.py.")
   return model
 
 
-def probability(figures: dict, model: Optional[dict] = None) -> float:
-  """The logistic model's probability for one registration's figures."""
-  model = fitted_model() if model is None else model
-  x = (feature_vector(figures, model["features"]) - np.asarray(model["mean"])) / np.asarray(
-      model["scale"])
-  z = float(x @ np.asarray(model["weights"]) + model["bias"])
+def _sigmoid(z: float) -> float:
   return float(1.0 / (1.0 + np.exp(-np.clip(z, -50, 50))))
+
+
+def _logit(x: np.ndarray, part: dict) -> float:
+  """A fitted logistic part's log-odds for raw inputs x ({"mean", "scale", "weights", "bias"})."""
+  standard = (np.asarray(x, np.float64) - np.asarray(part["mean"])) / np.asarray(part["scale"])
+  return float(standard @ np.asarray(part["weights"]) + part["bias"])
+
+
+# The free-space stage's inputs, from the first stage's log-odds and the free-space share of the
+# refined transform (`scene.free_space_share`: the larger share of either scan's points the
+# transform puts in the space the other's sensor sees through).
+FREE_SPACE_FEATURES: dict[str, Callable[[float, float], float]] = {
+    "log_odds": lambda z, share: z,
+    "free_space_share": lambda z, share: share,
+    "sqrt_free_space_share": lambda z, share: math.sqrt(max(share, 0.0)),
+}
+# The figure that carries the share (absent or None: not measured, the first stage alone).
+FREE_SPACE_FIGURE = "free_space_share"
+
+
+def free_space_vector(log_odds: float, share: float, names) -> np.ndarray:
+  return np.array([FREE_SPACE_FEATURES[n](log_odds, share) for n in names], np.float64)
+
+
+def probability(figures: dict, model: Optional[dict] = None) -> float:
+  """The model's probability for one registration's figures.
+
+  The first stage is a logistic model of `feature_vector`. A model with a "free_space" stage
+  (fitted by fit_verdict.py with --free_space) re-reads the registrations the first stage gives
+  at least the stage's "from_probability" through a second logistic model of that stage's
+  log-odds and the free-space share, where the figures carry one (FREE_SPACE_FIGURE: measured
+  where both clouds are in their sensors' frames); elsewhere the first stage's probability
+  stands.
+  """
+  model = fitted_model() if model is None else model
+  z = _logit(feature_vector(figures, model["features"]), model)
+  stage = model.get("free_space")
+  share = figures.get(FREE_SPACE_FIGURE)
+  if stage is not None and share is not None and _sigmoid(z) >= stage["from_probability"]:
+    z = _logit(free_space_vector(z, float(share), stage["features"]), stage)
+  return _sigmoid(z)
+
+
+def first_stage_log_odds(figures: dict, model: Optional[dict] = None) -> float:
+  """The first stage's log-odds (what the free-space stage reads), without the second stage."""
+  model = fitted_model() if model is None else model
+  return _logit(feature_vector(figures, model["features"]), model)
+
+
+def fit_free_space_stage(log_odds: np.ndarray, shares: np.ndarray, labels: np.ndarray, *,
+                         from_probability: float, l2: float = 1.0,
+                         features=tuple(FREE_SPACE_FEATURES)) -> dict:
+  """The free-space stage fitted on registrations whose first stage gave at least
+  `from_probability` (log_odds: the first stage's, from models that did not see them; shares:
+  each registration's free-space share). Returns the model's "free_space" entry."""
+  log_odds, shares = np.asarray(log_odds, np.float64), np.asarray(shares, np.float64)
+  chosen = 1.0 / (1.0 + np.exp(-np.clip(log_odds, -50, 50))) >= from_probability
+  if not chosen.any():
+    raise ValueError(f"no registration at or above probability {from_probability} to fit the "
+                     "free-space stage on")
+  x = np.stack([free_space_vector(z, s, features) for z, s in zip(log_odds[chosen],
+                                                                     shares[chosen])])
+  return {"features": list(features), "from_probability": float(from_probability),
+          **fit_logistic(x, np.asarray(labels, np.float64)[chosen], l2=l2)}
 
 
 def likely_correct_threshold(model: Optional[dict] = None) -> float:
@@ -248,18 +308,23 @@ def fit_logistic(features: np.ndarray, labels: np.ndarray, *, l2: float = 1.0,
 
 def judge_in_frame(frame: CentredFrame, matches: np.ndarray, estimate: np.ndarray,
                    refined: np.ndarray, preset, *, search: Optional[dict] = None,
-                   estimator: str = "", about: str = ABOUT_RETURNED) -> Verdict:
+                   estimator: str = "", about: str = ABOUT_RETURNED,
+                   free_space_share: Optional[float] = None) -> Verdict:
   """The verdict on a registration between the frame's centred clouds (transforms centred).
 
   The one place the figures are measured at the preset's scale (voxel = support radius / 12,
   keypoint inliers within support radius / 6), for `register` and the evaluation alike.
   `refined` must be the point-to-point refinement of `estimate` (`refinement.refine_in_frame`),
-  what the model was fitted on; `search` the estimator's, its runner-up in the frame too.
+  what the model was fitted on; `search` the estimator's, its runner-up in the frame too;
+  `free_space_share` that of `refined` (`free_space.free_space_share`), where measured: a figure
+  (FREE_SPACE_FIGURE) that a model with a free-space stage reads.
   """
   figures = measure(frame.source_down, frame.target_down, frame.source_keypoints,
                     frame.target_keypoints, matches, estimate, refined,
                     voxel=preset.support_radius / 12, inlier_distance=preset.support_radius / 6,
                     search=search)
+  if free_space_share is not None:
+    figures[FREE_SPACE_FIGURE] = float(free_space_share)
   return judge(figures, preset, estimator=estimator, about=about)
 
 

@@ -93,7 +93,10 @@ def test_rows_that_keep_the_estimate_need_no_results_and_give_the_same_shares(
   monkeypatch.setattr(sys, "argv", ["free_space_rows.py", "--rows_dir", str(rows), "--data",
                                     str(data), "--out_dir", str(tmp_path / "from_rows")])
   script.main()
-  from_rows = script.read(script.output_path(tmp_path / "from_rows", scene))["runs"][key]
+  written = script.read(script.output_path(tmp_path / "from_rows", scene))
+  from_rows = written["runs"][key]
+  # The shares name the rows they were measured on (fit_verdict.py refuses stale ones).
+  assert written["fingerprints"][key] == script.fingerprint(expanded)
   # ... and from full results, as before the rows kept the estimate.
   results = tmp_path / "results" / scene
   results.mkdir(parents=True)
