@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from spinnet_jax.descriptor import model as model_lib
+from spinnet_jax.descriptor import initialisation
 from spinnet_jax.descriptor import network as network_lib
 from spinnet_jax.descriptor.presets import Preset, get_preset
 
@@ -37,7 +38,7 @@ def small_preset(base: str = "3dmatch", **changes) -> Preset:
 
 
 def random_model(preset: Preset, seed: int = 0) -> model_lib.SpinNetModel:
-  network = network_lib.random_spinnet(seed)
+  network = initialisation.random_spinnet(seed)
   # Fresh BatchNorm statistics (variance 1) leave a random network nearly blind to centimetre
   # offsets; the released weights scale them up ~45x in the point layer. Do the same here so that
   # the tests' random networks are sensitive to their input.

@@ -64,7 +64,8 @@ def _network(download: bool = False):
   try:
     return spinnet_jax.load_pretrained("3dmatch", download=download).network
   except Exception:  # pylint: disable=broad-except
-    network = spinnet_jax.descriptor.network.random_spinnet(0)
+    from spinnet_jax.descriptor import initialisation  # pylint: disable=g-import-not-at-top
+    network = initialisation.random_spinnet(0)
     network.eval()
     return network
 

@@ -28,6 +28,7 @@ from flax import nnx
 from jax.sharding import NamedSharding, PartitionSpec
 
 from spinnet_jax.descriptor import checkpoints
+from spinnet_jax.descriptor import initialisation
 from spinnet_jax.descriptor import network as network_lib
 from spinnet_jax.descriptor import presets
 from spinnet_jax.descriptor import spatial_transformer
@@ -45,7 +46,7 @@ METRICS_FILE = "metrics.jsonl"
 
 def initial_network(config: ml_collections.ConfigDict) -> network_lib.SpinNet:
   """A random SpinNet (seeded), or the weights named by `config.init_from`."""
-  network = network_lib.random_spinnet(config.seed)
+  network = initialisation.random_spinnet(config.seed)
   if config.init_from:
     from spinnet_jax.descriptor import model as model_lib  # pylint: disable=g-import-not-at-top
     model = model_lib.load_pretrained(config.init_from)

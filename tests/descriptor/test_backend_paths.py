@@ -19,6 +19,7 @@ from flax import nnx
 
 from helpers import random_model, small_preset, surface_cloud
 from spinnet_jax.descriptor import ball_query
+from spinnet_jax.descriptor import initialisation
 from spinnet_jax.descriptor import network as network_lib
 from spinnet_jax.descriptor import spatial_transformer as st
 from spinnet_jax.descriptor import voxel_query
@@ -178,7 +179,7 @@ def _ynn_fused_bodies(hlo: str) -> list[str]:
 def test_network_convolutions_stay_out_of_ynnpack_under_default_options():
   # A user's own jax.jit compiles our network with XLA's default options, where YNNPACK fusions
   # are on and ran these convolutions 3-5x slower than XLA's own (network.py `_convolve`).
-  network = network_lib.random_spinnet(0)
+  network = initialisation.random_spinnet(0)
   network.eval()
   graphdef, state = nnx.split(network)
   planes = [jax.ShapeDtypeStruct((1, 9, 40, 80, 30), jnp.float32)] * 3

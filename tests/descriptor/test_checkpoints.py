@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from spinnet_jax.descriptor import checkpoints
+from spinnet_jax.descriptor import initialisation
 from spinnet_jax.descriptor import model as model_lib
 from spinnet_jax.descriptor import network as network_lib
 from spinnet_jax.descriptor import presets
@@ -16,7 +17,7 @@ from spinnet_jax.descriptor import presets
 
 def _perturbed_model(seed: int) -> model_lib.SpinNetModel:
   """A model whose params and running statistics differ from a fresh SpinNet(rngs=Rngs(0))."""
-  network = network_lib.random_spinnet(seed)
+  network = initialisation.random_spinnet(seed)
   variables = checkpoints.network_variables(network)
   rng = np.random.default_rng(seed)
   variables["batch_stats"] = jax.tree.map(
@@ -35,7 +36,7 @@ def test_save_restore_model_round_trip(tmp_path):
   assert restored.preset == model.preset
   chex.assert_trees_all_equal(checkpoints.network_variables(restored.network),
                               checkpoints.network_variables(model.network))
-  fresh = checkpoints.network_variables(network_lib.random_spinnet(0))
+  fresh = checkpoints.network_variables(initialisation.random_spinnet(0))
   # The round trip must carry real values, not a freshly initialised network.
   assert not np.allclose(jax.tree.leaves(fresh["batch_stats"])[0],
                          jax.tree.leaves(checkpoints.network_variables(
@@ -106,7 +107,7 @@ def test_training_state_round_trip_and_missing_step(tmp_path):
                  train_state=train_state, preset=model.preset, source="test",
                  data_position={"epoch": 1, "batch": 4}, config={"lr": 1e-3},
                  manifest={"scenes": ["a"]})
-    target_vars = checkpoints.network_variables(network_lib.random_spinnet(5))
+    target_vars = checkpoints.network_variables(initialisation.random_spinnet(5))
     target_state = jax.tree.map(np.zeros_like, train_state)
     restored = manager.restore(7, network_vars=target_vars, train_state=target_state)
     chex.assert_trees_all_equal(restored["train_state"], train_state)

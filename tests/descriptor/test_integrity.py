@@ -18,6 +18,7 @@ import pytest
 
 import fault_injection as faults
 from spinnet_jax.descriptor import checkpoints
+from spinnet_jax.descriptor import initialisation
 from spinnet_jax.descriptor import model as model_lib
 from spinnet_jax.descriptor import network as network_lib
 from spinnet_jax.training import resume
@@ -49,7 +50,7 @@ def _copy(workdir: pathlib.Path, tmp_path: pathlib.Path) -> pathlib.Path:
 
 def _targets():
   network_vars = jax.tree.map(np.asarray, checkpoints.network_variables(
-      network_lib.random_spinnet(5)))
+      initialisation.random_spinnet(5)))
   return dict(network_vars=network_vars, train_state={"step": np.zeros_like(np.int64(0))})
 
 

@@ -101,9 +101,9 @@ def test_training_mode_batch_statistics_match_the_released_running_averages(weig
 
 def test_random_spinnet_is_the_eagerly_built_network_to_the_bit():
   from flax import nnx  # pylint: disable=g-import-not-at-top
-  network_lib = spinnet_jax.descriptor.network
+  from spinnet_jax.descriptor import initialisation, network as network_lib  # pylint: disable=g-import-not-at-top
   for seed in (0, 7):
-    fast, eager = network_lib.random_spinnet(seed), network_lib.SpinNet(rngs=nnx.Rngs(seed))
+    fast, eager = initialisation.random_spinnet(seed), network_lib.SpinNet(rngs=nnx.Rngs(seed))
     assert nnx.graphdef(fast) == nnx.graphdef(eager)
     chex.assert_trees_all_equal(nnx.to_pure_dict(nnx.state(fast)),
                                 nnx.to_pure_dict(nnx.state(eager)))
@@ -112,7 +112,8 @@ def test_random_spinnet_is_the_eagerly_built_network_to_the_bit():
 
 
 def test_batch_norm_variance_is_stable_for_channels_with_a_large_mean():
-  network = spinnet_jax.descriptor.network.random_spinnet(0)
+  from spinnet_jax.descriptor import initialisation  # pylint: disable=g-import-not-at-top
+  network = initialisation.random_spinnet(0)
   network.train()
   x = 1000.0 + 0.01 * jax.random.normal(jax.random.key(0), (4096, 16))
   y = np.asarray(network.point_norm(x))

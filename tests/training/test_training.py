@@ -511,8 +511,8 @@ def test_kitti_layout_batches_rotate_about_z_only(tmp_path):
 
 
 def test_init_from_a_saved_model_copies_its_weights(tmp_path):
-  from spinnet_jax.descriptor import network  # pylint: disable=g-import-not-at-top
-  source = network.random_spinnet(42)
+  from spinnet_jax.descriptor import initialisation  # pylint: disable=g-import-not-at-top
+  source = initialisation.random_spinnet(42)
   source.eval()
   path = checkpoints.save_model(model_lib.SpinNetModel(source, TINY_PRESET, "test"),
                                 tmp_path / "weights")
