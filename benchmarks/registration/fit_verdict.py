@@ -97,6 +97,7 @@ def load_samples(patterns: list[str], labels: str = "refined",
                                "and rerun benchmarks/registration/free_space_rows.py for that "
                                "scene.")
           benchmark, run_name, count = key.split("/")
+          # Rows written since the runner measures the share carry their own (in the figures).
           scene_rows.append(((benchmark, run_name, int(count)), [
               {**row, "scene": data["scene"],
                **({} if share is None else {verdict.FREE_SPACE_FIGURE: share})}
@@ -117,10 +118,10 @@ def load_samples(patterns: list[str], labels: str = "refined",
                           "refined_rre": row.get("refined_rre", row["rre"]),
                           "refined_rte": row.get("refined_rte", row["rte"]),
                           "correct": _label(row, labels, path),
-                          "num_keypoints": keypoints, **row["verdict_figures"],
                           "estimator": run.split(":")[1],
                           **({verdict.FREE_SPACE_FIGURE: row[verdict.FREE_SPACE_FIGURE]}
-                             if verdict.FREE_SPACE_FIGURE in row else {})})
+                             if verdict.FREE_SPACE_FIGURE in row else {}),
+                          "num_keypoints": keypoints, **row["verdict_figures"]})
   return samples
 
 
@@ -427,9 +428,10 @@ def main() -> None:
     # The stage in use reads first-stage log-odds of scans the first stage never saw: fit it on
     # the held-out ones.
     measured = np.array([_has_share(s) for s in samples])
+    shares = np.array([s[verdict.FREE_SPACE_FIGURE] for s, m in zip(samples, measured) if m])
     stage = {"free_space": verdict.fit_free_space_stage(
-        first_z[measured], np.array([s[verdict.FREE_SPACE_FIGURE] for s, m in zip(samples, measured) if m]),
-        y[measured], from_probability=args.from_probability, l2=args.l2)}
+        first_z[measured], shares, y[measured], from_probability=args.from_probability,
+        l2=args.l2)}
   model = {"features": list(features), **verdict.fit_logistic(x, y, l2=args.l2), **stage,
            "likely_correct_threshold": threshold,
            "fitted_on": {

@@ -22,7 +22,7 @@ from typing import Optional
 
 import numpy as np
 
-from spinnet_jax.registration import alignment, estimation, metrics, refinement
+from spinnet_jax.registration import alignment, estimation, free_space, metrics, refinement
 from spinnet_jax.registration import frame as frame_lib, verdict as verdict_lib
 from spinnet_jax.registration.result import Registration
 from spinnet_jax.datasets.base import RegistrationDataset, fragment_seed
@@ -189,8 +189,12 @@ def _evaluate_prefix(pair, src_kp, src_desc, tgt_kp, tgt_desc, truth, moved, pro
                                                 row["rre"] < protocol.max_rre and not failure))
     if clouds is not None and preset is not None and not failure:
       refined = refinement.refine_in_frame(frame, found.transform, preset)
-      judged = verdict_lib.judge_in_frame(frame, matches, found.transform, refined, preset,
-                                          search=found.search, estimator=protocol.estimator)
+      # The free-space share with each fragment's sensor at its origin, as `register` measures
+      # it by default (3DMatch's fragments are in their first camera's frame).
+      judged = verdict_lib.judge_in_frame(
+          frame, matches, found.transform, refined, preset, search=found.search,
+          estimator=protocol.estimator, free_space_share=free_space.share_in_frame(
+              frame, refined, (None, None), preset.support_radius))
       # The errors of the transform the verdict is about (ICP-refined, as `register` returns
       # it), in the pair's direction like the estimate's.
       refined = frame.to_user(refined)

@@ -81,3 +81,17 @@ def free_space_share(source_points: np.ndarray, target_points: np.ndarray,
     front, seen = view.in_free_space(moved, margin)
     shares.append(front / seen if seen else 0.0)
   return max(shares)
+
+
+def share_in_frame(frame, transform: np.ndarray, sensors, support_radius: float
+                   ) -> Optional[float]:
+  """`free_space_share` of a transform between a `frame.CentredFrame`'s centred clouds, each
+  sensor given in its cloud's own frame (None: the origin); None where a cloud cannot be in its
+  sensor's frame (`in_sensor_frame`)."""
+  centred = [np.zeros(3) - centre if sensor is None else np.asarray(sensor, np.float64) - centre
+             for sensor, centre in zip(sensors, (frame.source_centre, frame.target_centre))]
+  if not all(in_sensor_frame(points, sensor, support_radius)
+             for points, sensor in zip((frame.source_down, frame.target_down), centred)):
+    return None
+  return free_space_share(frame.source_down, frame.target_down, transform, support_radius,
+                          *centred)

@@ -45,19 +45,6 @@ def _icp_method(icp) -> Optional[str]:
   return icp
 
 
-def _free_space_share(frame: frame_lib.CentredFrame, transform: np.ndarray, sensors,
-                      support_radius: float) -> Optional[float]:
-  """The free-space share of a transform between the frame's centred clouds, each sensor given in
-  its cloud's own frame (None: the origin); None where a cloud cannot be in its sensor's frame."""
-  centred = [np.zeros(3) - centre if sensor is None else np.asarray(sensor, np.float64) - centre
-             for sensor, centre in zip(sensors, (frame.source_centre, frame.target_centre))]
-  if not all(free_space.in_sensor_frame(points, sensor, support_radius)
-             for points, sensor in zip((frame.source_down, frame.target_down), centred)):
-    return None
-  return free_space.free_space_share(frame.source_down, frame.target_down, transform,
-                                     support_radius, *centred)
-
-
 def _align(source: DescribedCloud, target: DescribedCloud, *, preset, seed: int, icp,
            ransac_iterations: int, estimator: str = "sc2", sensors=(None, None)) -> Registration:
   """Matches two described clouds, estimates the transform, refines it by ICP, and judges it.
@@ -103,7 +90,7 @@ def _align(source: DescribedCloud, target: DescribedCloud, *, preset, seed: int,
            + ("unrefined estimate" if method is None else "point-to-plane refinement"))
   judged = verdict_lib.judge_in_frame(
       frame, matches, estimate, fitted_on, preset, search=found.search, estimator=estimator,
-      about=about, free_space_share=_free_space_share(frame, fitted_on, sensors, radius))
+      about=about, free_space_share=free_space.share_in_frame(frame, fitted_on, sensors, radius))
   figures = judged.figures
   timings["verdict"] = time.perf_counter() - start
   logger.info("%d mutual matches; %s: %.3f of the keypoints fit.", len(matches), estimator,

@@ -101,7 +101,8 @@ def test_training_mode_batch_statistics_match_the_released_running_averages(weig
 
 def test_random_spinnet_is_the_eagerly_built_network_to_the_bit():
   from flax import nnx  # pylint: disable=g-import-not-at-top
-  from spinnet_jax.descriptor import initialisation, network as network_lib  # pylint: disable=g-import-not-at-top
+  # pylint: disable-next=g-import-not-at-top
+  from spinnet_jax.descriptor import initialisation, network as network_lib
   for seed in (0, 7):
     fast, eager = initialisation.random_spinnet(seed), network_lib.SpinNet(rngs=nnx.Rngs(seed))
     assert nnx.graphdef(fast) == nnx.graphdef(eager)

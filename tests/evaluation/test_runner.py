@@ -108,6 +108,8 @@ def test_fmr_ir_rr_match_the_hand_computation(tmp_path):
   assert row["verdict_likely_correct"] == (
       row["verdict_probability"] >= verdict.likely_correct_threshold())
   assert row["verdict_figures"]["num_matches"] == row["num_matches"]
+  # The free-space share, with each fragment's sensor at its origin as register measures it.
+  assert 0.0 <= row["verdict_figures"]["free_space_share"] <= 1.0
   # The probability is the committed model's on exactly these figures.
   assert row["verdict_probability"] == pytest.approx(
       verdict.judge(row["verdict_figures"], "3dmatch").probability, abs=1e-12)
