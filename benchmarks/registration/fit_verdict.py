@@ -97,11 +97,12 @@ def load_samples(patterns: list[str], labels: str = "refined",
                                "and rerun benchmarks/registration/free_space_rows.py for that "
                                "scene.")
           benchmark, run_name, count = key.split("/")
-          # Rows written since the runner measures the share carry their own (in the figures).
-          scene_rows.append(((benchmark, run_name, int(count)), [
-              {**row, "scene": data["scene"],
-               **({} if share is None else {verdict.FREE_SPACE_FIGURE: share})}
-              for row, share in zip(rows, run_shares)]))
+          for row, share in zip(rows, run_shares):
+            row["scene"] = data["scene"]
+            if share is not None and "verdict_figures" in row:
+              # Rows written since the runner measures the share carry their own: it stands.
+              row["verdict_figures"] = {verdict.FREE_SPACE_FIGURE: share, **row["verdict_figures"]}
+          scene_rows.append(((benchmark, run_name, int(count)), rows))
       else:
         results = json.loads(pathlib.Path(path).read_text())
         protocol = results["protocol"]
@@ -119,8 +120,6 @@ def load_samples(patterns: list[str], labels: str = "refined",
                           "refined_rte": row.get("refined_rte", row["rte"]),
                           "correct": _label(row, labels, path),
                           "estimator": run.split(":")[1],
-                          **({verdict.FREE_SPACE_FIGURE: row[verdict.FREE_SPACE_FIGURE]}
-                             if verdict.FREE_SPACE_FIGURE in row else {}),
                           "num_keypoints": keypoints, **row["verdict_figures"]})
   return samples
 
@@ -386,8 +385,8 @@ def main() -> None:
         f"{len(scenes)} scenes, runs {sorted({s['run'] for s in samples})}, keypoints "
         f"{sorted({s['keypoints'] for s in samples})}")
   y = np.array([s["correct"] for s in samples], np.float64)
+  measured = np.array([_has_share(s) for s in samples])
   if args.free_space is not None:
-    measured = np.array([_has_share(s) for s in samples])
     runs = sorted({(s["scene"], s["benchmark"], s["run"], s["keypoints"])
                    for s, m in zip(samples, measured) if m})
     print(f"free-space shares ({args.free_space}): {int(measured.sum())} of {len(samples)} "
@@ -427,7 +426,6 @@ def main() -> None:
   if args.free_space is not None:
     # The stage in use reads first-stage log-odds of scans the first stage never saw: fit it on
     # the held-out ones.
-    measured = np.array([_has_share(s) for s in samples])
     shares = np.array([s[verdict.FREE_SPACE_FIGURE] for s, m in zip(samples, measured) if m])
     stage = {"free_space": verdict.fit_free_space_stage(
         first_z[measured], shares, y[measured], from_probability=args.from_probability,

@@ -156,10 +156,10 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
   _icp_method(icp)
   estimation.check_estimator(estimator)
   source, target = np.asarray(source), np.asarray(target)
+  sensor_source, sensor_target = clouds_lib.sensors(sensor)
   if descriptors is None and clouds_lib.keypoint_order(
       DEFAULT_KEYPOINTS if keypoints is None else keypoints) is not None:
     # A sampling spec (adaptive ones included): the clouds' own keypoints, as register_many draws.
-    sensor_source, sensor_target = clouds_lib.sensors(sensor)
     pair = CloudSet({"source": source, "target": target}, model=model, keypoints=keypoints,
                     sensors={"source": sensor_source, "target": sensor_target}, seed=seed,
                     preset=preset, batch_size=batch_size, precision=precision,
@@ -179,12 +179,11 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
     keypoints = DEFAULT_KEYPOINTS if keypoints is None else keypoints
     kp_source, kp_target = clouds_lib.keypoint_pair(keypoints, source, target, seed)
     order = clouds_lib.keypoint_order(keypoints)
-    sensor_source, sensor_target = clouds_lib.sensors(sensor)
     described = [describer(source, kp_source, cloud_seed(seed, source), sensor_source, order),
                  describer(target, kp_target, cloud_seed(seed, target), sensor_target, order)]
   result = _align(*described, preset=describer.preset, seed=seed, icp=icp,
                   ransac_iterations=ransac_iterations, estimator=estimator,
-                  sensors=clouds_lib.sensors(sensor))
+                  sensors=(sensor_source, sensor_target))
   result.timings.update(describe_source=described[0].seconds,
                         describe_target=described[1].seconds)
   return result

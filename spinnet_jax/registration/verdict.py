@@ -186,8 +186,8 @@ def fitted_model() -> dict:
   return model
 
 
-def _sigmoid(z: float) -> float:
-  return float(1.0 / (1.0 + np.exp(-np.clip(z, -50, 50))))
+def _sigmoid(z):
+  return 1.0 / (1.0 + np.exp(-np.clip(z, -50, 50)))
 
 
 def _logit(x: np.ndarray, part: dict) -> float:
@@ -197,7 +197,7 @@ def _logit(x: np.ndarray, part: dict) -> float:
 
 
 # The free-space stage's inputs, from the first stage's log-odds and the free-space share of the
-# refined transform (`scene.free_space_share`: the larger share of either scan's points the
+# refined transform (`free_space.free_space_share`: the larger share of either scan's points the
 # transform puts in the space the other's sensor sees through).
 FREE_SPACE_FEATURES: dict[str, Callable[[float, float], float]] = {
     "log_odds": lambda z, share: z,
@@ -223,12 +223,12 @@ def probability(figures: dict, model: Optional[dict] = None) -> float:
   stands.
   """
   model = fitted_model() if model is None else model
-  z = _logit(feature_vector(figures, model["features"]), model)
+  z = first_stage_log_odds(figures, model)
   stage = model.get("free_space")
   share = figures.get(FREE_SPACE_FIGURE)
   if stage is not None and share is not None and _sigmoid(z) >= stage["from_probability"]:
     z = _logit(free_space_vector(z, float(share), stage["features"]), stage)
-  return _sigmoid(z)
+  return float(_sigmoid(z))
 
 
 def first_stage_log_odds(figures: dict, model: Optional[dict] = None) -> float:
@@ -244,7 +244,7 @@ def fit_free_space_stage(log_odds: np.ndarray, shares: np.ndarray, labels: np.nd
   `from_probability` (log_odds: the first stage's, from models that did not see them; shares:
   each registration's free-space share). Returns the model's "free_space" entry."""
   log_odds, shares = np.asarray(log_odds, np.float64), np.asarray(shares, np.float64)
-  chosen = 1.0 / (1.0 + np.exp(-np.clip(log_odds, -50, 50))) >= from_probability
+  chosen = _sigmoid(log_odds) >= from_probability
   if not chosen.any():
     raise ValueError(f"no registration at or above probability {from_probability} to fit the "
                      "free-space stage on")
