@@ -102,16 +102,21 @@ def make_gradient_fn(graphdef, preset: presets.Preset, loss_config,
   return gradients
 
 
-def make_train_step(graphdef, preset: presets.Preset, optimizer: optax.GradientTransformation,
-                    schedule: Callable, loss_config, mesh: jax.sharding.Mesh | None = None
-                    ) -> Callable[[State, dict], tuple[State, dict]]:
-  """The pure train step `(state, batch) -> (state, metrics)`; `graphdef` in train mode.
+def make_train_step(graphdef, preset: presets.Preset, optim_config: ml_collections.ConfigDict,
+                    loss_config, mesh: jax.sharding.Mesh | None = None
+                    ) -> Callable[[State, dict, dict], tuple[State, dict]]:
+  """The pure train step `(state, batch, schedule) -> (state, metrics)`; `graphdef` in train mode.
 
-  `mesh`: the one-axis ('data') mesh the batch is sharded over, if any (see `_volumes`).
+  `schedule`: `optim.schedule_inputs` (the learning rate, its decay and the epoch length), an
+  input rather than a constant, so one compiled step serves every rate and epoch length.
+  `optim_config`'s Adam settings and schedule kind are part of the program. `mesh`: the one-axis
+  ('data') mesh the batch is sharded over, if any (see `_volumes`).
   """
   gradients = make_gradient_fn(graphdef, preset, loss_config, mesh)
 
-  def train_step(state: State, batch: dict) -> tuple[State, dict]:
+  def train_step(state: State, batch: dict, schedule_inputs: dict) -> tuple[State, dict]:
+    schedule = optim.schedule_from_inputs(optim_config.schedule, schedule_inputs)
+    optimizer = optim.make_optimizer(optim_config, schedule=schedule)
     loss, metrics, batch_stats, grads = gradients(state["params"], state["batch_stats"], batch)
     updates, opt_state = optimizer.update(grads, state["opt_state"], state["params"])
     params = optax.apply_updates(state["params"], updates)
@@ -136,6 +141,20 @@ def make_eval_step(graphdef, preset: presets.Preset, loss_config,
     return dict(metrics, loss=loss)
 
   return eval_step
+
+
+class _BoundStep:
+  """The jitted train step with this run's schedule inputs bound: `(state, batch)`."""
+
+  def __init__(self, jitted: Callable, schedule_inputs: dict):
+    self._jitted = jitted
+    self.schedule_inputs = schedule_inputs
+
+  def __call__(self, state: State, batch: dict) -> tuple[State, dict]:
+    return self._jitted(state, batch, self.schedule_inputs)
+
+  def lower(self, state: State, batch: dict) -> jax.stages.Lowered:
+    return self._jitted.lower(state, batch, self.schedule_inputs)
 
 
 class Trainer:
@@ -164,18 +183,18 @@ class Trainer:
       logger.info("BatchNorm statistics are frozen (config.freeze_batch_stats).")
     variables = checkpoints.network_variables(network)
     self.schedule = optim.learning_rate_schedule(config.optim, steps_per_epoch)
-    optimizer = optim.make_optimizer(config.optim, steps_per_epoch)
+    optimizer = optim.make_optimizer(config.optim, schedule=self.schedule)
     state = dict(params=variables["params"], batch_stats=variables["batch_stats"],
                  opt_state=optimizer.init(variables["params"]), step=jnp.zeros((), jnp.int32))
     # Copies: the step donates its input buffers, which may otherwise be shared with the module
     # (or with a cached pretrained model that `init_from` copied from).
     self.state = jax.device_put(jax.tree.map(lambda x: jnp.array(x, copy=True), state),
                                 self.replicated)
-    self.train_step = jax.jit(
-        make_train_step(train_graphdef, self.preset, optimizer, self.schedule, config.loss,
-                        self.mesh),
-        in_shardings=(self.replicated, self.sharded),
-        out_shardings=(self.replicated, self.replicated), donate_argnums=(0,))
+    self.train_step = _BoundStep(jax.jit(
+        make_train_step(train_graphdef, self.preset, config.optim, config.loss, self.mesh),
+        in_shardings=(self.replicated, self.sharded, self.replicated),
+        out_shardings=(self.replicated, self.replicated), donate_argnums=(0,)),
+        jax.device_put(optim.schedule_inputs(config.optim, steps_per_epoch), self.replicated))
     # The gradient the train step takes, without the update
     # (benchmarks/training/train_step_parity.py).
     self.gradients = jax.jit(make_gradient_fn(train_graphdef, self.preset, config.loss, self.mesh),

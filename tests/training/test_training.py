@@ -545,6 +545,31 @@ def test_freeze_batch_stats_keeps_the_running_averages(dataset_root, tmp_path, f
   assert not any(params_equal)
 
 
+def test_learning_rate_and_epoch_length_are_inputs_of_one_compiled_step(dataset_root, tmp_path):
+  """Another rate, decay or epoch length runs the same program (the schedule's numbers are inputs
+  of the train step, not constants in it), and the step applies the rate it is given."""
+  rng = np.random.default_rng(0)
+  offsets = lambda: (rng.normal(size=(4, 64, 3)) * 0.12).astype(np.float32)
+  batch = dict(anchor_offsets=offsets(), positive_offsets=offsets(),
+               anchor_keypoints=rng.normal(size=(4, 3)).astype(np.float32) + [0, 0, 2],
+               positive_keypoints=rng.normal(size=(4, 3)).astype(np.float32) + [0, 0, 2])
+  texts, moved = [], []
+  for rate, decay, steps_per_epoch in ((1e-3, 0.5, 6), (0.1, 0.25, 10)):
+    config = tiny_config(dataset_root, tmp_path / "cache", **{"optim.learning_rate": rate,
+                                                              "optim.decay_factor": decay})
+    trainer = loop.Trainer(config, steps_per_epoch=steps_per_epoch, devices=jax.devices()[:1])
+    device_batch = trainer.device_batch(batch)
+    texts.append(trainer.train_step.lower(trainer.state, device_batch).as_text())
+    before = jax.device_get(trainer.state["params"])
+    state, metrics = trainer.train_step(trainer.state, device_batch)
+    assert float(metrics["learning_rate"]) == np.float32(rate)
+    # Adam's first step moves every weight of nonzero gradient by about the rate (m / sqrt(v)).
+    moved.append(max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(
+        jax.tree.leaves(before), jax.tree.leaves(jax.device_get(state["params"])))))
+  assert texts[0] == texts[1], "the schedule's numbers were compiled into the train step"
+  np.testing.assert_allclose(moved, [1e-3, 0.1], rtol=0.05)
+
+
 def _published_config(name: str) -> ml_collections.ConfigDict:
   """configs/<name>.py, loaded as train.py loads it."""
   from helpers import load_file  # pylint: disable=g-import-not-at-top
