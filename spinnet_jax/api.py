@@ -125,9 +125,8 @@ def describe(points: np.ndarray | jax.Array, keypoints: np.ndarray | jax.Array, 
   # The neighbour search runs in float32 around a local origin, so that large absolute coordinates
   # do not cost precision; the patches themselves are centred in float64 below.
   origin = np.round(cloud64.mean(axis=0)) if np.abs(cloud64).max() > 1e4 else np.zeros(3)
-  cloud32 = jnp.asarray((cloud64 - origin).astype(np.float32))
-  order = np.asarray(patches_lib.scan_order(
-      cloud.shape[0], preset, jax.random.key(seed) if key is None else key))
+  cloud32 = (cloud64 - origin).astype(np.float32)
+  order = batching.scan_order(cloud.shape[0], jax.random.key(seed) if key is None else key)
   indices, counts = batching.neighbours(cloud32, order, (queries64 - origin).astype(np.float32),
                                         preset)
   # Every keypoint's count is known before the network runs: the warnings cover all of them and

@@ -1,15 +1,19 @@
 """Fixed-shape batches for the eager `describe` path: each compiled program serves many calls.
 
-The neighbour search runs on clouds padded to a few row counts (`cloud_rows`) and on chunks of
-`_SEARCH_CHUNK` keypoints; the network runs on batches of `network_batch` patches, the last one
-padded. So a program is compiled once per shape bucket, never per call (docs/speed.md).
+The scan order and the neighbour search run on clouds padded to a few row counts (`cloud_rows`),
+the search on chunks of `_SEARCH_CHUNK` keypoints; the network runs on batches of `network_batch`
+patches, the last one padded. The steps between them (the gather into scan order, the padding) are
+numpy. So a program is compiled once per shape bucket, never per cloud size or call
+(docs/speed.md).
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from spinnet_jax.descriptor import compilation
@@ -84,6 +88,24 @@ def run_network(model: model_lib.SpinNetModel, offsets_of: Callable[[int, int], 
   return out
 
 
+_ORDERS: dict[int, compilation.Program] = {}
+
+
+def scan_order(num_points: int, key: jax.Array) -> np.ndarray:
+  """`patches.scan_order(num_points, ..., key)`, from one program per cloud bucket.
+
+  `jax.random.permutation(key, N)` called eagerly compiles its sort for each N (0.3-0.7 s on the
+  2-core EPYC VM), so every cloud of a new size paid for it. `patches.padded_scan_order` over the
+  bucket's `cloud_rows(N)` rows gives the same permutation in its first N entries, with N an
+  input (tests/package/test_describe_traced.py, tests/package/test_api.py).
+  """
+  rows = cloud_rows(num_points)
+  if rows not in _ORDERS:
+    _ORDERS[rows] = compilation.Program(
+        functools.partial(patches_lib.padded_scan_order, rows), f"the scan order ({rows} rows)")
+  return np.asarray(_ORDERS[rows](jnp.asarray(num_points, jnp.int32), key))[:num_points]
+
+
 _SEARCHES: dict = {}
 
 
@@ -96,11 +118,16 @@ def neighbour_search(preset: Preset) -> compilation.Program:
   return _SEARCHES[preset]
 
 
-def neighbours(cloud32: jax.Array, order: np.ndarray, local: np.ndarray, preset: Preset
+def neighbours(cloud32: np.ndarray, order: np.ndarray, local: np.ndarray, preset: Preset
                 ) -> tuple[np.ndarray, np.ndarray]:
-  """Cloud row indices (K, n) of every keypoint's patch (-1: the keypoint) and counts (K,)."""
+  """Cloud row indices (K, n) of every keypoint's patch (-1: the keypoint) and counts (K,).
+
+  `cloud32` (N, 3) float32 and `order` (N,) are numpy: gathering and padding them on the host
+  compiles nothing, where the same on jax arrays compiled a gather and a pad per cloud size.
+  """
   num = local.shape[0]
-  scanned, num_points = patches_lib.pad_cloud(cloud32[order], cloud_rows(order.shape[0]))
+  scanned, num_points = patches_lib.pad_cloud(np.asarray(cloud32, np.float32)[order],
+                                              cloud_rows(order.shape[0]))
   search = neighbour_search(preset)
   chunk = min(_SEARCH_CHUNK, 1 << max(num - 1, 0).bit_length())
   indices = np.empty((num, preset.points_per_patch), np.int32)

@@ -59,6 +59,20 @@ _DECIDES_NOTHING = {
     "weights/released.py": "downloads and checksums; the weights are in the identity",
 }
 
+# Code that computes, bit for bit, what the code of an earlier fingerprint computed: its
+# fingerprint maps to the earlier one, so the cache keeps reading the entries that code wrote. An
+# entry is added only with the reason its results cannot differ and what was compared;
+# tests/storage/test_descriptor_cache.py pins the spinnet fingerprint, so any other change to the
+# code above either changes the key on purpose (the pin is updated) or comes here with its evidence.
+_SAME_RESULTS_AS = {
+    # 2026-12-25, the eager describe's scan order from one program per cloud bucket
+    # (`batching.scan_order`, `patches.padded_scan_order`: the same integers as
+    # `jax.random.permutation`, checked at bucket and round edges by tests/package/test_api.py)
+    # and its gather and padding in numpy (copies of the same float32 values). Compared: the
+    # released 3DMatch model on redkitchen cloud_bin_0, 64 keypoints, descriptors bit-identical.
+    "a5287011439ffc55": "da3c82285c17febf",
+}
+
 
 class _Normalised(ast.NodeTransformer):
   """Drops what cannot change a result: docstrings, imports and type annotations."""
@@ -98,7 +112,8 @@ def code_fingerprint(backend_name: str) -> str:
   The multiset of the modules' top-level definitions, each normalised (`_definitions`), so that
   moving a definition between these modules, renaming or splitting a file, rewrapping lines or
   editing comments and docstrings keep the cache's entries, while any change to a statement,
-  a constant or a default invalidates them.
+  a constant or a default invalidates them, unless `_SAME_RESULTS_AS` records that the changed
+  code computes the same descriptors bit for bit.
   """
   names = _CODE_FOR_BACKEND.get(backend_name)
   sources = ([_PACKAGE / n for n in names] if names is not None
@@ -109,7 +124,8 @@ def code_fingerprint(backend_name: str) -> str:
   digest = hashlib.sha256()
   for item in sorted(items):
     digest.update(item.encode() + b"\0")
-  return digest.hexdigest()[:16]
+  fingerprint = digest.hexdigest()[:16]
+  return _SAME_RESULTS_AS.get(fingerprint, fingerprint)
 
 
 def package_version() -> str:

@@ -60,6 +60,39 @@ def test_make_describe_fn_matches_describe_under_jit_and_vmap(model, cloud):
   assert batched.shape == (2, 6, 32)
 
 
+def test_a_cloud_of_a_new_size_compiles_nothing_within_its_bucket(model):
+  """Every step of the eager describe runs in programs compiled per cloud bucket: clouds of sizes
+  not seen before, inside a bucket already compiled (2,048 rows), compile nothing. Before, the
+  scan order's sort compiled for each size (0.3-0.7 s on the 2-core EPYC), and so did the gather
+  into scan order and the padding."""
+  rng = np.random.default_rng(11)
+  clouds = [surface_cloud(rng, size, 0.5) for size in (1500, 1501, 1733)]
+  spinnet_jax.describe(clouds[0], clouds[0][:5], model=model)
+  compiled = []
+
+  def listener(event, duration, **kwargs):
+    del duration, kwargs
+    if event == "/jax/core/compile/backend_compile_duration":
+      compiled.append(event)
+
+  jax.monitoring.register_event_duration_secs_listener(listener)
+  try:
+    for points in clouds[1:]:
+      spinnet_jax.describe(points, points[:5], model=model)
+  finally:
+    jax.monitoring.unregister_event_duration_listener(listener)
+  assert not compiled, f"{len(compiled)} programs compiled for clouds of a compiled bucket"
+
+
+def test_the_bucketed_scan_order_is_jax_random_permutation():
+  """One program per bucket draws `jax.random.permutation(key, N)` exactly: sizes at the edges of
+  buckets and of the permutation's sorting rounds (one round up to 1,625 rows, two above)."""
+  key = jax.random.key(7)
+  for size in (1, 33, 1500, 1625, 1626, 2049, 8193, 20_000):
+    np.testing.assert_array_equal(batching.scan_order(size, key),
+                                  np.asarray(jax.random.permutation(key, size)), err_msg=size)
+
+
 def test_translation_with_the_sensor_leaves_descriptors_unchanged(cloud):
   """UTM-like offsets in float64 lose no precision when the sensor moves with the cloud."""
   for preset in (PRESET, small_preset("kitti", points_per_patch=256)):

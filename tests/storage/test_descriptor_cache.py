@@ -185,6 +185,30 @@ def test_code_fingerprint_follows_what_computes_not_where_it_lives(tmp_path, mon
   assert descriptor_cache.code_fingerprint("spinnet") != descriptor_cache.code_fingerprint("fpfh")
 
 
+# The key the six-scene benchmark's descriptions were made under (b4dd1cf, 71dbc7a).
+_SPINNET_FINGERPRINT = "da3c82285c17febf"
+
+
+def test_the_spinnet_key_is_pinned():
+  """A change to the code that describes changes this key, so cached descriptions are described
+  again. If this fails, the change either alters descriptors (update the pin and say so in the
+  commit) or computes the same bits (add its fingerprint to `_SAME_RESULTS_AS`, with what was
+  compared), so that a later run on the same machine reuses what an earlier one described."""
+  descriptor_cache.code_fingerprint.cache_clear()
+  assert descriptor_cache.code_fingerprint("spinnet") == _SPINNET_FINGERPRINT
+
+
+def test_code_recorded_as_computing_the_same_results_keeps_the_earlier_key(tmp_path, monkeypatch):
+  fp = lambda files: _fingerprint(tmp_path, monkeypatch, files)  # noqa: E731
+  before = fp({"a.py": _SOURCE})
+  changed = _SOURCE.replace("return x + 1", "return 1 + x")
+  raw = fp({"a.py": changed})
+  assert raw != before
+  monkeypatch.setitem(descriptor_cache._SAME_RESULTS_AS, raw, before)  # pylint: disable=protected-access
+  assert fp({"a.py": changed}) == before
+  assert fp({"a.py": _SOURCE.replace("x + 1", "x + 2")}) != before  # other code: its own key
+
+
 def test_a_larger_count_describes_only_the_new_keypoints(tmp_path):
   """Keypoints of one order (random:250 is the first 250 of random:1000): the entry grows."""
   describe = _Counting()
