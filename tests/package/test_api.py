@@ -290,7 +290,9 @@ def test_padding_rows_never_count_as_neighbours(where):
   keypoint = {"origin": np.zeros((1, 3)), "far": np.full((1, 3), 1e30),
               "first row": points[:1]}[where].astype(np.float32)
   indices, counts = patches.neighbour_indices(points, keypoint, PRESET)
-  inside = np.sum(np.sum((points - keypoint) ** 2, axis=1) < PRESET.support_radius ** 2)
+  # In float64: the far keypoint's squared distance (3e60) overflows float32.
+  inside = np.sum(np.sum((points.astype(np.float64) - keypoint) ** 2, axis=1)
+                  < PRESET.support_radius ** 2)
   assert int(counts[0]) == inside and (where == "first row") == (inside > 0)
   rows = np.asarray(indices)[0]
   assert (rows < 40).all() and set(rows[rows >= 0]) <= set(range(40))
