@@ -126,6 +126,36 @@ def read_rows(path: pathlib.Path) -> dict:
     return json.load(f)
 
 
+def write_rows(rows_file: pathlib.Path, scene: str, seed: int, runs: dict) -> None:
+  """A scene's rows file, written whole or not at all (compressed with no timestamp, so the same
+  rows give the same bytes)."""
+  # pylint: disable=g-import-not-at-top
+  from spinnet_jax import files
+  rows_file.parent.mkdir(parents=True, exist_ok=True)
+  payload = json.dumps({"scene": scene, "seed": seed, "runs": runs}, separators=(",", ":"))
+  with files.atomic_write(rows_file) as f:
+    f.write(gzip.compress(payload.encode(), mtime=0))
+
+
+def merge_rows(paths: list[pathlib.Path], rows_dir: pathlib.Path) -> pathlib.Path:
+  """One scene's rows files written side by side (one process per benchmark, each with its own
+  --rows_dir) as the one file of that scene in rows_dir. They must be of one scene and seed; a
+  run in several of them must be the same in each."""
+  parts = [read_rows(p) for p in paths]
+  if len({(d["scene"], d["seed"]) for d in parts}) != 1:
+    raise SystemExit("--merge: the files are of different scenes or seeds: " + ", ".join(
+        f"{p} ({d['scene']}, seed {d['seed']})" for p, d in zip(paths, parts)))
+  runs = {}
+  for path, data in zip(paths, parts):
+    for key, run in data["runs"].items():
+      if key in runs and runs[key] != run:
+        raise SystemExit(f"--merge: {key} differs between the files ({path} and an earlier one)")
+      runs[key] = run
+  rows_file = rows_path(rows_dir, parts[0]["scene"])
+  write_rows(rows_file, parts[0]["scene"], parts[0]["seed"], runs)
+  return rows_file
+
+
 def run_key(benchmark: str, run: str, num_keypoints: int) -> str:
   return f"{benchmark}/{run}/{num_keypoints}"
 
@@ -170,10 +200,7 @@ def run_all(args) -> None:
             print(f"{scene}/{path.name}: {len(result['pairs'])} pairs in "
                   f"{time.perf_counter() - start:.0f} s", flush=True)
           have[run_key(benchmark, run, num_keypoints)] = compact(result, scene)
-    args.rows_dir.mkdir(parents=True, exist_ok=True)
-    payload = json.dumps({"scene": scene, "seed": args.seed, "runs": have}, separators=(",", ":"))
-    with files.atomic_write(rows_file) as f:
-      f.write(gzip.compress(payload.encode(), mtime=0))
+    write_rows(rows_file, scene, args.seed, have)
     print(f"{scene}: rows of {len(have)} runs -> {rows_file} "
           f"({time.perf_counter() - start_scene:.0f} s)", flush=True)
 
@@ -271,8 +298,9 @@ def table(rows_dir: pathlib.Path, runs: list[str], num_keypoints: int) -> list[s
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument("--out", type=pathlib.Path, required=True,
-                      help="working folder: the data layout and each run's full results JSON")
+  parser.add_argument("--out", type=pathlib.Path, default=None,
+                      help="working folder: the data layout and each run's full results JSON "
+                           "(needed except with --merge)")
   parser.add_argument("--rows_dir", type=pathlib.Path, default=ROWS,
                       help="where each finished scene's rows go (<scene>.json.gz; committed)")
   parser.add_argument("--data", type=pathlib.Path, default=DATA,
@@ -291,7 +319,16 @@ def main() -> None:
   parser.add_argument("--table_only", action="store_true", help="print the tables from --rows_dir")
   parser.add_argument("--describe_only", action="store_true",
                       help="describe every fragment into the cache at the largest count, no runs")
+  parser.add_argument("--merge", type=pathlib.Path, nargs="+", default=None, metavar="ROWS",
+                      help="merge one scene's rows files (e.g. one per benchmark, run side by "
+                           "side with their own --rows_dir) into its file in --rows_dir, no runs")
   args = parser.parse_args()
+  if args.merge:
+    rows_file = merge_rows(args.merge, args.rows_dir)
+    print(f"{rows_file}: {len(read_rows(rows_file)['runs'])} runs")
+    return
+  if args.out is None:
+    parser.error("--out is required (the working folder)")
   args.counts = sorted({int(k) for k in args.num_keypoints.split(",")})
   args.num_keypoints = max(args.counts)
   logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")  # an entry point
