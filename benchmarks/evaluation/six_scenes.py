@@ -137,10 +137,10 @@ def write_rows(rows_file: pathlib.Path, scene: str, seed: int, runs: dict) -> No
     f.write(gzip.compress(payload.encode(), mtime=0))
 
 
-def merge_rows(paths: list[pathlib.Path], rows_dir: pathlib.Path) -> pathlib.Path:
+def merge_rows(paths: list[pathlib.Path], rows_dir: pathlib.Path) -> tuple[pathlib.Path, int]:
   """One scene's rows files written side by side (one process per benchmark, each with its own
   --rows_dir) as the one file of that scene in rows_dir. They must be of one scene and seed; a
-  run in several of them must be the same in each."""
+  run in several of them must be the same in each. Returns the file and its number of runs."""
   parts = [read_rows(p) for p in paths]
   if len({(d["scene"], d["seed"]) for d in parts}) != 1:
     raise SystemExit("--merge: the files are of different scenes or seeds: " + ", ".join(
@@ -153,7 +153,7 @@ def merge_rows(paths: list[pathlib.Path], rows_dir: pathlib.Path) -> pathlib.Pat
       runs[key] = run
   rows_file = rows_path(rows_dir, parts[0]["scene"])
   write_rows(rows_file, parts[0]["scene"], parts[0]["seed"], runs)
-  return rows_file
+  return rows_file, len(runs)
 
 
 def run_key(benchmark: str, run: str, num_keypoints: int) -> str:
@@ -324,8 +324,8 @@ def main() -> None:
                            "side with their own --rows_dir) into its file in --rows_dir, no runs")
   args = parser.parse_args()
   if args.merge:
-    rows_file = merge_rows(args.merge, args.rows_dir)
-    print(f"{rows_file}: {len(read_rows(rows_file)['runs'])} runs")
+    rows_file, num_runs = merge_rows(args.merge, args.rows_dir)
+    print(f"{rows_file}: {num_runs} runs")
     return
   if args.out is None:
     parser.error("--out is required (the working folder)")
