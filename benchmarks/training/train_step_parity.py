@@ -11,8 +11,8 @@ last step (`after/<torch name>`, running statistics included). This script build
 torch's weight decay, BatchNorm in train mode, two forward calls per step) from the same weights,
 feeds it the same inputs and prints, per parameter tensor:
 
-- the relative Frobenius error of the step-0 gradient (`Trainer.gradients`, the function the
-  train step applies the optimiser to). A tensor whose true gradient is zero (a convolution
+- the relative Frobenius error of the step-0 gradient (the one the first train step applies
+  the optimiser to, returned by that step: `Trainer(return_gradients=True)`). A tensor whose true gradient is zero (a convolution
   bias before a training-mode BatchNorm: its gradient is float noise in any implementation) is
   measured against 1e-3 of the largest tensor's gradient norm instead, and left out of the
   update check, since Adam turns that noise into full-size steps;
@@ -99,7 +99,11 @@ def measure(golden: dict, weights: str) -> dict:
   config.batch_size = int(batch_size)
   config.preset.points_per_patch = int(anchors.shape[2])
   # One long epoch: the learning rate stays the published 1e-3 for every step.
-  trainer = loop.Trainer(config, steps_per_epoch=10_000, devices=jax.devices()[:1])
+  # The step returns the gradient it applied: one compiled program gives step 0's gradient and
+  # every step (a separate gradient program, as before, compiled and ran the forward and backward
+  # passes once more: 30-45 s of the check on a 2-core EPYC).
+  trainer = loop.Trainer(config, steps_per_epoch=10_000, devices=jax.devices()[:1],
+                         return_gradients=True)
 
   def variables():
     v = jax.tree.map(np.asarray, jax.device_get(trainer.network_vars()))
@@ -112,14 +116,14 @@ def measure(golden: dict, weights: str) -> dict:
         anchor_keypoints=a[:, -1], positive_keypoints=p[:, -1]))
 
   initial = variables()
-  loss0, _, _, grads = trainer.gradients(trainer.state["params"], trainer.state["batch_stats"],
-                                         batch(0))
-  losses = []
+  losses, grads = [], None
   for s in range(steps):
     trainer.state, metrics = trainer.train_step(trainer.state, batch(s))  # donates the state
     losses.append(float(jax.device_get(metrics["loss"])))
-  return dict(loss0=float(loss0), gradients=_flat(jax.tree.map(np.asarray, jax.device_get(grads))),
-              losses=losses, initial=initial, final=variables())
+    if s == 0:
+      grads = jax.tree.map(np.asarray, jax.device_get(metrics["gradients"]))
+  return dict(loss0=losses[0], gradients=_flat(grads), losses=losses, initial=initial,
+              final=variables())
 
 
 def compare(golden: dict, ours: dict) -> list[dict]:

@@ -80,8 +80,9 @@ def make_gradient_fn(graphdef, preset: presets.Preset, loss_config,
   """`(params, batch_stats, batch) -> (loss, metrics, new batch stats, gradients)`.
 
   What one training step computes before the optimiser: both forward calls (train-mode
-  `graphdef`), the loss and its gradient. `make_train_step` applies the optimiser to it, and
-  `benchmarks/training/train_step_parity.py` reads the gradient from the same function.
+  `graphdef`), the loss and its gradient. `make_train_step` applies the optimiser to it (and
+  returns the gradient with `return_gradients`, which benchmarks/training/train_step_parity.py
+  reads).
   """
   margins = dict(positive_margin=loss_config.positive_margin,
                  negative_margin=loss_config.negative_margin)
@@ -103,14 +104,17 @@ def make_gradient_fn(graphdef, preset: presets.Preset, loss_config,
 
 
 def make_train_step(graphdef, preset: presets.Preset, optim_config: ml_collections.ConfigDict,
-                    loss_config, mesh: jax.sharding.Mesh | None = None
+                    loss_config, mesh: jax.sharding.Mesh | None = None,
+                    return_gradients: bool = False
                     ) -> Callable[[State, dict, dict], tuple[State, dict]]:
   """The pure train step `(state, batch, schedule) -> (state, metrics)`; `graphdef` in train mode.
 
   `schedule`: `optim.schedule_inputs` (the learning rate, its decay and the epoch length), an
   input rather than a constant, so one compiled step serves every rate and epoch length.
   `optim_config`'s Adam settings and schedule kind are part of the program. `mesh`: the one-axis
-  ('data') mesh the batch is sharded over, if any (see `_volumes`).
+  ('data') mesh the batch is sharded over, if any (see `_volumes`). `return_gradients`: the
+  metrics also hold the gradient the optimiser took (`metrics["gradients"]`, the parameters'
+  tree), for checks against another trainer's step from the one program.
   """
   gradients = make_gradient_fn(graphdef, preset, loss_config, mesh)
 
@@ -122,6 +126,8 @@ def make_train_step(graphdef, preset: presets.Preset, optim_config: ml_collectio
     params = optax.apply_updates(state["params"], updates)
     metrics = dict(metrics, loss=loss, grad_norm=optax.tree.norm(grads),
                    learning_rate=schedule(state["step"]))
+    if return_gradients:
+      metrics["gradients"] = grads
     return dict(params=params, batch_stats=batch_stats, opt_state=opt_state,
                 step=state["step"] + 1), metrics
 
@@ -158,10 +164,14 @@ class _BoundStep:
 
 
 class Trainer:
-  """Holds the compiled steps, the mesh and the state of one run; `train_and_evaluate` drives it."""
+  """Holds the compiled steps, the mesh and the state of one run; `train_and_evaluate` drives it.
+
+  `return_gradients`: each train step's metrics also hold the gradient it applied
+  (`make_train_step`; benchmarks/training/train_step_parity.py reads step 0's).
+  """
 
   def __init__(self, config: ml_collections.ConfigDict, steps_per_epoch: int,
-               devices=None):
+               devices=None, return_gradients: bool = False):
     self.config = config
     self.preset = preset_from_config(config)
     devices = list(devices if devices is not None else jax.devices())
@@ -191,15 +201,11 @@ class Trainer:
     self.state = jax.device_put(jax.tree.map(lambda x: jnp.array(x, copy=True), state),
                                 self.replicated)
     self.train_step = _BoundStep(jax.jit(
-        make_train_step(train_graphdef, self.preset, config.optim, config.loss, self.mesh),
+        make_train_step(train_graphdef, self.preset, config.optim, config.loss, self.mesh,
+                        return_gradients),
         in_shardings=(self.replicated, self.sharded, self.replicated),
         out_shardings=(self.replicated, self.replicated), donate_argnums=(0,)),
         jax.device_put(optim.schedule_inputs(config.optim, steps_per_epoch), self.replicated))
-    # The gradient the train step takes, without the update
-    # (benchmarks/training/train_step_parity.py).
-    self.gradients = jax.jit(make_gradient_fn(train_graphdef, self.preset, config.loss, self.mesh),
-                             in_shardings=(self.replicated, self.replicated, self.sharded),
-                             out_shardings=self.replicated)
     self.eval_step = jax.jit(make_eval_step(eval_graphdef, self.preset, config.loss, self.mesh),
                              in_shardings=(self.replicated, self.replicated, self.sharded),
                              out_shardings=self.replicated)

@@ -191,14 +191,15 @@ def test_readme_shows_reading_a_file():
 def test_describe_then_register_from_the_files_gives_registering_directly(tmp_path, shared_dir,
                                                                           weights_home):
   """spinnet-describe, then spinnet-register --descriptors: the transform spinnet-register gives
-  alone (one seed per cloud on both routes), printed digit for digit. 100 keypoints a cloud
-  (measured: likely correct, 36 mutual matches at 96), two thirds of the patches of 150."""
+  alone (one seed per cloud on both routes), printed digit for digit. 64 keypoints a cloud
+  (measured: likely correct, 23 mutual matches; 32 end in "no consensus"), eight network batches
+  of 8 where 100 took 13 and a search chunk of 128 (the test took 82-144 s at 100, 2-core EPYC)."""
   folder = shared_dir / "data" / "3dmatch" / "fragments_2p5cm" / "7-scenes-redkitchen"
   clouds = [folder / "cloud_bin_1.npz", folder / "cloud_bin_0.npz"]
   described = _run("spinnet-describe", *clouds, "--output_dir", tmp_path / "desc", "--keypoints",
-                   "random:100", "--seed", "2", home=weights_home)
+                   "random:64", "--seed", "2", home=weights_home)
   assert described.returncode == 0, described.stderr[-3000:]
-  direct = _run("spinnet-register", *clouds, "--keypoints", "random:100", "--seed", "2", "--out",
+  direct = _run("spinnet-register", *clouds, "--keypoints", "random:64", "--seed", "2", "--out",
                 tmp_path / "direct.txt", home=weights_home)
   stored = _run("spinnet-register", *clouds, "--descriptors", tmp_path / "desc", "--seed", "2",
                 "--out", tmp_path / "stored.txt", home=weights_home)

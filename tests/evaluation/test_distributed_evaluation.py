@@ -74,9 +74,10 @@ def _same(a, b) -> bool:
 
 
 def test_evaluate_on_two_processes_gives_the_one_process_json(tmp_path, weights_home):
-  # 50 keypoints a fragment: the check is that two processes write the one-process JSON, whatever
-  # its recall (100 described twice as many patches for the same check).
-  args = [str(mp.REPO / "evaluate.py"), "--num_keypoints", "50", "--max_pairs", "3",
+  # 24 keypoints a fragment, as test_evaluate_cli's default run: the check is that two processes
+  # write the one-process JSON, whatever its recall (50 described twice as many patches, 100 four
+  # times, for the same check).
+  args = [str(mp.REPO / "evaluate.py"), "--num_keypoints", "24", "--max_pairs", "3",
           "--ransac_iterations", "2000"]
   env = mp.child_env(SPINNET_JAX_HOME=str(weights_home))
   # Process 1 describes its share and waits; process 0 describes its own, then matches with

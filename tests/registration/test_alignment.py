@@ -165,7 +165,7 @@ def _redkitchen_pair(shared_dir):
 @pytest.fixture(scope="module")
 def redkitchen_cache(tmp_path_factory):
   """One descriptor cache for the real pair's tests: the first to run describes both clouds
-  (random:250, seed 0), the others read them, by the function or by spinnet-register, which key
+  (random:128, seed 0), the others read them, by the function or by spinnet-register, which key
   the cache the same way."""
   return tmp_path_factory.mktemp("redkitchen_cache")
 
@@ -176,12 +176,13 @@ def test_register_function_aligns_a_real_3dmatch_pair(shared_dir, weights_home, 
   source, target, truth = _redkitchen_pair(shared_dir)
   clouds = io.read_point_cloud(source), io.read_point_cloud(target)
   cache = redkitchen_cache
-  result = spinnet_jax.register(*clouds, keypoints="random:250", cache_dir=cache)
-  # Measured: RRE 0.44 deg, RTE 1.3 cm after ICP (JAX RANSAC alone 1.3 deg, 3.6 cm), 95 matches.
+  result = spinnet_jax.register(*clouds, keypoints="random:128", cache_dir=cache)
+  # Measured at 128 keypoints: RRE 0.39 deg, RTE 1.3 cm after ICP, 46 matches (at 250: 0.39 deg,
+  # 1.3 cm, 79 matches, for twice the patches).
   assert metrics.rotation_error_deg(result.transform, truth) < 3.0
   assert metrics.translation_error(result.transform, truth) < 0.05
   assert result.fitness > 0.5 and result.num_matches >= 3
-  assert result.source_keypoints.shape == (250, 3)
+  assert result.source_keypoints.shape == (128, 3)
   assert result.verdict.about == "this transform" and result.verdict.estimator == "sc2"
   assert "with the SC2 estimate" in result.verdict.line() and "RANSAC" not in result.verdict.line()
   # Fragments in their cameras' frames (the sensor at the origin): the right transform puts few
@@ -189,11 +190,11 @@ def test_register_function_aligns_a_real_3dmatch_pair(shared_dir, weights_home, 
   assert 0.0 <= result.verdict.figures["free_space_share"] < 0.08
   # Without ICP the verdict still reads the point-to-point refinement it was fitted on (the same
   # figures and probability), and says that it is about that refinement, not the estimate.
-  raw = spinnet_jax.register(*clouds, keypoints="random:250", cache_dir=cache, icp=False)
+  raw = spinnet_jax.register(*clouds, keypoints="random:128", cache_dir=cache, icp=False)
   np.testing.assert_array_equal(raw.transform, result.estimate)
   assert raw.verdict.probability == pytest.approx(result.verdict.probability, abs=1e-9)
   assert "point-to-point ICP refinement" in raw.verdict.about and "about" in raw.verdict.line()
-  plane = spinnet_jax.register(*clouds, keypoints="random:250", cache_dir=cache,
+  plane = spinnet_jax.register(*clouds, keypoints="random:128", cache_dir=cache,
                                icp="point_to_plane")
   assert plane.verdict.probability == pytest.approx(result.verdict.probability, abs=1e-9)
   assert "point-to-plane" in plane.verdict.about
@@ -204,7 +205,7 @@ def test_register_cli_aligns_and_writes_its_outputs(tmp_path, shared_dir, weight
                                                     redkitchen_cache):
   source, target, truth = _redkitchen_pair(shared_dir)
   io.write_transform(tmp_path / "gt.txt", truth)
-  result = _run_register(source, target, "--keypoints", "random:250", "--sensor", "0,0,0",
+  result = _run_register(source, target, "--keypoints", "random:128", "--sensor", "0,0,0",
                          "--out", tmp_path / "T.txt", "--plot", tmp_path / "before_after.png",
                          "--save_aligned", tmp_path / "aligned.ply",
                          "--ground_truth", tmp_path / "gt.txt", "--cache_dir", redkitchen_cache)
