@@ -12,10 +12,11 @@ torch's weight decay, BatchNorm in train mode, two forward calls per step) from 
 feeds it the same inputs and prints, per parameter tensor:
 
 - the relative Frobenius error of the step-0 gradient (the one the first train step applies
-  the optimiser to, returned by that step: `Trainer(return_gradients=True)`). A tensor whose true gradient is zero (a convolution
-  bias before a training-mode BatchNorm: its gradient is float noise in any implementation) is
-  measured against 1e-3 of the largest tensor's gradient norm instead, and left out of the
-  update check, since Adam turns that noise into full-size steps;
+  the optimiser to, returned by that step: `Trainer(return_gradients=True)`). A tensor whose
+  true gradient is zero (a convolution bias before a training-mode BatchNorm: its gradient is
+  float noise in any implementation) is measured against 1e-3 of the largest tensor's gradient
+  norm instead, and left out of the update check, since Adam turns that noise into full-size
+  steps;
 - the parameters after the S steps: |ours - golden| / |golden - initial| (the error relative to
   the update the steps made);
 - the BatchNorm running mean and variance after the S steps, relative Frobenius error.
@@ -100,8 +101,9 @@ def measure(golden: dict, weights: str) -> dict:
   config.preset.points_per_patch = int(anchors.shape[2])
   # One long epoch: the learning rate stays the published 1e-3 for every step.
   # The step returns the gradient it applied: one compiled program gives step 0's gradient and
-  # every step (a separate gradient program, as before, compiled and ran the forward and backward
-  # passes once more: 30-45 s of the check on a 2-core EPYC).
+  # every step. The separate gradient program this used before compiled and ran the forward and
+  # backward passes once more (the check took 82 s in the suite with it, 56 s without, on a
+  # 2-core AVX2 EPYC).
   trainer = loop.Trainer(config, steps_per_epoch=10_000, devices=jax.devices()[:1],
                          return_gradients=True)
 

@@ -192,8 +192,9 @@ def test_describe_then_register_from_the_files_gives_registering_directly(tmp_pa
                                                                           weights_home):
   """spinnet-describe, then spinnet-register --descriptors: the transform spinnet-register gives
   alone (one seed per cloud on both routes), printed digit for digit. 64 keypoints a cloud
-  (measured: likely correct, 23 mutual matches; 32 end in "no consensus"), eight network batches
-  of 8 where 100 took 13 and a search chunk of 128 (the test took 82-144 s at 100, 2-core EPYC)."""
+  (measured: likely correct, 23 mutual matches; at 32, SC2's inliers lie along a line), eight
+  network batches of 8 where 100 took 13 (in the suite, idle, 2-core AVX2 EPYC: 61 s, 79 s at
+  100)."""
   folder = shared_dir / "data" / "3dmatch" / "fragments_2p5cm" / "7-scenes-redkitchen"
   clouds = [folder / "cloud_bin_1.npz", folder / "cloud_bin_0.npz"]
   described = _run("spinnet-describe", *clouds, "--output_dir", tmp_path / "desc", "--keypoints",
