@@ -1,7 +1,7 @@
 """Compares a scene's rows from another description with the committed ones, run by run.
 
-  python benchmarks/evaluation/compare_rows.py \\
-      benchmarks/evaluation/six_scenes_redescribed/7-scenes-redkitchen.json.gz
+  python benchmarks/evaluation/compare_rows.py results/redescribed/merged/<scene>.json.gz \\
+      [--against OTHER.json.gz]
 
 For each run: how many pairs differ, and the registered count in each file. Two rows are equal
 when every field is equal, floats to 1e-5 relative (the rows keep six significant digits). Not
