@@ -68,40 +68,51 @@ def _free_space_shares(free_space: Optional[pathlib.Path], scene: str) -> dict:
           for key, shares in data["runs"].items()}
 
 
+def scene_runs(data: dict, free_space: Optional[pathlib.Path] = None) -> dict:
+  """{run key: rows} of one scene's rows file (`six_scenes.read_rows`), each row with its scene
+  and, from free_space_rows.py's folder `free_space`, its free-space share where the rows do not
+  carry their own."""
+  # pylint: disable=g-import-not-at-top
+  import free_space_rows
+  import six_scenes
+  shares = _free_space_shares(free_space, data["scene"])
+  out = {}
+  for key, run in data["runs"].items():
+    rows = six_scenes.expand(run)
+    run_shares = [None] * len(rows)
+    if key in shares:
+      run_shares, stamp = shares[key]
+      if len(run_shares) != len(rows) or (
+          stamp is not None and stamp != free_space_rows.fingerprint(rows)):
+        raise SystemExit(f"{free_space}/{data['scene']}.json.gz: the shares of {key} were "
+                         "measured on other rows than the committed ones; delete the file "
+                         "and rerun benchmarks/registration/free_space_rows.py for that "
+                         "scene.")
+    for row, share in zip(rows, run_shares):
+      row["scene"] = data["scene"]
+      if share is not None and "verdict_figures" in row:
+        # Rows written since the runner measures the share carry their own: it stands.
+        row["verdict_figures"] = {verdict.FREE_SPACE_FIGURE: share, **row["verdict_figures"]}
+    out[key] = rows
+  return out
+
+
 def load_samples(patterns: list[str], labels: str = "refined",
                  free_space: Optional[pathlib.Path] = None) -> list[dict]:
   """One sample per registered pair of the given rows files: its figures, run, count and label
   (and, with `free_space`, free_space_rows.py's folder, its free-space share where measured)."""
   sys.path.insert(0, str(REPO / "benchmarks" / "evaluation"))
   sys.path.insert(0, str(REPO / "benchmarks" / "registration"))
-  # pylint: disable=g-import-not-at-top
-  import free_space_rows
-  import six_scenes
+  import six_scenes  # pylint: disable=g-import-not-at-top
   samples = []
   for pattern in patterns:
     paths = sorted(glob.glob(pattern)) or [pattern]
     for path in paths:
       if str(path).endswith(".json.gz"):
         data = six_scenes.read_rows(pathlib.Path(path))
-        shares = _free_space_shares(free_space, data["scene"])
         scene_rows = []
-        for key, run in data["runs"].items():
-          rows = six_scenes.expand(run)
-          run_shares = [None] * len(rows)
-          if key in shares:
-            run_shares, stamp = shares[key]
-            if len(run_shares) != len(rows) or (
-                stamp is not None and stamp != free_space_rows.fingerprint(rows)):
-              raise SystemExit(f"{free_space}/{data['scene']}.json.gz: the shares of {key} were "
-                               "measured on other rows than the committed ones; delete the file "
-                               "and rerun benchmarks/registration/free_space_rows.py for that "
-                               "scene.")
+        for key, rows in scene_runs(data, free_space).items():
           benchmark, run_name, count = key.split("/")
-          for row, share in zip(rows, run_shares):
-            row["scene"] = data["scene"]
-            if share is not None and "verdict_figures" in row:
-              # Rows written since the runner measures the share carry their own: it stands.
-              row["verdict_figures"] = {verdict.FREE_SPACE_FIGURE: share, **row["verdict_figures"]}
           scene_rows.append(((benchmark, run_name, int(count)), rows))
       else:
         results = json.loads(pathlib.Path(path).read_text())
@@ -170,16 +181,12 @@ def _has_share(sample: dict) -> bool:
   return sample.get(verdict.FREE_SPACE_FIGURE) is not None
 
 
-def free_space_held_out(samples, l2: float, features, from_probability: float
-                        ) -> tuple[np.ndarray, np.ndarray]:
-  """Leave-one-scene-out probabilities of the first stage alone and with the free-space stage.
-
-  For each scene S, the first stage is fitted on the other scenes; the free-space stage on the
-  other scenes' registrations that carry a share, each read through a first stage fitted without
-  S and without its own scene (nested, so the stage sees first-stage log-odds of scenes their
-  model did not see, as it will in use). Registrations without a share keep the first stage's
-  probability. Returns (the first stage's log-odds, the probability with both stages), one per
-  sample."""
+def free_space_scene_models(samples, l2: float, features, from_probability: float) -> dict:
+  """{scene: the verdict fitted as the shipped one is, without that scene}: the first stage fitted
+  on the other scenes, and a free-space stage fitted on the other scenes' registrations that carry
+  a share, each read through a first stage fitted without the scene and without its own scene
+  (nested, so the stage sees first-stage log-odds of scenes their model did not see, as it will in
+  use)."""
   x, y = _arrays(samples, features)
   groups = np.array([s["scene"] for s in samples])
   if len(np.unique(groups)) < 3:
@@ -192,11 +199,9 @@ def free_space_held_out(samples, l2: float, features, from_probability: float
       x[mask], y[mask], l2=l2)}
   logit = lambda model, mask: np.array([verdict.first_stage_log_odds(s, model)  # noqa: E731
                                         for s, m in zip(samples, mask) if m])
-  first_z, both = np.zeros(len(samples)), np.zeros(len(samples))
+  models = {}
   for scene in np.unique(groups):
     own = groups == scene
-    model = fit(~own)
-    first_z[own] = logit(model, own)
     inner_z, inner_rows = [], []
     for other in np.unique(groups[~own & measured]):
       rows = (groups == other) & measured
@@ -208,8 +213,18 @@ def free_space_held_out(samples, l2: float, features, from_probability: float
     inner_rows = np.concatenate(inner_rows)
     stage = verdict.fit_free_space_stage(np.concatenate(inner_z), shares[inner_rows],
                                          y[inner_rows], from_probability=from_probability, l2=l2)
-    both[own] = [verdict.probability(s, {**model, "free_space": stage})
-                 for s, m in zip(samples, own) if m]
+    models[str(scene)] = {**fit(~own), "free_space": stage}
+  return models
+
+
+def free_space_held_out(samples, l2: float, features, from_probability: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+  """Leave-one-scene-out probabilities of the first stage alone and with the free-space stage
+  (`free_space_scene_models`); registrations without a share keep the first stage's probability.
+  Returns (the first stage's log-odds, the probability with both stages), one per sample."""
+  models = free_space_scene_models(samples, l2, features, from_probability)
+  first_z = np.array([verdict.first_stage_log_odds(s, models[s["scene"]]) for s in samples])
+  both = np.array([verdict.probability(s, models[s["scene"]]) for s in samples])
   return first_z, both
 
 
@@ -299,6 +314,24 @@ def choose_threshold(y: np.ndarray, p: np.ndarray, precision: float) -> float:
   return best[1]
 
 
+def choose_threshold_every_cell(samples, y: np.ndarray, p: np.ndarray, precision: float) -> float:
+  """The lowest probability (0.50, 0.51, ... 0.99) at which the held-out precision of every cell
+  of a count and a run (its 3DMatch and 3DLoMatch pairs together) reaches `precision`; a cell
+  with nothing called likely correct there does not. If no threshold does, the one whose weakest
+  cell is best."""
+  keys = sorted({(s["keypoints"], s["run"]) for s in samples})
+  cells = [np.array([(s["keypoints"], s["run"]) == key for s in samples]) for key in keys]
+  best = (-1.0, 0.99)
+  for threshold in np.round(np.arange(0.5, 0.995, 0.01), 2):
+    precisions = [_rates(y[m], p[m], threshold)["precision"] for m in cells]
+    worst = min((q if q == q else -1.0) for q in precisions)  # NaN: nothing said, the cell fails
+    if worst >= precision:
+      return float(threshold)
+    if worst > best[0]:
+      best = (worst, float(threshold))
+  return best[1]
+
+
 def _selected_samples(args) -> list[dict]:
   """The rows' samples at --keypoints' counts (all counts without it); exits if none."""
   samples = load_samples(args.rows, args.labels, getattr(args, "free_space", None))
@@ -351,6 +384,9 @@ def main() -> None:
                            "for (over all judgements)")
   parser.add_argument("--threshold", type=float, default=None,
                       help="a fixed threshold instead of choosing one by --precision")
+  parser.add_argument("--every_cell", action="store_true",
+                      help="choose the lowest threshold at which every count x run cell (not "
+                           "only all judgements) reaches --precision held out")
   parser.add_argument("--keypoints", default=None,
                       help="only rows at these counts (comma separated)")
   parser.add_argument("--free_space", type=pathlib.Path, nargs="?", const=FREE_SPACE,
@@ -407,11 +443,15 @@ def main() -> None:
     p = held_out(samples, args.l2, features)
   print("held-out precision and recall of 'likely correct' at each threshold:\n")
   print("\n".join(threshold_table(samples, p)))
-  threshold = (args.threshold if args.threshold is not None else
-               choose_threshold(y, p, args.precision))
-  rule = (" (--threshold)" if args.threshold is not None else
-          f" (held-out precision >= {args.precision} over all)")
-  print(f"\nlikely correct from probability {threshold:.2f}{rule}\n")
+  if args.threshold is not None:
+    threshold, rule = args.threshold, "given"
+  elif args.every_cell:
+    threshold = choose_threshold_every_cell(samples, y, p, args.precision)
+    rule = f"held-out precision >= {args.precision} in every count x run cell"
+  else:
+    threshold = choose_threshold(y, p, args.precision)
+    rule = f"held-out precision >= {args.precision}"
+  print(f"\nlikely correct from probability {threshold:.2f} ({rule})\n")
   print("\n".join(report(samples, p, threshold)))
   print("\nthe held-out false positives, and each benchmark's own threshold:\n")
   print("\n".join(false_positives(samples, p, threshold, args.precision)))
@@ -441,8 +481,7 @@ def main() -> None:
                        "scenes (shared/data/3dmatch/test_2p5cm, 2.5 cm), registered by "
                        "benchmarks/evaluation/six_scenes.py; labels RRE < 15 deg and RTE < 30 cm "
                        f"of the {labelled}",
-               "threshold_rule": (f"held-out precision >= {args.precision}"
-                                  if args.threshold is None else "given"),
+               "threshold_rule": rule,
                # Leave-one-scene-out, at the stored threshold (README and docs cite these).
                "held_out": {"precision": round(overall["precision"], 3),
                             "recall": round(overall["recall"], 3), "per_count": per_count},

@@ -130,3 +130,25 @@ def test_shares_of_other_rows_are_refused(fit_verdict, tmp_path):
   assert with_share and all((s["benchmark"], s["run"], s["keypoints"]) ==
                             ("3dmatch", "default:sc2", 250) for s in with_share)
   assert all(s["free_space_share"] == 0.01 for s in with_share)
+
+
+def test_the_every_cell_rule_raises_the_threshold_until_the_weakest_cell_holds(fit_verdict):
+  # Two cells of 100 registrations each. In cell A everything said from 0.5 is right; in cell B
+  # the wrong ones reach 0.7, so over all 0.95 holds from 0.5 but B alone needs 0.71.
+  samples, y, p = [], [], []
+  for _ in range(100):
+    samples.append({"keypoints": 250, "run": "default:sc2"})
+    y.append(1.0)
+    p.append(0.9)
+  for i in range(100):
+    samples.append({"keypoints": 250, "run": "default:ransac"})
+    wrong = i < 10
+    y.append(0.0 if wrong else 1.0)
+    p.append(0.7 if wrong else 0.9)
+  y, p = np.array(y), np.array(p)
+  assert fit_verdict.choose_threshold(y, p, 0.95) == 0.5
+  assert fit_verdict.choose_threshold_every_cell(samples, y, p, 0.95) == 0.71
+  # A cell that never reaches the precision: the threshold whose weakest cell is best.
+  p_b = np.where(np.arange(200) >= 100, 0.9, p)
+  y_b = np.where((np.arange(200) >= 100) & (np.arange(200) < 110), 0.0, y)
+  assert fit_verdict.choose_threshold_every_cell(samples, y_b, p_b, 0.95) == 0.5
