@@ -70,7 +70,7 @@ success thresholds (RRE < 15 deg and RTE < one support radius: 30 cm for the 3dm
 calibrated on held-out 3DMatch scenes and not validated for the outdoor presets
 (docs/registration.md; outdoor and aerial data: its section on them). --keypoints
 adaptive:250:2000 describes 250 keypoints a cloud first and doubles them only while the verdict's
-probability is below 0.985 (adaptive:250:2000:STOP for another). The estimator is SC2-PCR
+probability is below 0.97 (adaptive:250:2000:STOP for another). The estimator is SC2-PCR
 (--estimator ransac: RANSAC). With --pairs or --sequence every cloud is described once, however
 many pairs it is in; with --descriptors DIR the keypoints and descriptors of
 `spinnet-describe ... --output_dir DIR` are read instead (DIR/<stem>.npz, verified).
@@ -114,10 +114,11 @@ def _parser() -> argparse.ArgumentParser:
                            "joins the pose graph (default 0.85, stricter than 'likely correct': "
                            "a wrong edge can move a whole group of scans; docs/registration.md)")
   parser.add_argument("--no_free_space", action="store_true",
-                      help="with --scene: keep edges that put one scan's surfaces in the space "
-                           "another's sensor sees through (by default rejected; each scan's "
-                           "sensor is --sensor in its own frame, default the origin): for scans "
-                           "not in their sensors' frames, such as merged or georeferenced tiles")
+                      help="for scans not in their sensors' frames, such as merged or "
+                           "georeferenced tiles: the verdict does not read how much of one "
+                           "scan the transform puts in the space the other's sensor sees "
+                           "through (each scan's sensor is --sensor in its own frame, default "
+                           "the origin), and with --scene such edges are kept, not rejected")
   parser.add_argument("--merged", default=None, metavar="FILE",
                       help="with --scene: the placed scans as one cloud (.ply/.pcd), coloured "
                            "by scan, thinned to the preset's voxel")
@@ -214,8 +215,6 @@ def _check_arguments(parser, args) -> None:
     parser.error("--merged is for --scene.")
   if args.edge_probability is not None:
     parser.error("--edge_probability is for --scene.")
-  if args.no_free_space:
-    parser.error("--no_free_space is for --scene.")
   many = args.pairs is not None or args.sequence
   if args.pairs is not None and (args.sequence or args.clouds):
     parser.error("--pairs reads the clouds from its file: give no CLOUD and no --sequence.")
@@ -280,7 +279,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         keypoints=_keypoints_in_metres(keypoints, source, target, scale),
         sensor=None if sensor is None else tuple(scale * p for p in sensor), seed=args.seed,
         icp=icp, precision=args.precision, cache_dir=args.cache_dir, estimator=args.estimator,
-        descriptors=_stored(args, args.clouds, scale).get("descriptors"))
+        descriptors=_stored(args, args.clouds, scale).get("descriptors"),
+        free_space=not args.no_free_space)
   except RegistrationError as e:
     report_user_error("spinnet-register", e, args.verbose)
     return 1

@@ -48,7 +48,8 @@ def run(args, keypoints, sensor, icp, load_model, scale_warning, stored) -> int:
   results = pipeline.register_many(clouds, pairs, sequence=args.sequence, model=model,
                                    keypoints=keypoints, sensors=sensors, seed=args.seed, icp=icp,
                                    precision=args.precision, cache_dir=args.cache_dir,
-                                   estimator=args.estimator, **stored(args, names, scale))
+                                   estimator=args.estimator, free_space=not args.no_free_space,
+                                   **stored(args, names, scale))
   trusted = 0
   np.set_printoptions(precision=6, suppress=True)
   for r in results:

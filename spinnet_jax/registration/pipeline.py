@@ -20,7 +20,8 @@ from typing import Optional, Sequence
 import numpy as np
 
 from spinnet_jax.registration import clouds as clouds_lib
-from spinnet_jax.registration import estimation, frame as frame_lib, free_space, metrics
+from spinnet_jax.registration import estimation, frame as frame_lib, metrics
+from spinnet_jax.registration import free_space as free_space_lib
 from spinnet_jax.registration import refinement
 from spinnet_jax.registration import verdict as verdict_lib
 # Part of what register_many's callers see (PairResult holds DescribedClouds).
@@ -46,8 +47,12 @@ def _icp_method(icp) -> Optional[str]:
 
 
 def _align(source: DescribedCloud, target: DescribedCloud, *, preset, seed: int, icp,
-           ransac_iterations: int, estimator: str = "sc2", sensors=(None, None)) -> Registration:
+           ransac_iterations: int, estimator: str = "sc2", sensors=(None, None),
+           free_space: bool = True) -> Registration:
   """Matches two described clouds, estimates the transform, refines it by ICP, and judges it.
+
+  With `free_space` False the verdict does not read the free-space share (its first stage
+  alone judges): for clouds that are not in their sensors' frames.
 
   Everything after describing runs on clouds centred on their downsampled points' mean, in
   float64 (`frame.centred_frame`), and the transforms go back to the clouds' own frames at the
@@ -90,7 +95,9 @@ def _align(source: DescribedCloud, target: DescribedCloud, *, preset, seed: int,
            + ("unrefined estimate" if method is None else "point-to-plane refinement"))
   judged = verdict_lib.judge_in_frame(
       frame, matches, estimate, fitted_on, preset, search=found.search, estimator=estimator,
-      about=about, free_space_share=free_space.share_in_frame(frame, fitted_on, sensors, radius))
+      about=about, free_space_share=(free_space_lib.share_in_frame(frame, fitted_on, sensors,
+                                                                   radius)
+                                     if free_space else None))
   figures = judged.figures
   timings["verdict"] = time.perf_counter() - start
   logger.info("%d mutual matches; %s: %.3f of the keypoints fit.", len(matches), estimator,
@@ -110,7 +117,7 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
              sensor=None, seed: int = 0, icp=True, preset=None,
              ransac_iterations: int = 50_000, batch_size: Optional[int] = None,
              precision: str = "float32", cache_dir=None, estimator: str = "sc2",
-             descriptors=None) -> Registration:
+             descriptors=None, free_space: bool = True) -> Registration:
   """Aligns `source` onto `target` with SpinNet descriptors, an estimator and (optionally) ICP.
 
   Args:
@@ -120,7 +127,7 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
     keypoints: a spec ("random:1000", the default, "voxel:0.05:1000", "fps:1000"; see
       `spinnet_jax.sample_keypoints`), "adaptive:START:CAP[:STOP]" (random keypoints in rounds:
       START a cloud, doubled, describing only the new ones, until the verdict's probability
-      reaches STOP, default `keypoints.ADAPTIVE_STOP` = 0.985, or CAP is reached;
+      reaches STOP, default `keypoints.ADAPTIVE_STOP` = 0.97, or CAP is reached;
       `keypoint_rounds` and `patches_described` say what it took),
       "SOURCE_FILE,TARGET_FILE" (indices or coordinates), or a pair of (K, 3) arrays. With
       `descriptors`, a spec takes the first rows of the files (default: every stored keypoint).
@@ -145,6 +152,11 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
       describing (`sensor` is then not used). Both routes draw with the same seed, so the files
       of `describe_files(..., keypoints=K, seed=S)` register as `register(..., keypoints=K,
       seed=S)` does.
+    free_space: let the verdict read where the refined transform puts each cloud's points in
+      the space the other's sensor sees through (`free_space_share`, measured from `sensor`).
+      False for clouds not in their sensors' frames (merged or georeferenced tiles, scans moved
+      after capture): the verdict's first stage alone judges then (docs/registration.md gives
+      its held-out figures).
 
   Returns:
     A `Registration` with the transform, its fit figures and its `verdict`.
@@ -165,7 +177,7 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
                     preset=preset, batch_size=batch_size, precision=precision,
                     cache_dir=cache_dir)
     return pair.align("source", "target", icp=icp, ransac_iterations=ransac_iterations,
-                      estimator=estimator)
+                      estimator=estimator, free_space=free_space)
   describer = clouds_lib.Describer(model, preset=preset, batch_size=batch_size, precision=precision,
                          cache_dir=cache_dir)
   if descriptors is not None:
@@ -183,7 +195,7 @@ def register(source: np.ndarray, target: np.ndarray, *, model="3dmatch", keypoin
                  describer(target, kp_target, cloud_seed(seed, target), sensor_target, order)]
   result = _align(*described, preset=describer.preset, seed=seed, icp=icp,
                   ransac_iterations=ransac_iterations, estimator=estimator,
-                  sensors=(sensor_source, sensor_target))
+                  sensors=(sensor_source, sensor_target), free_space=free_space)
   result.timings.update(describe_source=described[0].seconds,
                         describe_target=described[1].seconds)
   return result
@@ -209,7 +221,8 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
                   icp=True, preset=None, ransac_iterations: int = 50_000,
                   batch_size: Optional[int] = None, precision: str = "float32",
                   cache_dir=None, estimator: str = "sc2",
-                  descriptors: Optional[dict] = None) -> list[PairResult]:
+                  descriptors: Optional[dict] = None,
+                  free_space: bool = True) -> list[PairResult]:
   """Registers many pairs of clouds, describing every cloud once.
 
   Args:
@@ -221,7 +234,7 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
     sequence: register clouds[i] onto clouds[i - 1] and chain the poses into the first cloud's
       frame (`PairResult.pose`).
     model, keypoints, seed, icp, preset, ransac_iterations, batch_size, precision, cache_dir,
-      estimator: as for `register` (a keypoint spec only). A cloud draws its keypoints and
+      estimator, free_space: as for `register` (a keypoint spec only). A cloud draws its keypoints and
       patches from the seed and its own points (`cloud_seed`), so a pair gives what a lone
       `register` call gives, wherever its clouds stand in the list.
     sensors: {name: (x, y, z)} sensor positions (default the origin).
@@ -254,7 +267,8 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
   for source_name, target_name in pairs:
     try:
       result = described.align(source_name, target_name, icp=icp,
-                               ransac_iterations=ransac_iterations, estimator=estimator)
+                               ransac_iterations=ransac_iterations, estimator=estimator,
+                               free_space=free_space)
       error = None
     except RegistrationError as e:
       result, error = None, str(e)

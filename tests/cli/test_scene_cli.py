@@ -104,7 +104,6 @@ def test_a_scene_that_falls_apart_exits_3_naming_the_unplaced(scans, monkeypatch
     (["a.ply", "b.ply", "--merged", "m.ply"], "--merged is for --scene"),
     (["a.ply", "b.ply", "--edge_probability", "0.9"], "--edge_probability is for --scene"),
     (["--scene", "a.ply", "--edge_probability", "1.5"], "give a probability from 0 to 1"),
-    (["a.ply", "b.ply", "--no_free_space"], "--no_free_space is for --scene"),
 ])
 def test_scene_command_line_errors(argv, message, capsys):
   with pytest.raises(SystemExit) as stop:

@@ -238,3 +238,11 @@ def test_spinnet_describe_takes_units_and_its_files_record_the_scale(tmp_path, m
                 [str(tmp_path / "a.npy")], 1.0)
   assert cli._stored(type("Args", (), {"descriptors": str(tmp_path / "desc")}),
                      [str(tmp_path / "a.npy")], FOOT)
+
+
+def test_no_free_space_reaches_the_registration_of_one_pair(tmp_path, command):
+  """Scans not in their sensors' frames: the verdict must not read a free-space share measured
+  from a sensor that is not there, for one pair as for a scene."""
+  np.save(tmp_path / "a.npy", _surface(np.random.default_rng(3)))
+  assert command(tmp_path / "a.npy", tmp_path / "a.npy")["free_space"] is True
+  assert command(tmp_path / "a.npy", tmp_path / "a.npy", "--no_free_space")["free_space"] is False

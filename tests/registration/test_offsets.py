@@ -118,3 +118,28 @@ def test_the_verdicts_refinement_fixes_a_near_estimate_at_any_offset(pair):
     assert metrics.rotation_error_deg(refined, truth) < 1.0
     assert metrics.translation_error(refined, truth) < 0.05
   assert metrics.translation_error(results["utm"], results["origin"]) < 1e-3
+
+
+def test_free_space_off_judges_by_the_first_stage_alone(pair):
+  """`free_space=False` (clouds not in their sensors' frames): the verdict reads no share, and
+  its probability is the first stage's, not the stage's re-reading of a share from nowhere."""
+  from spinnet_jax.registration import verdict  # pylint: disable=g-import-not-at-top
+  source, target, kp_s, kp_t, d_s, d_t, _ = pair
+  model = verdict.fitted_model()
+  assert "free_space" in model  # the shipped model has the stage, so the switch matters
+  runs = {on: pipeline._align(  # pylint: disable=protected-access
+      _described(source, kp_s, d_s, np.zeros(3)), _described(target, kp_t, d_t, np.zeros(3)),
+      preset=presets.get_preset("3dmatch"), seed=0, icp=True, ransac_iterations=50_000,
+      estimator="sc2", free_space=on) for on in (True, False)}
+  on, off = runs[True], runs[False]
+  np.testing.assert_array_equal(on.transform, off.transform)
+  assert off.verdict.figures.keys() == on.verdict.figures.keys() - {"free_space_share"}
+  first = 1.0 / (1.0 + np.exp(-verdict.first_stage_log_odds(off.verdict.figures, model)))
+  assert off.verdict.probability == pytest.approx(first, abs=1e-12)
+  # With the share, the stage re-reads it (this pair's first stage is above its from_probability).
+  assert first >= model["free_space"]["from_probability"]
+  assert on.verdict.probability == pytest.approx(verdict.probability(on.verdict.figures, model))
+  # A share from a sensor that is not there can turn the verdict: the same figures with the
+  # whole cloud "in free space" read likely wrong.
+  moved = dict(off.verdict.figures, free_space_share=1.0)
+  assert verdict.probability(moved, model) < verdict.likely_correct_threshold() < first
