@@ -31,13 +31,15 @@ from spinnet_jax.errors import InputError
 METHODS = ("random", "voxel", "fps")
 # The verdict probability that ends an adaptive registration's rounds. Chosen on the nested
 # benchmark's rows (benchmarks/evaluation/adaptive.py --stop, docs/evaluation.md, "Anytime
-# registration"; the six staged scenes, each judged by a verdict fitted on the other five; the
-# stop itself chosen on them): at 0.985 SC2's adaptive 250:1,000 is within 0.7 and 0.0 points of
-# fixed 1,000's RR on 3DMatch and 3DLoMatch with 48 % and 84 % of its patches. 0.98 to 0.985 is
-# where both hold (0.99, chosen on two scenes: 0.5 short with 50.4 %; 0.97: 1.1 short). Lower
-# stops end on 250-keypoint estimates that ICP makes right (the verdict's label) but the
-# benchmark, which scores the unrefined estimate, does not: at 0.8, 2.9 and 2.9 points short.
-ADAPTIVE_STOP = 0.985
+# registration"; the six staged scenes, each judged by a verdict fitted as the shipped one is on
+# the other five, its free-space stage included; the stop itself chosen on them): at 0.97 SC2's
+# adaptive 250:1,000 is within 0.9 and 0.0 points of fixed 1,000's RR on 3DMatch and 3DLoMatch
+# with 48 % and 84 % of its patches. 0.97 is the only stop tried where both hold (0.975: 50.2 %
+# of the patches; 0.96: 1.2 points short). The stage caps how sure a registration reads, so the
+# stop moved down from 0.985, chosen with the first stage alone. Lower stops end on 250-keypoint
+# estimates that ICP makes right (the verdict's label) but the benchmark, which scores the
+# unrefined estimate, does not: at 0.9, 2.2 and 2.8 points short.
+ADAPTIVE_STOP = 0.97
 SPEC_HELP = ("random:COUNT, voxel:VOXEL_SIZE:COUNT (metres), fps:COUNT, adaptive:START:CAP[:STOP] "
              "(registration: random keypoints, doubled from START up to CAP until the verdict's "
              f"probability reaches STOP, default {ADAPTIVE_STOP}), or a file of keypoint indices "

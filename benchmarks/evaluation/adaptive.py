@@ -7,7 +7,7 @@
 From the six-scene rows (benchmarks/evaluation/six_scenes.py: every pair at 250, 500 and 1,000
 keypoints a fragment, from nested descriptions, so the 250 of a row at 500 are the 250 of the row at
 250). `register(..., keypoints="adaptive:250:1000")` registers a pair at 250 keypoints a cloud,
-stops if the verdict's probability reaches the stop (keypoints.ADAPTIVE_STOP, 0.985), else describes
+stops if the verdict's probability reaches the stop (keypoints.ADAPTIVE_STOP, 0.97), else describes
 250 more a cloud and registers at 500, then at 1,000: on those rows its outcome is the first row
 (250, 500, 1,000) whose verdict probability reaches the stop (--stop for another), or the 1,000 row.
 The verdict is, for each scene, one fitted as fit_verdict.py fits the package's on the other scenes'
@@ -35,8 +35,10 @@ import numpy as np
 REPO = pathlib.Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks" / "evaluation"))
+sys.path.insert(0, str(REPO / "benchmarks" / "registration"))
 
 # pylint: disable=wrong-import-position
+import fit_verdict  # noqa: E402
 import six_scenes  # noqa: E402
 
 COUNTS = six_scenes.COUNTS
@@ -47,11 +49,14 @@ def pairs_by_count(paths: list[str], run: str, benchmark: str) -> dict:
   out = {}
   for path in paths:
     data = six_scenes.read_rows(pathlib.Path(path))
+    # Each row with its free-space share (rows written before the runner measured it: from
+    # free_space_rows.py's side file, as fit_verdict.py reads them).
+    runs = fit_verdict.scene_runs(data, fit_verdict.FREE_SPACE)
     for count in COUNTS:
-      found = data["runs"].get(six_scenes.run_key(benchmark, run, count))
+      found = runs.get(six_scenes.run_key(benchmark, run, count))
       if found is None:
         continue
-      for row in six_scenes.expand(found):
+      for row in found:
         if not row.get("eligible"):
           continue
         key = (row["source"], row["target"])
@@ -111,15 +116,20 @@ def policies(rows: dict, estimator: str, round_seconds: float,
 
 
 def held_out_models(paths: list[str]) -> dict:
-  """{scene: a verdict fitted as fit_verdict.py fits the shipped one (its features, l2 = 1), on
-  every other scene's rows}: the verdict a scene's stops would see had it not been fitted on."""
-  sys.path.insert(0, str(REPO / "benchmarks" / "registration"))
-  import fit_verdict  # pylint: disable=g-import-not-at-top
-  samples = fit_verdict.load_samples(paths)
+  """{scene: a verdict fitted as fit_verdict.py fits the shipped one (its features, l2 = 1, and,
+  where the shipped model has one, the free-space stage), on every other scene's rows}: the
+  verdict a scene's stops would see had it not been fitted on."""
+  from spinnet_jax.registration import verdict  # pylint: disable=g-import-not-at-top
+  shipped = verdict.fitted_model()
+  stage = shipped.get("free_space")
+  samples = fit_verdict.load_samples(paths, free_space=fit_verdict.FREE_SPACE if stage else None)
   scenes = sorted({s["scene"] for s in samples})
   if len(scenes) < 2:
     raise SystemExit(f"rows of {scenes} only: --verdict held_out needs two scenes or more")
-  return fit_verdict.scene_models(samples, 1.0, fit_verdict.FEATURES)
+  if stage:
+    return fit_verdict.free_space_scene_models(samples, 1.0, shipped["features"],
+                                               stage["from_probability"])
+  return fit_verdict.scene_models(samples, 1.0, shipped["features"])
 
 
 def main() -> None:

@@ -64,7 +64,10 @@ MAX_ROTATION_DEG = 15.0  # an edge agrees with the tree within these (and one su
 # (benchmarks/registration/scenes.py, docs/registration.md): the held-out precision of the
 # verdict is 0.986 there (recall 0.84), against 0.95 at its likely-correct threshold; home_at's
 # relative-pose recall went from 92.5 / 71.4 % (3DMatch / 3DLoMatch) at the likely-correct
-# threshold to 99.1 / 92.2 %, redkitchen's from 100.0 / 98.3 % to 100.0 / 100.0 %.
+# threshold to 99.1 / 92.2 %, redkitchen's from 100.0 / 98.3 % to 100.0 / 100.0 % (that verdict,
+# since refitted). With the six-scene verdict (likely correct from 0.72) the bars 0.52-0.9 are
+# within 0.9 points of each other on the six scenes; 0.85 and 0.9 give the best 3DMatch recall
+# (96.7 %; 3DLoMatch 89.9 and 89.6 %).
 EDGE_PROBABILITY = 0.85
 # The share of a scan's points (among those in cells where the other scan's sensor sees a
 # surface) that an edge may put in that sensor's free space. On the six staged scenes' edges at
@@ -162,8 +165,8 @@ def reconstruct(clouds, *, model="3dmatch", keypoints=None, sensors=None, seed: 
       graph's bar".
     free_space: reject edges that put one scan's surfaces in the space its partner's sensor sees
       through (see the module docstring; the sensors are `sensors`, default each scan's
-      origin). Turn it off for clouds not in their sensors' frames (merged or georeferenced
-      tiles).
+      origin), and let the verdict read it (`register`'s `free_space`). Turn it off for clouds
+      not in their sensors' frames (merged or georeferenced tiles).
 
   Returns:
     A `SceneResult`.
@@ -195,7 +198,7 @@ def reconstruct(clouds, *, model="3dmatch", keypoints=None, sensors=None, seed: 
   for source, target in progress(candidates, desc="registering pairs"):
     try:
       result = cloud_set.align(source, target, icp=icp, ransac_iterations=50_000,
-                               estimator=estimator)
+                               estimator=estimator, free_space=free_space)
       registered.append((source, target, result, None))
     except RegistrationError as e:
       registered.append((source, target, None, str(e).split(". Check that")[0]))
