@@ -20,7 +20,10 @@ Each scene's figures go to --out/<scene>.json (committed); the table is built fr
 The same registrations are also re-solved at other edge bars (`scene.solve`, as
 `reconstruct(min_probability=...)` would; BARS): `at_bars` in each file, the second table (the
 re-solve at reconstruct's own bar is checked to give reconstruct's figures: `at_bars_check`), and
-at its own bar without the free-space check (`without_free_space`, the third table).
+at its own bar without the free-space check (`without_free_space`, the third table). Each file
+also lists every registered candidate pair with its errors against the true poses (`edges`), and
+the fourth table reads them: the wrong edges above the bar, those free space rejected, and those
+the graph kept.
 """
 
 from __future__ import annotations
@@ -121,6 +124,55 @@ def _at_bars(result, files: list, truth: dict, pairs: dict, own: float, bars=BAR
   return out
 
 
+def _edges(result, truth: dict) -> list[dict]:
+  """Every registered candidate pair: its probability, share, whether and why used, and its
+  errors against the true relative pose (what "what limits it" reads)."""
+  from spinnet_jax.registration import metrics  # pylint: disable=g-import-not-at-top
+  out = []
+  for e in result.edges:
+    row = {"source": e.source, "target": e.target, "used": e.used, "why": e.why,
+           "probability": None if e.probability != e.probability else round(e.probability, 4),
+           "free_space": None if e.free_space != e.free_space else round(e.free_space, 4)}
+    if e.transform is not None:
+      true_pose = np.linalg.inv(truth[e.target]) @ truth[e.source]
+      row["rre"] = round(float(metrics.rotation_error_deg(e.transform, true_pose)), 2)
+      row["rte"] = round(float(metrics.translation_error(e.transform, true_pose)), 3)
+    out.append(row)
+  return out
+
+
+def _wrong(edge: dict) -> bool:
+  return "rre" in edge and (edge["rre"] >= 15 or edge["rte"] >= 0.30)
+
+
+def edge_table(out: pathlib.Path, count: int) -> list[str]:
+  """Per scene: edges at or above the bar, how many are wrong (15 deg / 30 cm from the truth),
+  what free space rejected, and the wrong edges the graph used."""
+  results = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))]
+  results = [r for r in results if r["num_keypoints"] == count and "edges" in r]
+  if not results:
+    return []
+  lines = [f"Edges at or above the bar ({count} keypoints), against the true poses: right / "
+           "wrong, what the free-space check rejected (right / wrong), and the wrong edges "
+           "the graph kept", "",
+           "| scene | above the bar: right / wrong | free space rejected: right / wrong | "
+           "used: right / wrong | wrong edges used (source onto target: probability, share, "
+           "RRE deg, RTE m) |", "|---|---|---|---|---|"]
+  for r in results:
+    above = [e for e in r["edges"] if e.get("probability") is not None and
+             e["probability"] >= r["edge_probability"] and "rre" in e]
+    free = [e for e in above if e["why"].startswith("occupies free space")]
+    used = [e for e in r["edges"] if e["used"]]
+    wrong_used = [e for e in used if _wrong(e)]
+    listed = "; ".join(f"{e['source'].split('_')[-1]} onto {e['target'].split('_')[-1]}: "
+                       f"{e['probability']:.3f}, {e['free_space'] if e['free_space'] is not None else '-'}, "
+                       f"{e['rre']:.0f}, {e['rte']:.2f}" for e in wrong_used)
+    count_of = lambda edges: f"{sum(not _wrong(e) for e in edges)} / {sum(_wrong(e) for e in edges)}"  # noqa: E731
+    lines.append(f"| {r['scene']} | {count_of(above)} | {count_of(free)} | {count_of(used)} | "
+                 f"{listed or 'none'} |")
+  return lines
+
+
 def _placed(result, truth: dict) -> float:
   """The share of scans within 15 deg / 30 cm of their true pose relative to the reference."""
   from spinnet_jax.registration import metrics  # pylint: disable=g-import-not-at-top
@@ -159,6 +211,7 @@ def run_scene(scene: str, args, layout: pathlib.Path) -> dict:
     if not edge.used:
       kind = edge.why.split(" (")[0].split(":")[0]
       out["rejected"][kind] = out["rejected"].get(kind, 0) + 1
+  out["edges"] = _edges(result, truth)
   pairs = {benchmark: _pairs(benchmark, scene, layout) for benchmark in ("3dmatch", "3dlomatch")}
   for benchmark, scored in pairs.items():
     out[benchmark] = {"pairs": len(scored), "recall": _recall(scored, result.group_poses),
@@ -285,13 +338,11 @@ def main() -> None:
                       help="where the benchmark layout (symbolic links) goes")
   parser.add_argument("--out", type=pathlib.Path, default=OUT)
   parser.add_argument("--rows_dir", type=pathlib.Path, nargs="+",
-                      default=[REPO / "benchmarks" / "evaluation" / "six_scenes", OUT /
-                               "pairwise_sc2_250"],
+                      default=[REPO / "benchmarks" / "evaluation" / "six_scenes"],
                       help="six_scenes.py rows folders for the pairwise SC2 column, the first "
-                           "holding a scene's run first (e.g. the committed rows, then those of "
-                           "a `six_scenes.py --runs default:sc2 --num_keypoints 250 --rows_dir "
-                           "DIR` run for scenes whose full rows are not in yet: the default's "
-                           "second folder)")
+                           "holding a scene's run first (default the committed rows; another "
+                           "folder, e.g. of a `six_scenes.py --runs default:sc2 --num_keypoints "
+                           "250 --rows_dir DIR` run, for scenes whose rows are not committed)")
   parser.add_argument("--scenes", default=None)
   parser.add_argument("--num_keypoints", type=int, default=250)
   parser.add_argument("--pairs", default="auto", choices=("auto", "all"))
@@ -322,6 +373,8 @@ def main() -> None:
   print("\n".join(bar_table(args.out, args.num_keypoints)))
   print()
   print("\n".join(free_space_table(args.out, args.num_keypoints)))
+  print()
+  print("\n".join(edge_table(args.out, args.num_keypoints)))
 
 
 if __name__ == "__main__":

@@ -253,3 +253,30 @@ def test_free_space_says_so_when_it_rejects_most_edges(caplog):
   assert not any(e.used for e in result.edges)
   assert "free space rejected 4 of the 4 pairs above the graph's bar" in caplog.text
   assert "free_space=False" in caplog.text
+
+
+@pytest.mark.parametrize("free_space", [True, False])
+def test_reconstruct_passes_free_space_to_every_registration(monkeypatch, free_space):
+  """`free_space=False` is for scans not in their sensors' frames: the graph's check and the
+  verdict's share must both be off, so every registration is asked without the share."""
+  from spinnet_jax.descriptor import presets  # pylint: disable=g-import-not-at-top
+  from spinnet_jax.registration import pipeline  # pylint: disable=g-import-not-at-top
+  poses, downs = _scene(3)
+  asked = []
+
+  class FakeCloudSet:
+    def __init__(self, named, **kwargs):
+      self.describer = type("D", (), {"preset": presets.get_preset("3dmatch")})()
+
+    def get(self, name):
+      return type("C", (), {"down": downs[name]})(), 0.0
+
+    def align(self, source, target, **options):
+      asked.append(options["free_space"])
+      return _registration(_true(poses, source, target), 0.99)
+
+  monkeypatch.setattr(pipeline, "CloudSet", FakeCloudSet)
+  result = scene.reconstruct({n: downs[n] for n in downs}, pairs=[("s1", "s0"), ("s2", "s0")],
+                             free_space=free_space)
+  assert asked == [free_space, free_space]
+  assert sorted(result.poses) == ["s0", "s1", "s2"]
