@@ -141,8 +141,13 @@ def _edges(result, truth: dict) -> list[dict]:
   return out
 
 
+def _within(rre_deg: float, rte_m: float) -> bool:
+  """Right, as the placed share and the edges' table count it: within 15 deg and 30 cm."""
+  return rre_deg < 15 and rte_m < 0.30
+
+
 def _wrong(edge: dict) -> bool:
-  return "rre" in edge and (edge["rre"] >= 15 or edge["rte"] >= 0.30)
+  return "rre" in edge and not _within(edge["rre"], edge["rte"])
 
 
 def edge_table(out: pathlib.Path, count: int) -> list[str]:
@@ -164,12 +169,13 @@ def edge_table(out: pathlib.Path, count: int) -> list[str]:
     free = [e for e in above if e["why"].startswith("occupies free space")]
     used = [e for e in r["edges"] if e["used"]]
     wrong_used = [e for e in used if _wrong(e)]
-    listed = "; ".join(f"{e['source'].split('_')[-1]} onto {e['target'].split('_')[-1]}: "
-                       f"{e['probability']:.3f}, {e['free_space'] if e['free_space'] is not None else '-'}, "
-                       f"{e['rre']:.0f}, {e['rte']:.2f}" for e in wrong_used)
-    count_of = lambda edges: f"{sum(not _wrong(e) for e in edges)} / {sum(_wrong(e) for e in edges)}"  # noqa: E731
-    lines.append(f"| {r['scene']} | {count_of(above)} | {count_of(free)} | {count_of(used)} | "
-                 f"{listed or 'none'} |")
+    listed = "; ".join(
+        f"{e['source'].split('_')[-1]} onto {e['target'].split('_')[-1]}: "
+        f"{e['probability']:.3f}, {'-' if e['free_space'] is None else e['free_space']}, "
+        f"{e['rre']:.0f}, {e['rte']:.2f}" for e in wrong_used)
+    counts = [f"{sum(not _wrong(e) for e in edges)} / {sum(_wrong(e) for e in edges)}"
+              for edges in (above, free, used)]
+    lines.append(f"| {r['scene']} | {' | '.join(counts)} | {listed or 'none'} |")
   return lines
 
 
@@ -179,8 +185,8 @@ def _placed(result, truth: dict) -> float:
   reference, placed = result.reference, 0
   for name, pose in result.poses.items():
     true_pose = np.linalg.inv(truth[reference]) @ truth[name]
-    placed += (metrics.rotation_error_deg(pose, true_pose) < 15 and
-               metrics.translation_error(pose, true_pose) < 0.30)
+    placed += _within(metrics.rotation_error_deg(pose, true_pose),
+                      metrics.translation_error(pose, true_pose))
   return placed / len(truth)
 
 

@@ -234,9 +234,9 @@ def register_many(clouds, pairs: Optional[Sequence] = None, *, sequence: bool = 
     sequence: register clouds[i] onto clouds[i - 1] and chain the poses into the first cloud's
       frame (`PairResult.pose`).
     model, keypoints, seed, icp, preset, ransac_iterations, batch_size, precision, cache_dir,
-      estimator, free_space: as for `register` (a keypoint spec only). A cloud draws its keypoints and
-      patches from the seed and its own points (`cloud_seed`), so a pair gives what a lone
-      `register` call gives, wherever its clouds stand in the list.
+      estimator, free_space: as for `register` (a keypoint spec only). A cloud draws its
+      keypoints and patches from the seed and its own points (`cloud_seed`), so a pair gives
+      what a lone `register` call gives, wherever its clouds stand in the list.
     sensors: {name: (x, y, z)} sensor positions (default the origin).
     descriptors: {name: file written by `spinnet-describe`}: those clouds' stored keypoints and
       descriptors are used instead of describing them.

@@ -372,7 +372,8 @@ def test_adaptive_keypoints_double_until_likely_correct_and_describe_no_patch_tw
     counts.append(len(s.keypoints))
     inputs.append((s.keypoints.copy(), s.descriptors.copy(), t.keypoints.copy(),
                    t.descriptors.copy(), k.get("seed"), k.get("estimator")))
-    # Likely correct from 20 keypoints a cloud on, sure enough to stop (above the default stop) from 40.
+    # Likely correct from 20 keypoints a cloud on, sure enough to stop (above the default stop)
+    # from 40.
     probability = 0.995 if len(s.keypoints) >= 40 else 0.6 if len(s.keypoints) >= 20 else 0.1
     return _fake_registration(np.eye(4), probability=probability)
 
